@@ -1,0 +1,197 @@
+//! `quadbatch`: command-line front end (simulate, validate).
+
+use clap::{Parser, Subcommand, ValueEnum};
+use quadbatch::validate::{self, Evaluator};
+use quadbatch::{
+    Backend, Batch, CpuBackend, Integrator, ModelKind, ParamsA, ReferenceBackend, StepConfig,
+};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(
+    name = "quadbatch",
+    version,
+    about = "Batched quadrotor simulation on GPU (wgpu) or CPU"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum BackendArg {
+    /// Best available: GPU adapter if any, else the CPU backend.
+    Auto,
+    /// f32 SIMD CPU backend.
+    Cpu,
+    /// f64 nalgebra reference.
+    Reference,
+    /// Every backend available.
+    All,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a batch of drones around hover with randomised initial tilt and print a summary.
+    Simulate {
+        /// Number of drones.
+        #[arg(long, default_value_t = 100_000)]
+        drones: usize,
+        /// Steps.
+        #[arg(long, default_value_t = 1000)]
+        steps: u32,
+        /// Step [s].
+        #[arg(long, default_value_t = 1e-3)]
+        dt: f64,
+        /// Model: a, b or q.
+        #[arg(long, default_value = "q")]
+        model: ModelKind,
+        /// euler, semi_implicit_euler or rk4.
+        #[arg(long, default_value = "rk4")]
+        integrator: Integrator,
+        /// Vehicle preset: crazyflie2 or f450.
+        #[arg(long, default_value = "f450")]
+        preset: String,
+        /// Backend.
+        #[arg(long, value_enum, default_value_t = BackendArg::Auto, env = "QUADBATCH_BACKEND")]
+        backend: BackendArg,
+    },
+    /// Check every oracle-schema JSON file in a folder on the chosen backends.
+    Validate {
+        /// Folder of golden files (`../shared/oracle/golden`).
+        #[arg(long)]
+        golden: PathBuf,
+        /// Backend(s) to check.
+        #[arg(long, value_enum, default_value_t = BackendArg::All)]
+        backend: BackendArg,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> quadbatch::Result<bool> {
+    match cli.command {
+        Command::Validate { golden, backend } => {
+            let mut evs: Vec<Box<dyn Evaluator>> = Vec::new();
+            if matches!(backend, BackendArg::Reference | BackendArg::All) {
+                evs.push(Box::new(ReferenceBackend::new()));
+            }
+            if matches!(
+                backend,
+                BackendArg::Cpu | BackendArg::All | BackendArg::Auto
+            ) {
+                evs.push(Box::new(CpuBackend::new()));
+            }
+            let reports = validate::validate_dir(&golden, &mut evs)?;
+            let ok = validate::print_reports(&reports);
+            let failed = reports.iter().filter(|r| r.failures > 0).count();
+            println!(
+                "{} groups, {} failed: {}",
+                reports.len(),
+                failed,
+                if ok { "PASS" } else { "FAIL" }
+            );
+            Ok(ok)
+        }
+        Command::Simulate {
+            drones,
+            steps,
+            dt,
+            model,
+            integrator,
+            preset,
+            backend,
+        } => simulate(drones, steps, dt, model, integrator, &preset, backend),
+    }
+}
+
+fn simulate(
+    drones: usize,
+    steps: u32,
+    dt: f64,
+    model: ModelKind,
+    integrator: Integrator,
+    preset: &str,
+    backend: BackendArg,
+) -> quadbatch::Result<bool> {
+    let pa = ParamsA::preset(preset)?;
+    let (params, u): (Vec<f64>, [f64; 4]) = match model {
+        ModelKind::A | ModelKind::Q => (pa.to_array().to_vec(), [pa.hover_speed(); 4]),
+        ModelKind::B => {
+            let pb = pa.to_b();
+            (pb.to_array().to_vec(), [pb.hover_thrust(); 4])
+        }
+    };
+    let x0 = vec![0.0; model.state_dim()];
+    let mut batch = Batch::<f64>::uniform(model, drones, &params, &x0, &u)?;
+    // Deterministic spread of initial attitude: up to 0.3 rad of roll and pitch.
+    for i in 0..drones {
+        let h = |k: u64| {
+            (((i as u64 * 2 + k) * 0x9E37_79B9_7F4A_7C15) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (phi, theta) = (0.6 * h(0) - 0.3, 0.6 * h(1) - 0.3);
+        let mut x = vec![0.0; model.state_dim()];
+        match model {
+            ModelKind::A => {
+                x[6] = phi;
+                x[7] = theta;
+            }
+            ModelKind::B => {
+                x[5] = phi;
+                x[4] = theta;
+            }
+            ModelKind::Q => {
+                let q = quadbatch::model::q::quaternion_from_euler(phi, theta, 0.0);
+                x[6..10].copy_from_slice(&q);
+            }
+        }
+        batch.set_state(i, &x)?;
+    }
+    let cfg = StepConfig::new(integrator, dt);
+    let t0 = Instant::now();
+    let (desc, out) = match backend {
+        BackendArg::Reference => {
+            let mut b = ReferenceBackend::new();
+            b.step(&mut batch, &cfg, steps)?;
+            (b.describe(), batch)
+        }
+        _ => {
+            let mut b = CpuBackend::new();
+            println!("backend: {} (no GPU backend in this build)", b.describe());
+            let mut b32 = batch.convert::<f32>()?;
+            b.step(&mut b32, &cfg, steps)?;
+            (b.describe(), b32.convert::<f64>()?)
+        }
+    };
+    let secs = t0.elapsed().as_secs_f64();
+    let z_idx = 2;
+    let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    for i in 0..out.len() {
+        let z = out.state(i)[z_idx];
+        zmin = zmin.min(z);
+        zmax = zmax.max(z);
+    }
+    println!(
+        "{drones} drones x {steps} steps (model {model}, {integrator}, dt {dt} s) on {desc}: {:.3} s, {:.3e} drone-steps/s",
+        secs,
+        drones as f64 * steps as f64 / secs
+    );
+    println!("final altitude coordinate z: min {zmin:.4} m, max {zmax:.4} m");
+    for (code, n) in out.status_counts() {
+        let name = quadbatch::Status::from_code(code).map_or("unknown", |s| s.name());
+        println!("status {name}: {n}");
+    }
+    Ok(true)
+}

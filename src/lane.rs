@@ -1,0 +1,236 @@
+//! Lane arithmetic shared by the f32 CPU twin: one code path for a single drone (`f32`) and for
+//! eight drones at once (`wide::f32x8`), written so that every line has a WGSL counterpart.
+//!
+//! The trigonometry lives here too. WGSL only guarantees `sin`/`cos` to 2^-11 absolute, far
+//! coarser than the f32 error budget of the spec (SPEC sec. 7.3), so quadbatch never calls the
+//! driver's: [`sin_cos`] is a Cody-Waite range reduction plus minimax polynomials that compile to
+//! the same additions and multiplications in Rust and in `shaders/common.wgsl`.
+
+use core::ops::{Add, Div, Mul, Neg, Sub};
+
+/// A number of drones processed in lock step: `f32` (one) or `wide::f32x8` (eight).
+pub trait Lane:
+    Copy
+    + Send
+    + Sync
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+{
+    /// Lane mask (the result of a comparison).
+    type Mask: Copy;
+    /// Drones per lane value.
+    const WIDTH: usize;
+    /// The same value in every lane.
+    fn splat(v: f32) -> Self;
+    /// Round to the nearest integer, ties to even (WGSL `round`).
+    fn round_ties_even(self) -> Self;
+    /// Largest integer not above the value (WGSL `floor`).
+    fn floor(self) -> Self;
+    /// Absolute value.
+    fn abs(self) -> Self;
+    /// Square root (WGSL `sqrt`, correctly rounded on every target we run).
+    fn sqrt(self) -> Self;
+    /// `self == other`, lane by lane.
+    fn eq(self, other: Self) -> Self::Mask;
+    /// `self >= other`, lane by lane.
+    fn ge(self, other: Self) -> Self::Mask;
+    /// Lanes whose value is neither NaN nor infinite.
+    fn finite(self) -> Self::Mask;
+    /// `if m { a } else { b }`, lane by lane (WGSL `select(b, a, m)`).
+    fn select(m: Self::Mask, a: Self, b: Self) -> Self;
+    /// Mask conjunction.
+    fn and(a: Self::Mask, b: Self::Mask) -> Self::Mask;
+    /// Mask disjunction.
+    fn or(a: Self::Mask, b: Self::Mask) -> Self::Mask;
+    /// Mask negation.
+    fn not(a: Self::Mask) -> Self::Mask;
+    /// True when any lane is set.
+    fn any(m: Self::Mask) -> bool;
+    /// Load `WIDTH` consecutive values.
+    fn load(s: &[f32]) -> Self;
+    /// Store `WIDTH` consecutive values.
+    fn store(self, s: &mut [f32]);
+    /// Lane `i` of a mask.
+    fn mask_lane(m: Self::Mask, i: usize) -> bool;
+}
+
+impl Lane for f32 {
+    type Mask = bool;
+    const WIDTH: usize = 1;
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn round_ties_even(self) -> Self {
+        f32::round_ties_even(self)
+    }
+    #[inline(always)]
+    fn floor(self) -> Self {
+        f32::floor(self)
+    }
+    #[inline(always)]
+    fn abs(self) -> Self {
+        f32::abs(self)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    #[inline(always)]
+    fn eq(self, other: Self) -> bool {
+        self == other
+    }
+    #[inline(always)]
+    fn ge(self, other: Self) -> bool {
+        self >= other
+    }
+    #[inline(always)]
+    fn finite(self) -> bool {
+        self.is_finite()
+    }
+    #[inline(always)]
+    fn select(m: bool, a: Self, b: Self) -> Self {
+        if m { a } else { b }
+    }
+    #[inline(always)]
+    fn and(a: bool, b: bool) -> bool {
+        a & b
+    }
+    #[inline(always)]
+    fn or(a: bool, b: bool) -> bool {
+        a | b
+    }
+    #[inline(always)]
+    fn not(a: bool) -> bool {
+        !a
+    }
+    #[inline(always)]
+    fn any(m: bool) -> bool {
+        m
+    }
+    #[inline(always)]
+    fn load(s: &[f32]) -> Self {
+        s[0]
+    }
+    #[inline(always)]
+    fn store(self, s: &mut [f32]) {
+        s[0] = self;
+    }
+    #[inline(always)]
+    fn mask_lane(m: bool, _i: usize) -> bool {
+        m
+    }
+}
+
+impl Lane for wide::f32x8 {
+    type Mask = wide::f32x8;
+    const WIDTH: usize = 8;
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        wide::f32x8::splat(v)
+    }
+    #[inline(always)]
+    fn round_ties_even(self) -> Self {
+        wide::f32x8::round_ties_even(self)
+    }
+    #[inline(always)]
+    fn floor(self) -> Self {
+        wide::f32x8::floor(self)
+    }
+    #[inline(always)]
+    fn abs(self) -> Self {
+        wide::f32x8::abs(self)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        wide::f32x8::sqrt(self)
+    }
+    #[inline(always)]
+    fn eq(self, other: Self) -> Self {
+        self.simd_eq(other)
+    }
+    #[inline(always)]
+    fn ge(self, other: Self) -> Self {
+        self.simd_ge(other)
+    }
+    #[inline(always)]
+    fn finite(self) -> Self {
+        self.is_finite()
+    }
+    #[inline(always)]
+    fn select(m: Self, a: Self, b: Self) -> Self {
+        m.select(a, b)
+    }
+    #[inline(always)]
+    fn and(a: Self, b: Self) -> Self {
+        a & b
+    }
+    #[inline(always)]
+    fn or(a: Self, b: Self) -> Self {
+        a | b
+    }
+    #[inline(always)]
+    fn not(a: Self) -> Self {
+        !a
+    }
+    #[inline(always)]
+    fn any(m: Self) -> bool {
+        m.any()
+    }
+    #[inline(always)]
+    fn load(s: &[f32]) -> Self {
+        let a: [f32; 8] = s[..8].try_into().expect("lane load needs 8 values");
+        wide::f32x8::new(a)
+    }
+    #[inline(always)]
+    fn store(self, s: &mut [f32]) {
+        s[..8].copy_from_slice(&self.to_array());
+    }
+    #[inline(always)]
+    fn mask_lane(m: Self, i: usize) -> bool {
+        m.to_array()[i].to_bits() != 0
+    }
+}
+
+// Cody-Waite split of pi/2 (cephes' sinf constants, doubled): the first two parts have few
+// mantissa bits, so `j * PIO2_1` and `j * PIO2_2` are exact for |j| < 2^13 and the reduction
+// keeps ~1 ulp accuracy for |x| up to about 8e3 rad.
+const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
+const PIO2_1: f32 = 1.570_312_5;
+const PIO2_2: f32 = 4.837_513e-4;
+const PIO2_3: f32 = 7.549_79e-8;
+// Minimax polynomials on [-pi/4, pi/4] (cephes sinf/cosf).
+const SIN_C1: f32 = -1.666_665_5e-1;
+const SIN_C2: f32 = 8.332_161e-3;
+const SIN_C3: f32 = -1.951_529_6e-4;
+const COS_C1: f32 = 4.166_664_6e-2;
+const COS_C2: f32 = -1.388_731_6e-3;
+const COS_C3: f32 = 2.443_315_7e-5;
+
+/// `(sin x, cos x)` in f32, x in rad, to about 1 ulp for |x| below ~8e3 rad.
+///
+/// Mirrors `sin_cos` in `shaders/common.wgsl` operation for operation.
+#[inline(always)]
+pub fn sin_cos<R: Lane>(x: R) -> (R, R) {
+    let j = (x * R::splat(FRAC_2_PI)).round_ties_even();
+    let r = ((x - j * R::splat(PIO2_1)) - j * R::splat(PIO2_2)) - j * R::splat(PIO2_3);
+    let z = r * r;
+    let s = r + r * z * (R::splat(SIN_C1) + z * (R::splat(SIN_C2) + z * R::splat(SIN_C3)));
+    let c = R::splat(1.0) - R::splat(0.5) * z
+        + z * z * (R::splat(COS_C1) + z * (R::splat(COS_C2) + z * R::splat(COS_C3)));
+    // Quadrant k = j mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s).
+    let k = j - R::splat(4.0) * (j * R::splat(0.25)).floor();
+    let odd = (k - R::splat(2.0) * (k * R::splat(0.5)).floor()).eq(R::splat(1.0));
+    let sin_neg = k.ge(R::splat(2.0));
+    let cos_neg = R::or(k.eq(R::splat(1.0)), k.eq(R::splat(2.0)));
+    let sin_abs = R::select(odd, c, s);
+    let cos_abs = R::select(odd, s, c);
+    (
+        R::select(sin_neg, -sin_abs, sin_abs),
+        R::select(cos_neg, -cos_abs, cos_abs),
+    )
+}

@@ -1,0 +1,264 @@
+//! Model A (seed 000, SPEC sec. 1): Newton-Euler with ZYX Euler angles, NED inertial frame, FRD
+//! body frame, "+" rotor layout (1 front, 2 left, 3 rear, 4 right), motor speeds [rad/s] in.
+//!
+//! State `[x, y, z, vx, vy, vz, phi, theta, psi, p, q, r]`: position [m] and velocity [m/s] in
+//! the inertial frame (z down), roll/pitch/yaw [rad], body rates [rad/s].
+
+use super::{Reference, Twin};
+use crate::lane::{Lane, sin_cos};
+use nalgebra::{SVector, Vector3, Vector4};
+
+/// State component names (oracle order).
+pub const STATE_NAMES: [&str; 12] = [
+    "x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r",
+];
+/// Parameter names (storage order; also model Q's).
+pub const PARAM_NAMES: [&str; 14] = [
+    "m",
+    "g",
+    "Ixx",
+    "Iyy",
+    "Izz",
+    "l",
+    "c_T",
+    "c_Q",
+    "D_v[0]",
+    "D_v[1]",
+    "D_v[2]",
+    "D_omega[0]",
+    "D_omega[1]",
+    "D_omega[2]",
+];
+/// Index of the pitch angle theta.
+pub const THETA: usize = 7;
+const CONFIG: [bool; 12] = [
+    true, true, true, false, false, false, true, true, true, false, false, false,
+];
+
+/// Model A marker type; implements both [`Reference`] and [`Twin`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ModelA;
+
+/// f64 reference (nalgebra), written for clarity.
+pub mod reference {
+    use super::*;
+    use crate::params::ParamsA;
+
+    /// Rotor thrusts `F_i = c_T w_i^2` [N] and reaction torques `T_i = c_Q w_i^2` [N m].
+    pub fn rotor_forces(u: &Vector4<f64>, p: &ParamsA) -> (Vector4<f64>, Vector4<f64>) {
+        let w2 = u.component_mul(u);
+        (w2 * p.c_t, w2 * p.c_q)
+    }
+
+    /// Body torque `[l (F2 - F4), l (F1 - F3), T1 - T2 + T3 - T4]` [N m].
+    pub fn body_torque(f: &Vector4<f64>, t: &Vector4<f64>, p: &ParamsA) -> Vector3<f64> {
+        Vector3::new(
+            p.l * (f[1] - f[3]),
+            p.l * (f[0] - f[2]),
+            t[0] - t[1] + t[2] - t[3],
+        )
+    }
+
+    /// `xdot = f_A(x, u, params)`, SPEC eqs. (4)-(7).
+    pub fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsA) -> SVector<f64, 12> {
+        let v = Vector3::new(x[3], x[4], x[5]);
+        let (phi, theta, psi) = (x[6], x[7], x[8]);
+        let w = Vector3::new(x[9], x[10], x[11]);
+        let (sph, cph) = phi.sin_cos();
+        let (sth, cth) = theta.sin_cos();
+        let (sps, cps) = psi.sin_cos();
+        let tth = sth / cth;
+
+        let (f, t) = rotor_forces(u, p);
+        let f_l = f[0] + f[1] + f[2] + f[3];
+        let tau = body_torque(&f, &t, p);
+        // Third column of R = Rz(psi) Ry(theta) Rx(phi): the body z axis in the inertial frame.
+        let re3 = Vector3::new(
+            cph * sth * cps + sph * sps,
+            cph * sth * sps - sph * cps,
+            cph * cth,
+        );
+        let d_v = Vector3::from(p.d_v);
+        let gravity = Vector3::new(0.0, 0.0, p.g);
+        let v_dot = gravity - re3 * (f_l / p.m) - d_v.component_mul(&v) / p.m;
+
+        let eta_dot = Vector3::new(
+            w[0] + sph * tth * w[1] + cph * tth * w[2],
+            cph * w[1] - sph * w[2],
+            (sph * w[1] + cph * w[2]) / cth,
+        );
+        let inertia = Vector3::new(p.ixx, p.iyy, p.izz);
+        let d_w = Vector3::from(p.d_omega);
+        let gyro = Vector3::new(
+            (p.iyy - p.izz) * w[1] * w[2],
+            (p.izz - p.ixx) * w[2] * w[0],
+            (p.ixx - p.iyy) * w[0] * w[1],
+        );
+        let w_dot = (tau + gyro - d_w.component_mul(&w)).component_div(&inertia);
+
+        let mut xdot = SVector::<f64, 12>::zeros();
+        xdot.fixed_rows_mut::<3>(0).copy_from(&v);
+        xdot.fixed_rows_mut::<3>(3).copy_from(&v_dot);
+        xdot.fixed_rows_mut::<3>(6).copy_from(&eta_dot);
+        xdot.fixed_rows_mut::<3>(9).copy_from(&w_dot);
+        xdot
+    }
+
+    /// Total energy `m|v|^2/2 + w.I w/2 - m g z` [J] (z down), conserved without input and drag.
+    pub fn energy(x: &SVector<f64, 12>, p: &ParamsA) -> f64 {
+        let v2 = x[3] * x[3] + x[4] * x[4] + x[5] * x[5];
+        let rot = p.ixx * x[9] * x[9] + p.iyy * x[10] * x[10] + p.izz * x[11] * x[11];
+        0.5 * p.m * v2 + 0.5 * rot - p.m * p.g * x[2]
+    }
+
+    /// Rotation body -> inertial `Rz(psi) Ry(theta) Rx(phi)`.
+    pub fn rotation(phi: f64, theta: f64, psi: f64) -> nalgebra::Rotation3<f64> {
+        nalgebra::Rotation3::from_euler_angles(phi, theta, psi)
+    }
+
+    /// Inertial angular momentum `R I w` [kg m^2/s], conserved without input and drag.
+    pub fn angular_momentum(x: &SVector<f64, 12>, p: &ParamsA) -> Vector3<f64> {
+        let r = rotation(x[6], x[7], x[8]);
+        r * Vector3::new(p.ixx * x[9], p.iyy * x[10], p.izz * x[11])
+    }
+}
+
+impl Reference<12> for ModelA {
+    type Params = crate::params::ParamsA;
+    fn params(p: &[f64]) -> Self::Params {
+        crate::params::ParamsA::from_array(p)
+    }
+    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
+        reference::derivative(x, u, p)
+    }
+    const CONFIG: [bool; 12] = CONFIG;
+}
+
+/// f32 twin over lanes; `shaders/model_a.wgsl` is its transcription.
+pub mod twin {
+    use super::*;
+
+    /// Model A parameters, one value per lane (field order = [`PARAM_NAMES`]).
+    #[derive(Clone, Copy, Debug)]
+    pub struct ParamsA<R> {
+        /// Mass [kg].
+        pub m: R,
+        /// Gravity [m/s^2].
+        pub g: R,
+        /// Inertia [kg m^2].
+        pub ixx: R,
+        /// Inertia [kg m^2].
+        pub iyy: R,
+        /// Inertia [kg m^2].
+        pub izz: R,
+        /// Arm [m].
+        pub l: R,
+        /// Thrust coefficient [N s^2].
+        pub c_t: R,
+        /// Torque coefficient [N m s^2].
+        pub c_q: R,
+        /// Linear drag [N s/m].
+        pub d_v: [R; 3],
+        /// Angular drag [N m s/rad].
+        pub d_omega: [R; 3],
+    }
+
+    /// Builds [`ParamsA`] from the 14 parameter columns.
+    #[inline(always)]
+    pub fn params<R: Lane>(p: &[R]) -> ParamsA<R> {
+        ParamsA {
+            m: p[0],
+            g: p[1],
+            ixx: p[2],
+            iyy: p[3],
+            izz: p[4],
+            l: p[5],
+            c_t: p[6],
+            c_q: p[7],
+            d_v: [p[8], p[9], p[10]],
+            d_omega: [p[11], p[12], p[13]],
+        }
+    }
+
+    /// Rotor thrusts [N] and reaction torques [N m].
+    #[inline(always)]
+    pub fn rotor_forces<R: Lane>(u: &[R; 4], p: &ParamsA<R>) -> ([R; 4], [R; 4]) {
+        let w2 = [u[0] * u[0], u[1] * u[1], u[2] * u[2], u[3] * u[3]];
+        (w2.map(|w| w * p.c_t), w2.map(|w| w * p.c_q))
+    }
+
+    /// Body torque [N m].
+    #[inline(always)]
+    pub fn body_torque<R: Lane>(f: &[R; 4], t: &[R; 4], p: &ParamsA<R>) -> [R; 3] {
+        [
+            p.l * (f[1] - f[3]),
+            p.l * (f[0] - f[2]),
+            t[0] - t[1] + t[2] - t[3],
+        ]
+    }
+
+    /// Rate of change of the body rates (Euler's equations with drag), shared with model Q.
+    #[inline(always)]
+    pub fn body_rate_dot<R: Lane>(w: [R; 3], tau: [R; 3], p: &ParamsA<R>) -> [R; 3] {
+        [
+            (tau[0] + (p.iyy - p.izz) * w[1] * w[2] - p.d_omega[0] * w[0]) / p.ixx,
+            (tau[1] + (p.izz - p.ixx) * w[2] * w[0] - p.d_omega[1] * w[1]) / p.iyy,
+            (tau[2] + (p.ixx - p.iyy) * w[0] * w[1] - p.d_omega[2] * w[2]) / p.izz,
+        ]
+    }
+
+    /// Translational acceleration given the body z axis `re3` [m/s^2], shared with model Q.
+    #[inline(always)]
+    pub fn linear_accel<R: Lane>(v: [R; 3], re3: [R; 3], f_l: R, p: &ParamsA<R>) -> [R; 3] {
+        let a = f_l / p.m;
+        [
+            -(re3[0] * a) - p.d_v[0] * v[0] / p.m,
+            -(re3[1] * a) - p.d_v[1] * v[1] / p.m,
+            p.g - re3[2] * a - p.d_v[2] * v[2] / p.m,
+        ]
+    }
+
+    /// `xdot = f_A(x, u, params)`, same operations as [`reference::derivative`].
+    #[inline(always)]
+    pub fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &ParamsA<R>) -> [R; 12] {
+        let v = [x[3], x[4], x[5]];
+        let w = [x[9], x[10], x[11]];
+        let (sph, cph) = sin_cos(x[6]);
+        let (sth, cth) = sin_cos(x[7]);
+        let (sps, cps) = sin_cos(x[8]);
+        let tth = sth / cth;
+
+        let (f, t) = rotor_forces(u, p);
+        let f_l = f[0] + f[1] + f[2] + f[3];
+        let tau = body_torque(&f, &t, p);
+        let re3 = [
+            cph * sth * cps + sph * sps,
+            cph * sth * sps - sph * cps,
+            cph * cth,
+        ];
+        let v_dot = linear_accel(v, re3, f_l, p);
+        let eta_dot = [
+            w[0] + sph * tth * w[1] + cph * tth * w[2],
+            cph * w[1] - sph * w[2],
+            (sph * w[1] + cph * w[2]) / cth,
+        ];
+        let w_dot = body_rate_dot(w, tau, p);
+        [
+            v[0], v[1], v[2], v_dot[0], v_dot[1], v_dot[2], eta_dot[0], eta_dot[1], eta_dot[2],
+            w_dot[0], w_dot[1], w_dot[2],
+        ]
+    }
+}
+
+impl Twin<12> for ModelA {
+    type Params<R: Lane> = twin::ParamsA<R>;
+    #[inline(always)]
+    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
+        twin::params(p)
+    }
+    #[inline(always)]
+    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
+        twin::derivative(x, u, p)
+    }
+    const CONFIG: [bool; 12] = CONFIG;
+}

@@ -1,0 +1,302 @@
+//! Model B (seed 001, corrected; SPEC sec. 2): Euler-Lagrange in generalized coordinates
+//! `q = [X, Y, Z, psi, theta, phi]`, Z up, FLU body frame, "x" rotor layout
+//! (1 front-left, 2 rear-left, 3 front-right, 4 rear-right), rotor thrusts [N] in.
+//!
+//! State `[X, Y, Z, psi, theta, phi, Xdot, Ydot, Zdot, psidot, thetadot, phidot]`: position [m],
+//! ZYX angles [rad], inertial velocity [m/s] and **Euler-angle rates** [rad/s].
+//!
+//! Both implementations evaluate the accelerations through the Newton-Euler route of SPEC sec.
+//! 2.5: the Lagrangian solve `M_rot^-1 (Q - h)` is the same mathematics but loses up to 7 digits
+//! near |theta| = pi/2 (SPEC sec. 7). The reference also exposes `M_rot`, `h` and `Q`.
+
+use super::{Reference, Twin};
+use crate::lane::{Lane, sin_cos};
+use nalgebra::{Matrix3, SVector, Vector3, Vector4, Vector6};
+
+/// State component names (oracle order).
+pub const STATE_NAMES: [&str; 12] = [
+    "X", "Y", "Z", "psi", "theta", "phi", "Xdot", "Ydot", "Zdot", "psidot", "thetadot", "phidot",
+];
+/// Parameter names (storage order).
+pub const PARAM_NAMES: [&str; 8] = ["m", "g", "Ixx", "Iyy", "Izz", "a", "b", "k_Q"];
+/// Index of the pitch angle theta.
+pub const THETA: usize = 4;
+const CONFIG: [bool; 12] = [
+    true, true, true, true, true, true, false, false, false, false, false, false,
+];
+
+/// Model B marker type; implements both [`Reference`] and [`Twin`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ModelB;
+
+/// f64 reference (nalgebra), written for clarity.
+pub mod reference {
+    use super::*;
+    use crate::params::ParamsB;
+
+    /// Body torque `[b/2 (F1+F2-F3-F4), -a/2 (F1-F2+F3-F4), k_Q (F1-F2-F3+F4)]` [N m].
+    pub fn body_torque(u: &Vector4<f64>, p: &ParamsB) -> Vector3<f64> {
+        Vector3::new(
+            p.b / 2.0 * (u[0] + u[1] - u[2] - u[3]),
+            -(p.a / 2.0) * (u[0] - u[1] + u[2] - u[3]),
+            p.k_q * (u[0] - u[1] - u[2] + u[3]),
+        )
+    }
+
+    /// `W(q)`: body angular velocity = `W [psidot, thetadot, phidot]`.
+    pub fn euler_rate_matrix(theta: f64, phi: f64) -> Matrix3<f64> {
+        let (sth, cth) = theta.sin_cos();
+        let (sph, cph) = phi.sin_cos();
+        Matrix3::new(-sth, 0.0, 1.0, cth * sph, cph, 0.0, cth * cph, -sph, 0.0)
+    }
+
+    /// Angular block of the mass matrix `M_rot(q)` (rows/cols psi, theta, phi) [kg m^2].
+    pub fn mass_matrix_rot(x: &SVector<f64, 12>, p: &ParamsB) -> Matrix3<f64> {
+        let w = euler_rate_matrix(x[4], x[5]);
+        w.transpose() * Matrix3::from_diagonal(&Vector3::new(p.ixx, p.iyy, p.izz)) * w
+    }
+
+    /// Coriolis/centrifugal vector `h = C(q, qdot) qdot` for psi, theta, phi [N m] (SPEC 2.4).
+    pub fn coriolis(x: &SVector<f64, 12>, p: &ParamsB) -> Vector3<f64> {
+        let (sth, cth) = x[4].sin_cos();
+        let (sph, cph) = x[5].sin_cos();
+        let (psid, thd, phid) = (x[9], x[10], x[11]);
+        let d = p.iyy - p.izz;
+        let c2ph = (2.0 * x[5]).cos();
+        let k = p.ixx - p.iyy * sph * sph - p.izz * cph * cph;
+        Vector3::new(
+            2.0 * k * sth * cth * psid * thd + 2.0 * d * sph * cph * cth * cth * psid * phid
+                - d * sph * cph * sth * thd * thd
+                - (p.ixx - d * c2ph) * cth * thd * phid,
+            -k * sth * cth * psid * psid + (p.ixx + d * c2ph) * cth * psid * phid
+                - 2.0 * d * sph * cph * thd * phid,
+            -d * sph * cph * cth * cth * psid * psid - (p.ixx + d * c2ph) * cth * psid * thd
+                + d * sph * cph * thd * thd,
+        )
+    }
+
+    /// Generalized forces `Q = Jv^T F_I + Jw^T tau_B` (thrust and rotor torque; gravity is in V).
+    pub fn generalized_forces(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsB) -> Vector6<f64> {
+        let r = nalgebra::Rotation3::from_euler_angles(x[5], x[4], x[3]);
+        let f_s = u.sum();
+        let f = r * Vector3::new(0.0, 0.0, f_s);
+        let tau = body_torque(u, p);
+        let q_rot = euler_rate_matrix(x[4], x[5]).transpose() * tau;
+        Vector6::new(f[0], f[1], f[2], q_rot[0], q_rot[1], q_rot[2])
+    }
+
+    /// `xdot = f_B(x, u, params)` through the Newton-Euler route (SPEC sec. 2.5).
+    pub fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsB) -> SVector<f64, 12> {
+        let (psi, theta, phi) = (x[3], x[4], x[5]);
+        let (psid, thd, phid) = (x[9], x[10], x[11]);
+        let (sps, cps) = psi.sin_cos();
+        let (sth, cth) = theta.sin_cos();
+        let (sph, cph) = phi.sin_cos();
+        let tth = sth / cth;
+
+        let f_s = u[0] + u[1] + u[2] + u[3];
+        let tau = body_torque(u, p);
+        let re3 = Vector3::new(
+            cph * sth * cps + sph * sps,
+            cph * sth * sps - sph * cps,
+            cph * cth,
+        );
+        let gravity = Vector3::new(0.0, 0.0, p.g);
+        let r_ddot = re3 * (f_s / p.m) - gravity;
+
+        // Body rates and Euler's equations.
+        let w = Vector3::new(
+            -sth * psid + phid,
+            cth * sph * psid + cph * thd,
+            cth * cph * psid - sph * thd,
+        );
+        let gyro = Vector3::new(
+            (p.iyy - p.izz) * w[1] * w[2],
+            (p.izz - p.ixx) * w[2] * w[0],
+            (p.ixx - p.iyy) * w[0] * w[1],
+        );
+        let w_dot = (tau + gyro).component_div(&Vector3::new(p.ixx, p.iyy, p.izz));
+        let wdot_qd = Vector3::new(
+            -cth * thd * psid,
+            (cth * cph * phid - sth * sph * thd) * psid - sph * phid * thd,
+            -(sth * cph * thd + cth * sph * phid) * psid - cph * phid * thd,
+        );
+        let e = w_dot - wdot_qd;
+        // W^-1 e, with W^-1 = [[0, s_ph/c_th, c_ph/c_th], [0, c_ph, -s_ph], [1, s_ph t_th, c_ph t_th]].
+        let qa_ddot = Vector3::new(
+            (sph * e[1] + cph * e[2]) / cth,
+            cph * e[1] - sph * e[2],
+            e[0] + sph * tth * e[1] + cph * tth * e[2],
+        );
+
+        let mut xdot = SVector::<f64, 12>::zeros();
+        xdot.fixed_rows_mut::<6>(0).copy_from(&x.fixed_rows::<6>(6));
+        xdot.fixed_rows_mut::<3>(6).copy_from(&r_ddot);
+        xdot.fixed_rows_mut::<3>(9).copy_from(&qa_ddot);
+        xdot
+    }
+
+    /// The Lagrangian form `M_rot^-1 (Q_rot - h)` of the angular accelerations, for cross-checks
+    /// only (ill-conditioned near |theta| = pi/2). `None` when `M_rot` is singular.
+    pub fn derivative_lagrangian(
+        x: &SVector<f64, 12>,
+        u: &Vector4<f64>,
+        p: &ParamsB,
+    ) -> Option<SVector<f64, 12>> {
+        let q = generalized_forces(x, u, p);
+        let rhs = Vector3::new(q[3], q[4], q[5]) - coriolis(x, p);
+        let qa_ddot = mass_matrix_rot(x, p).lu().solve(&rhs)?;
+        let mut xdot = SVector::<f64, 12>::zeros();
+        xdot.fixed_rows_mut::<6>(0).copy_from(&x.fixed_rows::<6>(6));
+        xdot[6] = q[0] / p.m;
+        xdot[7] = q[1] / p.m;
+        xdot[8] = q[2] / p.m - p.g;
+        xdot.fixed_rows_mut::<3>(9).copy_from(&qa_ddot);
+        Some(xdot)
+    }
+
+    /// `T + V` [J] (Z up), conserved without input.
+    pub fn energy(x: &SVector<f64, 12>, p: &ParamsB) -> f64 {
+        let v2 = x[6] * x[6] + x[7] * x[7] + x[8] * x[8];
+        let qd = Vector3::new(x[9], x[10], x[11]);
+        0.5 * p.m * v2 + 0.5 * qd.dot(&(mass_matrix_rot(x, p) * qd)) + p.m * p.g * x[2]
+    }
+
+    /// Inertial angular momentum `R I w` [kg m^2/s].
+    pub fn angular_momentum(x: &SVector<f64, 12>, p: &ParamsB) -> Vector3<f64> {
+        let w = euler_rate_matrix(x[4], x[5]) * Vector3::new(x[9], x[10], x[11]);
+        let r = nalgebra::Rotation3::from_euler_angles(x[5], x[4], x[3]);
+        r * Vector3::new(p.ixx * w[0], p.iyy * w[1], p.izz * w[2])
+    }
+}
+
+impl Reference<12> for ModelB {
+    type Params = crate::params::ParamsB;
+    fn params(p: &[f64]) -> Self::Params {
+        crate::params::ParamsB::from_array(p)
+    }
+    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
+        reference::derivative(x, u, p)
+    }
+    const CONFIG: [bool; 12] = CONFIG;
+}
+
+/// f32 twin over lanes; `shaders/model_b.wgsl` is its transcription.
+pub mod twin {
+    use super::*;
+
+    /// Model B parameters, one value per lane (field order = [`PARAM_NAMES`]).
+    #[derive(Clone, Copy, Debug)]
+    pub struct ParamsB<R> {
+        /// Mass [kg].
+        pub m: R,
+        /// Gravity [m/s^2].
+        pub g: R,
+        /// Inertia [kg m^2].
+        pub ixx: R,
+        /// Inertia [kg m^2].
+        pub iyy: R,
+        /// Inertia [kg m^2].
+        pub izz: R,
+        /// Rotor spacing along x [m].
+        pub a: R,
+        /// Rotor spacing along y [m].
+        pub b: R,
+        /// Yaw torque per newton [m].
+        pub k_q: R,
+    }
+
+    /// Builds [`ParamsB`] from the 8 parameter columns.
+    #[inline(always)]
+    pub fn params<R: Lane>(p: &[R]) -> ParamsB<R> {
+        ParamsB {
+            m: p[0],
+            g: p[1],
+            ixx: p[2],
+            iyy: p[3],
+            izz: p[4],
+            a: p[5],
+            b: p[6],
+            k_q: p[7],
+        }
+    }
+
+    /// Body torque [N m].
+    #[inline(always)]
+    pub fn body_torque<R: Lane>(u: &[R; 4], p: &ParamsB<R>) -> [R; 3] {
+        let half = R::splat(2.0);
+        [
+            p.b / half * (u[0] + u[1] - u[2] - u[3]),
+            -(p.a / half) * (u[0] - u[1] + u[2] - u[3]),
+            p.k_q * (u[0] - u[1] - u[2] + u[3]),
+        ]
+    }
+
+    /// `xdot = f_B(x, u, params)`, same operations as [`reference::derivative`].
+    #[inline(always)]
+    pub fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &ParamsB<R>) -> [R; 12] {
+        let (psid, thd, phid) = (x[9], x[10], x[11]);
+        let (sps, cps) = sin_cos(x[3]);
+        let (sth, cth) = sin_cos(x[4]);
+        let (sph, cph) = sin_cos(x[5]);
+        let tth = sth / cth;
+
+        let f_s = u[0] + u[1] + u[2] + u[3];
+        let tau = body_torque(u, p);
+        let re3 = [
+            cph * sth * cps + sph * sps,
+            cph * sth * sps - sph * cps,
+            cph * cth,
+        ];
+        let a = f_s / p.m;
+        let r_ddot = [re3[0] * a, re3[1] * a, re3[2] * a - p.g];
+
+        let w = [
+            -sth * psid + phid,
+            cth * sph * psid + cph * thd,
+            cth * cph * psid - sph * thd,
+        ];
+        let w_dot = [
+            (tau[0] + (p.iyy - p.izz) * w[1] * w[2]) / p.ixx,
+            (tau[1] + (p.izz - p.ixx) * w[2] * w[0]) / p.iyy,
+            (tau[2] + (p.ixx - p.iyy) * w[0] * w[1]) / p.izz,
+        ];
+        let wdot_qd = [
+            -cth * thd * psid,
+            (cth * cph * phid - sth * sph * thd) * psid - sph * phid * thd,
+            -(sth * cph * thd + cth * sph * phid) * psid - cph * phid * thd,
+        ];
+        let e = [
+            w_dot[0] - wdot_qd[0],
+            w_dot[1] - wdot_qd[1],
+            w_dot[2] - wdot_qd[2],
+        ];
+        [
+            x[6],
+            x[7],
+            x[8],
+            x[9],
+            x[10],
+            x[11],
+            r_ddot[0],
+            r_ddot[1],
+            r_ddot[2],
+            (sph * e[1] + cph * e[2]) / cth,
+            cph * e[1] - sph * e[2],
+            e[0] + sph * tth * e[1] + cph * tth * e[2],
+        ]
+    }
+}
+
+impl Twin<12> for ModelB {
+    type Params<R: Lane> = twin::ParamsB<R>;
+    #[inline(always)]
+    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
+        twin::params(p)
+    }
+    #[inline(always)]
+    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
+        twin::derivative(x, u, p)
+    }
+    const CONFIG: [bool; 12] = CONFIG;
+}

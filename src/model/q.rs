@@ -1,0 +1,199 @@
+//! Model Q: model A's physics (NED, FRD, "+" layout, motor speeds in, same parameters) with the
+//! attitude held as a unit quaternion, body -> inertial, stored `[qx, qy, qz, qw]`. No Euler
+//! singularity: a vehicle may tumble through |theta| = pi/2. No trigonometry at all.
+//!
+//! State `[x, y, z, vx, vy, vz, qx, qy, qz, qw, p, q, r]`. The quaternion is renormalised after
+//! every step (`post_step`), in every integrator and every backend.
+
+use super::{Reference, Twin};
+use crate::lane::Lane;
+use nalgebra::{Quaternion, SVector, UnitQuaternion, Vector3, Vector4};
+
+/// State component names.
+pub const STATE_NAMES: [&str; 13] = [
+    "x", "y", "z", "vx", "vy", "vz", "qx", "qy", "qz", "qw", "p", "q", "r",
+];
+const CONFIG: [bool; 13] = [
+    true, true, true, false, false, false, true, true, true, true, false, false, false,
+];
+
+/// Model Q marker type; implements both [`Reference`] and [`Twin`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ModelQ;
+
+/// Quaternion `[qx, qy, qz, qw]` of the ZYX Euler angles `(phi, theta, psi)` [rad].
+pub fn quaternion_from_euler(phi: f64, theta: f64, psi: f64) -> [f64; 4] {
+    let q = UnitQuaternion::from_euler_angles(phi, theta, psi);
+    [q.i, q.j, q.k, q.w]
+}
+
+/// ZYX Euler angles `(phi, theta, psi)` [rad] of a quaternion `[qx, qy, qz, qw]` (normalised
+/// first); psi in (-pi, pi].
+pub fn euler_from_quaternion(q: [f64; 4]) -> (f64, f64, f64) {
+    let uq = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
+    uq.euler_angles()
+}
+
+/// Model A state from a model Q state (attitude as Euler angles, psi in (-pi, pi]).
+pub fn to_model_a(x: &[f64]) -> [f64; 12] {
+    let (phi, theta, psi) = euler_from_quaternion([x[6], x[7], x[8], x[9]]);
+    [
+        x[0], x[1], x[2], x[3], x[4], x[5], phi, theta, psi, x[10], x[11], x[12],
+    ]
+}
+
+/// Model Q state from a model A state.
+pub fn from_model_a(x: &[f64]) -> [f64; 13] {
+    let q = quaternion_from_euler(x[6], x[7], x[8]);
+    [
+        x[0], x[1], x[2], x[3], x[4], x[5], q[0], q[1], q[2], q[3], x[9], x[10], x[11],
+    ]
+}
+
+/// f64 reference (nalgebra), written for clarity.
+pub mod reference {
+    use super::*;
+    use crate::model::a::reference::{body_torque, rotor_forces};
+    use crate::params::ParamsA;
+
+    /// The attitude as a nalgebra quaternion (not renormalised).
+    pub fn attitude(x: &SVector<f64, 13>) -> Quaternion<f64> {
+        Quaternion::new(x[9], x[6], x[7], x[8])
+    }
+
+    /// `xdot = f_Q(x, u, params)`: model A's forces, `qdot = q (x) (w, 0) / 2`.
+    pub fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &ParamsA) -> SVector<f64, 13> {
+        let v = Vector3::new(x[3], x[4], x[5]);
+        let w = Vector3::new(x[10], x[11], x[12]);
+        let q = attitude(x);
+        let (f, t) = rotor_forces(u, p);
+        let f_l = f[0] + f[1] + f[2] + f[3];
+        let tau = body_torque(&f, &t, p);
+        // Third column of the rotation matrix of q (not assumed unit beyond the step).
+        let (qx, qy, qz, qw) = (q.i, q.j, q.k, q.w);
+        let re3 = Vector3::new(
+            2.0 * (qx * qz + qw * qy),
+            2.0 * (qy * qz - qw * qx),
+            1.0 - 2.0 * (qx * qx + qy * qy),
+        );
+        let d_v = Vector3::from(p.d_v);
+        let gravity = Vector3::new(0.0, 0.0, p.g);
+        let v_dot = gravity - re3 * (f_l / p.m) - d_v.component_mul(&v) / p.m;
+        let q_dot = q * Quaternion::from_imag(w) * 0.5;
+        let inertia = Vector3::new(p.ixx, p.iyy, p.izz);
+        let d_w = Vector3::from(p.d_omega);
+        let gyro = Vector3::new(
+            (p.iyy - p.izz) * w[1] * w[2],
+            (p.izz - p.ixx) * w[2] * w[0],
+            (p.ixx - p.iyy) * w[0] * w[1],
+        );
+        let w_dot = (tau + gyro - d_w.component_mul(&w)).component_div(&inertia);
+        let mut xdot = SVector::<f64, 13>::zeros();
+        xdot.fixed_rows_mut::<3>(0).copy_from(&v);
+        xdot.fixed_rows_mut::<3>(3).copy_from(&v_dot);
+        xdot[6] = q_dot.i;
+        xdot[7] = q_dot.j;
+        xdot[8] = q_dot.k;
+        xdot[9] = q_dot.w;
+        xdot.fixed_rows_mut::<3>(10).copy_from(&w_dot);
+        xdot
+    }
+
+    /// Renormalises the quaternion.
+    pub fn normalize_attitude(x: &mut SVector<f64, 13>) {
+        let n = (x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]).sqrt();
+        for i in 6..10 {
+            x[i] /= n;
+        }
+    }
+
+    /// Total energy [J] (z down), conserved without input and drag.
+    pub fn energy(x: &SVector<f64, 13>, p: &ParamsA) -> f64 {
+        let v2 = x[3] * x[3] + x[4] * x[4] + x[5] * x[5];
+        let rot = p.ixx * x[10] * x[10] + p.iyy * x[11] * x[11] + p.izz * x[12] * x[12];
+        0.5 * p.m * v2 + 0.5 * rot - p.m * p.g * x[2]
+    }
+
+    /// Inertial angular momentum `R I w` [kg m^2/s].
+    pub fn angular_momentum(x: &SVector<f64, 13>, p: &ParamsA) -> Vector3<f64> {
+        let r = UnitQuaternion::from_quaternion(attitude(x));
+        r * Vector3::new(p.ixx * x[10], p.iyy * x[11], p.izz * x[12])
+    }
+}
+
+impl Reference<13> for ModelQ {
+    type Params = crate::params::ParamsA;
+    fn params(p: &[f64]) -> Self::Params {
+        crate::params::ParamsA::from_array(p)
+    }
+    fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 13> {
+        reference::derivative(x, u, p)
+    }
+    fn post_step(x: &mut SVector<f64, 13>) {
+        reference::normalize_attitude(x);
+    }
+    const CONFIG: [bool; 13] = CONFIG;
+}
+
+/// f32 twin over lanes; `shaders/model_q.wgsl` is its transcription.
+pub mod twin {
+    use super::*;
+    use crate::model::a::twin::{ParamsA, body_rate_dot, body_torque, linear_accel, rotor_forces};
+
+    /// `xdot = f_Q(x, u, params)`, same operations as [`reference::derivative`].
+    #[inline(always)]
+    pub fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &ParamsA<R>) -> [R; 13] {
+        let v = [x[3], x[4], x[5]];
+        let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
+        let w = [x[10], x[11], x[12]];
+        let (f, t) = rotor_forces(u, p);
+        let f_l = f[0] + f[1] + f[2] + f[3];
+        let tau = body_torque(&f, &t, p);
+        let two = R::splat(2.0);
+        let re3 = [
+            two * (qx * qz + qw * qy),
+            two * (qy * qz - qw * qx),
+            R::splat(1.0) - two * (qx * qx + qy * qy),
+        ];
+        let v_dot = linear_accel(v, re3, f_l, p);
+        // q (x) (w, 0) / 2: vector part qw w + qv x w, scalar part -qv . w.
+        let half = R::splat(0.5);
+        let q_dot = [
+            (qw * w[0] + (qy * w[2] - qz * w[1])) * half,
+            (qw * w[1] + (qz * w[0] - qx * w[2])) * half,
+            (qw * w[2] + (qx * w[1] - qy * w[0])) * half,
+            -(qx * w[0] + qy * w[1] + qz * w[2]) * half,
+        ];
+        let w_dot = body_rate_dot(w, tau, p);
+        [
+            v[0], v[1], v[2], v_dot[0], v_dot[1], v_dot[2], q_dot[0], q_dot[1], q_dot[2], q_dot[3],
+            w_dot[0], w_dot[1], w_dot[2],
+        ]
+    }
+
+    /// Renormalises the quaternion.
+    #[inline(always)]
+    pub fn normalize_attitude<R: Lane>(x: &mut [R; 13]) {
+        let n = (x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]).sqrt();
+        for c in &mut x[6..10] {
+            *c = *c / n;
+        }
+    }
+}
+
+impl Twin<13> for ModelQ {
+    type Params<R: Lane> = crate::model::a::twin::ParamsA<R>;
+    #[inline(always)]
+    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
+        crate::model::a::twin::params(p)
+    }
+    #[inline(always)]
+    fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &Self::Params<R>) -> [R; 13] {
+        twin::derivative(x, u, p)
+    }
+    #[inline(always)]
+    fn post_step<R: Lane>(x: &mut [R; 13]) {
+        twin::normalize_attitude(x);
+    }
+    const CONFIG: [bool; 13] = CONFIG;
+}
