@@ -199,17 +199,17 @@ impl Lane for wide::f32x8 {
 // Cody-Waite split of pi/2 (cephes' sinf constants, doubled): the first two parts have few
 // mantissa bits, so `j * PIO2_1` and `j * PIO2_2` are exact for |j| < 2^13 and the reduction
 // keeps ~1 ulp accuracy for |x| up to about 8e3 rad.
-const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
-const PIO2_1: f32 = 1.570_312_5;
-const PIO2_2: f32 = 4.837_513e-4;
-const PIO2_3: f32 = 7.549_79e-8;
+pub(crate) const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
+pub(crate) const PIO2_1: f32 = 1.570_312_5;
+pub(crate) const PIO2_2: f32 = 4.837_513e-4;
+pub(crate) const PIO2_3: f32 = 7.549_79e-8;
 // Minimax polynomials on [-pi/4, pi/4] (cephes sinf/cosf).
-const SIN_C1: f32 = -1.666_665_5e-1;
-const SIN_C2: f32 = 8.332_161e-3;
-const SIN_C3: f32 = -1.951_529_6e-4;
-const COS_C1: f32 = 4.166_664_6e-2;
-const COS_C2: f32 = -1.388_731_6e-3;
-const COS_C3: f32 = 2.443_315_7e-5;
+pub(crate) const SIN_C1: f32 = -1.666_665_5e-1;
+pub(crate) const SIN_C2: f32 = 8.332_161e-3;
+pub(crate) const SIN_C3: f32 = -1.951_529_6e-4;
+pub(crate) const COS_C1: f32 = 4.166_664_6e-2;
+pub(crate) const COS_C2: f32 = -1.388_731_6e-3;
+pub(crate) const COS_C3: f32 = 2.443_315_7e-5;
 
 /// `(sin x, cos x)` in f32, x in rad, to about 1 ulp for |x| below ~8e3 rad.
 ///

@@ -26,9 +26,10 @@ pub mod lane;
 pub mod model;
 pub mod oracle;
 pub mod params;
+pub mod rng;
 pub mod validate;
 
-pub use backend::{Backend, CpuBackend, ReferenceBackend};
+pub use backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
 pub use batch::{Batch, Status, StepConfig};
 pub use error::{Error, Result};
 pub use integrator::Integrator;

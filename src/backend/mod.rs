@@ -3,11 +3,14 @@
 //! * [`ReferenceBackend`]: f64 nalgebra, the ground truth, for validation.
 //! * [`CpuBackend`]: the f32 twin, SIMD across drones and parallel over all cores (rayon); the
 //!   fallback wherever no GPU adapter exists.
+//! * [`GpuBackend`]: the WGSL transcription of the CPU twin on any wgpu adapter.
 
 mod cpu;
+pub mod gpu;
 mod reference;
 
 pub use cpu::CpuBackend;
+pub use gpu::GpuBackend;
 pub use reference::ReferenceBackend;
 
 use crate::batch::{Batch, Scalar, StepConfig};

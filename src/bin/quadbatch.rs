@@ -3,7 +3,8 @@
 use clap::{Parser, Subcommand, ValueEnum};
 use quadbatch::validate::{self, Evaluator};
 use quadbatch::{
-    Backend, Batch, CpuBackend, Integrator, ModelKind, ParamsA, ReferenceBackend, StepConfig,
+    Backend, Batch, CpuBackend, GpuBackend, Integrator, ModelKind, ParamsA, ReferenceBackend,
+    StepConfig,
 };
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -24,6 +25,8 @@ struct Cli {
 enum BackendArg {
     /// Best available: GPU adapter if any, else the CPU backend.
     Auto,
+    /// WGSL kernels on a wgpu adapter.
+    Gpu,
     /// f32 SIMD CPU backend.
     Cpu,
     /// f64 nalgebra reference.
@@ -57,6 +60,9 @@ enum Command {
         /// Backend.
         #[arg(long, value_enum, default_value_t = BackendArg::Auto, env = "QUADBATCH_BACKEND")]
         backend: BackendArg,
+        /// Adapter name (substring, case-insensitive) for the GPU backend.
+        #[arg(long, env = "QUADBATCH_ADAPTER")]
+        adapter: Option<String>,
     },
     /// Check every oracle-schema JSON file in a folder on the chosen backends.
     Validate {
@@ -66,7 +72,12 @@ enum Command {
         /// Backend(s) to check.
         #[arg(long, value_enum, default_value_t = BackendArg::All)]
         backend: BackendArg,
+        /// Adapter name (substring, case-insensitive) for the GPU backend.
+        #[arg(long, env = "QUADBATCH_ADAPTER")]
+        adapter: Option<String>,
     },
+    /// List every wgpu adapter with its backend, type, driver, limits and features.
+    Info,
 }
 
 fn main() -> ExitCode {
@@ -83,16 +94,59 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> quadbatch::Result<bool> {
     match cli.command {
-        Command::Validate { golden, backend } => {
+        Command::Info => {
+            let adapters = quadbatch::backend::gpu::list_adapters()?;
+            if adapters.is_empty() {
+                println!("no wgpu adapter found: the cpu backend will be used");
+            }
+            for (k, a) in adapters.iter().enumerate() {
+                let i = &a.info;
+                println!("adapter {k}: {}", i.name);
+                println!(
+                    "  backend {:?}, type {:?}, vendor {:#06x}, device {:#06x}",
+                    i.backend, i.device_type, i.vendor, i.device
+                );
+                println!("  driver {} ({})", i.driver, i.driver_info);
+                let l = &a.limits;
+                println!(
+                    "  limits: max_storage_buffer_binding_size {} B, max_buffer_size {} B, max_compute_workgroups_per_dimension {}, max_compute_invocations_per_workgroup {}, max_storage_buffers_per_shader_stage {}",
+                    l.max_storage_buffer_binding_size,
+                    l.max_buffer_size,
+                    l.max_compute_workgroups_per_dimension,
+                    l.max_compute_invocations_per_workgroup,
+                    l.max_storage_buffers_per_shader_stage
+                );
+                println!("  features: {:?}", a.features);
+            }
+            println!("cpu backend: {}", CpuBackend::new().describe());
+            Ok(true)
+        }
+        Command::Validate {
+            golden,
+            backend,
+            adapter,
+        } => {
             let mut evs: Vec<Box<dyn Evaluator>> = Vec::new();
             if matches!(backend, BackendArg::Reference | BackendArg::All) {
                 evs.push(Box::new(ReferenceBackend::new()));
             }
-            if matches!(
-                backend,
-                BackendArg::Cpu | BackendArg::All | BackendArg::Auto
-            ) {
+            if matches!(backend, BackendArg::Cpu | BackendArg::All) {
                 evs.push(Box::new(CpuBackend::new()));
+            }
+            match backend {
+                BackendArg::Gpu | BackendArg::Auto => {
+                    let gpu = GpuBackend::new(adapter.as_deref())?;
+                    println!("gpu: {}", gpu.describe());
+                    evs.push(Box::new(gpu));
+                }
+                BackendArg::All => match GpuBackend::new(adapter.as_deref()) {
+                    Ok(gpu) => {
+                        println!("gpu: {}", gpu.describe());
+                        evs.push(Box::new(gpu));
+                    }
+                    Err(e) => println!("gpu: skipped ({e})"),
+                },
+                _ => {}
             }
             let reports = validate::validate_dir(&golden, &mut evs)?;
             let ok = validate::print_reports(&reports);
@@ -113,7 +167,17 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             integrator,
             preset,
             backend,
-        } => simulate(drones, steps, dt, model, integrator, &preset, backend),
+            adapter,
+        } => simulate(
+            drones,
+            steps,
+            dt,
+            model,
+            integrator,
+            &preset,
+            backend,
+            adapter.as_deref(),
+        ),
     }
 }
 
@@ -125,6 +189,7 @@ fn simulate(
     integrator: Integrator,
     preset: &str,
     backend: BackendArg,
+    adapter: Option<&str>,
 ) -> quadbatch::Result<bool> {
     let pa = ParamsA::preset(preset)?;
     let (params, u): (Vec<f64>, [f64; 4]) = match model {
@@ -167,9 +232,31 @@ fn simulate(
             b.step(&mut batch, &cfg, steps)?;
             (b.describe(), batch)
         }
-        _ => {
+        BackendArg::Gpu => {
+            let mut b = GpuBackend::new(adapter)?;
+            println!("backend: {}", b.describe());
+            let mut b32 = batch.convert::<f32>()?;
+            b.step(&mut b32, &cfg, steps)?;
+            (b.describe(), b32.convert::<f64>()?)
+        }
+        BackendArg::Auto | BackendArg::All => match GpuBackend::new(adapter) {
+            Ok(mut b) => {
+                println!("backend: auto picked {}", b.describe());
+                let mut b32 = batch.convert::<f32>()?;
+                b.step(&mut b32, &cfg, steps)?;
+                (b.describe(), b32.convert::<f64>()?)
+            }
+            Err(e) => {
+                let mut b = CpuBackend::new();
+                println!("backend: auto picked {} (no GPU: {e})", b.describe());
+                let mut b32 = batch.convert::<f32>()?;
+                b.step(&mut b32, &cfg, steps)?;
+                (b.describe(), b32.convert::<f64>()?)
+            }
+        },
+        BackendArg::Cpu => {
             let mut b = CpuBackend::new();
-            println!("backend: {} (no GPU backend in this build)", b.describe());
+            println!("backend: {}", b.describe());
             let mut b32 = batch.convert::<f32>()?;
             b.step(&mut b32, &cfg, steps)?;
             (b.describe(), b32.convert::<f64>()?)

@@ -1,0 +1,61 @@
+// Shared by every quadbatch kernel. Assembled after a prelude generated in src/backend/gpu/shaders.rs
+// (WORKGROUP_SIZE and the sin_cos constants come from Rust, never typed twice), before one
+// model file (model_a.wgsl, model_b.wgsl, model_q.wgsl) and integrate.wgsl.
+
+// Must stay in sync with `GpuStepUniforms` in src/backend/gpu/layout.rs (checked by a naga
+// reflection test).
+struct GpuStepUniforms {
+    // Drones in this chunk.
+    count: u32,
+    // Stride between columns of the SoA buffers (= count for a packed chunk).
+    stride: u32,
+    // Steps per dispatch.
+    steps: u32,
+    // Step count of the batch before this dispatch (for event_step).
+    base_step: u32,
+    // Step [s].
+    dt: f32,
+    // |theta| guard [rad] (models A, B).
+    pitch_limit: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+// Binding numbers: the table in src/backend/gpu/mod.rs (BINDINGS), checked by a naga test.
+@group(0) @binding(0) var<uniform> u: GpuStepUniforms;
+@group(0) @binding(1) var<storage, read_write> state: array<f32>;
+@group(0) @binding(2) var<storage, read> input: array<f32>;
+@group(0) @binding(3) var<storage, read> params: array<f32>;
+@group(0) @binding(4) var<storage, read_write> status: array<u32>;
+@group(0) @binding(5) var<storage, read_write> event_step: array<u32>;
+
+const STATUS_ACTIVE: u32 = 0u;
+const STATUS_NON_FINITE: u32 = 1u;
+const STATUS_PITCH_GUARD: u32 = 2u;
+
+// WGSL has no isnan/isinf, and compilers may assume finite floats: test the exponent bits.
+fn is_finite(v: f32) -> bool {
+    return (bitcast<u32>(v) & 0x7f800000u) != 0x7f800000u;
+}
+
+// Twin of `lane::sin_cos`: WGSL's sin/cos are only guaranteed to 2^-11 absolute, so every kernel
+// uses this Cody-Waite reduction and the same minimax polynomials as the CPU backend.
+fn sin_cos(x: f32) -> vec2<f32> {
+    let j = round(x * FRAC_2_PI);
+    let r = ((x - j * PIO2_1) - j * PIO2_2) - j * PIO2_3;
+    let z = r * r;
+    let s = r + r * z * (SIN_C1 + z * (SIN_C2 + z * SIN_C3));
+    let c = 1.0 - 0.5 * z + z * z * (COS_C1 + z * (COS_C2 + z * COS_C3));
+    let k = j - 4.0 * floor(j * 0.25);
+    let odd = (k - 2.0 * floor(k * 0.5)) == 1.0;
+    let sin_neg = k >= 2.0;
+    let cos_neg = (k == 1.0) || (k == 2.0);
+    let sin_abs = select(s, c, odd);
+    let cos_abs = select(c, s, odd);
+    return vec2<f32>(select(sin_abs, -sin_abs, sin_neg), select(cos_abs, -cos_abs, cos_neg));
+}
+
+fn load_input(i: u32) -> vec4<f32> {
+    let n = u.stride;
+    return vec4<f32>(input[i], input[n + i], input[2u * n + i], input[3u * n + i]);
+}

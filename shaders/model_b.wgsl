@@ -1,0 +1,84 @@
+// Model B (Euler-Lagrange via the Newton-Euler route, Z up, "x" layout): transcription of
+// `model::b::twin` in src/model/b.rs, same names, same order of operations.
+
+const STATE_DIM: u32 = 12u;
+const PARAM_DIM: u32 = 8u;
+alias State = array<f32, 12>;
+
+struct ParamsB {
+    m: f32,
+    g: f32,
+    ixx: f32,
+    iyy: f32,
+    izz: f32,
+    a: f32,
+    b: f32,
+    k_q: f32,
+}
+alias Params = ParamsB;
+
+fn load_params(i: u32) -> Params {
+    let n = u.stride;
+    return ParamsB(params[i], params[n + i], params[2u * n + i], params[3u * n + i],
+        params[4u * n + i], params[5u * n + i], params[6u * n + i], params[7u * n + i]);
+}
+
+fn body_torque(f: vec4<f32>, p: Params) -> vec3<f32> {
+    let half = 2.0;
+    return vec3<f32>(
+        p.b / half * (f.x + f.y - f.z - f.w),
+        -(p.a / half) * (f.x - f.y + f.z - f.w),
+        p.k_q * (f.x - f.y - f.z + f.w),
+    );
+}
+
+fn derivative(x: State, f: vec4<f32>, p: Params) -> State {
+    let psid = x[9];
+    let thd = x[10];
+    let phid = x[11];
+    let ps = sin_cos(x[3]);
+    let th = sin_cos(x[4]);
+    let ph = sin_cos(x[5]);
+    let sps = ps.x;
+    let cps = ps.y;
+    let sth = th.x;
+    let cth = th.y;
+    let sph = ph.x;
+    let cph = ph.y;
+    let tth = sth / cth;
+
+    let f_s = f.x + f.y + f.z + f.w;
+    let tau = body_torque(f, p);
+    let re3 = vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth);
+    let a = f_s / p.m;
+    let r_ddot = vec3<f32>(re3.x * a, re3.y * a, re3.z * a - p.g);
+
+    let w = vec3<f32>(-sth * psid + phid, cth * sph * psid + cph * thd, cth * cph * psid - sph * thd);
+    let w_dot = vec3<f32>(
+        (tau.x + (p.iyy - p.izz) * w.y * w.z) / p.ixx,
+        (tau.y + (p.izz - p.ixx) * w.z * w.x) / p.iyy,
+        (tau.z + (p.ixx - p.iyy) * w.x * w.y) / p.izz,
+    );
+    let wdot_qd = vec3<f32>(
+        -cth * thd * psid,
+        (cth * cph * phid - sth * sph * thd) * psid - sph * phid * thd,
+        -(sth * cph * thd + cth * sph * phid) * psid - cph * phid * thd,
+    );
+    let e = w_dot - wdot_qd;
+    return State(x[6], x[7], x[8], x[9], x[10], x[11], r_ddot.x, r_ddot.y, r_ddot.z,
+        (sph * e.y + cph * e.z) / cth,
+        cph * e.y - sph * e.z,
+        e.x + sph * tth * e.y + cph * tth * e.z);
+}
+
+fn post_step(x: State) -> State {
+    return x;
+}
+
+fn pitch_guard(x: State, limit: f32) -> bool {
+    return abs(x[4]) >= limit;
+}
+
+fn is_config(c: u32) -> bool {
+    return c < 6u;
+}

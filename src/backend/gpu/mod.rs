@@ -1,0 +1,467 @@
+//! The GPU backend: WGSL kernels on headless wgpu, any batch size.
+//!
+//! Device memory holds one chunk at a time, sized so each buffer stays within
+//! `max_storage_buffer_binding_size` and `max_buffer_size`; the host batch (structure of
+//! arrays) is streamed through it chunk by chunk. Within a chunk, the kernel runs all K steps
+//! with the state in registers. Dispatches are 2D when a chunk needs more than
+//! `max_compute_workgroups_per_dimension` workgroups.
+
+mod context;
+pub mod layout;
+pub mod shaders;
+
+pub use context::{AdapterReport, GpuContext, list_adapters};
+pub use layout::{BINDINGS, GpuStepUniforms};
+pub use shaders::{WORKGROUP_SIZE, shader_source};
+
+use super::Backend;
+use crate::batch::{Batch, INPUT_DIM, StepConfig};
+use crate::error::{Error, Result};
+use crate::integrator::Integrator;
+use crate::model::ModelKind;
+use std::collections::HashMap;
+use std::num::NonZeroU64;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Which entry point of a model's module.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Entry {
+    Step(Integrator),
+    Derivatives,
+}
+
+/// Device buffers for up to `cap` drones of one model.
+struct Chunk {
+    model: ModelKind,
+    cap: usize,
+    state: wgpu::Buffer,
+    input: wgpu::Buffer,
+    params: wgpu::Buffer,
+    status: wgpu::Buffer,
+    event: wgpu::Buffer,
+    uniforms: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+}
+
+/// WGSL kernels on a wgpu device.
+pub struct GpuBackend {
+    ctx: Arc<GpuContext>,
+    bgl: wgpu::BindGroupLayout,
+    layout: wgpu::PipelineLayout,
+    pipelines: HashMap<(ModelKind, Entry), wgpu::ComputePipeline>,
+    chunk: Option<Chunk>,
+    max_chunk: Option<usize>,
+}
+
+impl std::fmt::Debug for GpuBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuBackend")
+            .field("ctx", &self.ctx)
+            .finish()
+    }
+}
+
+/// Wait limit for one chunk's dispatch and readback.
+const POLL_TIMEOUT: Duration = Duration::from_secs(600);
+
+impl GpuBackend {
+    /// Opens the best adapter (or the one whose name contains `adapter`).
+    pub fn new(adapter: Option<&str>) -> Result<Self> {
+        Ok(Self::with_context(Arc::new(GpuContext::new(adapter)?)))
+    }
+
+    /// Uses an open device.
+    pub fn with_context(ctx: Arc<GpuContext>) -> Self {
+        let entries: Vec<wgpu::BindGroupLayoutEntry> = BINDINGS
+            .iter()
+            .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: match name {
+                    "u" => wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: NonZeroU64::new(size_of::<GpuStepUniforms>() as u64),
+                    },
+                    _ => wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage {
+                            read_only: matches!(name, "input" | "params"),
+                        },
+                        has_dynamic_offset: false,
+                        min_binding_size: NonZeroU64::new(4),
+                    },
+                },
+                count: None,
+            })
+            .collect();
+        let bgl = ctx
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some("quadbatch:bgl"),
+                entries: &entries,
+            });
+        let layout = ctx
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some("quadbatch:layout"),
+                bind_group_layouts: &[Some(&bgl)],
+                immediate_size: 0,
+            });
+        GpuBackend {
+            ctx,
+            bgl,
+            layout,
+            pipelines: HashMap::new(),
+            chunk: None,
+            max_chunk: None,
+        }
+    }
+
+    /// The device.
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Caps the drones per chunk below what the device allows (tests force the multi-chunk
+    /// path with this).
+    pub fn set_max_chunk(&mut self, drones: Option<usize>) {
+        self.max_chunk = drones.map(|d| d.max(1));
+        self.chunk = None;
+    }
+
+    /// Most drones of `model` one chunk holds on this device: every buffer within
+    /// `max_storage_buffer_binding_size` and `max_buffer_size`.
+    pub fn chunk_capacity(&self, model: ModelKind) -> usize {
+        let l = &self.ctx.limits;
+        let limit = l.max_storage_buffer_binding_size.min(l.max_buffer_size);
+        let widest = model.state_dim().max(model.param_dim()).max(INPUT_DIM) as u64 * 4;
+        let dev = (limit / widest) as usize;
+        self.max_chunk.map_or(dev, |m| m.min(dev))
+    }
+
+    /// Checks that a batch can be processed at all, before anything is allocated.
+    fn check_fits(&self, model: ModelKind, len: usize) -> Result<()> {
+        let cap = self.chunk_capacity(model);
+        if cap == 0 {
+            return Err(Error::BatchTooLarge {
+                requested: len as u64,
+                reason: "the device's storage-buffer limit cannot hold one drone".into(),
+            });
+        }
+        // Indices are u32 in WGSL: c * stride + i must not wrap.
+        if (len.min(cap) as u64) * model.state_dim() as u64 >= u32::MAX as u64 {
+            return Err(Error::BatchTooLarge {
+                requested: len as u64,
+                reason: "chunk index range exceeds u32".into(),
+            });
+        }
+        let wg = (len.min(cap) as u64).div_ceil(WORKGROUP_SIZE as u64);
+        let per_dim = self.ctx.limits.max_compute_workgroups_per_dimension as u64;
+        if wg > per_dim * per_dim {
+            return Err(Error::BatchTooLarge {
+                requested: len as u64,
+                reason: format!("{wg} workgroups exceed {per_dim}^2"),
+            });
+        }
+        if len as u64 >= u32::MAX as u64 {
+            return Err(Error::BatchTooLarge {
+                requested: len as u64,
+                reason: "drone indices are u32".into(),
+            });
+        }
+        Ok(())
+    }
+
+    fn pipeline(&mut self, model: ModelKind, entry: Entry) -> Result<()> {
+        if self.pipelines.contains_key(&(model, entry)) {
+            return Ok(());
+        }
+        let dev = &self.ctx.device;
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(&format!("quadbatch:model_{}", model.name())),
+            source: wgpu::ShaderSource::Wgsl(shader_source(model).into()),
+        });
+        let (name, constants): (&str, Vec<(&str, f64)>) = match entry {
+            Entry::Step(i) => ("step", vec![("INTEGRATOR", i.code() as f64)]),
+            Entry::Derivatives => ("derivatives", vec![]),
+        };
+        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&format!("quadbatch:{name}_{}", model.name())),
+            layout: Some(&self.layout),
+            module: &module,
+            entry_point: Some(name),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &constants,
+                ..Default::default()
+            },
+            cache: None,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!(
+                "pipeline {name} for model {model}: {e}"
+            )));
+        }
+        self.ctx.take_errors()?;
+        self.pipelines.insert((model, entry), pipeline);
+        Ok(())
+    }
+
+    fn ensure_chunk(&mut self, model: ModelKind, cap: usize) -> Result<()> {
+        if let Some(c) = &self.chunk
+            && c.model == model
+            && c.cap >= cap
+        {
+            return Ok(());
+        }
+        self.chunk = None;
+        let dev = &self.ctx.device;
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let storage = |label: &str, words: usize, extra: wgpu::BufferUsages| {
+            dev.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: (words.max(1) * 4) as u64,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | extra,
+                mapped_at_creation: false,
+            })
+        };
+        let src = wgpu::BufferUsages::COPY_SRC;
+        let state = storage("quadbatch:state", cap * model.state_dim(), src);
+        let input = storage(
+            "quadbatch:input",
+            cap * INPUT_DIM,
+            wgpu::BufferUsages::empty(),
+        );
+        let params = storage(
+            "quadbatch:params",
+            cap * model.param_dim(),
+            wgpu::BufferUsages::empty(),
+        );
+        let status = storage("quadbatch:status", cap, src);
+        let event = storage("quadbatch:event_step", cap, src);
+        let uniforms = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:uniforms"),
+            size: size_of::<GpuStepUniforms>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let readback = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:readback"),
+            size: (cap * (model.state_dim() + 2) * 4) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let resources = [&uniforms, &state, &input, &params, &status, &event];
+        let entries: Vec<wgpu::BindGroupEntry> = BINDINGS
+            .iter()
+            .zip(resources)
+            .map(|(&(_, binding), b)| wgpu::BindGroupEntry {
+                binding,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        let bind_group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("quadbatch:bind_group"),
+            layout: &self.bgl,
+            entries: &entries,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::BatchTooLarge {
+                requested: cap as u64,
+                reason: format!("device allocation failed: {e}"),
+            });
+        }
+        self.ctx.take_errors()?;
+        self.chunk = Some(Chunk {
+            model,
+            cap,
+            state,
+            input,
+            params,
+            status,
+            event,
+            uniforms,
+            readback,
+            bind_group,
+        });
+        Ok(())
+    }
+
+    /// Streams the batch through the device chunk by chunk: upload, dispatch `entry`, read
+    /// back. For `Derivatives` the state columns come back holding xdot, returned SoA.
+    fn run(
+        &mut self,
+        batch: &mut Batch<f32>,
+        entry: Entry,
+        cfg: &StepConfig,
+        steps: u32,
+    ) -> Result<Vec<f32>> {
+        let model = batch.model();
+        let len = batch.len();
+        self.check_fits(model, len)?;
+        let dim = model.state_dim();
+        let mut out = if entry == Entry::Derivatives {
+            vec![0.0f32; dim * len]
+        } else {
+            Vec::new()
+        };
+        if len == 0 {
+            return Ok(out);
+        }
+        let cap = self.chunk_capacity(model).min(len);
+        self.pipeline(model, entry)?;
+        self.ensure_chunk(model, cap)?;
+        let per_dim = self.ctx.limits.max_compute_workgroups_per_dimension;
+        let base_step = batch.steps() as u32;
+        let mut start = 0;
+        while start < len {
+            let n = cap.min(len - start);
+            let chunk = self.chunk.as_ref().expect("chunk allocated above");
+            let pipeline = &self.pipelines[&(model, entry)];
+            let q = &self.ctx.queue;
+            let (state, input, params, status, event) = batch.columns();
+            let put = |buf: &wgpu::Buffer, col: &[f32], cols: usize| {
+                for c in 0..cols {
+                    let src = &col[c * len + start..c * len + start + n];
+                    q.write_buffer(buf, (c * n * 4) as u64, bytemuck::cast_slice(src));
+                }
+            };
+            put(&chunk.state, state, dim);
+            put(&chunk.input, input, INPUT_DIM);
+            put(&chunk.params, params, model.param_dim());
+            q.write_buffer(
+                &chunk.status,
+                0,
+                bytemuck::cast_slice(&status[start..start + n]),
+            );
+            q.write_buffer(
+                &chunk.event,
+                0,
+                bytemuck::cast_slice(&event[start..start + n]),
+            );
+            let uni = GpuStepUniforms {
+                count: n as u32,
+                stride: n as u32,
+                steps,
+                base_step,
+                dt: cfg.dt as f32,
+                pitch_limit: cfg.pitch_limit as f32,
+                _pad0: 0,
+                _pad1: 0,
+            };
+            q.write_buffer(&chunk.uniforms, 0, bytemuck::bytes_of(&uni));
+            let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
+            let gx = wg.min(per_dim);
+            let gy = wg.div_ceil(gx);
+            let mut enc = self
+                .ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("quadbatch:step"),
+                });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("quadbatch:step"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(pipeline);
+                pass.set_bind_group(0, &chunk.bind_group, &[]);
+                pass.dispatch_workgroups(gx, gy, 1);
+            }
+            let sb = (n * dim * 4) as u64;
+            let wb = (n * 4) as u64;
+            enc.copy_buffer_to_buffer(&chunk.state, 0, &chunk.readback, 0, sb);
+            enc.copy_buffer_to_buffer(&chunk.status, 0, &chunk.readback, sb, wb);
+            enc.copy_buffer_to_buffer(&chunk.event, 0, &chunk.readback, sb + wb, wb);
+            let idx = q.submit([enc.finish()]);
+            let total = sb + 2 * wb;
+            let (tx, rx) = std::sync::mpsc::channel();
+            chunk
+                .readback
+                .map_async(wgpu::MapMode::Read, 0..total, move |r| {
+                    let _ = tx.send(r);
+                });
+            self.ctx
+                .device
+                .poll(wgpu::PollType::Wait {
+                    submission_index: Some(idx),
+                    timeout: Some(POLL_TIMEOUT),
+                })
+                .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+            rx.recv()
+                .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
+                .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
+            self.ctx.take_errors()?;
+            let (xs, st, ev): (Vec<f32>, Vec<u32>, Vec<u32>) = {
+                let view = chunk
+                    .readback
+                    .get_mapped_range(0..total)
+                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+                let bytes: &[u8] = &view;
+                (
+                    bytemuck::allocation::pod_collect_to_vec(&bytes[..sb as usize]),
+                    bytemuck::allocation::pod_collect_to_vec(
+                        &bytes[sb as usize..(sb + wb) as usize],
+                    ),
+                    bytemuck::allocation::pod_collect_to_vec(&bytes[(sb + wb) as usize..]),
+                )
+            };
+            chunk.readback.unmap();
+            if entry == Entry::Derivatives {
+                for c in 0..dim {
+                    out[c * len + start..c * len + start + n]
+                        .copy_from_slice(&xs[c * n..(c + 1) * n]);
+                }
+            } else {
+                let cols = batch.columns_mut();
+                for c in 0..dim {
+                    cols.state[c * len + start..c * len + start + n]
+                        .copy_from_slice(&xs[c * n..(c + 1) * n]);
+                }
+                cols.status[start..start + n].copy_from_slice(&st);
+                cols.event_step[start..start + n].copy_from_slice(&ev);
+            }
+            start += n;
+        }
+        Ok(out)
+    }
+}
+
+impl Backend for GpuBackend {
+    type Scalar = f32;
+
+    fn describe(&self) -> String {
+        format!("gpu {}", self.ctx.describe())
+    }
+
+    fn step(&mut self, batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32) -> Result<()> {
+        cfg.validate()?;
+        self.run(batch, Entry::Step(cfg.integrator), cfg, steps)?;
+        batch.advance_step_count(steps as u64);
+        Ok(())
+    }
+
+    fn derivatives(&mut self, batch: &Batch<f32>) -> Result<Vec<f64>> {
+        let cfg = StepConfig::new(Integrator::Rk4, 1.0);
+        let mut copy = batch.clone();
+        let d = self.run(&mut copy, Entry::Derivatives, &cfg, 0)?;
+        Ok(d.into_iter().map(f64::from).collect())
+    }
+}
+
+impl crate::validate::Evaluator for GpuBackend {
+    fn name(&self) -> &'static str {
+        "gpu"
+    }
+    fn is_f64(&self) -> bool {
+        false
+    }
+    fn derivatives(&mut self, batch: &Batch<f64>) -> Result<Vec<f64>> {
+        Backend::derivatives(self, &batch.convert::<f32>()?)
+    }
+    fn advance(&mut self, batch: &mut Batch<f64>, cfg: &StepConfig, steps: u32) -> Result<()> {
+        crate::validate::advance_f32(self, batch, cfg, steps)
+    }
+}
