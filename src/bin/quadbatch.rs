@@ -64,11 +64,30 @@ enum Command {
         #[arg(long, env = "QUADBATCH_ADAPTER")]
         adapter: Option<String>,
     },
-    /// Check every oracle-schema JSON file in a folder on the chosen backends.
+    /// Check every oracle-schema JSON file in a folder (`--golden`), or N random drones
+    /// element-wise on GPU, CPU and the f64 reference (`--random`).
     Validate {
         /// Folder of golden files (`../shared/oracle/golden`).
+        #[arg(long, required_unless_present = "random", conflicts_with = "random")]
+        golden: Option<PathBuf>,
+        /// Number of random drones.
         #[arg(long)]
-        golden: PathBuf,
+        random: Option<usize>,
+        /// Steps for --random.
+        #[arg(long, default_value_t = 10)]
+        steps: u32,
+        /// Step [s] for --random.
+        #[arg(long, default_value_t = 1e-3)]
+        dt: f64,
+        /// Model for --random: a, b or q.
+        #[arg(long, default_value = "a")]
+        model: ModelKind,
+        /// Integrator for --random.
+        #[arg(long, default_value = "rk4")]
+        integrator: Integrator,
+        /// Seed for --random.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
         /// Backend(s) to check.
         #[arg(long, value_enum, default_value_t = BackendArg::All)]
         backend: BackendArg,
@@ -122,9 +141,61 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             Ok(true)
         }
         Command::Validate {
-            golden,
+            golden: None,
+            random: Some(n),
+            steps,
+            dt,
+            model,
+            integrator,
+            seed,
             backend,
             adapter,
+        } => {
+            let mut gpu = match backend {
+                BackendArg::Cpu | BackendArg::Reference => None,
+                BackendArg::Gpu => Some(GpuBackend::new(adapter.as_deref())?),
+                BackendArg::Auto | BackendArg::All => match GpuBackend::new(adapter.as_deref()) {
+                    Ok(g) => Some(g),
+                    Err(e) => {
+                        println!("gpu: skipped ({e})");
+                        None
+                    }
+                },
+            };
+            if let Some(g) = &gpu {
+                println!("gpu: {}", g.describe());
+            }
+            println!(
+                "{n} random drones, model {model}, {integrator}, {steps} steps of {dt} s, seed {seed}"
+            );
+            let t0 = Instant::now();
+            let cmp = quadbatch::crosscheck::run_random(
+                model,
+                integrator,
+                n,
+                steps,
+                dt,
+                seed,
+                gpu.as_mut(),
+            )?;
+            let ok = quadbatch::crosscheck::print_comparisons(model, &cmp);
+            println!(
+                "{:.1} s: {}",
+                t0.elapsed().as_secs_f64(),
+                if ok { "PASS" } else { "FAIL" }
+            );
+            Ok(ok)
+        }
+        Command::Validate { golden: None, .. } => Err(quadbatch::Error::InvalidParameter {
+            field: "--golden / --random".into(),
+            value: "none".into(),
+            reason: "give a folder of golden files or a number of random drones".into(),
+        }),
+        Command::Validate {
+            golden: Some(golden),
+            backend,
+            adapter,
+            ..
         } => {
             let mut evs: Vec<Box<dyn Evaluator>> = Vec::new();
             if matches!(backend, BackendArg::Reference | BackendArg::All) {

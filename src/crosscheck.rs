@@ -1,0 +1,347 @@
+//! `quadbatch validate --random`: N random drones on the GPU, the CPU backend and the f64
+//! reference, compared element by element.
+//!
+//! * GPU vs CPU run the same f32 algorithm, so they are compared tightly, per element:
+//!   `|g - c| <= K (GPU_CPU_ATOL_PER_STEP + GPU_CPU_RTOL_PER_STEP max(|g|, |c|))`.
+//! * Both against the reference with the spec's f32 budget on the mixed metric, per drone and
+//!   per state block: `F32_PER_STEP_MIXED * K` (SPEC 7.2: rounding of the state update grows
+//!   about linearly, ~5e-7 per step).
+
+use crate::backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
+use crate::batch::{Batch, StepConfig};
+use crate::error::Result;
+use crate::integrator::Integrator;
+use crate::model::ModelKind;
+use crate::params::ParamsA;
+use crate::rng::uniform_in;
+use crate::validate::{F32_PER_STEP_MIXED, abs_diff};
+
+/// Relative GPU-vs-CPU tolerance per step: 8 f32 ulps (2^-23 each). Both run the same
+/// operations; they may differ by FMA contraction (one rounding per fused pair) and by
+/// division/sqrt, which Vulkan allows to be 2.5 ulp off, in the few operations that feed each
+/// state component within one step.
+pub const GPU_CPU_RTOL_PER_STEP: f64 = 8.0 * f32::EPSILON as f64;
+/// Absolute GPU-vs-CPU tolerance per step [SI]: for components near zero whose increment is a
+/// cancellation of O(1..100) terms (e.g. `g - F/m`), rounded at ~1e-5 relative of the terms
+/// and multiplied by dt = 1e-3..1e-2 s.
+pub const GPU_CPU_ATOL_PER_STEP: f64 = 1e-7;
+
+/// Block names per model.
+pub fn block_names(model: ModelKind) -> [&'static str; 4] {
+    match model {
+        ModelKind::A => ["position", "velocity", "euler_angles", "body_rates"],
+        ModelKind::B => ["position", "euler_angles", "velocity", "euler_rates"],
+        ModelKind::Q => ["position", "velocity", "quaternion", "body_rates"],
+    }
+}
+
+// Streams of the counter-based RNG used for the random drones.
+const S_PARAMS: u32 = 1;
+const S_STATE: u32 = 2;
+const S_INPUT: u32 = 3;
+
+/// N drones with physical parameters (Crazyflie or F450 class, +-20 % on mass, inertia, arm and
+/// rotor coefficients, drag 0..2x), states over wide ranges (pitch up to 1.45 rad, rates up to
+/// 20 rad/s: fast spins and near-singular pitch for A and B, any attitude for Q) and inputs
+/// within +-20 % of hover speed. Drone i depends only on (seed, i).
+pub fn random_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>> {
+    let p0 = params_for(model, &ParamsA::f450());
+    let x0 = vec![0.0; model.state_dim()];
+    let mut batch = Batch::<f64>::uniform(model, n, &p0, &x0, &[0.0; 4])?;
+    for i in 0..n {
+        let d = i as u64;
+        let r = |stream: u32, k: u32, lo: f64, hi: f64| uniform_in(seed, d, stream, k, lo, hi);
+        let mut pa = if r(S_PARAMS, 0, 0.0, 1.0) < 0.5 {
+            ParamsA::crazyflie2()
+        } else {
+            ParamsA::f450()
+        };
+        pa.m *= r(S_PARAMS, 1, 0.8, 1.2);
+        pa.ixx *= r(S_PARAMS, 2, 0.8, 1.2);
+        pa.iyy *= r(S_PARAMS, 3, 0.8, 1.2);
+        pa.izz *= r(S_PARAMS, 4, 0.8, 1.2);
+        pa.l *= r(S_PARAMS, 5, 0.8, 1.2);
+        pa.c_t *= r(S_PARAMS, 6, 0.8, 1.2);
+        pa.c_q *= r(S_PARAMS, 7, 0.8, 1.2);
+        for k in 0..3 {
+            pa.d_v[k] *= r(S_PARAMS, 8 + k as u32, 0.0, 2.0);
+        }
+        let inertia = [pa.ixx, pa.iyy, pa.izz];
+        for k in 0..3 {
+            pa.d_omega[k] = r(S_PARAMS, 11 + k as u32, 0.0, 0.1) * inertia[k];
+        }
+        let w_h = pa.hover_speed();
+        let w: Vec<f64> = (0..4).map(|k| w_h * r(S_INPUT, k, 0.8, 1.2)).collect();
+        let pos: Vec<f64> = (0..3).map(|k| r(S_STATE, k, -50.0, 50.0)).collect();
+        let vel: Vec<f64> = (0..3).map(|k| r(S_STATE, 3 + k, -10.0, 10.0)).collect();
+        let rates: Vec<f64> = (0..3).map(|k| r(S_STATE, 6 + k, -20.0, 20.0)).collect();
+        let phi = r(S_STATE, 9, -3.0, 3.0);
+        let psi = r(S_STATE, 10, -3.0, 3.0);
+        let theta_max = if model == ModelKind::Q {
+            std::f64::consts::FRAC_PI_2
+        } else {
+            1.45
+        };
+        let theta = r(S_STATE, 11, -theta_max, theta_max);
+        let (x, u): (Vec<f64>, Vec<f64>) = match model {
+            ModelKind::A => {
+                let mut x = pos.clone();
+                x.extend(&vel);
+                x.extend([phi, theta, psi]);
+                x.extend(&rates);
+                (x, w)
+            }
+            ModelKind::Q => {
+                let mut x = pos.clone();
+                x.extend(&vel);
+                x.extend(crate::model::q::quaternion_from_euler(phi, theta, psi));
+                x.extend(&rates);
+                (x, w)
+            }
+            ModelKind::B => {
+                let mut x = pos.clone();
+                x.extend([psi, theta, phi]);
+                x.extend(&vel);
+                x.extend(&rates);
+                (x, w.iter().map(|w| pa.c_t * w * w).collect())
+            }
+        };
+        batch.set_params(i, &params_for(model, &pa))?;
+        batch.set_state(i, &x)?;
+        batch.set_input(i, &u)?;
+    }
+    Ok(batch)
+}
+
+fn params_for(model: ModelKind, pa: &ParamsA) -> Vec<f64> {
+    match model {
+        ModelKind::A | ModelKind::Q => pa.to_array().to_vec(),
+        ModelKind::B => pa.to_b().to_array().to_vec(),
+    }
+}
+
+/// Statistics of one comparison for one state block.
+#[derive(Clone, Debug, Default)]
+pub struct BlockStats {
+    /// Largest error (metric of the comparison).
+    pub max: f64,
+    /// 99th percentile over drones.
+    pub p99: f64,
+    /// Drone with the largest error.
+    pub worst_drone: usize,
+    /// Component index (in the state vector) of that error.
+    pub worst_field: usize,
+    /// Values compared at the worst element (`a`, `b`).
+    pub values: (f64, f64),
+    /// Elements (or drones) over the bound.
+    pub violations: usize,
+}
+
+/// One comparison of two backends over the batch.
+#[derive(Clone, Debug)]
+pub struct Comparison {
+    /// What against what (`gpu vs cpu`).
+    pub label: String,
+    /// The metric and bound, in words.
+    pub metric: String,
+    /// Bound per element / drone.
+    pub bound: f64,
+    /// Per block.
+    pub blocks: Vec<BlockStats>,
+    /// Drones whose status differs.
+    pub status_mismatches: usize,
+}
+
+impl Comparison {
+    /// True when nothing exceeds the bound and every status agrees.
+    pub fn pass(&self) -> bool {
+        self.status_mismatches == 0 && self.blocks.iter().all(|b| b.violations == 0)
+    }
+}
+
+fn percentile99(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let k = ((v.len() as f64) * 0.99).floor() as usize;
+    let k = k.min(v.len() - 1);
+    let (_, x, _) = v.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *x
+}
+
+fn compare_status(a: &Batch<f64>, b: &Batch<f64>) -> usize {
+    (0..a.len())
+        .filter(|&i| a.status(i) != b.status(i) || a.event_step(i) != b.event_step(i))
+        .count()
+}
+
+/// Per element, tight: `|a - b| / (atol + rtol max(|a|, |b|))`, violation above 1.
+pub fn compare_tight(label: &str, a: &Batch<f64>, b: &Batch<f64>, steps: u32) -> Comparison {
+    let model = a.model();
+    let k = steps.max(1) as f64;
+    let (atol, rtol) = (GPU_CPU_ATOL_PER_STEP * k, GPU_CPU_RTOL_PER_STEP * k);
+    let blocks = model
+        .blocks()
+        .iter()
+        .map(|r| {
+            let mut st = BlockStats::default();
+            let mut per_drone = Vec::with_capacity(a.len());
+            let mut worst = -1.0f64;
+            for i in 0..a.len() {
+                let (xa, xb) = (a.state(i), b.state(i));
+                let mut drone_max = 0.0f64;
+                for c in r.clone() {
+                    let e = abs_diff(xa[c], xb[c]) / (atol + rtol * xa[c].abs().max(xb[c].abs()));
+                    if e > 1.0 {
+                        st.violations += 1;
+                    }
+                    drone_max = drone_max.max(e);
+                    if e > worst {
+                        worst = e;
+                        st.worst_drone = i;
+                        st.worst_field = c;
+                        st.values = (xa[c], xb[c]);
+                    }
+                }
+                per_drone.push(drone_max);
+            }
+            st.max = worst.max(0.0);
+            st.p99 = percentile99(per_drone);
+            st
+        })
+        .collect();
+    Comparison {
+        label: label.to_string(),
+        metric: format!(
+            "|a-b| / (K*{GPU_CPU_ATOL_PER_STEP:.0e} + K*{GPU_CPU_RTOL_PER_STEP:.2e}*max|.|), K = {steps}"
+        ),
+        bound: 1.0,
+        blocks,
+        status_mismatches: compare_status(a, b),
+    }
+}
+
+/// Per drone and block, the mixed metric against the reference, bound `F32_PER_STEP_MIXED * K`.
+pub fn compare_reference(
+    label: &str,
+    a: &Batch<f64>,
+    reference: &Batch<f64>,
+    steps: u32,
+) -> Comparison {
+    let model = a.model();
+    let bound = F32_PER_STEP_MIXED * steps.max(1) as f64;
+    let blocks = model
+        .blocks()
+        .iter()
+        .map(|r| {
+            let mut st = BlockStats::default();
+            let mut per_drone = Vec::with_capacity(a.len());
+            let mut worst = -1.0f64;
+            for i in 0..a.len() {
+                let (xa, xr) = (a.state(i), reference.state(i));
+                let scale = xr[r.clone()].iter().fold(1.0f64, |m, v| m.max(v.abs()));
+                let mut drone_max = 0.0f64;
+                for c in r.clone() {
+                    let e = abs_diff(xa[c], xr[c]) / scale;
+                    if e > drone_max {
+                        drone_max = e;
+                    }
+                    if e > worst {
+                        worst = e;
+                        st.worst_drone = i;
+                        st.worst_field = c;
+                        st.values = (xa[c], xr[c]);
+                    }
+                }
+                if drone_max > bound {
+                    st.violations += 1;
+                }
+                per_drone.push(drone_max);
+            }
+            st.max = worst.max(0.0);
+            st.p99 = percentile99(per_drone);
+            st
+        })
+        .collect();
+    Comparison {
+        label: label.to_string(),
+        metric: format!("mixed vs f64 per drone, bound {F32_PER_STEP_MIXED:.0e} * K, K = {steps}"),
+        bound,
+        blocks,
+        status_mismatches: compare_status(a, reference),
+    }
+}
+
+/// Runs the random cross-check; `gpu` is optional (no adapter).
+pub fn run_random(
+    model: ModelKind,
+    integrator: Integrator,
+    n: usize,
+    steps: u32,
+    dt: f64,
+    seed: u64,
+    gpu: Option<&mut GpuBackend>,
+) -> Result<Vec<Comparison>> {
+    let cfg = StepConfig::new(integrator, dt);
+    cfg.validate()?;
+    // Every backend starts from the same f32-rounded values.
+    let start32 = random_batch(model, n, seed)?.convert::<f32>()?;
+    let mut reference = start32.convert::<f64>()?;
+    ReferenceBackend::new().step(&mut reference, &cfg, steps)?;
+    let mut cpu32 = start32.clone();
+    CpuBackend::new().step(&mut cpu32, &cfg, steps)?;
+    let cpu = cpu32.convert::<f64>()?;
+    drop(cpu32);
+    let mut out = vec![compare_reference(
+        "cpu vs reference",
+        &cpu,
+        &reference,
+        steps,
+    )];
+    if let Some(g) = gpu {
+        let mut gpu32 = start32;
+        g.step(&mut gpu32, &cfg, steps)?;
+        let gpu = gpu32.convert::<f64>()?;
+        drop(gpu32);
+        out.insert(0, compare_tight("gpu vs cpu", &gpu, &cpu, steps));
+        out.push(compare_reference(
+            "gpu vs reference",
+            &gpu,
+            &reference,
+            steps,
+        ));
+    }
+    Ok(out)
+}
+
+/// Prints the comparisons; returns true when all pass.
+pub fn print_comparisons(model: ModelKind, cmp: &[Comparison]) -> bool {
+    let names = block_names(model);
+    let fields = model.state_names();
+    let mut ok = true;
+    for c in cmp {
+        println!("{} ({}):", c.label, c.metric);
+        println!(
+            "  {:<14} {:>10} {:>10} {:>10} {:>10}  worst drone / field: a vs b",
+            "block", "max", "p99", "bound", "violations"
+        );
+        for (b, s) in c.blocks.iter().enumerate() {
+            println!(
+                "  {:<14} {:>10.3e} {:>10.3e} {:>10.3e} {:>10}  drone {} {}: {:.9e} vs {:.9e}",
+                names[b],
+                s.max,
+                s.p99,
+                c.bound,
+                s.violations,
+                s.worst_drone,
+                fields[s.worst_field],
+                s.values.0,
+                s.values.1
+            );
+        }
+        println!("  status mismatches: {}", c.status_mismatches);
+        println!("  => {}", if c.pass() { "pass" } else { "FAIL" });
+        ok &= c.pass();
+    }
+    ok
+}
