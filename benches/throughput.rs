@@ -1,1 +1,87 @@
-fn main() {}
+//! Throughput of the CPU and GPU backends in drone-steps/s (criterion `Throughput::Elements`
+//! counts drone-steps). `QUADBATCH_BENCH_SMOKE=1` shrinks every size so CI can run it cheaply.
+//!
+//! Conditions: model A (and Q), RK4, dt = 1 ms, per-drone parameters (every drone has its own
+//! parameter columns), f32, inputs at hover with a spread of initial attitudes.
+
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use quadbatch::{Backend, Batch, CpuBackend, GpuBackend, Integrator, ModelKind, StepConfig};
+
+fn smoke() -> bool {
+    std::env::var_os("QUADBATCH_BENCH_SMOKE").is_some()
+}
+
+fn batch(model: ModelKind, n: usize) -> Batch<f32> {
+    quadbatch::crosscheck::benign_batch(model, n, 7)
+        .and_then(|b| b.convert::<f32>())
+        .expect("random batch is valid")
+}
+
+/// A frozen drone costs nothing, so a benchmark whose drones froze would overstate throughput.
+fn assert_all_active(b: &Batch<f32>) {
+    let active = b.status_counts().get(&0).copied().unwrap_or(0);
+    assert_eq!(active, b.len(), "every benchmarked drone must stay active");
+}
+
+fn cpu(c: &mut Criterion) {
+    let sizes: &[usize] = if smoke() {
+        &[1_000]
+    } else {
+        &[1_000, 100_000, 1_000_000]
+    };
+    let mut g = c.benchmark_group("cpu_rk4");
+    g.sample_size(10);
+    let cfg = StepConfig::new(Integrator::Rk4, 1e-3);
+    for model in [ModelKind::A, ModelKind::Q] {
+        for &n in sizes {
+            // Enough steps per call that one iteration lasts ~0.1-0.5 s at 2e7-1e8 steps/s.
+            let steps: u32 = if smoke() {
+                2
+            } else {
+                (10_000_000 / n).clamp(10, 1000) as u32
+            };
+            g.throughput(Throughput::Elements(n as u64 * steps as u64));
+            let mut b = batch(model, n);
+            let mut backend = CpuBackend::new();
+            g.bench_with_input(
+                BenchmarkId::new(format!("model_{model}"), n),
+                &n,
+                |bench, _| bench.iter(|| backend.step(&mut b, &cfg, steps).expect("cpu step")),
+            );
+            assert_all_active(&b);
+        }
+    }
+    g.finish();
+}
+
+fn gpu(c: &mut Criterion) {
+    let mut backend = match GpuBackend::new(std::env::var("QUADBATCH_ADAPTER").ok().as_deref()) {
+        Ok(b) => b,
+        Err(e) => {
+            println!("gpu benches skipped: {e}");
+            return;
+        }
+    };
+    println!("gpu adapter: {}", backend.describe());
+    let sizes: &[usize] = if smoke() {
+        &[1_000]
+    } else {
+        &[1_000, 100_000, 1_000_000]
+    };
+    let mut g = c.benchmark_group("gpu_rk4");
+    g.sample_size(10);
+    let cfg = StepConfig::new(Integrator::Rk4, 1e-3);
+    for &n in sizes {
+        let steps: u32 = if smoke() { 2 } else { 100 };
+        g.throughput(Throughput::Elements(n as u64 * steps as u64));
+        let mut b = batch(ModelKind::A, n);
+        g.bench_with_input(BenchmarkId::new("model_a_streamed", n), &n, |bench, _| {
+            bench.iter(|| backend.step(&mut b, &cfg, steps).expect("gpu step"))
+        });
+        assert_all_active(&b);
+    }
+    g.finish();
+}
+
+criterion_group!(benches, cpu, gpu);
+criterion_main!(benches);

@@ -29,6 +29,18 @@ struct GpuStepUniforms {
 @group(0) @binding(4) var<storage, read_write> status: array<u32>;
 @group(0) @binding(5) var<storage, read_write> event_step: array<u32>;
 
+// A state vector in four blocks held in registers (function-scope arrays with loop indexing
+// end up in memory on some drivers: 30x slower on llvmpipe). Columns of the SoA buffers map to
+// blocks in order: b0 = columns 0-2, b1 = 3-5, b2 = 6-8 (and 9 for model Q's quaternion; w
+// stays 0 for models A and B), b3 = the last three. Each model file provides load_state and
+// store_state.
+struct State {
+    b0: vec3<f32>,
+    b1: vec3<f32>,
+    b2: vec4<f32>,
+    b3: vec3<f32>,
+}
+
 const STATUS_ACTIVE: u32 = 0u;
 const STATUS_NON_FINITE: u32 = 1u;
 const STATUS_PITCH_GUARD: u32 = 2u;
@@ -53,6 +65,18 @@ fn sin_cos(x: f32) -> vec2<f32> {
     let sin_abs = select(s, c, odd);
     let cos_abs = select(c, s, odd);
     return vec2<f32>(select(sin_abs, -sin_abs, sin_neg), select(cos_abs, -cos_abs, cos_neg));
+}
+
+fn load3(col: u32, i: u32) -> vec3<f32> {
+    let n = u.stride;
+    return vec3<f32>(state[col * n + i], state[(col + 1u) * n + i], state[(col + 2u) * n + i]);
+}
+
+fn store3(col: u32, i: u32, v: vec3<f32>) {
+    let n = u.stride;
+    state[col * n + i] = v.x;
+    state[(col + 1u) * n + i] = v.y;
+    state[(col + 2u) * n + i] = v.z;
 }
 
 fn load_input(i: u32) -> vec4<f32> {

@@ -1,16 +1,12 @@
 // Integrators and entry points: transcription of `integrator::twin` (src/integrator.rs) and of
 // the CPU backend's lane loop (src/backend/cpu.rs). Assembled after a model file, which provides
-// State, STATE_DIM, Params, load_params, derivative, post_step, pitch_guard and is_config.
+// CONFIG_0..3, Params, load_params, load_state, store_state, derivative, post_step and pitch_guard.
 
 // 0 = euler, 1 = semi_implicit_euler, 2 = rk4 (`Integrator::code`), fixed per pipeline.
 override INTEGRATOR: u32 = 2u;
 
 fn axpy(x: State, h: f32, k: State) -> State {
-    var o: State;
-    for (var c = 0u; c < STATE_DIM; c++) {
-        o[c] = x[c] + h * k[c];
-    }
-    return o;
+    return State(x.b0 + h * k.b0, x.b1 + h * k.b1, x.b2 + h * k.b2, x.b3 + h * k.b3);
 }
 
 fn euler_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
@@ -20,20 +16,19 @@ fn euler_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
 
 fn semi_implicit_euler_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
     let k1 = derivative(x, w, p);
-    var xv = x;
-    for (var c = 0u; c < STATE_DIM; c++) {
-        if (!is_config(c)) {
-            xv[c] = x[c] + dt * k1[c];
-        }
-    }
+    let xv = State(
+        select(x.b0 + dt * k1.b0, x.b0, CONFIG_0),
+        select(x.b1 + dt * k1.b1, x.b1, CONFIG_1),
+        select(x.b2 + dt * k1.b2, x.b2, CONFIG_2),
+        select(x.b3 + dt * k1.b3, x.b3, CONFIG_3),
+    );
     let k2 = derivative(xv, w, p);
-    var o = xv;
-    for (var c = 0u; c < STATE_DIM; c++) {
-        if (is_config(c)) {
-            o[c] = x[c] + dt * k2[c];
-        }
-    }
-    return post_step(o);
+    return post_step(State(
+        select(xv.b0, x.b0 + dt * k2.b0, CONFIG_0),
+        select(xv.b1, x.b1 + dt * k2.b1, CONFIG_1),
+        select(xv.b2, x.b2 + dt * k2.b2, CONFIG_2),
+        select(xv.b3, x.b3 + dt * k2.b3, CONFIG_3),
+    ));
 }
 
 fn rk4_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
@@ -44,11 +39,12 @@ fn rk4_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
     let k2 = derivative(axpy(x, h2, k1), w, p);
     let k3 = derivative(axpy(x, h2, k2), w, p);
     let k4 = derivative(axpy(x, dt, k3), w, p);
-    var o: State;
-    for (var c = 0u; c < STATE_DIM; c++) {
-        o[c] = x[c] + h6 * (k1[c] + two * k2[c] + two * k3[c] + k4[c]);
-    }
-    return post_step(o);
+    return post_step(State(
+        x.b0 + h6 * (k1.b0 + two * k2.b0 + two * k3.b0 + k4.b0),
+        x.b1 + h6 * (k1.b1 + two * k2.b1 + two * k3.b1 + k4.b1),
+        x.b2 + h6 * (k1.b2 + two * k2.b2 + two * k3.b2 + k4.b2),
+        x.b3 + h6 * (k1.b3 + two * k2.b3 + two * k3.b3 + k4.b3),
+    ));
 }
 
 fn integrate(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
@@ -60,26 +56,13 @@ fn integrate(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
     return rk4_step(x, w, p, dt);
 }
 
-fn load_state(i: u32) -> State {
-    var x: State;
-    for (var c = 0u; c < STATE_DIM; c++) {
-        x[c] = state[c * u.stride + i];
-    }
-    return x;
-}
-
-fn store_state(i: u32, x: State) {
-    for (var c = 0u; c < STATE_DIM; c++) {
-        state[c * u.stride + i] = x[c];
-    }
-}
-
 fn all_finite(x: State) -> bool {
-    var ok = true;
-    for (var c = 0u; c < STATE_DIM; c++) {
-        ok = ok && is_finite(x[c]);
-    }
-    return ok;
+    return all_finite3(x.b0) && all_finite3(x.b1) && all_finite3(x.b2.xyz) && is_finite(x.b2.w)
+        && all_finite3(x.b3);
+}
+
+fn all_finite3(v: vec3<f32>) -> bool {
+    return is_finite(v.x) && is_finite(v.y) && is_finite(v.z);
 }
 
 // 2D dispatch: one dimension stops at 65535 workgroups.

@@ -3,16 +3,32 @@
 
 const STATE_DIM: u32 = 12u;
 const PARAM_DIM: u32 = 14u;
-alias State = array<f32, 12>;
+// Blocks: b0 position, b1 velocity, b2.xyz (phi, theta, psi), b3 body rates.
+// Semi-implicit Euler: which blocks are configuration (integrated second).
+const CONFIG_0: bool = true;
+const CONFIG_1: bool = false;
+const CONFIG_2: bool = true;
+const CONFIG_3: bool = false;
+
+fn load_state(i: u32) -> State {
+    return State(load3(0u, i), load3(3u, i), vec4<f32>(load3(6u, i), 0.0), load3(9u, i));
+}
+
+fn store_state(i: u32, x: State) {
+    store3(0u, i, x.b0);
+    store3(3u, i, x.b1);
+    store3(6u, i, x.b2.xyz);
+    store3(9u, i, x.b3);
+}
 
 // ParamsA, load_params, rotor_forces, body_torque, body_rate_dot, linear_accel: params_a.wgsl.
 
 fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
-    let v = vec3<f32>(x[3], x[4], x[5]);
-    let w = vec3<f32>(x[9], x[10], x[11]);
-    let ph = sin_cos(x[6]);
-    let th = sin_cos(x[7]);
-    let ps = sin_cos(x[8]);
+    let v = x.b1;
+    let w = x.b3;
+    let ph = sin_cos(x.b2.x);
+    let th = sin_cos(x.b2.y);
+    let ps = sin_cos(x.b2.z);
     let sph = ph.x;
     let cph = ph.y;
     let sth = th.x;
@@ -32,8 +48,7 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
         (sph * w.y + cph * w.z) / cth,
     );
     let w_dot = body_rate_dot(w, tau, p);
-    return State(v.x, v.y, v.z, v_dot.x, v_dot.y, v_dot.z, eta_dot.x, eta_dot.y, eta_dot.z,
-        w_dot.x, w_dot.y, w_dot.z);
+    return State(v, v_dot, vec4<f32>(eta_dot, 0.0), w_dot);
 }
 
 fn post_step(x: State) -> State {
@@ -41,10 +56,5 @@ fn post_step(x: State) -> State {
 }
 
 fn pitch_guard(x: State, limit: f32) -> bool {
-    return abs(x[7]) >= limit;
-}
-
-// Semi-implicit Euler: which components are configuration (integrated second).
-fn is_config(c: u32) -> bool {
-    return c < 3u || (c >= 6u && c < 9u);
+    return abs(x.b2.y) >= limit;
 }

@@ -3,7 +3,22 @@
 
 const STATE_DIM: u32 = 12u;
 const PARAM_DIM: u32 = 8u;
-alias State = array<f32, 12>;
+// Blocks: b0 position, b1 (psi, theta, phi), b2.xyz velocity, b3 Euler-angle rates.
+const CONFIG_0: bool = true;
+const CONFIG_1: bool = true;
+const CONFIG_2: bool = false;
+const CONFIG_3: bool = false;
+
+fn load_state(i: u32) -> State {
+    return State(load3(0u, i), load3(3u, i), vec4<f32>(load3(6u, i), 0.0), load3(9u, i));
+}
+
+fn store_state(i: u32, x: State) {
+    store3(0u, i, x.b0);
+    store3(3u, i, x.b1);
+    store3(6u, i, x.b2.xyz);
+    store3(9u, i, x.b3);
+}
 
 struct ParamsB {
     m: f32,
@@ -33,12 +48,12 @@ fn body_torque(f: vec4<f32>, p: Params) -> vec3<f32> {
 }
 
 fn derivative(x: State, f: vec4<f32>, p: Params) -> State {
-    let psid = x[9];
-    let thd = x[10];
-    let phid = x[11];
-    let ps = sin_cos(x[3]);
-    let th = sin_cos(x[4]);
-    let ph = sin_cos(x[5]);
+    let psid = x.b3.x;
+    let thd = x.b3.y;
+    let phid = x.b3.z;
+    let ps = sin_cos(x.b1.x);
+    let th = sin_cos(x.b1.y);
+    let ph = sin_cos(x.b1.z);
     let sps = ps.x;
     let cps = ps.y;
     let sth = th.x;
@@ -65,10 +80,12 @@ fn derivative(x: State, f: vec4<f32>, p: Params) -> State {
         -(sth * cph * thd + cth * sph * phid) * psid - cph * phid * thd,
     );
     let e = w_dot - wdot_qd;
-    return State(x[6], x[7], x[8], x[9], x[10], x[11], r_ddot.x, r_ddot.y, r_ddot.z,
+    let qa_ddot = vec3<f32>(
         (sph * e.y + cph * e.z) / cth,
         cph * e.y - sph * e.z,
-        e.x + sph * tth * e.y + cph * tth * e.z);
+        e.x + sph * tth * e.y + cph * tth * e.z,
+    );
+    return State(x.b2.xyz, x.b3, vec4<f32>(r_ddot, 0.0), qa_ddot);
 }
 
 fn post_step(x: State) -> State {
@@ -76,9 +93,5 @@ fn post_step(x: State) -> State {
 }
 
 fn pitch_guard(x: State, limit: f32) -> bool {
-    return abs(x[4]) >= limit;
-}
-
-fn is_config(c: u32) -> bool {
-    return c < 6u;
+    return abs(x.b1.y) >= limit;
 }

@@ -4,15 +4,33 @@
 
 const STATE_DIM: u32 = 13u;
 const PARAM_DIM: u32 = 14u;
-alias State = array<f32, 13>;
+// Blocks: b0 position, b1 velocity, b2 quaternion (qx, qy, qz, qw), b3 body rates.
+const CONFIG_0: bool = true;
+const CONFIG_1: bool = false;
+const CONFIG_2: bool = true;
+const CONFIG_3: bool = false;
+
+fn load_state(i: u32) -> State {
+    let n = u.stride;
+    return State(load3(0u, i), load3(3u, i), vec4<f32>(load3(6u, i), state[9u * n + i]), load3(10u, i));
+}
+
+fn store_state(i: u32, x: State) {
+    let n = u.stride;
+    store3(0u, i, x.b0);
+    store3(3u, i, x.b1);
+    store3(6u, i, x.b2.xyz);
+    state[9u * n + i] = x.b2.w;
+    store3(10u, i, x.b3);
+}
 
 fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
-    let v = vec3<f32>(x[3], x[4], x[5]);
-    let qx = x[6];
-    let qy = x[7];
-    let qz = x[8];
-    let qw = x[9];
-    let w = vec3<f32>(x[10], x[11], x[12]);
+    let v = x.b1;
+    let qx = x.b2.x;
+    let qy = x.b2.y;
+    let qz = x.b2.z;
+    let qw = x.b2.w;
+    let w = x.b3;
     let rf = rotor_forces(w_in, p);
     let f_l = rf.f.x + rf.f.y + rf.f.z + rf.f.w;
     let tau = body_torque(rf.f, rf.t, p);
@@ -27,18 +45,13 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
         -(qx * w.x + qy * w.y + qz * w.z) * half,
     );
     let w_dot = body_rate_dot(w, tau, p);
-    return State(v.x, v.y, v.z, v_dot.x, v_dot.y, v_dot.z, q_dot.x, q_dot.y, q_dot.z, q_dot.w,
-        w_dot.x, w_dot.y, w_dot.z);
+    return State(v, v_dot, q_dot, w_dot);
 }
 
 fn normalize_attitude(x: State) -> State {
-    var y = x;
-    let n = sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]);
-    y[6] = x[6] / n;
-    y[7] = x[7] / n;
-    y[8] = x[8] / n;
-    y[9] = x[9] / n;
-    return y;
+    let q = x.b2;
+    let n = sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w);
+    return State(x.b0, x.b1, q / n, x.b3);
 }
 
 fn post_step(x: State) -> State {
@@ -47,8 +60,4 @@ fn post_step(x: State) -> State {
 
 fn pitch_guard(x: State, limit: f32) -> bool {
     return false;
-}
-
-fn is_config(c: u32) -> bool {
-    return c < 3u || (c >= 6u && c < 10u);
 }

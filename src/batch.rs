@@ -143,8 +143,8 @@ impl<T: Scalar> Batch<T> {
         check_len("state", model.state_dim(), state.len())?;
         check_len("input", INPUT_DIM, input.len())?;
         validate_params(model, &rounded::<T>(params), "params")?;
-        validate_finite("state", state)?;
-        validate_finite("input", input)?;
+        validate_finite("state", &rounded::<T>(state))?;
+        validate_finite("input", &rounded::<T>(input))?;
         let col = |v: &[f64]| -> Vec<T> {
             v.iter()
                 .flat_map(|&x| std::iter::repeat_n(T::from_f64(x), len))
@@ -198,11 +198,11 @@ impl<T: Scalar> Batch<T> {
     pub fn event_step(&self, i: usize) -> u32 {
         self.event_step[i]
     }
-    /// Sets the state of drone `i` (rounded to `T`); must be finite.
+    /// Sets the state of drone `i` (rounded to `T`); must be finite after rounding.
     pub fn set_state(&mut self, i: usize, x: &[f64]) -> Result<()> {
         self.check_index(i)?;
         check_len("state", self.model.state_dim(), x.len())?;
-        validate_finite(&format!("state[{i}]"), x)?;
+        validate_finite(&format!("state[{i}]"), &rounded::<T>(x))?;
         scatter(&mut self.state, self.len, i, x);
         Ok(())
     }
@@ -210,7 +210,7 @@ impl<T: Scalar> Batch<T> {
     pub fn set_input(&mut self, i: usize, u: &[f64]) -> Result<()> {
         self.check_index(i)?;
         check_len("input", INPUT_DIM, u.len())?;
-        validate_finite(&format!("input[{i}]"), u)?;
+        validate_finite(&format!("input[{i}]"), &rounded::<T>(u))?;
         scatter(&mut self.input, self.len, i, u);
         Ok(())
     }
@@ -245,19 +245,20 @@ impl<T: Scalar> Batch<T> {
         for i in 0..out.len {
             validate_params(out.model, &out.params(i), &format!("params[{i}]"))?;
             validate_finite(&format!("state[{i}]"), &out.state(i))?;
+            validate_finite(&format!("input[{i}]"), &out.input(i))?;
         }
         Ok(out)
     }
 
-    /// Raw columns, for backends: `(state, input, params, status, event_step)`.
-    pub fn columns(&self) -> (&[T], &[T], &[T], &[u32], &[u32]) {
-        (
-            &self.state,
-            &self.input,
-            &self.params,
-            &self.status,
-            &self.event_step,
-        )
+    /// Raw columns, for backends.
+    pub fn columns(&self) -> BatchColumns<'_, T> {
+        BatchColumns {
+            state: &self.state,
+            input: &self.input,
+            params: &self.params,
+            status: &self.status,
+            event_step: &self.event_step,
+        }
     }
 
     /// Mutable state, status and event columns plus read-only input and parameters, for
@@ -297,6 +298,22 @@ impl<T: Scalar> Batch<T> {
             ))
         }
     }
+}
+
+/// Borrowed columns of a batch (see [`Batch::columns`]), SoA: column `c` of drone `i` at
+/// `c * len + i`.
+#[derive(Clone, Copy, Debug)]
+pub struct BatchColumns<'a, T> {
+    /// State.
+    pub state: &'a [T],
+    /// Input.
+    pub input: &'a [T],
+    /// Parameters.
+    pub params: &'a [T],
+    /// Status codes.
+    pub status: &'a [u32],
+    /// Event steps.
+    pub event_step: &'a [u32],
 }
 
 /// Borrowed columns of a batch (see [`Batch::columns_mut`]).

@@ -67,8 +67,8 @@ pub fn random_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>>
             pa.d_v[k] *= r(S_PARAMS, 8 + k as u32, 0.0, 2.0);
         }
         let inertia = [pa.ixx, pa.iyy, pa.izz];
-        for k in 0..3 {
-            pa.d_omega[k] = r(S_PARAMS, 11 + k as u32, 0.0, 0.1) * inertia[k];
+        for (k, (d, i)) in pa.d_omega.iter_mut().zip(inertia).enumerate() {
+            *d = r(S_PARAMS, 11 + k as u32, 0.0, 0.1) * i;
         }
         let w_h = pa.hover_speed();
         let w: Vec<f64> = (0..4).map(|k| w_h * r(S_INPUT, k, 0.8, 1.2)).collect();
@@ -107,6 +107,48 @@ pub fn random_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>>
             }
         };
         batch.set_params(i, &params_for(model, &pa))?;
+        batch.set_state(i, &x)?;
+        batch.set_input(i, &u)?;
+    }
+    Ok(batch)
+}
+
+/// N drones near hover for throughput measurements: the per-drone parameters of
+/// [`random_batch`], tilts up to 0.2 rad, velocities up to 1 m/s, zero rates and equal motor
+/// speeds at each drone's hover: no torque acts, so the attitude holds for any duration and a
+/// benchmark never skips frozen drones, while every step still evaluates the full equations.
+pub fn benign_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>> {
+    let mut batch = random_batch(model, n, seed)?;
+    for i in 0..n {
+        let d = i as u64;
+        let r = |k: u32, lo: f64, hi: f64| uniform_in(seed, d, S_STATE + 100, k, lo, hi);
+        let p = batch.params(i);
+        let (phi, theta, psi) = (r(0, -0.2, 0.2), r(1, -0.2, 0.2), r(2, -3.0, 3.0));
+        let vel = [r(3, -1.0, 1.0), r(4, -1.0, 1.0), r(5, -1.0, 1.0)];
+        let rates = [0.0; 3];
+        let pos = [r(9, -50.0, 50.0), r(10, -50.0, 50.0), r(11, -50.0, 50.0)];
+        let spread = [1.0; 4];
+        let mut x = pos.to_vec();
+        let u: Vec<f64> = match model {
+            ModelKind::A | ModelKind::Q => {
+                x.extend(vel);
+                if model == ModelKind::A {
+                    x.extend([phi, theta, psi]);
+                } else {
+                    x.extend(crate::model::q::quaternion_from_euler(phi, theta, psi));
+                }
+                x.extend(rates);
+                let w_h = ParamsA::from_array(&p).hover_speed();
+                spread.iter().map(|s| s * w_h).collect()
+            }
+            ModelKind::B => {
+                x.extend([psi, theta, phi]);
+                x.extend(vel);
+                x.extend(rates);
+                let f_h = crate::params::ParamsB::from_array(&p).hover_thrust();
+                spread.iter().map(|s| s * f_h).collect()
+            }
+        };
         batch.set_state(i, &x)?;
         batch.set_input(i, &u)?;
     }

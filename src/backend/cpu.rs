@@ -119,7 +119,8 @@ impl Backend for CpuBackend {
 fn derivs<const N: usize, M: Twin<N>>(batch: &Batch<f32>) -> Vec<f64> {
     let len = batch.len();
     let pd = batch.model().param_dim();
-    let (state, input, params, _, _) = batch.columns();
+    let cols = batch.columns();
+    let (state, input, params) = (cols.state, cols.input, cols.params);
     let mut out = vec![0.0; N * len];
     for i in 0..len {
         let x: [f32; N] = core::array::from_fn(|c| state[c * len + i]);

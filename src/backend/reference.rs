@@ -52,7 +52,8 @@ impl Backend for ReferenceBackend {
 
 fn derivs<const N: usize, M: Reference<N>>(batch: &Batch<f64>) -> Vec<f64> {
     let len = batch.len();
-    let (state, input, params, _, _) = batch.columns();
+    let cols = batch.columns();
+    let (state, input, params) = (cols.state, cols.input, cols.params);
     let pd = batch.model().param_dim();
     let per: Vec<SVector<f64, N>> = (0..len)
         .into_par_iter()

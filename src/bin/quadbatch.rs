@@ -35,35 +35,41 @@ enum BackendArg {
     All,
 }
 
+#[derive(clap::Args)]
+struct SimulateArgs {
+    /// Number of drones.
+    #[arg(long, default_value_t = 100_000)]
+    drones: usize,
+    /// Steps.
+    #[arg(long, default_value_t = 1000)]
+    steps: u32,
+    /// Step [s].
+    #[arg(long, default_value_t = 1e-3)]
+    dt: f64,
+    /// Model: a, b or q.
+    #[arg(long, default_value = "q")]
+    model: ModelKind,
+    /// euler, semi_implicit_euler or rk4.
+    #[arg(long, default_value = "rk4")]
+    integrator: Integrator,
+    /// Vehicle preset: crazyflie2 or f450.
+    #[arg(long, default_value = "f450")]
+    preset: String,
+    /// Seed of the initial attitude spread.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Backend.
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto, env = "QUADBATCH_BACKEND")]
+    backend: BackendArg,
+    /// Adapter name (substring, case-insensitive) for the GPU backend.
+    #[arg(long, env = "QUADBATCH_ADAPTER")]
+    adapter: Option<String>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Simulate a batch of drones around hover with randomised initial tilt and print a summary.
-    Simulate {
-        /// Number of drones.
-        #[arg(long, default_value_t = 100_000)]
-        drones: usize,
-        /// Steps.
-        #[arg(long, default_value_t = 1000)]
-        steps: u32,
-        /// Step [s].
-        #[arg(long, default_value_t = 1e-3)]
-        dt: f64,
-        /// Model: a, b or q.
-        #[arg(long, default_value = "q")]
-        model: ModelKind,
-        /// euler, semi_implicit_euler or rk4.
-        #[arg(long, default_value = "rk4")]
-        integrator: Integrator,
-        /// Vehicle preset: crazyflie2 or f450.
-        #[arg(long, default_value = "f450")]
-        preset: String,
-        /// Backend.
-        #[arg(long, value_enum, default_value_t = BackendArg::Auto, env = "QUADBATCH_BACKEND")]
-        backend: BackendArg,
-        /// Adapter name (substring, case-insensitive) for the GPU backend.
-        #[arg(long, env = "QUADBATCH_ADAPTER")]
-        adapter: Option<String>,
-    },
+    Simulate(SimulateArgs),
     /// Check every oracle-schema JSON file in a folder (`--golden`), or N random drones
     /// element-wise on GPU, CPU and the f64 reference (`--random`).
     Validate {
@@ -230,39 +236,67 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             );
             Ok(ok)
         }
-        Command::Simulate {
-            drones,
-            steps,
-            dt,
-            model,
-            integrator,
-            preset,
-            backend,
-            adapter,
-        } => simulate(
-            drones,
-            steps,
-            dt,
-            model,
-            integrator,
-            &preset,
-            backend,
-            adapter.as_deref(),
-        ),
+        Command::Simulate(args) => simulate(&args),
     }
 }
 
-fn simulate(
-    drones: usize,
-    steps: u32,
-    dt: f64,
-    model: ModelKind,
-    integrator: Integrator,
-    preset: &str,
-    backend: BackendArg,
-    adapter: Option<&str>,
-) -> quadbatch::Result<bool> {
-    let pa = ParamsA::preset(preset)?;
+/// Any backend, driven with an f64 batch (f32 backends round in and widen out).
+trait StepF64 {
+    fn describe_backend(&self) -> String;
+    fn step_f64(
+        &mut self,
+        b: &mut Batch<f64>,
+        cfg: &StepConfig,
+        steps: u32,
+    ) -> quadbatch::Result<()>;
+}
+
+impl StepF64 for ReferenceBackend {
+    fn describe_backend(&self) -> String {
+        self.describe()
+    }
+    fn step_f64(
+        &mut self,
+        b: &mut Batch<f64>,
+        cfg: &StepConfig,
+        steps: u32,
+    ) -> quadbatch::Result<()> {
+        self.step(b, cfg, steps)
+    }
+}
+
+macro_rules! step_f64_via_f32 {
+    ($t:ty) => {
+        impl StepF64 for $t {
+            fn describe_backend(&self) -> String {
+                self.describe()
+            }
+            fn step_f64(
+                &mut self,
+                b: &mut Batch<f64>,
+                cfg: &StepConfig,
+                steps: u32,
+            ) -> quadbatch::Result<()> {
+                validate::advance_f32(self, b, cfg, steps)
+            }
+        }
+    };
+}
+step_f64_via_f32!(CpuBackend);
+step_f64_via_f32!(GpuBackend);
+
+fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
+    let &SimulateArgs {
+        drones,
+        steps,
+        dt,
+        model,
+        integrator,
+        backend,
+        ..
+    } = args;
+    let adapter = args.adapter.as_deref();
+    let pa = ParamsA::preset(&args.preset)?;
     let (params, u): (Vec<f64>, [f64; 4]) = match model {
         ModelKind::A | ModelKind::Q => (pa.to_array().to_vec(), [pa.hover_speed(); 4]),
         ModelKind::B => {
@@ -274,10 +308,8 @@ fn simulate(
     let mut batch = Batch::<f64>::uniform(model, drones, &params, &x0, &u)?;
     // Deterministic spread of initial attitude: up to 0.3 rad of roll and pitch.
     for i in 0..drones {
-        let h = |k: u64| {
-            (((i as u64 * 2 + k) * 0x9E37_79B9_7F4A_7C15) >> 11) as f64 / (1u64 << 53) as f64
-        };
-        let (phi, theta) = (0.6 * h(0) - 0.3, 0.6 * h(1) - 0.3);
+        let r = |k: u32| quadbatch::rng::uniform_in(args.seed, i as u64, 0, k, -0.3, 0.3);
+        let (phi, theta) = (r(0), r(1));
         let mut x = vec![0.0; model.state_dim()];
         match model {
             ModelKind::A => {
@@ -296,43 +328,33 @@ fn simulate(
         batch.set_state(i, &x)?;
     }
     let cfg = StepConfig::new(integrator, dt);
-    let t0 = Instant::now();
-    let (desc, out) = match backend {
-        BackendArg::Reference => {
-            let mut b = ReferenceBackend::new();
-            b.step(&mut batch, &cfg, steps)?;
-            (b.describe(), batch)
-        }
-        BackendArg::Gpu => {
-            let mut b = GpuBackend::new(adapter)?;
-            println!("backend: {}", b.describe());
-            let mut b32 = batch.convert::<f32>()?;
-            b.step(&mut b32, &cfg, steps)?;
-            (b.describe(), b32.convert::<f64>()?)
-        }
+    let mut gpu_error = None;
+    let mut chosen: Box<dyn StepF64> = match backend {
+        BackendArg::Reference => Box::new(ReferenceBackend::new()),
+        BackendArg::Cpu => Box::new(CpuBackend::new()),
+        BackendArg::Gpu => Box::new(GpuBackend::new(adapter)?),
         BackendArg::Auto | BackendArg::All => match GpuBackend::new(adapter) {
-            Ok(mut b) => {
-                println!("backend: auto picked {}", b.describe());
-                let mut b32 = batch.convert::<f32>()?;
-                b.step(&mut b32, &cfg, steps)?;
-                (b.describe(), b32.convert::<f64>()?)
-            }
+            Ok(g) => Box::new(g),
             Err(e) => {
-                let mut b = CpuBackend::new();
-                println!("backend: auto picked {} (no GPU: {e})", b.describe());
-                let mut b32 = batch.convert::<f32>()?;
-                b.step(&mut b32, &cfg, steps)?;
-                (b.describe(), b32.convert::<f64>()?)
+                gpu_error = Some(e);
+                Box::new(CpuBackend::new())
             }
         },
-        BackendArg::Cpu => {
-            let mut b = CpuBackend::new();
-            println!("backend: {}", b.describe());
-            let mut b32 = batch.convert::<f32>()?;
-            b.step(&mut b32, &cfg, steps)?;
-            (b.describe(), b32.convert::<f64>()?)
-        }
     };
+    match (&gpu_error, backend) {
+        (Some(e), _) => println!(
+            "backend: auto picked {} (no GPU: {e})",
+            chosen.describe_backend()
+        ),
+        (None, BackendArg::Auto | BackendArg::All) => {
+            println!("backend: auto picked {}", chosen.describe_backend())
+        }
+        _ => println!("backend: {}", chosen.describe_backend()),
+    }
+    let desc = chosen.describe_backend();
+    let t0 = Instant::now();
+    chosen.step_f64(&mut batch, &cfg, steps)?;
+    let out = batch;
     let secs = t0.elapsed().as_secs_f64();
     let z_idx = 2;
     let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);

@@ -53,6 +53,7 @@ pub struct GpuBackend {
     pipelines: HashMap<(ModelKind, Entry), wgpu::ComputePipeline>,
     chunk: Option<Chunk>,
     max_chunk: Option<usize>,
+    max_groups_x: Option<u32>,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -116,6 +117,7 @@ impl GpuBackend {
             pipelines: HashMap::new(),
             chunk: None,
             max_chunk: None,
+            max_groups_x: None,
         }
     }
 
@@ -129,6 +131,12 @@ impl GpuBackend {
     pub fn set_max_chunk(&mut self, drones: Option<usize>) {
         self.max_chunk = drones.map(|d| d.max(1));
         self.chunk = None;
+    }
+
+    /// Caps the workgroups along x of one dispatch below the device limit (tests force the 2D
+    /// dispatch path with this, which otherwise needs more than 4 M drones per chunk).
+    pub fn set_max_workgroups_x(&mut self, groups: Option<u32>) {
+        self.max_groups_x = groups.map(|g| g.max(1));
     }
 
     /// Most drones of `model` one chunk holds on this device: every buffer within
@@ -313,7 +321,11 @@ impl GpuBackend {
         let cap = self.chunk_capacity(model).min(len);
         self.pipeline(model, entry)?;
         self.ensure_chunk(model, cap)?;
-        let per_dim = self.ctx.limits.max_compute_workgroups_per_dimension;
+        let per_dim = self
+            .max_groups_x
+            .map_or(self.ctx.limits.max_compute_workgroups_per_dimension, |m| {
+                m.min(self.ctx.limits.max_compute_workgroups_per_dimension)
+            });
         let base_step = batch.steps() as u32;
         let mut start = 0;
         while start < len {
@@ -321,7 +333,14 @@ impl GpuBackend {
             let chunk = self.chunk.as_ref().expect("chunk allocated above");
             let pipeline = &self.pipelines[&(model, entry)];
             let q = &self.ctx.queue;
-            let (state, input, params, status, event) = batch.columns();
+            let cols = batch.columns();
+            let (state, input, params, status, event) = (
+                cols.state,
+                cols.input,
+                cols.params,
+                cols.status,
+                cols.event_step,
+            );
             let put = |buf: &wgpu::Buffer, col: &[f32], cols: usize| {
                 for c in 0..cols {
                     let src = &col[c * len + start..c * len + start + n];

@@ -1,0 +1,134 @@
+//! Helpers shared by the test modules: golden-file location, temporary folders, a tiny
+//! deterministic random generator and NaN-safe comparisons.
+
+use quadbatch::Batch;
+use quadbatch::batch::Scalar;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// The oracle's golden folder; panics with the path when it is missing.
+pub(crate) fn golden_dir() -> PathBuf {
+    let dir = quadbatch::validate::default_golden_dir();
+    assert!(
+        dir.is_dir(),
+        "golden folder {} is missing: the oracle's files must sit at ../shared/oracle/golden \
+         beside the crate",
+        dir.display()
+    );
+    dir
+}
+
+/// One golden file by name; panics with the path when it is missing.
+pub(crate) fn golden_file(name: &str) -> PathBuf {
+    let p = golden_dir().join(name);
+    assert!(p.is_file(), "golden file {} is missing", p.display());
+    p
+}
+
+/// A fresh folder under the system temp dir, removed on drop.
+pub(crate) struct TempDir(PathBuf);
+
+impl TempDir {
+    pub(crate) fn new(label: &str) -> Self {
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let p = std::env::temp_dir().join(format!(
+            "quadbatch-suite-{label}-{}-{n}-{nanos}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&p)
+            .unwrap_or_else(|e| panic!("cannot create temp dir {}: {e}", p.display()));
+        TempDir(p)
+    }
+
+    pub(crate) fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Reads a JSON file into a `serde_json::Value`.
+pub(crate) fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("cannot parse {}: {e}", path.display()))
+}
+
+/// Writes a `serde_json::Value` (float_roundtrip keeps every f64 exact).
+pub(crate) fn write_json(path: &Path, v: &serde_json::Value) {
+    let text = serde_json::to_string(v).expect("serialising a parsed JSON value cannot fail");
+    std::fs::write(path, text).unwrap_or_else(|e| panic!("cannot write {}: {e}", path.display()));
+}
+
+/// Knuth's MMIX linear congruential generator: deterministic and dependency free.
+pub(crate) struct Lcg(u64);
+
+impl Lcg {
+    pub(crate) fn new(seed: u64) -> Self {
+        Lcg(seed ^ 0x2545_F491_4F6C_DD1D)
+    }
+
+    /// Uniform in [0, 1), from the 53 high bits.
+    pub(crate) fn unit(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Uniform in [lo, hi).
+    pub(crate) fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.unit()
+    }
+
+    /// Uniform in [-a, a).
+    pub(crate) fn sym(&mut self, a: f64) -> f64 {
+        self.range(-a, a)
+    }
+}
+
+/// `|a - b|`, infinite when either is NaN (so that a NaN never passes a `<=` bound).
+pub(crate) fn diff(a: f64, b: f64) -> f64 {
+    quadbatch::validate::abs_diff(a, b)
+}
+
+/// Max of `|a_i - b_i|`, NaN-safe.
+pub(crate) fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "compared vectors differ in length");
+    a.iter()
+        .zip(b)
+        .fold(0.0f64, |m, (x, y)| m.max(diff(*x, *y)))
+}
+
+/// Bitwise equality of two state vectors (f32 values widened to f64 are exact).
+pub(crate) fn bits_equal(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// The drones `idx` of `batch` as a batch of their own.
+pub(crate) fn subset<T: Scalar>(batch: &Batch<T>, idx: &[usize]) -> Batch<T> {
+    let m = batch.model();
+    let mut out = Batch::<T>::uniform(
+        m,
+        idx.len(),
+        &batch.params(idx[0]),
+        &batch.state(idx[0]),
+        &batch.input(idx[0]),
+    )
+    .expect("valid");
+    for (j, &i) in idx.iter().enumerate() {
+        out.set_params(j, &batch.params(i)).expect("valid");
+        out.set_state(j, &batch.state(i)).expect("finite");
+        out.set_input(j, &batch.input(i)).expect("finite");
+    }
+    out
+}

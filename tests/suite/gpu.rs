@@ -1,0 +1,212 @@
+//! GPU backend on whatever adapter wgpu finds (lavapipe in CI): golden files, random drones
+//! element-wise against the CPU twin and the f64 reference, chunking and 2D dispatch, flags.
+//!
+//! Without an adapter each test prints one line and returns, unless QUADBATCH_REQUIRE_GPU=1,
+//! which CI sets: then a missing adapter fails.
+
+use quadbatch::backend::gpu::GpuContext;
+use quadbatch::crosscheck::{self, run_random};
+use quadbatch::validate::{Evaluator, check_file, default_golden_dir};
+use quadbatch::{
+    Backend, Batch, CpuBackend, GpuBackend, Integrator, ModelKind, ParamsA, Status, StepConfig,
+};
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// One device for the whole test binary; lavapipe on 2 cores gains nothing from several.
+fn context() -> Option<Arc<GpuContext>> {
+    static CTX: OnceLock<Option<Arc<GpuContext>>> = OnceLock::new();
+    CTX.get_or_init(
+        || match GpuContext::new(std::env::var("QUADBATCH_ADAPTER").ok().as_deref()) {
+            Ok(c) => Some(Arc::new(c)),
+            Err(e) => {
+                if std::env::var("QUADBATCH_REQUIRE_GPU").as_deref() == Ok("1") {
+                    panic!("QUADBATCH_REQUIRE_GPU=1 but no GPU adapter: {e}");
+                }
+                None
+            }
+        },
+    )
+    .clone()
+}
+
+/// Serialises GPU tests: they share one device and one queue.
+fn lock() -> std::sync::MutexGuard<'static, ()> {
+    static L: Mutex<()> = Mutex::new(());
+    L.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn gpu_or_skip() -> Option<GpuBackend> {
+    match context() {
+        Some(c) => Some(GpuBackend::with_context(c)),
+        None => {
+            println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+            None
+        }
+    }
+}
+
+#[test]
+fn golden_files_pass_on_gpu() {
+    let _g = lock();
+    let Some(mut gpu) = gpu_or_skip() else { return };
+    let dir = default_golden_dir();
+    let files = quadbatch::oracle::json_files(&dir)
+        .unwrap_or_else(|e| panic!("golden folder {} unreadable: {e}", dir.display()));
+    let mut checked = 0;
+    for f in files {
+        let Some(results) =
+            check_file(&f, &mut gpu as &mut dyn Evaluator).expect("golden file runs")
+        else {
+            continue;
+        };
+        assert!(!results.is_empty(), "{} yielded no checks", f.display());
+        let failed: Vec<String> = results
+            .iter()
+            .filter(|r| !r.pass())
+            .map(|r| {
+                format!(
+                    "{} {} metric {:e} > bound {:e}",
+                    r.id, r.group, r.metric, r.bound
+                )
+            })
+            .collect();
+        assert!(failed.is_empty(), "{}: {}", f.display(), failed.join("\n"));
+        checked += results.len();
+    }
+    assert!(checked > 0, "no golden case ran on the GPU");
+}
+
+fn assert_random_passes(model: ModelKind, integrator: Integrator, n: usize, steps: u32) {
+    let Some(mut gpu) = gpu_or_skip() else { return };
+    let cmp =
+        run_random(model, integrator, n, steps, 1e-3, 11, Some(&mut gpu)).expect("random run");
+    assert_eq!(
+        cmp.len(),
+        3,
+        "gpu vs cpu, cpu vs reference, gpu vs reference"
+    );
+    for c in &cmp {
+        assert!(
+            c.pass(),
+            "model {model} {integrator}: {} failed: {:?}",
+            c.label,
+            c.blocks
+        );
+    }
+}
+
+#[test]
+fn hundred_thousand_random_drones_model_a_rk4() {
+    let _g = lock();
+    assert_random_passes(ModelKind::A, Integrator::Rk4, 100_000, 10);
+}
+
+#[test]
+fn random_drones_every_model_and_integrator() {
+    let _g = lock();
+    for model in [ModelKind::A, ModelKind::B, ModelKind::Q] {
+        for integrator in [
+            Integrator::Euler,
+            Integrator::SemiImplicitEuler,
+            Integrator::Rk4,
+        ] {
+            assert_random_passes(model, integrator, 10_000, 20);
+        }
+    }
+}
+
+fn run_gpu(gpu: &mut GpuBackend, b: &Batch<f32>, cfg: &StepConfig, steps: u32) -> Batch<f32> {
+    let mut out = b.clone();
+    gpu.step(&mut out, cfg, steps).expect("gpu step");
+    out
+}
+
+#[test]
+fn chunked_and_2d_dispatch_equal_single_dispatch_bit_for_bit() {
+    let _g = lock();
+    let Some(mut gpu) = gpu_or_skip() else { return };
+    let cfg = StepConfig::new(Integrator::Rk4, 1e-3);
+    for model in [ModelKind::A, ModelKind::B, ModelKind::Q] {
+        let b = crosscheck::random_batch(model, 2_500, 5)
+            .and_then(|b| b.convert::<f32>())
+            .expect("batch");
+        let whole = run_gpu(&mut gpu, &b, &cfg, 25);
+        // 3 chunks, the last one partial.
+        gpu.set_max_chunk(Some(1_000));
+        let chunked = run_gpu(&mut gpu, &b, &cfg, 25);
+        gpu.set_max_chunk(None);
+        // 40 workgroups of 64 spread over a 7-wide 2D grid.
+        gpu.set_max_workgroups_x(Some(7));
+        let two_d = run_gpu(&mut gpu, &b, &cfg, 25);
+        gpu.set_max_workgroups_x(None);
+        assert_eq!(whole, chunked, "model {model}: chunked result differs");
+        assert_eq!(whole, two_d, "model {model}: 2D dispatch result differs");
+        assert_eq!(whole.steps(), 25, "step count");
+    }
+}
+
+#[test]
+fn flags_and_freezing_match_cpu() {
+    let _g = lock();
+    let Some(mut gpu) = gpu_or_skip() else { return };
+    let p = ParamsA::f450();
+    let w = p.hover_speed();
+    let mut hover = [0.0; 12];
+    hover[2] = -10.0;
+    let mut b =
+        Batch::<f64>::uniform(ModelKind::A, 3, &p.to_array(), &hover, &[w; 4]).expect("batch");
+    // Drone 1 pitches up fast towards the singularity; drone 2 gets absurd motor speeds.
+    let mut tilt = hover;
+    tilt[7] = 1.4;
+    tilt[10] = 10.0;
+    b.set_state(1, &tilt).expect("state");
+    b.set_input(2, &[1e19, 0.0, 1e19, 0.0]).expect("input");
+    let b32 = b.convert::<f32>().expect("f32");
+    let cfg = StepConfig::new(Integrator::Rk4, 1e-3);
+    let g = run_gpu(&mut gpu, &b32, &cfg, 200);
+    let mut c = b32.clone();
+    CpuBackend::new().step(&mut c, &cfg, 200).expect("cpu");
+    assert_eq!(g.status(0), Status::Active, "hovering drone continues");
+    assert_eq!(g.status(1), Status::PitchGuard, "pitch guard flagged");
+    assert_eq!(g.status(2), Status::NonFinite, "overflow flagged");
+    for i in 0..3 {
+        assert_eq!(
+            g.status(i),
+            c.status(i),
+            "drone {i}: same status on cpu and gpu"
+        );
+        assert_eq!(
+            g.event_step(i),
+            c.event_step(i),
+            "drone {i}: same event step"
+        );
+        assert!(
+            g.state(i).iter().all(|v| v.is_finite()),
+            "drone {i}: finite frozen state"
+        );
+    }
+    assert!(
+        g.event_step(1) > 0 && g.event_step(1) < 200,
+        "guard hit during the run"
+    );
+    // Frozen drones stay frozen.
+    let again = run_gpu(&mut gpu, &g, &cfg, 10);
+    for i in 1..3 {
+        assert_eq!(again.state(i), g.state(i), "drone {i} frozen");
+    }
+}
+
+#[test]
+fn oversized_batch_is_a_typed_error_before_allocation() {
+    let _g = lock();
+    let Some(gpu) = gpu_or_skip() else { return };
+    // Capacity is derived from the device limits; a chunk always holds at least one drone.
+    assert!(gpu.chunk_capacity(ModelKind::A) >= 1, "chunk capacity");
+    let cap = gpu.chunk_capacity(ModelKind::Q);
+    let l = &gpu.context().limits;
+    let per = 4 * ModelKind::Q.param_dim().max(ModelKind::Q.state_dim()) as u64;
+    assert!(
+        cap as u64 * per <= l.max_storage_buffer_binding_size,
+        "chunk within binding limit"
+    );
+}

@@ -1,0 +1,123 @@
+//! Host/WGSL agreement without a GPU: every shader parses and validates with naga; the
+//! uniform struct, the bindings and the workgroup size reflect exactly as the Rust side says.
+
+use naga::valid::{Capabilities, ValidationFlags, Validator};
+use quadbatch::ModelKind;
+use quadbatch::backend::gpu::layout::{BINDINGS, GPU_STEP_UNIFORMS_FIELDS, GpuStepUniforms};
+use quadbatch::backend::gpu::{WORKGROUP_SIZE, shader_source};
+
+fn module(model: ModelKind) -> naga::Module {
+    let src = shader_source(model);
+    let m = naga::front::wgsl::parse_str(&src)
+        .unwrap_or_else(|e| panic!("model {model}: {}", e.emit_to_string(&src)));
+    Validator::new(ValidationFlags::all(), Capabilities::empty())
+        .validate(&m)
+        .unwrap_or_else(|e| panic!("model {model}: {}", e.emit_to_string(&src)));
+    m
+}
+
+const MODELS: [ModelKind; 3] = [ModelKind::A, ModelKind::B, ModelKind::Q];
+
+#[test]
+fn every_shader_parses_and_validates() {
+    for m in MODELS {
+        module(m);
+    }
+}
+
+#[test]
+fn every_wgsl_file_is_part_of_a_module() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    let sources: Vec<String> = MODELS.iter().map(|&m| shader_source(m)).collect();
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).expect("shaders/") {
+        let p = e.expect("entry").path();
+        if p.extension().is_some_and(|x| x == "wgsl") {
+            let text = std::fs::read_to_string(&p).expect("read");
+            assert!(
+                sources.iter().any(|s| s.contains(&text)),
+                "{} is not assembled into any module",
+                p.display()
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 5, "expected the shader files, found {n}");
+}
+
+#[test]
+fn uniform_struct_layout_matches_host() {
+    for m in MODELS {
+        let module = module(m);
+        let (span, members) = module
+            .types
+            .iter()
+            .find_map(|(_, t)| match (&t.name, &t.inner) {
+                (Some(n), naga::TypeInner::Struct { members, span }) if n == "GpuStepUniforms" => {
+                    Some((*span, members.clone()))
+                }
+                _ => None,
+            })
+            .expect("GpuStepUniforms in WGSL");
+        assert_eq!(
+            span as usize,
+            size_of::<GpuStepUniforms>(),
+            "model {m}: struct size"
+        );
+        assert_eq!(
+            members.len(),
+            GPU_STEP_UNIFORMS_FIELDS.len(),
+            "model {m}: member count"
+        );
+        for (mem, (name, off)) in members.iter().zip(GPU_STEP_UNIFORMS_FIELDS) {
+            assert_eq!(mem.name.as_deref(), Some(name), "model {m}: member order");
+            assert_eq!(mem.offset as usize, off, "model {m}: offset of {name}");
+        }
+    }
+}
+
+#[test]
+fn bindings_match_table() {
+    for m in MODELS {
+        let module = module(m);
+        let mut seen = Vec::new();
+        for (_, g) in module.global_variables.iter() {
+            if let Some(b) = &g.binding {
+                let name = g.name.clone().unwrap_or_default();
+                assert_eq!(b.group, 0, "model {m}: {name} in group 0");
+                let want = BINDINGS
+                    .iter()
+                    .find(|(n, _)| *n == name)
+                    .unwrap_or_else(|| panic!("model {m}: {name} not in BINDINGS"));
+                assert_eq!(b.binding, want.1, "model {m}: binding of {name}");
+                seen.push(name);
+            }
+        }
+        assert_eq!(
+            seen.len(),
+            BINDINGS.len(),
+            "model {m}: every binding declared"
+        );
+    }
+}
+
+#[test]
+fn entry_points_use_the_rust_workgroup_size() {
+    for m in MODELS {
+        let module = module(m);
+        let names: Vec<&str> = module
+            .entry_points
+            .iter()
+            .map(|e| e.name.as_str())
+            .collect();
+        assert_eq!(names, ["step", "derivatives"], "model {m}: entry points");
+        for e in &module.entry_points {
+            assert_eq!(
+                e.workgroup_size,
+                [WORKGROUP_SIZE, 1, 1],
+                "model {m}: {}",
+                e.name
+            );
+        }
+    }
+}
