@@ -2,7 +2,11 @@
 //! reference, compared element by element.
 //!
 //! * GPU vs CPU run the same f32 algorithm, so they are compared tightly, per element:
-//!   `|g - c| <= K (GPU_CPU_ATOL_PER_STEP + GPU_CPU_RTOL_PER_STEP max(|g|, |c|))`.
+//!   `|g - c| <= K (GPU_CPU_ATOL_PER_STEP + GPU_CPU_RTOL_PER_STEP S)` with the scale
+//!   `S = max(|g|, |c|) + |g - x0| / margin`: the value itself plus the distance it travelled,
+//!   whose increments carry the rounding, amplified near the Euler singularity by
+//!   `1 / margin`, `margin = pi/2 - max |theta|` (SPEC 7.3: an absolute error e in theta is a
+//!   relative error e / margin in cos theta). For model Q the margin is 1.
 //! * Both against the reference with the spec's f32 budget on the mixed metric, per drone and
 //!   per state block: `F32_PER_STEP_MIXED * K` (SPEC 7.2: rounding of the state update grows
 //!   about linearly, ~5e-7 per step).
@@ -217,11 +221,25 @@ fn compare_status(a: &Batch<f64>, b: &Batch<f64>) -> usize {
         .count()
 }
 
-/// Per element, tight: `|a - b| / (atol + rtol max(|a|, |b|))`, violation above 1.
-pub fn compare_tight(label: &str, a: &Batch<f64>, b: &Batch<f64>, steps: u32) -> Comparison {
+/// Per element, tight: `|a - b| / (K atol + K rtol S)` (module docs), violation above 1.
+/// `start` is the batch before the steps.
+pub fn compare_tight(
+    label: &str,
+    start: &Batch<f64>,
+    a: &Batch<f64>,
+    b: &Batch<f64>,
+    steps: u32,
+) -> Comparison {
     let model = a.model();
     let k = steps.max(1) as f64;
     let (atol, rtol) = (GPU_CPU_ATOL_PER_STEP * k, GPU_CPU_RTOL_PER_STEP * k);
+    let margin = |x0: &[f64], xa: &[f64], xb: &[f64]| match model.pitch_index() {
+        Some(t) => {
+            let th = x0[t].abs().max(xa[t].abs()).max(xb[t].abs());
+            (std::f64::consts::FRAC_PI_2 - th).clamp(f64::MIN_POSITIVE, 1.0)
+        }
+        None => 1.0,
+    };
     let blocks = model
         .blocks()
         .iter()
@@ -230,10 +248,12 @@ pub fn compare_tight(label: &str, a: &Batch<f64>, b: &Batch<f64>, steps: u32) ->
             let mut per_drone = Vec::with_capacity(a.len());
             let mut worst = -1.0f64;
             for i in 0..a.len() {
-                let (xa, xb) = (a.state(i), b.state(i));
+                let (x0, xa, xb) = (start.state(i), a.state(i), b.state(i));
+                let m = margin(&x0, &xa, &xb);
                 let mut drone_max = 0.0f64;
                 for c in r.clone() {
-                    let e = abs_diff(xa[c], xb[c]) / (atol + rtol * xa[c].abs().max(xb[c].abs()));
+                    let scale = xa[c].abs().max(xb[c].abs()) + (xa[c] - x0[c]).abs() / m;
+                    let e = abs_diff(xa[c], xb[c]) / (atol + rtol * scale);
                     if e > 1.0 {
                         st.violations += 1;
                     }
@@ -255,7 +275,7 @@ pub fn compare_tight(label: &str, a: &Batch<f64>, b: &Batch<f64>, steps: u32) ->
     Comparison {
         label: label.to_string(),
         metric: format!(
-            "|a-b| / (K*{GPU_CPU_ATOL_PER_STEP:.0e} + K*{GPU_CPU_RTOL_PER_STEP:.2e}*max|.|), K = {steps}"
+            "|a-b| / (K {GPU_CPU_ATOL_PER_STEP:.0e} + K {GPU_CPU_RTOL_PER_STEP:.2e} (max|a|,|b| + |a-x0|/margin)), K = {steps}"
         ),
         bound: 1.0,
         blocks,
@@ -328,7 +348,8 @@ pub fn run_random(
     cfg.validate()?;
     // Every backend starts from the same f32-rounded values.
     let start32 = random_batch(model, n, seed)?.convert::<f32>()?;
-    let mut reference = start32.convert::<f64>()?;
+    let start = start32.convert::<f64>()?;
+    let mut reference = start.clone();
     ReferenceBackend::new().step(&mut reference, &cfg, steps)?;
     let mut cpu32 = start32.clone();
     CpuBackend::new().step(&mut cpu32, &cfg, steps)?;
@@ -345,7 +366,7 @@ pub fn run_random(
         g.step(&mut gpu32, &cfg, steps)?;
         let gpu = gpu32.convert::<f64>()?;
         drop(gpu32);
-        out.insert(0, compare_tight("gpu vs cpu", &gpu, &cpu, steps));
+        out.insert(0, compare_tight("gpu vs cpu", &start, &gpu, &cpu, steps));
         out.push(compare_reference(
             "gpu vs reference",
             &gpu,
