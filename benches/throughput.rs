@@ -79,6 +79,17 @@ fn gpu(c: &mut Criterion) {
             bench.iter(|| backend.step(&mut b, &cfg, steps).expect("gpu step"))
         });
         assert_all_active(&b);
+        // Kernel only: the batch stays on the device between iterations.
+        let mut resident = backend.upload(&b).expect("upload");
+        g.bench_with_input(BenchmarkId::new("model_a_resident", n), &n, |bench, _| {
+            bench.iter(|| {
+                backend
+                    .step_resident(&mut resident, &cfg, steps)
+                    .expect("gpu step")
+            })
+        });
+        backend.download(&resident, &mut b).expect("download");
+        assert_all_active(&b);
     }
     g.finish();
 }

@@ -35,7 +35,8 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
     let cth = th.y;
     let sps = ps.x;
     let cps = ps.y;
-    let tth = sth / cth;
+    let inv_cth = 1.0 / cth;
+    let tth = sth * inv_cth;
 
     let rf = rotor_forces(w_in, p);
     let f_l = rf.f.x + rf.f.y + rf.f.z + rf.f.w;
@@ -45,7 +46,7 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
     let eta_dot = vec3<f32>(
         w.x + sph * tth * w.y + cph * tth * w.z,
         cph * w.y - sph * w.z,
-        (sph * w.y + cph * w.z) / cth,
+        (sph * w.y + cph * w.z) * inv_cth,
     );
     let w_dot = body_rate_dot(w, tau, p);
     return State(v, v_dot, vec4<f32>(eta_dot, 0.0), w_dot);

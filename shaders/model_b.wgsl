@@ -29,20 +29,27 @@ struct ParamsB {
     a: f32,
     b: f32,
     k_q: f32,
+    // 1 / m and 1 / I, computed once per load.
+    inv_m: f32,
+    inv_i: vec3<f32>,
 }
 alias Params = ParamsB;
 
 fn load_params(i: u32) -> Params {
     let n = u.stride;
-    return ParamsB(params[i], params[n + i], params[2u * n + i], params[3u * n + i],
-        params[4u * n + i], params[5u * n + i], params[6u * n + i], params[7u * n + i]);
+    let m = params[i];
+    let ixx = params[2u * n + i];
+    let iyy = params[3u * n + i];
+    let izz = params[4u * n + i];
+    return ParamsB(m, params[n + i], ixx, iyy, izz, params[5u * n + i], params[6u * n + i],
+        params[7u * n + i], 1.0 / m, vec3<f32>(1.0 / ixx, 1.0 / iyy, 1.0 / izz));
 }
 
 fn body_torque(f: vec4<f32>, p: Params) -> vec3<f32> {
-    let half = 2.0;
+    let half = 0.5;
     return vec3<f32>(
-        p.b / half * (f.x + f.y - f.z - f.w),
-        -(p.a / half) * (f.x - f.y + f.z - f.w),
+        p.b * half * (f.x + f.y - f.z - f.w),
+        -(p.a * half) * (f.x - f.y + f.z - f.w),
         p.k_q * (f.x - f.y - f.z + f.w),
     );
 }
@@ -60,19 +67,20 @@ fn derivative(x: State, f: vec4<f32>, p: Params) -> State {
     let cth = th.y;
     let sph = ph.x;
     let cph = ph.y;
-    let tth = sth / cth;
+    let inv_cth = 1.0 / cth;
+    let tth = sth * inv_cth;
 
     let f_s = f.x + f.y + f.z + f.w;
     let tau = body_torque(f, p);
     let re3 = vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth);
-    let a = f_s / p.m;
+    let a = f_s * p.inv_m;
     let r_ddot = vec3<f32>(re3.x * a, re3.y * a, re3.z * a - p.g);
 
     let w = vec3<f32>(-sth * psid + phid, cth * sph * psid + cph * thd, cth * cph * psid - sph * thd);
     let w_dot = vec3<f32>(
-        (tau.x + (p.iyy - p.izz) * w.y * w.z) / p.ixx,
-        (tau.y + (p.izz - p.ixx) * w.z * w.x) / p.iyy,
-        (tau.z + (p.ixx - p.iyy) * w.x * w.y) / p.izz,
+        (tau.x + (p.iyy - p.izz) * w.y * w.z) * p.inv_i.x,
+        (tau.y + (p.izz - p.ixx) * w.z * w.x) * p.inv_i.y,
+        (tau.z + (p.ixx - p.iyy) * w.x * w.y) * p.inv_i.z,
     );
     let wdot_qd = vec3<f32>(
         -cth * thd * psid,
@@ -81,7 +89,7 @@ fn derivative(x: State, f: vec4<f32>, p: Params) -> State {
     );
     let e = w_dot - wdot_qd;
     let qa_ddot = vec3<f32>(
-        (sph * e.y + cph * e.z) / cth,
+        (sph * e.y + cph * e.z) * inv_cth,
         cph * e.y - sph * e.z,
         e.x + sph * tth * e.y + cph * tth * e.z,
     );

@@ -85,7 +85,14 @@ impl Backend for CpuBackend {
 
     fn step(&mut self, batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32) -> Result<()> {
         cfg.validate()?;
-        let chunk = self.chunk;
+        // Small batches: split so every thread gets lane groups (4 tasks per thread), in
+        // whole lane groups.
+        let per_task = batch
+            .len()
+            .div_ceil(4 * self.threads())
+            .div_ceil(Wide::WIDTH)
+            * Wide::WIDTH;
+        let chunk = self.chunk.min(per_task.max(Wide::WIDTH));
         self.install(|| match (batch.model(), cfg.integrator) {
             (ModelKind::A, Integrator::Euler) => run::<12, ModelA, Euler>(batch, cfg, steps, chunk),
             (ModelKind::A, Integrator::SemiImplicitEuler) => {

@@ -240,51 +240,6 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
     }
 }
 
-/// Any backend, driven with an f64 batch (f32 backends round in and widen out).
-trait StepF64 {
-    fn describe_backend(&self) -> String;
-    fn step_f64(
-        &mut self,
-        b: &mut Batch<f64>,
-        cfg: &StepConfig,
-        steps: u32,
-    ) -> quadbatch::Result<()>;
-}
-
-impl StepF64 for ReferenceBackend {
-    fn describe_backend(&self) -> String {
-        self.describe()
-    }
-    fn step_f64(
-        &mut self,
-        b: &mut Batch<f64>,
-        cfg: &StepConfig,
-        steps: u32,
-    ) -> quadbatch::Result<()> {
-        self.step(b, cfg, steps)
-    }
-}
-
-macro_rules! step_f64_via_f32 {
-    ($t:ty) => {
-        impl StepF64 for $t {
-            fn describe_backend(&self) -> String {
-                self.describe()
-            }
-            fn step_f64(
-                &mut self,
-                b: &mut Batch<f64>,
-                cfg: &StepConfig,
-                steps: u32,
-            ) -> quadbatch::Result<()> {
-                validate::advance_f32(self, b, cfg, steps)
-            }
-        }
-    };
-}
-step_f64_via_f32!(CpuBackend);
-step_f64_via_f32!(GpuBackend);
-
 fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
     let &SimulateArgs {
         drones,
@@ -329,33 +284,48 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
     }
     let cfg = StepConfig::new(integrator, dt);
     let mut gpu_error = None;
-    let mut chosen: Box<dyn StepF64> = match backend {
-        BackendArg::Reference => Box::new(ReferenceBackend::new()),
-        BackendArg::Cpu => Box::new(CpuBackend::new()),
-        BackendArg::Gpu => Box::new(GpuBackend::new(adapter)?),
-        BackendArg::Auto | BackendArg::All => match GpuBackend::new(adapter) {
-            Ok(g) => Box::new(g),
-            Err(e) => {
-                gpu_error = Some(e);
-                Box::new(CpuBackend::new())
-            }
-        },
+    let gpu = match backend {
+        BackendArg::Gpu => Some(GpuBackend::new(adapter)?),
+        BackendArg::Auto | BackendArg::All => GpuBackend::new(adapter)
+            .map_err(|e| gpu_error = Some(e))
+            .ok(),
+        _ => None,
     };
-    match (&gpu_error, backend) {
-        (Some(e), _) => println!(
-            "backend: auto picked {} (no GPU: {e})",
-            chosen.describe_backend()
-        ),
-        (None, BackendArg::Auto | BackendArg::All) => {
-            println!("backend: auto picked {}", chosen.describe_backend())
-        }
-        _ => println!("backend: {}", chosen.describe_backend()),
-    }
-    let desc = chosen.describe_backend();
-    let t0 = Instant::now();
-    chosen.step_f64(&mut batch, &cfg, steps)?;
-    let out = batch;
-    let secs = t0.elapsed().as_secs_f64();
+    // Timed: the backend's step only (for the GPU, upload and readback included); precision
+    // conversions stay outside.
+    let (desc, secs, out) = if backend == BackendArg::Reference {
+        let mut b = ReferenceBackend::new();
+        println!("backend: {}", b.describe());
+        let t0 = Instant::now();
+        b.step(&mut batch, &cfg, steps)?;
+        (b.describe(), t0.elapsed().as_secs_f64(), batch)
+    } else {
+        let mut b32 = batch.convert::<f32>()?;
+        let (desc, secs) = match gpu {
+            Some(mut g) => {
+                let auto = if backend == BackendArg::Gpu {
+                    ""
+                } else {
+                    "auto picked "
+                };
+                println!("backend: {auto}{}", g.describe());
+                let t0 = Instant::now();
+                g.step(&mut b32, &cfg, steps)?;
+                (g.describe(), t0.elapsed().as_secs_f64())
+            }
+            None => {
+                let mut c = CpuBackend::new();
+                match &gpu_error {
+                    Some(e) => println!("backend: auto picked {} (no GPU: {e})", c.describe()),
+                    None => println!("backend: {}", c.describe()),
+                }
+                let t0 = Instant::now();
+                c.step(&mut b32, &cfg, steps)?;
+                (c.describe(), t0.elapsed().as_secs_f64())
+            }
+        };
+        (desc, secs, b32.convert::<f64>()?)
+    };
     let z_idx = 2;
     let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
     for i in 0..out.len() {

@@ -67,7 +67,9 @@ pub mod reference {
         let (sph, cph) = phi.sin_cos();
         let (sth, cth) = theta.sin_cos();
         let (sps, cps) = psi.sin_cos();
-        let tth = sth / cth;
+        // One division per evaluation: reciprocals, then products (same in the twin and WGSL).
+        let inv_cth = 1.0 / cth;
+        let tth = sth * inv_cth;
 
         let (f, t) = rotor_forces(u, p);
         let f_l = f[0] + f[1] + f[2] + f[3];
@@ -80,21 +82,22 @@ pub mod reference {
         );
         let d_v = Vector3::from(p.d_v);
         let gravity = Vector3::new(0.0, 0.0, p.g);
-        let v_dot = gravity - re3 * (f_l / p.m) - d_v.component_mul(&v) / p.m;
+        let inv_m = 1.0 / p.m;
+        let v_dot = gravity - re3 * (f_l * inv_m) - d_v.component_mul(&v) * inv_m;
 
         let eta_dot = Vector3::new(
             w[0] + sph * tth * w[1] + cph * tth * w[2],
             cph * w[1] - sph * w[2],
-            (sph * w[1] + cph * w[2]) / cth,
+            (sph * w[1] + cph * w[2]) * inv_cth,
         );
-        let inertia = Vector3::new(p.ixx, p.iyy, p.izz);
+        let inv_inertia = Vector3::new(1.0 / p.ixx, 1.0 / p.iyy, 1.0 / p.izz);
         let d_w = Vector3::from(p.d_omega);
         let gyro = Vector3::new(
             (p.iyy - p.izz) * w[1] * w[2],
             (p.izz - p.ixx) * w[2] * w[0],
             (p.ixx - p.iyy) * w[0] * w[1],
         );
-        let w_dot = (tau + gyro - d_w.component_mul(&w)).component_div(&inertia);
+        let w_dot = (tau + gyro - d_w.component_mul(&w)).component_mul(&inv_inertia);
 
         let mut xdot = SVector::<f64, 12>::zeros();
         xdot.fixed_rows_mut::<3>(0).copy_from(&v);
@@ -161,6 +164,10 @@ pub mod twin {
         pub d_v: [R; 3],
         /// Angular drag [N m s/rad].
         pub d_omega: [R; 3],
+        /// `1 / m` [1/kg], computed once per load.
+        pub inv_m: R,
+        /// `1 / I` per axis [1/(kg m^2)], computed once per load.
+        pub inv_i: [R; 3],
     }
 
     /// Builds [`ParamsA`] from the 14 parameter columns.
@@ -177,6 +184,12 @@ pub mod twin {
             c_q: p[7],
             d_v: [p[8], p[9], p[10]],
             d_omega: [p[11], p[12], p[13]],
+            inv_m: R::splat(1.0) / p[0],
+            inv_i: [
+                R::splat(1.0) / p[2],
+                R::splat(1.0) / p[3],
+                R::splat(1.0) / p[4],
+            ],
         }
     }
 
@@ -201,20 +214,20 @@ pub mod twin {
     #[inline(always)]
     pub fn body_rate_dot<R: Lane>(w: [R; 3], tau: [R; 3], p: &ParamsA<R>) -> [R; 3] {
         [
-            (tau[0] + (p.iyy - p.izz) * w[1] * w[2] - p.d_omega[0] * w[0]) / p.ixx,
-            (tau[1] + (p.izz - p.ixx) * w[2] * w[0] - p.d_omega[1] * w[1]) / p.iyy,
-            (tau[2] + (p.ixx - p.iyy) * w[0] * w[1] - p.d_omega[2] * w[2]) / p.izz,
+            (tau[0] + (p.iyy - p.izz) * w[1] * w[2] - p.d_omega[0] * w[0]) * p.inv_i[0],
+            (tau[1] + (p.izz - p.ixx) * w[2] * w[0] - p.d_omega[1] * w[1]) * p.inv_i[1],
+            (tau[2] + (p.ixx - p.iyy) * w[0] * w[1] - p.d_omega[2] * w[2]) * p.inv_i[2],
         ]
     }
 
     /// Translational acceleration given the body z axis `re3` [m/s^2], shared with model Q.
     #[inline(always)]
     pub fn linear_accel<R: Lane>(v: [R; 3], re3: [R; 3], f_l: R, p: &ParamsA<R>) -> [R; 3] {
-        let a = f_l / p.m;
+        let a = f_l * p.inv_m;
         [
-            -(re3[0] * a) - p.d_v[0] * v[0] / p.m,
-            -(re3[1] * a) - p.d_v[1] * v[1] / p.m,
-            p.g - re3[2] * a - p.d_v[2] * v[2] / p.m,
+            -(re3[0] * a) - p.d_v[0] * v[0] * p.inv_m,
+            -(re3[1] * a) - p.d_v[1] * v[1] * p.inv_m,
+            p.g - re3[2] * a - p.d_v[2] * v[2] * p.inv_m,
         ]
     }
 
@@ -226,7 +239,8 @@ pub mod twin {
         let (sph, cph) = sin_cos(x[6]);
         let (sth, cth) = sin_cos(x[7]);
         let (sps, cps) = sin_cos(x[8]);
-        let tth = sth / cth;
+        let inv_cth = R::splat(1.0) / cth;
+        let tth = sth * inv_cth;
 
         let (f, t) = rotor_forces(u, p);
         let f_l = f[0] + f[1] + f[2] + f[3];
@@ -240,7 +254,7 @@ pub mod twin {
         let eta_dot = [
             w[0] + sph * tth * w[1] + cph * tth * w[2],
             cph * w[1] - sph * w[2],
-            (sph * w[1] + cph * w[2]) / cth,
+            (sph * w[1] + cph * w[2]) * inv_cth,
         ];
         let w_dot = body_rate_dot(w, tau, p);
         [

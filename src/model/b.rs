@@ -92,7 +92,8 @@ pub mod reference {
         let (sps, cps) = psi.sin_cos();
         let (sth, cth) = theta.sin_cos();
         let (sph, cph) = phi.sin_cos();
-        let tth = sth / cth;
+        let inv_cth = 1.0 / cth;
+        let tth = sth * inv_cth;
 
         let f_s = u[0] + u[1] + u[2] + u[3];
         let tau = body_torque(u, p);
@@ -102,7 +103,7 @@ pub mod reference {
             cph * cth,
         );
         let gravity = Vector3::new(0.0, 0.0, p.g);
-        let r_ddot = re3 * (f_s / p.m) - gravity;
+        let r_ddot = re3 * (f_s * (1.0 / p.m)) - gravity;
 
         // Body rates and Euler's equations.
         let w = Vector3::new(
@@ -115,7 +116,8 @@ pub mod reference {
             (p.izz - p.ixx) * w[2] * w[0],
             (p.ixx - p.iyy) * w[0] * w[1],
         );
-        let w_dot = (tau + gyro).component_div(&Vector3::new(p.ixx, p.iyy, p.izz));
+        let w_dot =
+            (tau + gyro).component_mul(&Vector3::new(1.0 / p.ixx, 1.0 / p.iyy, 1.0 / p.izz));
         let wdot_qd = Vector3::new(
             -cth * thd * psid,
             (cth * cph * phid - sth * sph * thd) * psid - sph * phid * thd,
@@ -124,7 +126,7 @@ pub mod reference {
         let e = w_dot - wdot_qd;
         // W^-1 e, with W^-1 = [[0, s_ph/c_th, c_ph/c_th], [0, c_ph, -s_ph], [1, s_ph t_th, c_ph t_th]].
         let qa_ddot = Vector3::new(
-            (sph * e[1] + cph * e[2]) / cth,
+            (sph * e[1] + cph * e[2]) * inv_cth,
             cph * e[1] - sph * e[2],
             e[0] + sph * tth * e[1] + cph * tth * e[2],
         );
@@ -204,6 +206,10 @@ pub mod twin {
         pub b: R,
         /// Yaw torque per newton [m].
         pub k_q: R,
+        /// `1 / m` [1/kg], computed once per load.
+        pub inv_m: R,
+        /// `1 / I` per axis [1/(kg m^2)], computed once per load.
+        pub inv_i: [R; 3],
     }
 
     /// Builds [`ParamsB`] from the 8 parameter columns.
@@ -218,16 +224,23 @@ pub mod twin {
             a: p[5],
             b: p[6],
             k_q: p[7],
+            inv_m: R::splat(1.0) / p[0],
+            inv_i: [
+                R::splat(1.0) / p[2],
+                R::splat(1.0) / p[3],
+                R::splat(1.0) / p[4],
+            ],
         }
     }
 
     /// Body torque [N m].
     #[inline(always)]
     pub fn body_torque<R: Lane>(u: &[R; 4], p: &ParamsB<R>) -> [R; 3] {
-        let half = R::splat(2.0);
+        // `x * 0.5` equals `x / 2` exactly in binary floating point.
+        let half = R::splat(0.5);
         [
-            p.b / half * (u[0] + u[1] - u[2] - u[3]),
-            -(p.a / half) * (u[0] - u[1] + u[2] - u[3]),
+            p.b * half * (u[0] + u[1] - u[2] - u[3]),
+            -(p.a * half) * (u[0] - u[1] + u[2] - u[3]),
             p.k_q * (u[0] - u[1] - u[2] + u[3]),
         ]
     }
@@ -239,7 +252,8 @@ pub mod twin {
         let (sps, cps) = sin_cos(x[3]);
         let (sth, cth) = sin_cos(x[4]);
         let (sph, cph) = sin_cos(x[5]);
-        let tth = sth / cth;
+        let inv_cth = R::splat(1.0) / cth;
+        let tth = sth * inv_cth;
 
         let f_s = u[0] + u[1] + u[2] + u[3];
         let tau = body_torque(u, p);
@@ -248,7 +262,7 @@ pub mod twin {
             cph * sth * sps - sph * cps,
             cph * cth,
         ];
-        let a = f_s / p.m;
+        let a = f_s * p.inv_m;
         let r_ddot = [re3[0] * a, re3[1] * a, re3[2] * a - p.g];
 
         let w = [
@@ -257,9 +271,9 @@ pub mod twin {
             cth * cph * psid - sph * thd,
         ];
         let w_dot = [
-            (tau[0] + (p.iyy - p.izz) * w[1] * w[2]) / p.ixx,
-            (tau[1] + (p.izz - p.ixx) * w[2] * w[0]) / p.iyy,
-            (tau[2] + (p.ixx - p.iyy) * w[0] * w[1]) / p.izz,
+            (tau[0] + (p.iyy - p.izz) * w[1] * w[2]) * p.inv_i[0],
+            (tau[1] + (p.izz - p.ixx) * w[2] * w[0]) * p.inv_i[1],
+            (tau[2] + (p.ixx - p.iyy) * w[0] * w[1]) * p.inv_i[2],
         ];
         let wdot_qd = [
             -cth * thd * psid,
@@ -281,7 +295,7 @@ pub mod twin {
             r_ddot[0],
             r_ddot[1],
             r_ddot[2],
-            (sph * e[1] + cph * e[2]) / cth,
+            (sph * e[1] + cph * e[2]) * inv_cth,
             cph * e[1] - sph * e[2],
             e[0] + sph * tth * e[1] + cph * tth * e[2],
         ]

@@ -78,16 +78,17 @@ pub mod reference {
         );
         let d_v = Vector3::from(p.d_v);
         let gravity = Vector3::new(0.0, 0.0, p.g);
-        let v_dot = gravity - re3 * (f_l / p.m) - d_v.component_mul(&v) / p.m;
+        let inv_m = 1.0 / p.m;
+        let v_dot = gravity - re3 * (f_l * inv_m) - d_v.component_mul(&v) * inv_m;
         let q_dot = q * Quaternion::from_imag(w) * 0.5;
-        let inertia = Vector3::new(p.ixx, p.iyy, p.izz);
+        let inv_inertia = Vector3::new(1.0 / p.ixx, 1.0 / p.iyy, 1.0 / p.izz);
         let d_w = Vector3::from(p.d_omega);
         let gyro = Vector3::new(
             (p.iyy - p.izz) * w[1] * w[2],
             (p.izz - p.ixx) * w[2] * w[0],
             (p.ixx - p.iyy) * w[0] * w[1],
         );
-        let w_dot = (tau + gyro - d_w.component_mul(&w)).component_div(&inertia);
+        let w_dot = (tau + gyro - d_w.component_mul(&w)).component_mul(&inv_inertia);
         let mut xdot = SVector::<f64, 13>::zeros();
         xdot.fixed_rows_mut::<3>(0).copy_from(&v);
         xdot.fixed_rows_mut::<3>(3).copy_from(&v_dot);

@@ -139,6 +139,19 @@ fn chunked_and_2d_dispatch_equal_single_dispatch_bit_for_bit() {
         gpu.set_max_workgroups_x(Some(7));
         let two_d = run_gpu(&mut gpu, &b, &cfg, 25);
         gpu.set_max_workgroups_x(None);
+        // Resident on the device in 3 chunks, stepped 10 + 15 steps, read back once.
+        gpu.set_max_chunk(Some(1_000));
+        let mut resident = gpu.upload(&b).expect("upload");
+        assert_eq!(resident.chunks(), 3, "three resident chunks");
+        gpu.step_resident(&mut resident, &cfg, 10)
+            .expect("resident step");
+        gpu.step_resident(&mut resident, &cfg, 15)
+            .expect("resident step");
+        let mut back = b.clone();
+        gpu.download(&resident, &mut back).expect("download");
+        gpu.set_max_chunk(None);
+        // 10 + 15 steps equal 25: the kernel restarts from the stored state exactly.
+        assert_eq!(whole, back, "model {model}: resident result differs");
         assert_eq!(whole, chunked, "model {model}: chunked result differs");
         assert_eq!(whole, two_d, "model {model}: 2D dispatch result differs");
         assert_eq!(whole.steps(), 25, "step count");

@@ -26,6 +26,22 @@ pub struct GpuStepUniforms {
     pub _pad1: u32,
 }
 
+impl GpuStepUniforms {
+    /// Uniforms for `n` drones packed with stride `n`, `steps` steps of `cfg` from `base_step`.
+    pub fn new(n: usize, cfg: &crate::batch::StepConfig, steps: u32, base_step: u32) -> Self {
+        GpuStepUniforms {
+            count: n as u32,
+            stride: n as u32,
+            steps,
+            base_step,
+            dt: cfg.dt as f32,
+            pitch_limit: cfg.pitch_limit as f32,
+            _pad0: 0,
+            _pad1: 0,
+        }
+    }
+}
+
 const _: () = assert!(size_of::<GpuStepUniforms>() == 32, "GpuStepUniforms size");
 const _: () = assert!(offset_of!(GpuStepUniforms, count) == 0, "count offset");
 const _: () = assert!(offset_of!(GpuStepUniforms, stride) == 4, "stride offset");

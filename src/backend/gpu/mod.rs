@@ -225,6 +225,12 @@ impl GpuBackend {
             return Ok(());
         }
         self.chunk = None;
+        self.chunk = Some(self.alloc_chunk(model, cap)?);
+        Ok(())
+    }
+
+    /// Buffers and bind group for `cap` drones; allocation failures come back typed.
+    fn alloc_chunk(&self, model: ModelKind, cap: usize) -> Result<Chunk> {
         let dev = &self.ctx.device;
         let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let storage = |label: &str, words: usize, extra: wgpu::BufferUsages| {
@@ -282,7 +288,7 @@ impl GpuBackend {
             });
         }
         self.ctx.take_errors()?;
-        self.chunk = Some(Chunk {
+        Ok(Chunk {
             model,
             cap,
             state,
@@ -293,8 +299,120 @@ impl GpuBackend {
             uniforms,
             readback,
             bind_group,
+        })
+    }
+
+    /// Uploads drones `start..start + n` of `batch` into `chunk` (columns packed, stride n).
+    fn write_chunk(&self, chunk: &Chunk, batch: &Batch<f32>, start: usize, n: usize) {
+        let q = &self.ctx.queue;
+        let len = batch.len();
+        let cols = batch.columns();
+        let put = |buf: &wgpu::Buffer, col: &[f32], ncols: usize| {
+            for c in 0..ncols {
+                let src = &col[c * len + start..c * len + start + n];
+                q.write_buffer(buf, (c * n * 4) as u64, bytemuck::cast_slice(src));
+            }
+        };
+        put(&chunk.state, cols.state, batch.model().state_dim());
+        put(&chunk.input, cols.input, INPUT_DIM);
+        put(&chunk.params, cols.params, batch.model().param_dim());
+        q.write_buffer(
+            &chunk.status,
+            0,
+            bytemuck::cast_slice(&cols.status[start..start + n]),
+        );
+        q.write_buffer(
+            &chunk.event,
+            0,
+            bytemuck::cast_slice(&cols.event_step[start..start + n]),
+        );
+    }
+
+    /// Records one dispatch of `entry` over the `uni.count` drones of `chunk`.
+    fn encode_dispatch(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        chunk: &Chunk,
+        entry: Entry,
+        uni: GpuStepUniforms,
+    ) {
+        let n = uni.count as usize;
+        self.ctx
+            .queue
+            .write_buffer(&chunk.uniforms, 0, bytemuck::bytes_of(&uni));
+        let limit = self.ctx.limits.max_compute_workgroups_per_dimension;
+        let per_dim = self.max_groups_x.map_or(limit, |m| m.min(limit));
+        let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
+        let gx = wg.min(per_dim);
+        let gy = wg.div_ceil(gx);
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("quadbatch:step"),
+            timestamp_writes: None,
         });
-        Ok(())
+        pass.set_pipeline(&self.pipelines[&(chunk.model, entry)]);
+        pass.set_bind_group(0, &chunk.bind_group, &[]);
+        pass.dispatch_workgroups(gx, gy, 1);
+    }
+
+    fn encoder(&self) -> wgpu::CommandEncoder {
+        self.ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("quadbatch:step"),
+            })
+    }
+
+    fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
+        self.ctx
+            .device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(idx),
+                timeout: Some(POLL_TIMEOUT),
+            })
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        self.ctx.take_errors()
+    }
+
+    /// Submits `enc` (with the copies of the chunk's state, status and event columns to its
+    /// readback buffer appended), waits, and returns those columns.
+    fn finish_and_read(
+        &self,
+        mut enc: wgpu::CommandEncoder,
+        chunk: &Chunk,
+        n: usize,
+    ) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
+        let sb = (n * chunk.model.state_dim() * 4) as u64;
+        let wb = (n * 4) as u64;
+        enc.copy_buffer_to_buffer(&chunk.state, 0, &chunk.readback, 0, sb);
+        enc.copy_buffer_to_buffer(&chunk.status, 0, &chunk.readback, sb, wb);
+        enc.copy_buffer_to_buffer(&chunk.event, 0, &chunk.readback, sb + wb, wb);
+        let idx = self.ctx.queue.submit([enc.finish()]);
+        let total = sb + 2 * wb;
+        let (tx, rx) = std::sync::mpsc::channel();
+        chunk
+            .readback
+            .map_async(wgpu::MapMode::Read, 0..total, move |r| {
+                let _ = tx.send(r);
+            });
+        self.wait(idx)?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
+        let out = {
+            let view = chunk
+                .readback
+                .get_mapped_range(0..total)
+                .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+            let bytes: &[u8] = &view;
+            let (sb, wb) = (sb as usize, wb as usize);
+            (
+                bytemuck::allocation::pod_collect_to_vec(&bytes[..sb]),
+                bytemuck::allocation::pod_collect_to_vec(&bytes[sb..sb + wb]),
+                bytemuck::allocation::pod_collect_to_vec(&bytes[sb + wb..]),
+            )
+        };
+        chunk.readback.unmap();
+        Ok(out)
     }
 
     /// Streams the batch through the device chunk by chunk: upload, dispatch `entry`, read
@@ -321,131 +439,143 @@ impl GpuBackend {
         let cap = self.chunk_capacity(model).min(len);
         self.pipeline(model, entry)?;
         self.ensure_chunk(model, cap)?;
-        let per_dim = self
-            .max_groups_x
-            .map_or(self.ctx.limits.max_compute_workgroups_per_dimension, |m| {
-                m.min(self.ctx.limits.max_compute_workgroups_per_dimension)
-            });
         let base_step = batch.steps() as u32;
         let mut start = 0;
         while start < len {
             let n = cap.min(len - start);
             let chunk = self.chunk.as_ref().expect("chunk allocated above");
-            let pipeline = &self.pipelines[&(model, entry)];
-            let q = &self.ctx.queue;
-            let cols = batch.columns();
-            let (state, input, params, status, event) = (
-                cols.state,
-                cols.input,
-                cols.params,
-                cols.status,
-                cols.event_step,
+            self.write_chunk(chunk, batch, start, n);
+            let mut enc = self.encoder();
+            self.encode_dispatch(
+                &mut enc,
+                chunk,
+                entry,
+                GpuStepUniforms::new(n, cfg, steps, base_step),
             );
-            let put = |buf: &wgpu::Buffer, col: &[f32], cols: usize| {
-                for c in 0..cols {
-                    let src = &col[c * len + start..c * len + start + n];
-                    q.write_buffer(buf, (c * n * 4) as u64, bytemuck::cast_slice(src));
-                }
-            };
-            put(&chunk.state, state, dim);
-            put(&chunk.input, input, INPUT_DIM);
-            put(&chunk.params, params, model.param_dim());
-            q.write_buffer(
-                &chunk.status,
-                0,
-                bytemuck::cast_slice(&status[start..start + n]),
-            );
-            q.write_buffer(
-                &chunk.event,
-                0,
-                bytemuck::cast_slice(&event[start..start + n]),
-            );
-            let uni = GpuStepUniforms {
-                count: n as u32,
-                stride: n as u32,
-                steps,
-                base_step,
-                dt: cfg.dt as f32,
-                pitch_limit: cfg.pitch_limit as f32,
-                _pad0: 0,
-                _pad1: 0,
-            };
-            q.write_buffer(&chunk.uniforms, 0, bytemuck::bytes_of(&uni));
-            let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
-            let gx = wg.min(per_dim);
-            let gy = wg.div_ceil(gx);
-            let mut enc = self
-                .ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("quadbatch:step"),
-                });
-            {
-                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("quadbatch:step"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(pipeline);
-                pass.set_bind_group(0, &chunk.bind_group, &[]);
-                pass.dispatch_workgroups(gx, gy, 1);
-            }
-            let sb = (n * dim * 4) as u64;
-            let wb = (n * 4) as u64;
-            enc.copy_buffer_to_buffer(&chunk.state, 0, &chunk.readback, 0, sb);
-            enc.copy_buffer_to_buffer(&chunk.status, 0, &chunk.readback, sb, wb);
-            enc.copy_buffer_to_buffer(&chunk.event, 0, &chunk.readback, sb + wb, wb);
-            let idx = q.submit([enc.finish()]);
-            let total = sb + 2 * wb;
-            let (tx, rx) = std::sync::mpsc::channel();
-            chunk
-                .readback
-                .map_async(wgpu::MapMode::Read, 0..total, move |r| {
-                    let _ = tx.send(r);
-                });
-            self.ctx
-                .device
-                .poll(wgpu::PollType::Wait {
-                    submission_index: Some(idx),
-                    timeout: Some(POLL_TIMEOUT),
-                })
-                .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
-            rx.recv()
-                .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
-                .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
-            self.ctx.take_errors()?;
-            let (xs, st, ev): (Vec<f32>, Vec<u32>, Vec<u32>) = {
-                let view = chunk
-                    .readback
-                    .get_mapped_range(0..total)
-                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
-                let bytes: &[u8] = &view;
-                (
-                    bytemuck::allocation::pod_collect_to_vec(&bytes[..sb as usize]),
-                    bytemuck::allocation::pod_collect_to_vec(
-                        &bytes[sb as usize..(sb + wb) as usize],
-                    ),
-                    bytemuck::allocation::pod_collect_to_vec(&bytes[(sb + wb) as usize..]),
-                )
-            };
-            chunk.readback.unmap();
+            let (xs, st, ev) = self.finish_and_read(enc, chunk, n)?;
             if entry == Entry::Derivatives {
                 for c in 0..dim {
                     out[c * len + start..c * len + start + n]
                         .copy_from_slice(&xs[c * n..(c + 1) * n]);
                 }
             } else {
-                let cols = batch.columns_mut();
-                for c in 0..dim {
-                    cols.state[c * len + start..c * len + start + n]
-                        .copy_from_slice(&xs[c * n..(c + 1) * n]);
-                }
-                cols.status[start..start + n].copy_from_slice(&st);
-                cols.event_step[start..start + n].copy_from_slice(&ev);
+                scatter_chunk(batch, start, n, &xs, &st, &ev);
             }
             start += n;
         }
         Ok(out)
     }
+
+    /// Uploads a batch to stay on the device (one buffer set per chunk), for runs that step
+    /// many times between readbacks. Device memory: about `len * 4 * (2 * state + 4 + params
+    /// + 4)` bytes (the readback buffer mirrors the state).
+    pub fn upload(&mut self, batch: &Batch<f32>) -> Result<GpuBatch> {
+        let model = batch.model();
+        let len = batch.len();
+        self.check_fits(model, len)?;
+        let cap = self.chunk_capacity(model).min(len.max(1));
+        let mut chunks = Vec::new();
+        let mut start = 0;
+        while start < len {
+            let n = cap.min(len - start);
+            let chunk = self.alloc_chunk(model, n)?;
+            self.write_chunk(&chunk, batch, start, n);
+            chunks.push((start, n, chunk));
+            start += n;
+        }
+        Ok(GpuBatch {
+            model,
+            len,
+            steps: batch.steps(),
+            chunks,
+        })
+    }
+
+    /// Advances a resident batch: every chunk's dispatch in one submission, then waits.
+    pub fn step_resident(&mut self, gb: &mut GpuBatch, cfg: &StepConfig, steps: u32) -> Result<()> {
+        cfg.validate()?;
+        let entry = Entry::Step(cfg.integrator);
+        self.pipeline(gb.model, entry)?;
+        let mut enc = self.encoder();
+        for (_, n, chunk) in &gb.chunks {
+            let uni = GpuStepUniforms::new(*n, cfg, steps, gb.steps as u32);
+            self.encode_dispatch(&mut enc, chunk, entry, uni);
+        }
+        let idx = self.ctx.queue.submit([enc.finish()]);
+        self.wait(idx)?;
+        gb.steps += steps as u64;
+        Ok(())
+    }
+
+    /// Reads a resident batch back into `batch` (same model and length as uploaded).
+    pub fn download(&mut self, gb: &GpuBatch, batch: &mut Batch<f32>) -> Result<()> {
+        if batch.model() != gb.model || batch.len() != gb.len {
+            return Err(Error::LengthMismatch {
+                field: "download batch".into(),
+                expected: gb.len,
+                got: batch.len(),
+            });
+        }
+        for (start, n, chunk) in &gb.chunks {
+            let (xs, st, ev) = self.finish_and_read(self.encoder(), chunk, *n)?;
+            scatter_chunk(batch, *start, *n, &xs, &st, &ev);
+        }
+        let done = gb.steps.saturating_sub(batch.steps());
+        batch.advance_step_count(done);
+        Ok(())
+    }
+}
+
+/// A batch resident on the device (see [`GpuBackend::upload`]).
+pub struct GpuBatch {
+    model: ModelKind,
+    len: usize,
+    steps: u64,
+    chunks: Vec<(usize, usize, Chunk)>,
+}
+
+impl std::fmt::Debug for GpuBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuBatch")
+            .field("model", &self.model)
+            .field("len", &self.len)
+            .field("steps", &self.steps)
+            .field("chunks", &self.chunks.len())
+            .finish()
+    }
+}
+
+impl GpuBatch {
+    /// Drones.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    /// True for an empty batch.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Chunks (buffer sets) on the device.
+    pub fn chunks(&self) -> usize {
+        self.chunks.len()
+    }
+}
+
+fn scatter_chunk(
+    batch: &mut Batch<f32>,
+    start: usize,
+    n: usize,
+    xs: &[f32],
+    st: &[u32],
+    ev: &[u32],
+) {
+    let len = batch.len();
+    let dim = batch.model().state_dim();
+    let cols = batch.columns_mut();
+    for c in 0..dim {
+        cols.state[c * len + start..c * len + start + n].copy_from_slice(&xs[c * n..(c + 1) * n]);
+    }
+    cols.status[start..start + n].copy_from_slice(st);
+    cols.event_step[start..start + n].copy_from_slice(ev);
 }
 
 impl Backend for GpuBackend {
