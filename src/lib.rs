@@ -20,6 +20,7 @@
 
 pub mod backend;
 pub mod batch;
+pub mod bench;
 pub mod crosscheck;
 pub mod error;
 pub mod integrator;

@@ -103,6 +103,40 @@ enum Command {
     },
     /// List every wgpu adapter with its backend, type, driver, limits and features.
     Info,
+    /// Measure throughput (drone-steps/s) against N: median of several runs per size.
+    Bench {
+        /// Backend: gpu, cpu, or auto/all for both where available.
+        #[arg(long, value_enum, default_value_t = BackendArg::All, env = "QUADBATCH_BACKEND")]
+        backend: BackendArg,
+        /// Model: a, b or q.
+        #[arg(long, default_value = "a")]
+        model: ModelKind,
+        /// Integrator.
+        #[arg(long, default_value = "rk4")]
+        integrator: Integrator,
+        /// Batch sizes, comma separated.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "1000,10000,100000,1000000"
+        )]
+        sizes: Vec<usize>,
+        /// Steps per timed run (substeps per dispatch on the GPU).
+        #[arg(long, default_value_t = 100)]
+        steps: u32,
+        /// Step [s].
+        #[arg(long, default_value_t = 1e-3)]
+        dt: f64,
+        /// Timed runs per size (the median is reported).
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        /// Write the records as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Adapter name (substring, case-insensitive) for the GPU backend.
+        #[arg(long, env = "QUADBATCH_ADAPTER")]
+        adapter: Option<String>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -119,6 +153,61 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> quadbatch::Result<bool> {
     match cli.command {
+        Command::Bench {
+            backend,
+            model,
+            integrator,
+            sizes,
+            steps,
+            dt,
+            runs,
+            json,
+            adapter,
+        } => {
+            use quadbatch::bench::{Target, measure};
+            let mut records = Vec::new();
+            let want_gpu = !matches!(backend, BackendArg::Cpu | BackendArg::Reference);
+            let mut gpu = match backend {
+                BackendArg::Gpu => Some(GpuBackend::new(adapter.as_deref())?),
+                _ if want_gpu => GpuBackend::new(adapter.as_deref())
+                    .map_err(|e| println!("gpu: skipped ({e})"))
+                    .ok(),
+                _ => None,
+            };
+            let want_cpu = !matches!(backend, BackendArg::Gpu)
+                && (backend != BackendArg::Auto || gpu.is_none());
+            let mut cpu = CpuBackend::new();
+            for &n in &sizes {
+                if let Some(g) = gpu.as_mut() {
+                    records.push(measure(
+                        &mut Target::Gpu(g),
+                        model,
+                        integrator,
+                        n,
+                        steps,
+                        dt,
+                        runs,
+                    )?);
+                }
+                if want_cpu {
+                    records.push(measure(
+                        &mut Target::Cpu(&mut cpu),
+                        model,
+                        integrator,
+                        n,
+                        steps,
+                        dt,
+                        runs,
+                    )?);
+                }
+            }
+            quadbatch::bench::print_records(&records);
+            if let Some(p) = json {
+                quadbatch::bench::write_json(&p, &records)?;
+                println!("wrote {}", p.display());
+            }
+            Ok(true)
+        }
         Command::Info => {
             let adapters = quadbatch::backend::gpu::list_adapters()?;
             if adapters.is_empty() {

@@ -1,0 +1,215 @@
+//! `quadbatch bench`: throughput sweeps over N with every condition recorded. Each figure is
+//! the median of several timed runs of K steps on a batch that stays active throughout
+//! ([`crate::crosscheck::benign_batch`]); on the GPU, upload and readback are timed apart from
+//! the kernels (the batch stays resident between runs).
+
+use crate::backend::{Backend, CpuBackend, GpuBackend};
+use crate::batch::{Batch, StepConfig};
+use crate::error::{Error, Result};
+use crate::integrator::Integrator;
+use crate::model::ModelKind;
+use serde::Serialize;
+use std::path::Path;
+use std::time::Instant;
+
+/// One measured size.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchRecord {
+    /// `cpu` or `gpu`.
+    pub backend: String,
+    /// Adapter and driver (GPU) or lane width and threads (CPU).
+    pub device: String,
+    /// Host CPU model.
+    pub cpu_model: String,
+    /// Model name.
+    pub model: String,
+    /// Integrator name.
+    pub integrator: String,
+    /// Arithmetic precision.
+    pub precision: String,
+    /// Host threads used.
+    pub threads: usize,
+    /// Drones.
+    pub n: usize,
+    /// Steps per timed run (substeps per dispatch on the GPU).
+    pub steps: u32,
+    /// Step [s].
+    pub dt: f64,
+    /// Timed runs.
+    pub runs: usize,
+    /// Median drone-steps/s of the step (kernel) time.
+    pub drone_steps_per_s: f64,
+    /// Slowest run's drone-steps/s.
+    pub drone_steps_per_s_min: f64,
+    /// Fastest run's drone-steps/s.
+    pub drone_steps_per_s_max: f64,
+    /// Median step time [s].
+    pub step_s_median: f64,
+    /// Upload time [s] (GPU), 0 on the CPU.
+    pub upload_s: f64,
+    /// Readback time [s] (GPU), 0 on the CPU.
+    pub readback_s: f64,
+}
+
+/// The host CPU's model name, where the OS says.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+fn batch(model: ModelKind, n: usize) -> Result<Batch<f32>> {
+    crate::crosscheck::benign_batch(model, n, 7)?.convert::<f32>()
+}
+
+fn check_active(b: &Batch<f32>) -> Result<()> {
+    let active = b.status_counts().get(&0).copied().unwrap_or(0);
+    if active == b.len() {
+        Ok(())
+    } else {
+        // A frozen drone costs nothing: a figure with frozen drones would overstate speed.
+        Err(Error::invalid(
+            "bench batch",
+            b.len() - active,
+            "drones froze during the benchmark",
+        ))
+    }
+}
+
+fn summarize(times: &mut [f64], work: f64) -> (f64, f64, f64, f64) {
+    times.sort_by(f64::total_cmp);
+    let med = times[times.len() / 2];
+    (
+        med,
+        work / med,
+        work / times[times.len() - 1],
+        work / times[0],
+    )
+}
+
+/// Backend to measure.
+#[derive(Debug)]
+pub enum Target<'a> {
+    /// The CPU backend.
+    Cpu(&'a mut CpuBackend),
+    /// The GPU backend.
+    Gpu(&'a mut GpuBackend),
+}
+
+/// Measures `runs` runs of `steps` steps at size `n` (one untimed warm-up run first).
+pub fn measure(
+    target: &mut Target<'_>,
+    model: ModelKind,
+    integrator: Integrator,
+    n: usize,
+    steps: u32,
+    dt: f64,
+    runs: usize,
+) -> Result<BenchRecord> {
+    let runs = runs.max(1);
+    let cfg = StepConfig::new(integrator, dt);
+    let mut b = batch(model, n)?;
+    let work = n as f64 * steps as f64;
+    let mut times = Vec::with_capacity(runs);
+    let (backend, device, threads, upload_s, readback_s) = match target {
+        Target::Cpu(cpu) => {
+            cpu.step(&mut b, &cfg, steps)?;
+            for _ in 0..runs {
+                let t = Instant::now();
+                cpu.step(&mut b, &cfg, steps)?;
+                times.push(t.elapsed().as_secs_f64());
+            }
+            ("cpu", cpu.describe(), cpu.threads(), 0.0, 0.0)
+        }
+        Target::Gpu(gpu) => {
+            let t = Instant::now();
+            let mut resident = gpu.upload(&b)?;
+            let upload_s = t.elapsed().as_secs_f64();
+            gpu.step_resident(&mut resident, &cfg, steps)?;
+            for _ in 0..runs {
+                let t = Instant::now();
+                gpu.step_resident(&mut resident, &cfg, steps)?;
+                times.push(t.elapsed().as_secs_f64());
+            }
+            let t = Instant::now();
+            gpu.download(&resident, &mut b)?;
+            let readback_s = t.elapsed().as_secs_f64();
+            (
+                "gpu",
+                gpu.describe(),
+                rayon::current_num_threads(),
+                upload_s,
+                readback_s,
+            )
+        }
+    };
+    check_active(&b)?;
+    let (med, rate, lo, hi) = summarize(&mut times, work);
+    Ok(BenchRecord {
+        backend: backend.into(),
+        device,
+        cpu_model: cpu_model(),
+        model: model.name().into(),
+        integrator: integrator.name().into(),
+        precision: "f32".into(),
+        threads,
+        n,
+        steps,
+        dt,
+        runs,
+        drone_steps_per_s: rate,
+        drone_steps_per_s_min: lo,
+        drone_steps_per_s_max: hi,
+        step_s_median: med,
+        upload_s,
+        readback_s,
+    })
+}
+
+/// Prints records as a table.
+pub fn print_records(records: &[BenchRecord]) {
+    if let Some(r) = records.first() {
+        println!(
+            "model {}, {}, dt {} s, {}, host CPU {}",
+            r.model, r.integrator, r.dt, r.precision, r.cpu_model
+        );
+    }
+    println!(
+        "{:<4} {:>10} {:>6} {:>5} {:>13} {:>23} {:>10} {:>9} {:>9}  device",
+        "be", "N", "K", "runs", "median /s", "min - max /s", "step [s]", "up [s]", "down [s]"
+    );
+    for r in records {
+        println!(
+            "{:<4} {:>10} {:>6} {:>5} {:>13.3e} {:>11.3e} - {:>9.3e} {:>10.4} {:>9.4} {:>9.4}  {} ({} threads)",
+            r.backend,
+            r.n,
+            r.steps,
+            r.runs,
+            r.drone_steps_per_s,
+            r.drone_steps_per_s_min,
+            r.drone_steps_per_s_max,
+            r.step_s_median,
+            r.upload_s,
+            r.readback_s,
+            r.device,
+            r.threads
+        );
+    }
+}
+
+/// Writes records as JSON, to a temporary name first, then renamed: never half-written.
+pub fn write_json(path: &Path, records: &[BenchRecord]) -> Result<()> {
+    let text = serde_json::to_string_pretty(records).map_err(|e| Error::Json {
+        path: path.into(),
+        reason: e.to_string(),
+    })?;
+    let tmp = path.with_extension("json.partial");
+    std::fs::write(&tmp, text).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
