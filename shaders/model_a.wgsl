@@ -1,8 +1,6 @@
 // Model A (Newton-Euler, ZYX Euler angles, NED, "+" layout): transcription of
 // `model::a::twin` in src/model/a.rs, same names, same order of operations.
 
-const STATE_DIM: u32 = 12u;
-const PARAM_DIM: u32 = 14u;
 // Blocks: b0 position, b1 velocity, b2.xyz (phi, theta, psi), b3 body rates.
 // Semi-implicit Euler: which blocks are configuration (integrated second).
 const CONFIG_0: bool = true;

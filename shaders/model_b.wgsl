@@ -1,8 +1,6 @@
 // Model B (Euler-Lagrange via the Newton-Euler route, Z up, "x" layout): transcription of
 // `model::b::twin` in src/model/b.rs, same names, same order of operations.
 
-const STATE_DIM: u32 = 12u;
-const PARAM_DIM: u32 = 8u;
 // Blocks: b0 position, b1 (psi, theta, phi), b2.xyz velocity, b3 Euler-angle rates.
 const CONFIG_0: bool = true;
 const CONFIG_1: bool = true;

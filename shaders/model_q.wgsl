@@ -2,8 +2,6 @@
 // `model::q::twin` in src/model/q.rs, same names, same order of operations. Shares ParamsA,
 // rotor_forces, body_torque, body_rate_dot and linear_accel with model A (params_a.wgsl).
 
-const STATE_DIM: u32 = 13u;
-const PARAM_DIM: u32 = 14u;
 // Blocks: b0 position, b1 velocity, b2 quaternion (qx, qy, qz, qw), b3 body rates.
 const CONFIG_0: bool = true;
 const CONFIG_1: bool = false;

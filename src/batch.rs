@@ -97,6 +97,21 @@ impl StepConfig {
         }
     }
 
+    /// Checks `dt` as the f32 backends see it: it must neither vanish nor overflow in f32.
+    pub fn validate_f32(&self) -> Result<()> {
+        self.validate()?;
+        let dt = self.dt as f32;
+        if dt.is_finite() && dt > 0.0 {
+            Ok(())
+        } else {
+            Err(Error::invalid(
+                "dt",
+                self.dt,
+                "vanishes or overflows in f32",
+            ))
+        }
+    }
+
     /// Checks `dt` and the guard.
     pub fn validate(&self) -> Result<()> {
         if !(self.dt.is_finite() && self.dt > 0.0) {
@@ -179,6 +194,9 @@ impl<T: Scalar> Batch<T> {
         self.steps
     }
     /// State of drone `i`, widened to f64.
+    ///
+    /// # Panics
+    /// If `i >= len()`, like slice indexing (the setters return errors instead).
     pub fn state(&self, i: usize) -> Vec<f64> {
         gather(&self.state, self.len, self.model.state_dim(), i)
     }
@@ -270,6 +288,23 @@ impl<T: Scalar> Batch<T> {
             params: &self.params,
             status: &mut self.status,
             event_step: &mut self.event_step,
+        }
+    }
+
+    /// Checks that `k` more steps keep the step count within u32 (the event step of every
+    /// backend, WGSL included, is a u32).
+    pub fn check_step_budget(&self, k: u32) -> Result<()> {
+        if self.steps + k as u64 <= u32::MAX as u64 {
+            Ok(())
+        } else {
+            Err(Error::invalid(
+                "steps",
+                k,
+                format!(
+                    "the batch has taken {} steps; at most 2^32 - 1 in all",
+                    self.steps
+                ),
+            ))
         }
     }
 

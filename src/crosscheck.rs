@@ -2,17 +2,20 @@
 //! reference, compared element by element.
 //!
 //! * GPU vs CPU run the same f32 algorithm, so they are compared tightly, per element:
-//!   `|g - c| <= K (GPU_CPU_ATOL_PER_STEP + GPU_CPU_RTOL_PER_STEP S)` with the scale
+//!   `|g - c| <= K GPU_CPU_RTOL_PER_STEP (dt ACCEL_SCALE + S)` with the scale
 //!   `S = max(|g|, |c|) + |g - x0| / margin`: the value itself plus the distance it travelled,
 //!   whose increments carry the rounding, amplified near the Euler singularity by
 //!   `1 / margin`, `margin = pi/2 - max |theta|` (SPEC 7.3: an absolute error e in theta is a
 //!   relative error e / margin in cos theta). For model Q the margin is 1.
+//! * A drone that one side froze at the pitch guard while the other went on (or froze a step
+//!   later) is a discontinuous decision, not arithmetic error, when its |theta| at the freeze
+//!   lies within the f32 budget of the limit: such drones are counted and left out.
 //! * Both against the reference with the spec's f32 budget on the mixed metric, per drone and
 //!   per state block: `F32_PER_STEP_MIXED * K` (SPEC 7.2: rounding of the state update grows
 //!   about linearly, ~5e-7 per step).
 
 use crate::backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
-use crate::batch::{Batch, StepConfig};
+use crate::batch::{Batch, Status, StepConfig};
 use crate::error::Result;
 use crate::integrator::Integrator;
 use crate::model::ModelKind;
@@ -25,10 +28,12 @@ use crate::validate::{F32_PER_STEP_MIXED, abs_diff};
 /// division/sqrt, which Vulkan allows to be 2.5 ulp off, in the few operations that feed each
 /// state component within one step.
 pub const GPU_CPU_RTOL_PER_STEP: f64 = 8.0 * f32::EPSILON as f64;
-/// Absolute GPU-vs-CPU tolerance per step [SI]: for components near zero whose increment is a
-/// cancellation of O(1..100) terms (e.g. `g - F/m`), rounded at ~1e-5 relative of the terms
-/// and multiplied by dt = 1e-3..1e-2 s.
-pub const GPU_CPU_ATOL_PER_STEP: f64 = 1e-7;
+/// Magnitude of the largest terms summed into one derivative component for the vehicles of
+/// [`random_batch`] [m/s^2 or rad/s^2]: thrust/m up to ~4 g, torque/I of a Crazyflie up to
+/// ~100 rad/s^2, gyroscopic terms at 20 rad/s rates. A component whose value and travel are
+/// both near zero (a cancellation such as `g - F/m`) still carries the rounding of those terms,
+/// `GPU_CPU_RTOL_PER_STEP * dt * ACCEL_SCALE` per step: the absolute floor of the bound.
+pub const ACCEL_SCALE: f64 = 100.0;
 
 /// Block names per model.
 pub fn block_names(model: ModelKind) -> [&'static str; 4] {
@@ -194,8 +199,10 @@ pub struct Comparison {
     pub bound: f64,
     /// Per block.
     pub blocks: Vec<BlockStats>,
-    /// Drones whose status differs.
+    /// Drones whose status differs (guard-boundary drones aside).
     pub status_mismatches: usize,
+    /// Guard-boundary drones left out of the comparison (module docs).
+    pub boundary_excluded: usize,
 }
 
 impl Comparison {
@@ -215,24 +222,49 @@ fn percentile99(mut v: Vec<f64>) -> f64 {
     *x
 }
 
-fn compare_status(a: &Batch<f64>, b: &Batch<f64>) -> usize {
+fn compare_status(a: &Batch<f64>, b: &Batch<f64>, excluded: &[bool]) -> usize {
     (0..a.len())
+        .filter(|&i| !excluded[i])
         .filter(|&i| a.status(i) != b.status(i) || a.event_step(i) != b.event_step(i))
         .count()
 }
 
-/// Per element, tight: `|a - b| / (K atol + K rtol S)` (module docs), violation above 1.
-/// `start` is the batch before the steps.
+/// Drone `i` froze at the pitch guard on one side first (or alone) with |theta| within `tol`
+/// (relative, floor 1) of `limit`: see the module docs.
+fn guard_boundary(a: &Batch<f64>, b: &Batch<f64>, i: usize, limit: f64, tol: f64) -> bool {
+    let Some(t) = a.model().pitch_index() else {
+        return false;
+    };
+    if a.status(i) == b.status(i) && a.event_step(i) == b.event_step(i) {
+        return false;
+    }
+    let froze_at = |x: &Batch<f64>| match x.status(i) {
+        Status::Active => u32::MAX,
+        _ => x.event_step(i),
+    };
+    let first = if froze_at(a) <= froze_at(b) { a } else { b };
+    let th = first.state(i)[t].abs();
+    first.status(i) == Status::PitchGuard && th - limit <= tol * th.max(1.0)
+}
+
+/// Per element, tight: `|a - b| / (K rtol (dt ACCEL_SCALE + S))` (module docs), violation
+/// above 1. `start` is the batch before the steps.
 pub fn compare_tight(
     label: &str,
     start: &Batch<f64>,
     a: &Batch<f64>,
     b: &Batch<f64>,
+    cfg: &StepConfig,
     steps: u32,
 ) -> Comparison {
     let model = a.model();
     let k = steps.max(1) as f64;
-    let (atol, rtol) = (GPU_CPU_ATOL_PER_STEP * k, GPU_CPU_RTOL_PER_STEP * k);
+    let rtol = GPU_CPU_RTOL_PER_STEP * k;
+    let atol = rtol * cfg.dt * ACCEL_SCALE;
+    let boundary_tol = F32_PER_STEP_MIXED * k;
+    let excluded: Vec<bool> = (0..a.len())
+        .map(|i| guard_boundary(a, b, i, cfg.pitch_limit, boundary_tol))
+        .collect();
     let margin = |x0: &[f64], xa: &[f64], xb: &[f64]| match model.pitch_index() {
         Some(t) => {
             let th = x0[t].abs().max(xa[t].abs()).max(xb[t].abs());
@@ -247,7 +279,7 @@ pub fn compare_tight(
             let mut st = BlockStats::default();
             let mut per_drone = Vec::with_capacity(a.len());
             let mut worst = -1.0f64;
-            for i in 0..a.len() {
+            for i in (0..a.len()).filter(|&i| !excluded[i]) {
                 let (x0, xa, xb) = (start.state(i), a.state(i), b.state(i));
                 let m = margin(&x0, &xa, &xb);
                 let mut drone_max = 0.0f64;
@@ -275,11 +307,13 @@ pub fn compare_tight(
     Comparison {
         label: label.to_string(),
         metric: format!(
-            "|a-b| / (K {GPU_CPU_ATOL_PER_STEP:.0e} + K {GPU_CPU_RTOL_PER_STEP:.2e} (max|a|,|b| + |a-x0|/margin)), K = {steps}"
+            "|a-b| / (K {atol_step:.2e} + K {GPU_CPU_RTOL_PER_STEP:.2e} (max|a|,|b| + |a-x0|/margin)), K = {steps}",
+            atol_step = atol / k
         ),
         bound: 1.0,
         blocks,
-        status_mismatches: compare_status(a, b),
+        status_mismatches: compare_status(a, b, &excluded),
+        boundary_excluded: excluded.iter().filter(|&&e| e).count(),
     }
 }
 
@@ -288,10 +322,14 @@ pub fn compare_reference(
     label: &str,
     a: &Batch<f64>,
     reference: &Batch<f64>,
+    cfg: &StepConfig,
     steps: u32,
 ) -> Comparison {
     let model = a.model();
     let bound = F32_PER_STEP_MIXED * steps.max(1) as f64;
+    let excluded: Vec<bool> = (0..a.len())
+        .map(|i| guard_boundary(a, reference, i, cfg.pitch_limit, bound))
+        .collect();
     let blocks = model
         .blocks()
         .iter()
@@ -299,7 +337,7 @@ pub fn compare_reference(
             let mut st = BlockStats::default();
             let mut per_drone = Vec::with_capacity(a.len());
             let mut worst = -1.0f64;
-            for i in 0..a.len() {
+            for i in (0..a.len()).filter(|&i| !excluded[i]) {
                 let (xa, xr) = (a.state(i), reference.state(i));
                 let scale = xr[r.clone()].iter().fold(1.0f64, |m, v| m.max(v.abs()));
                 let mut drone_max = 0.0f64;
@@ -330,7 +368,8 @@ pub fn compare_reference(
         metric: format!("mixed vs f64 per drone, bound {F32_PER_STEP_MIXED:.0e} * K, K = {steps}"),
         bound,
         blocks,
-        status_mismatches: compare_status(a, reference),
+        status_mismatches: compare_status(a, reference, &excluded),
+        boundary_excluded: excluded.iter().filter(|&&e| e).count(),
     }
 }
 
@@ -359,6 +398,7 @@ pub fn run_random(
         "cpu vs reference",
         &cpu,
         &reference,
+        &cfg,
         steps,
     )];
     if let Some(g) = gpu {
@@ -366,11 +406,15 @@ pub fn run_random(
         g.step(&mut gpu32, &cfg, steps)?;
         let gpu = gpu32.convert::<f64>()?;
         drop(gpu32);
-        out.insert(0, compare_tight("gpu vs cpu", &start, &gpu, &cpu, steps));
+        out.insert(
+            0,
+            compare_tight("gpu vs cpu", &start, &gpu, &cpu, &cfg, steps),
+        );
         out.push(compare_reference(
             "gpu vs reference",
             &gpu,
             &reference,
+            &cfg,
             steps,
         ));
     }
@@ -402,7 +446,10 @@ pub fn print_comparisons(model: ModelKind, cmp: &[Comparison]) -> bool {
                 s.values.1
             );
         }
-        println!("  status mismatches: {}", c.status_mismatches);
+        println!(
+            "  status mismatches: {}; guard-boundary drones left out: {}",
+            c.status_mismatches, c.boundary_excluded
+        );
         println!("  => {}", if c.pass() { "pass" } else { "FAIL" });
         ok &= c.pass();
     }

@@ -1,5 +1,5 @@
 //! Lane arithmetic shared by the f32 CPU twin: one code path for a single drone (`f32`) and for
-//! eight drones at once (`wide::f32x8`), written so that every line has a WGSL counterpart.
+//! 8 or 16 drones at once (`wide::f32x8`, `wide::f32x16`), written so that every line has a WGSL counterpart.
 //!
 //! The trigonometry lives here too. WGSL only guarantees `sin`/`cos` to 2^-11 absolute, far
 //! coarser than the f32 error budget of the spec (SPEC sec. 7.3), so quadbatch never calls the
@@ -189,6 +189,76 @@ impl Lane for wide::f32x8 {
     #[inline(always)]
     fn store(self, s: &mut [f32]) {
         s[..8].copy_from_slice(&self.to_array());
+    }
+    #[inline(always)]
+    fn mask_lane(m: Self, i: usize) -> bool {
+        m.to_array()[i].to_bits() != 0
+    }
+}
+
+impl Lane for wide::f32x16 {
+    type Mask = wide::f32x16;
+    const WIDTH: usize = 16;
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        wide::f32x16::splat(v)
+    }
+    #[inline(always)]
+    fn round_ties_even(self) -> Self {
+        wide::f32x16::round_ties_even(self)
+    }
+    #[inline(always)]
+    fn floor(self) -> Self {
+        wide::f32x16::floor(self)
+    }
+    #[inline(always)]
+    fn abs(self) -> Self {
+        wide::f32x16::abs(self)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        wide::f32x16::sqrt(self)
+    }
+    #[inline(always)]
+    fn eq(self, other: Self) -> Self {
+        self.simd_eq(other)
+    }
+    #[inline(always)]
+    fn ge(self, other: Self) -> Self {
+        self.simd_ge(other)
+    }
+    #[inline(always)]
+    fn finite(self) -> Self {
+        self.is_finite()
+    }
+    #[inline(always)]
+    fn select(m: Self, a: Self, b: Self) -> Self {
+        m.select(a, b)
+    }
+    #[inline(always)]
+    fn and(a: Self, b: Self) -> Self {
+        a & b
+    }
+    #[inline(always)]
+    fn or(a: Self, b: Self) -> Self {
+        a | b
+    }
+    #[inline(always)]
+    fn not(a: Self) -> Self {
+        !a
+    }
+    #[inline(always)]
+    fn any(m: Self) -> bool {
+        m.any()
+    }
+    #[inline(always)]
+    fn load(s: &[f32]) -> Self {
+        let a: [f32; 16] = s[..16].try_into().expect("lane load needs 16 values");
+        wide::f32x16::new(a)
+    }
+    #[inline(always)]
+    fn store(self, s: &mut [f32]) {
+        s[..16].copy_from_slice(&self.to_array());
     }
     #[inline(always)]
     fn mask_lane(m: Self, i: usize) -> bool {

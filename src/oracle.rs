@@ -171,7 +171,7 @@ pub fn load(path: &Path) -> Result<Option<GoldenFile>> {
         })
     };
     let cases = || v.get("cases").cloned().unwrap_or(Value::Null);
-    Ok(match schema {
+    let file = match schema {
         s if s.starts_with("quadrotor-oracle/derivatives/") => Some(GoldenFile::Derivatives {
             model: model()?,
             cases: serde_json::from_value(cases()).map_err(|e| json_err(path, e))?,
@@ -184,7 +184,101 @@ pub fn load(path: &Path) -> Result<Option<GoldenFile>> {
             cases: serde_json::from_value(cases()).map_err(|e| json_err(path, e))?,
         }),
         _ => None,
-    })
+    };
+    if let Some(f) = &file {
+        check_shapes(path, f)?;
+    }
+    Ok(file)
+}
+
+/// Every vector has the length its schema gives, so that checks index without panicking.
+fn check_shapes(path: &Path, file: &GoldenFile) -> Result<()> {
+    let want = |id: &str, what: &str, got: usize, len: usize| -> Result<()> {
+        if got == len {
+            Ok(())
+        } else {
+            Err(Error::Json {
+                path: path.into(),
+                reason: format!("case {id}: `{what}` has {got} entries, expected {len}"),
+            })
+        }
+    };
+    let inputs = |id: &str, segs: &[InputSegment]| -> Result<()> {
+        if segs.is_empty() {
+            return want(id, "inputs", 0, 1);
+        }
+        segs.iter()
+            .try_for_each(|s| want(id, "inputs[].u", s.u.len(), 4))
+    };
+    let states = |id: &str, what: &str, st: &[Vec<f64>], n: usize, dim: usize| -> Result<()> {
+        want(id, what, st.len(), n)?;
+        st.iter().try_for_each(|x| want(id, what, x.len(), dim))
+    };
+    match file {
+        GoldenFile::Derivatives { model, cases } => {
+            let dim = model.state_dim();
+            for c in cases {
+                want(&c.id, "x", c.x.len(), dim)?;
+                want(&c.id, "xdot", c.xdot.len(), dim)?;
+                want(&c.id, "u", c.u.len(), 4)?;
+                want(
+                    &c.id,
+                    "error_scale",
+                    c.error_scale.len(),
+                    model.blocks().len(),
+                )?;
+            }
+        }
+        GoldenFile::Trajectories { model, cases } => {
+            let dim = model.state_dim();
+            for c in cases {
+                let n = c.recorded_steps.len();
+                want(&c.id, "x0", c.x0.len(), dim)?;
+                inputs(&c.id, &c.inputs)?;
+                states(&c.id, "states", &c.states, n, dim)?;
+                want(&c.id, "x_final", c.x_final.len(), dim)?;
+                states(&c.id, "reference.states", &c.reference.states, n, dim)?;
+                want(&c.id, "reference.x_final", c.reference.x_final.len(), dim)?;
+                let e = &c.errors.integrator_vs_reference_final_block_mixed;
+                want(
+                    &c.id,
+                    "errors.integrator_vs_reference_final_block_mixed",
+                    e.len(),
+                    4,
+                )?;
+                if let Some(f) = &c.f32_numpy {
+                    want(
+                        &c.id,
+                        "f32_numpy.final_block_mixed_err",
+                        f.final_block_mixed_err.len(),
+                        4,
+                    )?;
+                }
+            }
+        }
+        GoldenFile::Analytic { cases } => {
+            for c in cases {
+                let model: ModelKind = c.model.parse().map_err(|_| Error::Json {
+                    path: path.into(),
+                    reason: format!("case {}: unknown model `{}`", c.id, c.model),
+                })?;
+                let (dim, n) = (model.state_dim(), c.recorded_steps.len());
+                want(&c.id, "x0", c.x0.len(), dim)?;
+                inputs(&c.id, &c.inputs)?;
+                states(&c.id, "rk4_states", &c.rk4_states, n, dim)?;
+                if let Some(a) = &c.analytic_states {
+                    states(&c.id, "analytic_states", a, n, dim)?;
+                }
+                if let Some(x) = &c.analytic_state_at_failure {
+                    want(&c.id, "analytic_state_at_failure", x.len(), dim)?;
+                }
+                if let Some(x) = &c.analytic_xdot_after_failure {
+                    want(&c.id, "analytic_xdot_after_failure", x.len(), dim)?;
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Every `*.json` file of a folder, sorted. Errors name the folder when it is missing.

@@ -179,19 +179,21 @@ impl ParamsA {
         ]
     }
 
-    /// Inverse of [`ParamsA::to_array`].
+    /// Inverse of [`ParamsA::to_array`]. Missing entries read as NaN, which
+    /// [`ParamsA::validate`] rejects.
     pub fn from_array(a: &[f64]) -> Self {
+        let a = |k: usize| a.get(k).copied().unwrap_or(f64::NAN);
         ParamsA {
-            m: a[0],
-            g: a[1],
-            ixx: a[2],
-            iyy: a[3],
-            izz: a[4],
-            l: a[5],
-            c_t: a[6],
-            c_q: a[7],
-            d_v: [a[8], a[9], a[10]],
-            d_omega: [a[11], a[12], a[13]],
+            m: a(0),
+            g: a(1),
+            ixx: a(2),
+            iyy: a(3),
+            izz: a(4),
+            l: a(5),
+            c_t: a(6),
+            c_q: a(7),
+            d_v: [a(8), a(9), a(10)],
+            d_omega: [a(11), a(12), a(13)],
         }
     }
 }
@@ -237,17 +239,19 @@ impl ParamsB {
         ]
     }
 
-    /// Inverse of [`ParamsB::to_array`].
+    /// Inverse of [`ParamsB::to_array`]. Missing entries read as NaN, which
+    /// [`ParamsB::validate`] rejects.
     pub fn from_array(a: &[f64]) -> Self {
+        let a = |k: usize| a.get(k).copied().unwrap_or(f64::NAN);
         ParamsB {
-            m: a[0],
-            g: a[1],
-            ixx: a[2],
-            iyy: a[3],
-            izz: a[4],
-            a: a[5],
-            b: a[6],
-            k_q: a[7],
+            m: a(0),
+            g: a(1),
+            ixx: a(2),
+            iyy: a(3),
+            izz: a(4),
+            a: a(5),
+            b: a(6),
+            k_q: a(7),
         }
     }
 }

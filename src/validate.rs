@@ -327,7 +327,8 @@ fn check_derivatives(
             metric: scaled(&got, &c.xdot, &c.error_scale),
             bound,
         });
-        if ev.is_f64() {
+        // The oracle gives intermediate values for the seed models only.
+        if ev.is_f64() && model != ModelKind::Q {
             let p = batch.params(i);
             out.extend(check_aux(path, model, c, &p)?);
         }
@@ -346,7 +347,11 @@ fn check_aux(
     use nalgebra::{SVector, Vector4};
     let x = SVector::<f64, 12>::from_column_slice(&c.x);
     let u = Vector4::from_column_slice(&c.u);
-    let get = |k: &str| aux_vec(&c.aux, k).ok_or_else(|| missing(path, &c.id, &format!("aux.{k}")));
+    let get = |k: &str, len: usize| {
+        aux_vec(&c.aux, k)
+            .filter(|v| v.len() == len)
+            .ok_or_else(|| missing(path, &c.id, &format!("aux.{k} ({len} numbers)")))
+    };
     let mut res = Vec::new();
     let mut push = |name: &str, got: &[f64], want: &[f64], scale: f64| {
         let err = got
@@ -369,7 +374,7 @@ fn check_aux(
             let want_fl = aux_num(&c.aux, "F_l").ok_or_else(|| missing(path, &c.id, "aux.F_l"))?;
             push("F_l", &[f_l], &[want_fl], f_l.max(f64::MIN_POSITIVE));
             let tscale = (pa.l * f_l + t.sum()).max(f64::MIN_POSITIVE);
-            push("tau", tau.as_slice(), &get("tau")?, tscale);
+            push("tau", tau.as_slice(), &get("tau", 3)?, tscale);
         }
         ModelKind::B => {
             use crate::model::b::reference as rb;
@@ -381,17 +386,17 @@ fn check_aux(
             // nalgebra is column-major; the oracle writes row-major. M_rot is symmetric anyway,
             // but transpose so an asymmetric bug would show.
             let m_rows: Vec<f64> = m_rot.transpose().iter().copied().collect();
-            push("M_rot", &m_rows, &get("M_rot")?, inertia);
+            push("M_rot", &m_rows, &get("M_rot", 9)?, inertia);
             let rates = x[9].abs() + x[10].abs() + x[11].abs();
             let h = rb::coriolis(&x, &pb);
             push(
                 "h",
                 h.as_slice(),
-                &get("h")?,
+                &get("h", 3)?,
                 (2.0 * inertia * rates * rates).max(f64::MIN_POSITIVE),
             );
             let q = rb::generalized_forces(&x, &u, &pb);
-            let qs = get("Q")?;
+            let qs = get("Q", 6)?;
             let fscale = f_s.abs().max(f64::MIN_POSITIVE);
             push("Q.force", &q.as_slice()[..3], &qs[..3], fscale);
             push(
@@ -404,7 +409,7 @@ fn check_aux(
             push(
                 "tau_body",
                 tau.as_slice(),
-                &get("tau_body")?,
+                &get("tau_body", 3)?,
                 (arm * fscale).max(f64::MIN_POSITIVE),
             );
         }
@@ -436,7 +441,9 @@ fn simulate(
     let mut now = 0u64;
     for &stop in &stops {
         if stop > now {
-            ev.advance(&mut batch, cfg, (stop - now) as u32)?;
+            let k = u32::try_from(stop - now)
+                .map_err(|_| Error::invalid("recorded_steps", stop, "step gap exceeds u32"))?;
+            ev.advance(&mut batch, cfg, k)?;
             now = stop;
         }
         if let Some(seg) = inputs.iter().rev().find(|s| s.start_step <= now) {
@@ -493,14 +500,17 @@ fn check_trajectory(
         // Against DOP853: per block, the case's own truncation error plus 1e-10.
         let blocks = mixed_blocks(model, last, &c.reference.x_final);
         let allowed = &c.errors.integrator_vs_reference_final_block_mixed;
-        let (k, ratio) = blocks
+        // The block closest to its bound; NaN counts as the worst.
+        let (k, _) = blocks
             .iter()
             .zip(allowed)
             .map(|(e, a)| e / (a + F64_TRAJECTORY_MIXED))
             .enumerate()
             .fold(
-                (0, 0.0f64),
-                |(bk, br), (k, r)| if r > br { (k, r) } else { (bk, br) },
+                (0, -1.0f64),
+                |(bk, br), (k, r)| {
+                    if r <= br { (bk, br) } else { (k, r) }
+                },
             );
         out.push(CaseResult {
             id: c.id.clone(),
@@ -508,10 +518,6 @@ fn check_trajectory(
             metric: blocks[k],
             bound: allowed[k] + F64_TRAJECTORY_MIXED,
         });
-        debug_assert!(
-            ratio.is_finite() || ratio.is_nan() || ratio == f64::INFINITY,
-            "ratio"
-        );
     } else {
         let per_case = c.f32_numpy.as_ref().map(|f| {
             let worst = f

@@ -11,7 +11,11 @@ use crate::model::{ModelKind, Twin};
 use rayon::prelude::*;
 use std::sync::Arc;
 
-/// Wide lane type of the CPU backend: eight drones per instruction (AVX2 / AVX-512 registers).
+/// Wide lane type of the CPU backend: 16 drones per instruction on AVX-512, 8 elsewhere
+/// (where `wide::f32x16` would be emulated with two or four narrower registers).
+#[cfg(target_feature = "avx512f")]
+type Wide = wide::f32x16;
+#[cfg(not(target_feature = "avx512f"))]
 type Wide = wide::f32x8;
 /// Most parameter columns of any model.
 const MAX_PARAMS: usize = 14;
@@ -31,6 +35,10 @@ impl Default for CpuBackend {
 }
 
 impl CpuBackend {
+    /// Drones per SIMD lane group (16 with AVX-512, else 8); batches are processed in groups of
+    /// this many plus a scalar tail.
+    pub const LANES: usize = Wide::WIDTH;
+
     /// Drones per rayon task: 13 columns x 4 B x 1024 = 52 KiB of state, about L2-sized.
     pub const DEFAULT_CHUNK: usize = 1024;
 
@@ -84,7 +92,8 @@ impl Backend for CpuBackend {
     }
 
     fn step(&mut self, batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32) -> Result<()> {
-        cfg.validate()?;
+        cfg.validate_f32()?;
+        batch.check_step_budget(steps)?;
         // Small batches: split so every thread gets lane groups (4 tasks per thread), in
         // whole lane groups.
         let per_task = batch

@@ -32,6 +32,7 @@ impl Backend for ReferenceBackend {
 
     fn step(&mut self, batch: &mut Batch<f64>, cfg: &StepConfig, steps: u32) -> Result<()> {
         cfg.validate()?;
+        batch.check_step_budget(steps)?;
         match batch.model() {
             ModelKind::A => run::<12, ModelA>(batch, cfg, steps),
             ModelKind::B => run::<12, ModelB>(batch, cfg, steps),

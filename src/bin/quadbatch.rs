@@ -95,7 +95,7 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Backend(s) to check.
-        #[arg(long, value_enum, default_value_t = BackendArg::All)]
+        #[arg(long, value_enum, default_value_t = BackendArg::All, env = "QUADBATCH_BACKEND")]
         backend: BackendArg,
         /// Adapter name (substring, case-insensitive) for the GPU backend.
         #[arg(long, env = "QUADBATCH_ADAPTER")]
@@ -300,11 +300,22 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 evs.push(Box::new(CpuBackend::new()));
             }
             match backend {
-                BackendArg::Gpu | BackendArg::Auto => {
+                BackendArg::Gpu => {
                     let gpu = GpuBackend::new(adapter.as_deref())?;
                     println!("gpu: {}", gpu.describe());
                     evs.push(Box::new(gpu));
                 }
+                BackendArg::Auto => match GpuBackend::new(adapter.as_deref()) {
+                    Ok(gpu) => {
+                        println!("backend: auto picked {}", gpu.describe());
+                        evs.push(Box::new(gpu));
+                    }
+                    Err(e) => {
+                        let cpu = CpuBackend::new();
+                        println!("backend: auto picked {} (no GPU: {e})", cpu.describe());
+                        evs.push(Box::new(cpu));
+                    }
+                },
                 BackendArg::All => match GpuBackend::new(adapter.as_deref()) {
                     Ok(gpu) => {
                         println!("gpu: {}", gpu.describe());

@@ -156,7 +156,7 @@ fn cpu_matches_reference_on_random_batches() {
 
 #[test]
 fn cpu_results_do_not_depend_on_lane_position() {
-    // The 8-wide SIMD path and the scalar path perform the same IEEE operations in the same
+    // The SIMD path (CpuBackend::LANES wide) and the scalar path perform the same IEEE operations in the same
     // order (no fused multiply-add, no reassociation), so a drone's result must not depend on
     // where it sits in a batch: bit for bit.
     for (m, &model) in MODELS.iter().enumerate() {
@@ -164,10 +164,15 @@ fn cpu_results_do_not_depend_on_lane_position() {
             let cfg = StepConfig::new(integrator, 1e-3);
             let big0 = random_batch(model, N, 900 + (3 * m + k) as u64);
             let tail = [N - 3, N - 2, N - 1];
-            // The tail on its own (scalar path), and the tail in lanes 0..3 of an 8-wide group
+            // The tail on its own (scalar path), and the tail in lanes 0..3 of one SIMD group
             // filled up with drones from the start of the batch (SIMD path).
             let mut own = subset(&big0, &tail);
-            let mut lanes = subset(&big0, &[N - 3, N - 2, N - 1, 0, 1, 2, 3, 4]);
+            let lane_idx: Vec<usize> = tail
+                .iter()
+                .copied()
+                .chain(0..CpuBackend::LANES - 3)
+                .collect();
+            let mut lanes = subset(&big0, &lane_idx);
             // A SIMD drone of the big batch, run alone (scalar path).
             let mut first = subset(&big0, &[5]);
             let mut big = big0.clone();

@@ -223,3 +223,47 @@ fn missing_golden_folder_is_an_io_error_naming_it() {
         "the error names the folder: {e}"
     );
 }
+
+#[test]
+fn dt_that_vanishes_or_overflows_in_f32_is_rejected_by_f32_backends() {
+    let (p, x, u) = hover_a();
+    let mut b = Batch::<f32>::uniform(ModelKind::A, 3, &p.to_array(), &x, &u).expect("valid");
+    let before = b.clone();
+    for dt in [1e-50, 1e39] {
+        let cfg = StepConfig::new(Integrator::Rk4, dt);
+        // Valid in f64, so the reference accepts it...
+        assert!(cfg.validate().is_ok(), "dt {dt} is a valid f64 step");
+        // ...but f32 would step by 0 or by infinity.
+        assert_invalid(CpuBackend::new().step(&mut b, &cfg, 1), "dt");
+    }
+    assert_eq!(b, before, "a rejected step leaves the batch unchanged");
+}
+
+#[test]
+fn step_count_beyond_u32_is_rejected() {
+    let (p, x, u) = hover_a();
+    let mut b = Batch::<f64>::uniform(ModelKind::A, 1, &p.to_array(), &x, &u).expect("valid");
+    // Event steps are u32 on every backend (WGSL included): the total must stay below 2^32.
+    b.advance_step_count(u32::MAX as u64 - 1);
+    let cfg = StepConfig::new(Integrator::Euler, 1e-3);
+    assert_invalid(ReferenceBackend::new().step(&mut b, &cfg, 2), "steps");
+    let mut b32 = b.convert::<f32>().expect("f32");
+    assert_invalid(CpuBackend::new().step(&mut b32, &cfg, 2), "steps");
+}
+
+#[test]
+fn malformed_golden_file_is_a_json_error_not_a_panic() {
+    let dir = crate::common::TempDir::new("malformed_golden");
+    let mut v = crate::common::read_json(&crate::common::golden_file("derivatives_model_a.json"));
+    // Drop one component of one case's xdot.
+    v["cases"][0]["xdot"].as_array_mut().expect("xdot").pop();
+    let path = dir.path().join("short.json");
+    crate::common::write_json(&path, &v);
+    let err = quadbatch::validate::check_file(&path, &mut ReferenceBackend::new())
+        .expect_err("a short xdot must be rejected");
+    assert!(
+        matches!(err, Error::Json { .. }),
+        "typed Json error, got {err:?}"
+    );
+    assert!(err.to_string().contains("xdot"), "names the field: {err}");
+}

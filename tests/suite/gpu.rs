@@ -152,6 +152,14 @@ fn chunked_and_2d_dispatch_equal_single_dispatch_bit_for_bit() {
         gpu.set_max_chunk(None);
         // 10 + 15 steps equal 25: the kernel restarts from the stored state exactly.
         assert_eq!(whole, back, "model {model}: resident result differs");
+        // Readback through a 1000-byte staging buffer: many rounds per chunk.
+        gpu.set_readback_bytes(Some(1_000));
+        let small_staging = run_gpu(&mut gpu, &b, &cfg, 25);
+        gpu.set_readback_bytes(None);
+        assert_eq!(
+            whole, small_staging,
+            "model {model}: multi-round readback differs"
+        );
         assert_eq!(whole, chunked, "model {model}: chunked result differs");
         assert_eq!(whole, two_d, "model {model}: 2D dispatch result differs");
         assert_eq!(whole.steps(), 25, "step count");
@@ -213,13 +221,17 @@ fn flags_and_freezing_match_cpu() {
 fn oversized_batch_is_a_typed_error_before_allocation() {
     let _g = lock();
     let Some(gpu) = gpu_or_skip() else { return };
-    // Capacity is derived from the device limits; a chunk always holds at least one drone.
-    assert!(gpu.chunk_capacity(ModelKind::A) >= 1, "chunk capacity");
-    let cap = gpu.chunk_capacity(ModelKind::Q);
-    let l = &gpu.context().limits;
-    let per = 4 * ModelKind::Q.param_dim().max(ModelKind::Q.state_dim()) as u64;
+    // u32 indices in WGSL: 2^32 - 1 drones cannot be addressed, whatever the device.
+    let err = gpu
+        .check_fits(ModelKind::A, u32::MAX as usize)
+        .expect_err("2^32 - 1 drones must not fit");
     assert!(
-        cap as u64 * per <= l.max_storage_buffer_binding_size,
-        "chunk within binding limit"
+        matches!(err, quadbatch::Error::BatchTooLarge { .. }),
+        "typed BatchTooLarge, got {err}"
+    );
+    // A batch of that size is refused before any buffer exists: the check needs no batch.
+    assert!(
+        gpu.check_fits(ModelKind::A, 1_000_000).is_ok(),
+        "1e6 drones fit in chunks"
     );
 }

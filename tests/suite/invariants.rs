@@ -158,12 +158,13 @@ fn hover_stays_put_on_cpu_f32() {
     for (name, pa) in presets() {
         for model in ALL_MODELS {
             let (p, x0, u) = hover_case(model, &pa);
-            // 9 drones: one 8-wide SIMD group and one scalar tail drone.
-            let mut batch = Batch::<f32>::uniform(model, 9, &p, &x0, &u).expect("valid");
+            // One SIMD group and one scalar tail drone.
+            let n_drones = CpuBackend::LANES + 1;
+            let mut batch = Batch::<f32>::uniform(model, n_drones, &p, &x0, &u).expect("valid");
             let x0_32 = batch.state(0);
             let d = CpuBackend::new().derivatives(&batch).expect("derivatives");
             let vz = vz_index(model);
-            let a_r = d[vz * 9];
+            let a_r = d[vz * n_drones];
             println!(
                 "{name} model {model}: f32 hover residual {a_r:e} m/s^2 = {} ulp(g)",
                 a_r / ulp_g
@@ -174,7 +175,7 @@ fn hover_stays_put_on_cpu_f32() {
             );
             CpuBackend::new().step(&mut batch, &cfg, n).expect("step");
             let z = 2; // z (A, Q) or Z (B)
-            for i in 0..9 {
+            for i in 0..n_drones {
                 let x = batch.state(i);
                 assert_eq!(batch.status(i), Status::Active, "{name} {model} drone {i}");
                 for (k, (&xk, &x0k)) in x.iter().zip(&x0_32).enumerate() {
@@ -566,10 +567,10 @@ fn model_q_agrees_with_model_a_on_golden_rk4_trajectories() {
     // truncation error against the exact (DOP853) solution. The case's
     // `integrator_vs_reference_final_block_mixed` is A's RK4 truncation error, the scale of the
     // discretisation error at that dt and on that path. Q's RK4 error is a different O(dt^4)
-    // constant times the same path: the bound allows 100x A's truncation (the ratio is measured
-    // and printed; the quaternion path avoids the 1/cos(theta) stiffness, so Q is expected to
-    // be no worse than A) plus the f64 trajectory floor 1e-10 (SPEC 7.4) for cases where A's
-    // truncation is at rounding level (hover).
+    // constant times the same path, the same order of magnitude for |theta| <= 1.45 where the
+    // Euler coordinates are smooth: the bound allows 10x A's truncation (the ratio is measured
+    // and printed: 2.5 at most on the golden cases) plus the f64 trajectory floor 1e-10
+    // (SPEC 7.4) for cases where A's truncation is at rounding level (hover).
     let path = golden_file("trajectories_model_a.json");
     let Some(GoldenFile::Trajectories { model, cases }) =
         oracle::load(&path).expect("golden A trajectories parse")
@@ -615,7 +616,7 @@ fn model_q_agrees_with_model_a_on_golden_rk4_trajectories() {
             max_ratio = ratio;
             worst_case = c.id.clone();
         }
-        let bound = 100.0 * ea_max + quadbatch::validate::F64_TRAJECTORY_MIXED;
+        let bound = 10.0 * ea_max + quadbatch::validate::F64_TRAJECTORY_MIXED;
         // Written so that a NaN error fails.
         if eq_max.is_nan() || eq_max > bound {
             failures.push(format!(
@@ -642,7 +643,7 @@ fn model_q_quaternion_stays_unit_on_cpu() {
     // whatever the motion; 1e-5 is the conventional bound (STYLE: "|q| stays within 1e-5 after
     // 10^4 steps"). The test also checks that the drones did tumble.
     let pa = ParamsA::f450();
-    let n = 9; // one SIMD group of 8 and a scalar tail drone
+    let n = CpuBackend::LANES + 1; // one SIMD group and a scalar tail drone
     let mut batch = Batch::<f32>::uniform(
         ModelKind::Q,
         n,
@@ -694,20 +695,20 @@ fn model_q_quaternion_stays_unit_on_cpu() {
     );
 }
 
-/// Builds an 11-drone model-A batch (one SIMD group of 8 plus a 3-drone scalar tail) of
-/// hovering Crazyflies at distinct positions and yaws, with `special` drones at indices 2
-/// (SIMD lane) and 9 (scalar tail) given `(state, input)`.
+/// Builds a model-A batch of one SIMD group plus a 3-drone scalar tail of hovering Crazyflies
+/// at distinct positions and yaws, with `special` drones at indices 2 (SIMD lane) and
+/// `LANES + 1` (scalar tail) given `(state, input)`.
 fn mixed_batch<T: quadbatch::batch::Scalar>(
     special: &([f64; 12], [f64; 4]),
 ) -> (Batch<T>, Vec<usize>) {
     let pa = ParamsA::crazyflie2();
-    let n = 11;
+    let n = CpuBackend::LANES + 3;
     let hover = [pa.hover_speed(); 4];
     let mut batch =
         Batch::<T>::uniform(ModelKind::A, n, &pa.to_array(), &[0.0; 12], &hover).expect("valid");
     let mut hovering = Vec::new();
     for i in 0..n {
-        if i == 2 || i == 9 {
+        if i == 2 || i == CpuBackend::LANES + 1 {
             batch.set_state(i, &special.0).expect("finite");
             batch.set_input(i, &special.1).expect("finite");
         } else {
@@ -747,7 +748,7 @@ fn check_flagged<B: Backend>(
     be.step(&mut batch, &cfg, first_steps).expect("step");
     be.step(&mut alone, &cfg, first_steps).expect("step");
     let name = be.describe();
-    for i in [2, 9] {
+    for i in [2, CpuBackend::LANES + 1] {
         assert_eq!(batch.status(i), status, "{name}: drone {i}");
         let ev = batch.event_step(i);
         assert!(
@@ -779,13 +780,13 @@ fn check_flagged<B: Backend>(
         "{name}: frozen state differs from the lone copy's"
     );
     // Frozen: further steps change nothing about the flagged drones.
-    let frozen: Vec<(Vec<f64>, u32)> = [2, 9]
+    let frozen: Vec<(Vec<f64>, u32)> = [2, CpuBackend::LANES + 1]
         .iter()
         .map(|&i| (batch.state(i), batch.event_step(i)))
         .collect();
     be.step(&mut batch, &cfg, 50).expect("step");
     be.step(&mut alone, &cfg, 50).expect("step");
-    for (k, &i) in [2, 9].iter().enumerate() {
+    for (k, &i) in [2, CpuBackend::LANES + 1].iter().enumerate() {
         assert_eq!(
             batch.status(i),
             status,

@@ -54,6 +54,7 @@ pub struct GpuBackend {
     chunk: Option<Chunk>,
     max_chunk: Option<usize>,
     max_groups_x: Option<u32>,
+    readback_bytes: usize,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -66,6 +67,9 @@ impl std::fmt::Debug for GpuBackend {
 
 /// Wait limit for one chunk's dispatch and readback.
 const POLL_TIMEOUT: Duration = Duration::from_secs(600);
+/// Largest staging buffer for readback [bytes]: larger results come back in several rounds,
+/// so device memory stays close to the bytes of state, inputs and parameters.
+const READBACK_BYTES: usize = 16 << 20;
 
 impl GpuBackend {
     /// Opens the best adapter (or the one whose name contains `adapter`).
@@ -118,6 +122,7 @@ impl GpuBackend {
             chunk: None,
             max_chunk: None,
             max_groups_x: None,
+            readback_bytes: READBACK_BYTES,
         }
     }
 
@@ -130,6 +135,13 @@ impl GpuBackend {
     /// path with this).
     pub fn set_max_chunk(&mut self, drones: Option<usize>) {
         self.max_chunk = drones.map(|d| d.max(1));
+        self.chunk = None;
+    }
+
+    /// Sets the staging buffer size for readback [bytes, rounded down to a multiple of 4, at
+    /// least 4]; tests force multi-round readback with a small one.
+    pub fn set_readback_bytes(&mut self, bytes: Option<usize>) {
+        self.readback_bytes = bytes.map_or(READBACK_BYTES, |b| (b / 4 * 4).max(4));
         self.chunk = None;
     }
 
@@ -149,8 +161,9 @@ impl GpuBackend {
         self.max_chunk.map_or(dev, |m| m.min(dev))
     }
 
-    /// Checks that a batch can be processed at all, before anything is allocated.
-    fn check_fits(&self, model: ModelKind, len: usize) -> Result<()> {
+    /// Checks that a batch of `len` drones can be processed at all, before anything is
+    /// allocated: `Err(BatchTooLarge)` naming the limit otherwise.
+    pub fn check_fits(&self, model: ModelKind, len: usize) -> Result<()> {
         let cap = self.chunk_capacity(model);
         if cap == 0 {
             return Err(Error::BatchTooLarge {
@@ -263,7 +276,7 @@ impl GpuBackend {
         });
         let readback = dev.create_buffer(&wgpu::BufferDescriptor {
             label: Some("quadbatch:readback"),
-            size: (cap * (model.state_dim() + 2) * 4) as u64,
+            size: (cap * (model.state_dim() + 2) * 4).min(self.readback_bytes) as u64,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -373,46 +386,69 @@ impl GpuBackend {
         self.ctx.take_errors()
     }
 
-    /// Submits `enc` (with the copies of the chunk's state, status and event columns to its
-    /// readback buffer appended), waits, and returns those columns.
+    /// Submits `enc`, then copies the chunk's state, status and event columns back through
+    /// its staging buffer (in rounds of at most [`READBACK_BYTES`]) and returns them.
     fn finish_and_read(
         &self,
-        mut enc: wgpu::CommandEncoder,
+        enc: wgpu::CommandEncoder,
         chunk: &Chunk,
         n: usize,
     ) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
-        let sb = (n * chunk.model.state_dim() * 4) as u64;
-        let wb = (n * 4) as u64;
-        enc.copy_buffer_to_buffer(&chunk.state, 0, &chunk.readback, 0, sb);
-        enc.copy_buffer_to_buffer(&chunk.status, 0, &chunk.readback, sb, wb);
-        enc.copy_buffer_to_buffer(&chunk.event, 0, &chunk.readback, sb + wb, wb);
-        let idx = self.ctx.queue.submit([enc.finish()]);
+        let sb = n * chunk.model.state_dim() * 4;
+        let wb = n * 4;
+        // The three columns as one virtual byte range: [state | status | event].
+        let parts = [
+            (&chunk.state, 0, sb),
+            (&chunk.status, sb, wb),
+            (&chunk.event, sb + wb, wb),
+        ];
         let total = sb + 2 * wb;
-        let (tx, rx) = std::sync::mpsc::channel();
-        chunk
-            .readback
-            .map_async(wgpu::MapMode::Read, 0..total, move |r| {
-                let _ = tx.send(r);
-            });
-        self.wait(idx)?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
-        let out = {
-            let view = chunk
+        let round = chunk.readback.size() as usize;
+        let mut bytes = Vec::with_capacity(total);
+        let mut enc = Some(enc);
+        let mut start = 0;
+        while start < total {
+            let len = round.min(total - start);
+            let mut e = enc.take().unwrap_or_else(|| self.encoder());
+            for &(buf, at, size) in &parts {
+                let lo = at.max(start);
+                let hi = (at + size).min(start + len);
+                if lo < hi {
+                    e.copy_buffer_to_buffer(
+                        buf,
+                        (lo - at) as u64,
+                        &chunk.readback,
+                        (lo - start) as u64,
+                        (hi - lo) as u64,
+                    );
+                }
+            }
+            let idx = self.ctx.queue.submit([e.finish()]);
+            let (tx, rx) = std::sync::mpsc::channel();
+            chunk
                 .readback
-                .get_mapped_range(0..total)
-                .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
-            let bytes: &[u8] = &view;
-            let (sb, wb) = (sb as usize, wb as usize);
-            (
-                bytemuck::allocation::pod_collect_to_vec(&bytes[..sb]),
-                bytemuck::allocation::pod_collect_to_vec(&bytes[sb..sb + wb]),
-                bytemuck::allocation::pod_collect_to_vec(&bytes[sb + wb..]),
-            )
-        };
-        chunk.readback.unmap();
-        Ok(out)
+                .map_async(wgpu::MapMode::Read, 0..len as u64, move |r| {
+                    let _ = tx.send(r);
+                });
+            self.wait(idx)?;
+            rx.recv()
+                .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
+                .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
+            {
+                let view = chunk
+                    .readback
+                    .get_mapped_range(0..len as u64)
+                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+                bytes.extend_from_slice(&view);
+            }
+            chunk.readback.unmap();
+            start += len;
+        }
+        Ok((
+            bytemuck::allocation::pod_collect_to_vec(&bytes[..sb]),
+            bytemuck::allocation::pod_collect_to_vec(&bytes[sb..sb + wb]),
+            bytemuck::allocation::pod_collect_to_vec(&bytes[sb + wb..]),
+        ))
     }
 
     /// Streams the batch through the device chunk by chunk: upload, dispatch `entry`, read
@@ -467,8 +503,8 @@ impl GpuBackend {
     }
 
     /// Uploads a batch to stay on the device (one buffer set per chunk), for runs that step
-    /// many times between readbacks. Device memory: about `len * 4 * (2 * state + 4 + params
-    /// + 4)` bytes (the readback buffer mirrors the state).
+    /// many times between readbacks. Device memory: `len * 4 * (state + 4 + params + 2)` bytes
+    /// plus at most 16 MiB of staging per chunk.
     pub fn upload(&mut self, batch: &Batch<f32>) -> Result<GpuBatch> {
         let model = batch.model();
         let len = batch.len();
@@ -493,7 +529,14 @@ impl GpuBackend {
 
     /// Advances a resident batch: every chunk's dispatch in one submission, then waits.
     pub fn step_resident(&mut self, gb: &mut GpuBatch, cfg: &StepConfig, steps: u32) -> Result<()> {
-        cfg.validate()?;
+        cfg.validate_f32()?;
+        if gb.steps + steps as u64 > u32::MAX as u64 {
+            return Err(Error::invalid(
+                "steps",
+                steps,
+                "at most 2^32 - 1 steps in all",
+            ));
+        }
         let entry = Entry::Step(cfg.integrator);
         self.pipeline(gb.model, entry)?;
         let mut enc = self.encoder();
@@ -586,7 +629,8 @@ impl Backend for GpuBackend {
     }
 
     fn step(&mut self, batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32) -> Result<()> {
-        cfg.validate()?;
+        cfg.validate_f32()?;
+        batch.check_step_budget(steps)?;
         self.run(batch, Entry::Step(cfg.integrator), cfg, steps)?;
         batch.advance_step_count(steps as u64);
         Ok(())
