@@ -43,6 +43,16 @@ pub enum Error {
         /// What is wrong with it.
         reason: String,
     },
+    /// A scenario file has an unknown key or a value of the wrong type.
+    #[error("{file}: `{field}`: {reason}")]
+    Scenario {
+        /// The scenario file.
+        file: String,
+        /// Field path, e.g. `vehicle.m.max`.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
     /// A requested backend or adapter is not available on this machine.
     #[error("backend unavailable: {0}")]
     BackendUnavailable(String),

@@ -29,6 +29,7 @@ pub mod model;
 pub mod oracle;
 pub mod params;
 pub mod rng;
+pub mod scenario;
 pub mod validate;
 
 pub use backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};

@@ -69,6 +69,16 @@ const F450_CT: f64 = 2.980e-6;
 const F450_CQ: f64 = 1.140e-7;
 const F450_DRAG: f64 = 0.25;
 
+/// Highest motor speed of a preset [rad/s] (SPEC sec. 4: 2618 for the Crazyflie, ~880 assumed
+/// for the F450 class).
+pub fn preset_max_speed(name: &str) -> Option<f64> {
+    match name {
+        "crazyflie2" => Some(2618.0),
+        "f450" => Some(880.0),
+        _ => None,
+    }
+}
+
 /// Names of the shipped vehicle presets.
 pub const PRESETS: [&str; 2] = ["crazyflie2", "f450"];
 

@@ -103,6 +103,11 @@ enum Command {
     },
     /// List every wgpu adapter with its backend, type, driver, limits and features.
     Info,
+    /// Parse and validate a scenario file (errors name the field path); print what it sets.
+    Check {
+        /// The scenario (TOML, see docs/scenario.md).
+        scenario: PathBuf,
+    },
     /// Measure throughput (drone-steps/s) against N: median of several runs per size.
     Bench {
         /// Backend: gpu, cpu, or auto/all for both where available.
@@ -206,6 +211,27 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 quadbatch::bench::write_json(&p, &records)?;
                 println!("wrote {}", p.display());
             }
+            Ok(true)
+        }
+        Command::Check { scenario } => {
+            let s = quadbatch::scenario::Scenario::load(&scenario)?;
+            println!("{}: ok", scenario.display());
+            println!(
+                "  sim: model {}, {}, dt {} s, {} s, control {} Hz, {} drones, seed {}",
+                s.sim.model,
+                s.sim.integrator,
+                s.sim.dt,
+                s.sim.duration,
+                s.sim.control_rate,
+                s.sim.drones,
+                s.sim.seed
+            );
+            let p = s.sample_vehicle(s.sim.seed, 0)?;
+            println!("  drone 0 vehicle: {p:?}");
+            println!(
+                "  drone 0 initial state (model A layout): {:?}",
+                s.sample_initial(s.sim.seed, 0)
+            );
             Ok(true)
         }
         Command::Info => {

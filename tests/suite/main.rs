@@ -13,3 +13,4 @@ mod golden;
 mod gpu;
 mod invariants;
 mod layout;
+mod scenario;

@@ -1,0 +1,1073 @@
+//! Monte Carlo scenario files (TOML): schema, validation with field paths, and deterministic
+//! per-drone sampling of vehicles and initial states.
+//!
+//! Every key is documented, with units and defaults, in `docs/scenario.md`. Unknown keys are
+//! errors naming the key and its path; every value is checked and an error names its field
+//! path (`vehicle.m.max`, `faults.rotor_failure.probability`). Draws come from the
+//! counter-based RNG ([`crate::rng`]) keyed by (seed, drone index, stream, counter), so drone
+//! `i` gets the same vehicle and initial state whatever N, chunking, backend or shard.
+
+use crate::error::{Error, Result};
+use crate::integrator::Integrator;
+use crate::model::ModelKind;
+use crate::params::ParamsA;
+use crate::rng;
+use serde::de::{self, Deserializer};
+use serde::{Deserialize, Serialize};
+use statrs::distribution::{ContinuousCDF, Normal};
+use std::path::Path;
+
+/// A scalar that is either fixed or drawn per drone. In TOML: a number, or a table with
+/// `dist` = `uniform` {min, max}, `truncated_normal` {mean, std, min, max}, `lognormal`
+/// {median, sigma}, or `relative` {spread} (uniform within +-spread x the nominal value).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[serde(tag = "dist", rename_all = "snake_case")]
+pub enum Dist {
+    /// Always this value.
+    Fixed {
+        /// The value.
+        value: f64,
+    },
+    /// Uniform on [min, max].
+    Uniform {
+        /// Lower end.
+        min: f64,
+        /// Upper end.
+        max: f64,
+    },
+    /// Normal(mean, std) restricted to [min, max], sampled by inverse CDF.
+    TruncatedNormal {
+        /// Mean.
+        mean: f64,
+        /// Standard deviation (> 0).
+        std: f64,
+        /// Lower end.
+        min: f64,
+        /// Upper end.
+        max: f64,
+    },
+    /// `median * exp(sigma * N(0, 1))`.
+    LogNormal {
+        /// Median (> 0).
+        median: f64,
+        /// Log-space standard deviation (>= 0).
+        sigma: f64,
+    },
+    /// Uniform on nominal x [1 - spread, 1 + spread]; needs a nominal value (a preset).
+    Relative {
+        /// Relative half-width, in [0, 1).
+        spread: f64,
+    },
+}
+
+impl Default for Dist {
+    fn default() -> Self {
+        Dist::Fixed { value: 0.0 }
+    }
+}
+
+impl<'de> Deserialize<'de> for Dist {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let v = toml::Value::deserialize(d)?;
+        let num = |v: &toml::Value| -> Option<f64> {
+            match v {
+                toml::Value::Float(f) => Some(*f),
+                toml::Value::Integer(i) => Some(*i as f64),
+                _ => None,
+            }
+        };
+        if let Some(x) = num(&v) {
+            return Ok(Dist::Fixed { value: x });
+        }
+        let toml::Value::Table(t) = v else {
+            return Err(de::Error::custom(
+                "expected a number or a table with `dist` (uniform, truncated_normal, lognormal, relative)",
+            ));
+        };
+        let kind = match t.get("dist") {
+            Some(toml::Value::String(s)) => s.clone(),
+            Some(_) => return Err(de::Error::custom("`dist` must be a string")),
+            None => return Err(de::Error::custom("missing key `dist`")),
+        };
+        let keys: &[&str] = match kind.as_str() {
+            "uniform" => &["min", "max"],
+            "truncated_normal" => &["mean", "std", "min", "max"],
+            "lognormal" => &["median", "sigma"],
+            "relative" => &["spread"],
+            other => {
+                return Err(de::Error::custom(format!(
+                    "unknown dist `{other}`, expected uniform, truncated_normal, lognormal or relative"
+                )));
+            }
+        };
+        for k in t.keys() {
+            if k != "dist" && !keys.contains(&k.as_str()) {
+                return Err(de::Error::custom(format!(
+                    "unknown key `{k}` for dist = \"{kind}\", expected {}",
+                    keys.join(", ")
+                )));
+            }
+        }
+        let get = |k: &str| -> std::result::Result<f64, D::Error> {
+            let v = t
+                .get(k)
+                .ok_or_else(|| de::Error::custom(format!("dist = \"{kind}\" needs `{k}`")))?;
+            num(v).ok_or_else(|| de::Error::custom(format!("`{k}` must be a number")))
+        };
+        Ok(match kind.as_str() {
+            "uniform" => Dist::Uniform {
+                min: get("min")?,
+                max: get("max")?,
+            },
+            "truncated_normal" => Dist::TruncatedNormal {
+                mean: get("mean")?,
+                std: get("std")?,
+                min: get("min")?,
+                max: get("max")?,
+            },
+            "lognormal" => Dist::LogNormal {
+                median: get("median")?,
+                sigma: get("sigma")?,
+            },
+            _ => Dist::Relative {
+                spread: get("spread")?,
+            },
+        })
+    }
+}
+
+fn bad(field: &str, value: impl std::fmt::Display, reason: &str) -> Error {
+    Error::invalid(field, value, reason)
+}
+
+impl Dist {
+    /// A fixed value.
+    pub const fn fixed(value: f64) -> Self {
+        Dist::Fixed { value }
+    }
+
+    /// Checks the parameters; `has_nominal` says whether `relative` is allowed here.
+    pub fn validate(&self, field: &str, has_nominal: bool) -> Result<()> {
+        let finite = |k: &str, v: f64| {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(bad(&format!("{field}.{k}"), v, "must be finite"))
+            }
+        };
+        match *self {
+            Dist::Fixed { value } => {
+                if !value.is_finite() {
+                    return Err(bad(field, value, "must be finite"));
+                }
+            }
+            Dist::Uniform { min, max } => {
+                finite("min", min)?;
+                finite("max", max)?;
+                if min > max {
+                    return Err(bad(
+                        &format!("{field}.max"),
+                        max,
+                        &format!("must be >= min ({min})"),
+                    ));
+                }
+            }
+            Dist::TruncatedNormal {
+                mean,
+                std,
+                min,
+                max,
+            } => {
+                finite("mean", mean)?;
+                finite("std", std)?;
+                finite("min", min)?;
+                finite("max", max)?;
+                if std <= 0.0 {
+                    return Err(bad(&format!("{field}.std"), std, "must be > 0"));
+                }
+                if min >= max {
+                    return Err(bad(
+                        &format!("{field}.max"),
+                        max,
+                        &format!("must be > min ({min})"),
+                    ));
+                }
+                // The inverse CDF needs a window with probability mass f64 can resolve.
+                let n = Normal::new(mean, std).map_err(|e| bad(field, mean, &e.to_string()))?;
+                if n.cdf(max) - n.cdf(min) < 1e-9 {
+                    return Err(bad(
+                        field,
+                        format!("[{min}, {max}]"),
+                        "window holds no probability mass",
+                    ));
+                }
+            }
+            Dist::LogNormal { median, sigma } => {
+                finite("median", median)?;
+                finite("sigma", sigma)?;
+                if median <= 0.0 {
+                    return Err(bad(&format!("{field}.median"), median, "must be > 0"));
+                }
+                if sigma < 0.0 {
+                    return Err(bad(&format!("{field}.sigma"), sigma, "must be >= 0"));
+                }
+            }
+            Dist::Relative { spread } => {
+                if !has_nominal {
+                    return Err(bad(
+                        field,
+                        "relative",
+                        "needs a nominal value: set vehicle.preset",
+                    ));
+                }
+                if !(0.0..1.0).contains(&spread) {
+                    return Err(bad(
+                        &format!("{field}.spread"),
+                        spread,
+                        "must lie in [0, 1)",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A draw from one uniform `u` in [0, 1); `nominal` is used by `relative` only.
+    pub fn sample(&self, nominal: f64, u: f64) -> f64 {
+        match *self {
+            Dist::Fixed { value } => value,
+            Dist::Uniform { min, max } => min + (max - min) * u,
+            Dist::TruncatedNormal {
+                mean,
+                std,
+                min,
+                max,
+            } => match Normal::new(mean, std) {
+                Ok(n) => {
+                    let (lo, hi) = (n.cdf(min), n.cdf(max));
+                    n.inverse_cdf(lo + (hi - lo) * u).clamp(min, max)
+                }
+                Err(_) => mean,
+            },
+            Dist::LogNormal { median, sigma } => {
+                // u is in [0, 1); shift by half a step of the 2^-24 grid to stay off 0.
+                let z = Normal::standard().inverse_cdf(u + 0.5 / (1u32 << 24) as f64);
+                median * (sigma * z).exp()
+            }
+            Dist::Relative { spread } => nominal * (1.0 - spread + 2.0 * spread * u),
+        }
+    }
+
+    /// Smallest and largest value a draw can take (`nominal` for `relative`), for binning.
+    pub fn range(&self, nominal: f64) -> (f64, f64) {
+        match *self {
+            Dist::Fixed { value } => (value, value),
+            Dist::Uniform { min, max } | Dist::TruncatedNormal { min, max, .. } => (min, max),
+            Dist::LogNormal { median, sigma } => {
+                (median * (-4.0 * sigma).exp(), median * (4.0 * sigma).exp())
+            }
+            Dist::Relative { spread } => (nominal * (1.0 - spread), nominal * (1.0 + spread)),
+        }
+    }
+
+    /// True when every drone gets the same value.
+    pub fn is_fixed(&self) -> bool {
+        matches!(self, Dist::Fixed { .. } | Dist::Relative { spread: 0.0 })
+            || matches!(self, Dist::Uniform { min, max } if min == max)
+    }
+}
+
+/// `[sim]`: what to integrate and for how long.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sim {
+    /// Model: `a`, `b` or `q` (default `q`: no Euler singularity, needed after rotor failures).
+    #[serde(default = "default_model")]
+    pub model: ModelKind,
+    /// Integrator (default `rk4`).
+    #[serde(default = "default_integrator")]
+    pub integrator: Integrator,
+    /// Physics step [s] (default 0.001).
+    #[serde(default = "default_dt")]
+    pub dt: f64,
+    /// Simulated time [s].
+    pub duration: f64,
+    /// Controller rate [Hz] (default 500); must divide the physics rate 1/dt.
+    #[serde(default = "default_control_rate")]
+    pub control_rate: f64,
+    /// Number of drones (overridable with `--drones`).
+    pub drones: u64,
+    /// Seed of every random draw (default 0; overridable with `--seed`).
+    #[serde(default)]
+    pub seed: u64,
+    /// Backend: `auto`, `gpu`, `cpu`, `reference` (default `auto`).
+    #[serde(default = "default_backend")]
+    pub backend: String,
+}
+
+fn default_model() -> ModelKind {
+    ModelKind::Q
+}
+fn default_integrator() -> Integrator {
+    Integrator::Rk4
+}
+fn default_dt() -> f64 {
+    1e-3
+}
+fn default_control_rate() -> f64 {
+    500.0
+}
+fn default_backend() -> String {
+    "auto".into()
+}
+
+/// `[vehicle]`: a preset and/or explicit parameters, each fixed or drawn per drone.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Vehicle {
+    /// `crazyflie2` or `f450`; gives every nominal value. Without it, every parameter is
+    /// required.
+    pub preset: Option<String>,
+    /// Mass [kg].
+    pub m: Option<Dist>,
+    /// Gravity [m/s^2] (fixed).
+    pub g: Option<f64>,
+    /// Inertia about body x [kg m^2].
+    #[serde(rename = "Ixx")]
+    pub ixx: Option<Dist>,
+    /// Inertia about body y [kg m^2].
+    #[serde(rename = "Iyy")]
+    pub iyy: Option<Dist>,
+    /// Inertia about body z [kg m^2].
+    #[serde(rename = "Izz")]
+    pub izz: Option<Dist>,
+    /// Arm length [m] (model B uses a = b = sqrt(2) l).
+    pub l: Option<Dist>,
+    /// Thrust coefficient [N s^2/rad^2].
+    #[serde(rename = "c_T")]
+    pub c_t: Option<Dist>,
+    /// Rotor torque coefficient [N m s^2/rad^2].
+    #[serde(rename = "c_Q")]
+    pub c_q: Option<Dist>,
+    /// Linear drag, diagonal [N s/m], three entries.
+    #[serde(rename = "D_v")]
+    pub d_v: Option<[Dist; 3]>,
+    /// Angular drag, diagonal [N m s/rad], three entries.
+    #[serde(rename = "D_omega")]
+    pub d_omega: Option<[Dist; 3]>,
+    /// Manufacturing spread of each rotor's c_T: relative half-width, uniform (default 0).
+    #[serde(default, rename = "rotor_c_T_spread")]
+    pub rotor_c_t_spread: f64,
+    /// Manufacturing spread of each rotor's c_Q: relative half-width, uniform (default 0).
+    #[serde(default, rename = "rotor_c_Q_spread")]
+    pub rotor_c_q_spread: f64,
+}
+
+/// `[initial]`: distributions of the initial state (model A/Q frames: NED, z down).
+#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Initial {
+    /// Position [m], x y z (z down: altitude is -z).
+    #[serde(default)]
+    pub position: [Dist; 3],
+    /// Velocity [m/s].
+    #[serde(default)]
+    pub velocity: [Dist; 3],
+    /// Roll, pitch, yaw [rad].
+    #[serde(default)]
+    pub attitude: [Dist; 3],
+    /// Body rates p q r [rad/s].
+    #[serde(default)]
+    pub rates: [Dist; 3],
+}
+
+/// `[actuators]`: motors between the controller and the rotors.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Actuators {
+    /// First-order motor time constant [s]; 0 = instantaneous, as in the seed models.
+    #[serde(default)]
+    pub motor_time_constant: f64,
+    /// Lowest motor speed [rad/s] (models A, Q) or rotor thrust [N] (model B).
+    #[serde(default)]
+    pub min: f64,
+    /// Highest motor speed [rad/s] or rotor thrust [N]; default: 2618 rad/s (crazyflie2),
+    /// 880 rad/s (f450), or the thrusts at those speeds for model B.
+    pub max: Option<f64>,
+}
+
+impl Default for Actuators {
+    fn default() -> Self {
+        Actuators {
+            motor_time_constant: 0.0,
+            min: 0.0,
+            max: None,
+        }
+    }
+}
+
+/// What the controller tracks.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Task {
+    /// Hold a position [m] (NED) and yaw [rad].
+    Hover {
+        /// Target position [m].
+        position: [f64; 3],
+        /// Target yaw [rad] (default 0).
+        #[serde(default)]
+        yaw: f64,
+    },
+    /// Visit points in order [m]; a point is reached within `radius` [m].
+    Waypoints {
+        /// The points [m].
+        points: Vec<[f64; 3]>,
+        /// Acceptance radius [m] (default 0.2).
+        #[serde(default = "default_radius")]
+        radius: f64,
+    },
+    /// Hold `from`, then jump the setpoint to `to` at time `at` [s].
+    Step {
+        /// First setpoint [m].
+        from: [f64; 3],
+        /// Second setpoint [m].
+        to: [f64; 3],
+        /// Switch time [s].
+        at: f64,
+    },
+}
+
+fn default_radius() -> f64 {
+    0.2
+}
+
+/// One segment of an open-loop motor schedule: `u` from time `t` [s] on.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleEntry {
+    /// Start [s].
+    pub t: f64,
+    /// Motor speeds [rad/s] (A, Q) or thrusts [N] (B).
+    pub u: [f64; 4],
+}
+
+/// Gains of the cascaded PID (position -> velocity -> attitude -> body rate -> mixer).
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Gains {
+    /// Position error to velocity setpoint [1/s].
+    pub position_p: f64,
+    /// Velocity error to acceleration [1/s].
+    pub velocity_p: f64,
+    /// Velocity integral [1/s^2].
+    pub velocity_i: f64,
+    /// Attitude error to rate setpoint [1/s].
+    pub attitude_p: f64,
+    /// Rate error to angular acceleration [1/s].
+    pub rate_p: f64,
+    /// Rate integral [1/s^2].
+    pub rate_i: f64,
+    /// Rate derivative [-].
+    pub rate_d: f64,
+    /// Velocity setpoint limit [m/s].
+    pub max_velocity: f64,
+    /// Tilt setpoint limit [rad].
+    pub max_tilt: f64,
+    /// Body-rate setpoint limit [rad/s].
+    pub max_rate: f64,
+    /// Integrator clamp (anti-windup), in the integral's units.
+    pub integral_limit: f64,
+}
+
+impl Default for Gains {
+    fn default() -> Self {
+        Gains {
+            position_p: 1.0,
+            velocity_p: 3.0,
+            velocity_i: 0.5,
+            attitude_p: 8.0,
+            rate_p: 20.0,
+            rate_i: 1.0,
+            rate_d: 0.0,
+            max_velocity: 5.0,
+            max_tilt: 0.6,
+            max_rate: 6.0,
+            integral_limit: 2.0,
+        }
+    }
+}
+
+/// `[controller]`: closed-loop PID with a task, or an open-loop schedule.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Controller {
+    /// Cascaded PID.
+    Pid {
+        /// What to track.
+        task: Task,
+        /// Gains (defaults suit both presets).
+        #[serde(default)]
+        gains: Gains,
+    },
+    /// Piecewise-constant motor schedule.
+    OpenLoop {
+        /// Segments sorted by `t`, the first at t = 0.
+        schedule: Vec<ScheduleEntry>,
+    },
+}
+
+/// Which rotor a fault hits.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub enum RotorChoice {
+    /// Rotor 1..4.
+    Fixed(u8),
+    /// Drawn uniformly per drone.
+    Random,
+}
+
+impl<'de> Deserialize<'de> for RotorChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        match toml::Value::deserialize(d)? {
+            toml::Value::Integer(i) if (1..=4).contains(&i) => Ok(RotorChoice::Fixed(i as u8)),
+            toml::Value::String(s) if s == "random" => Ok(RotorChoice::Random),
+            other => Err(de::Error::custom(format!(
+                "expected a rotor 1..4 or \"random\", got {other}"
+            ))),
+        }
+    }
+}
+
+/// A fault of one rotor at a random time with a probability.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RotorFault {
+    /// Which rotor.
+    pub rotor: RotorChoice,
+    /// When [s].
+    pub time: Dist,
+    /// Probability that a drone gets the fault, in [0, 1] (default 1).
+    #[serde(default = "one")]
+    pub probability: f64,
+    /// Remaining effectiveness for `loss_of_effectiveness`, in [0, 1].
+    pub fraction: Option<Dist>,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// `[faults]`.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Faults {
+    /// The rotor stops producing thrust and torque.
+    pub rotor_failure: Option<RotorFault>,
+    /// The rotor keeps `fraction` of its thrust and torque.
+    pub loss_of_effectiveness: Option<RotorFault>,
+    /// The motor holds its speed at the fault time whatever the command.
+    pub stuck_motor: Option<RotorFault>,
+}
+
+/// First-order Gauss-Markov gusts.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gusts {
+    /// Standard deviation of each gust component [m/s].
+    pub intensity: f64,
+    /// Correlation time [s].
+    pub time_constant: f64,
+}
+
+/// Random force/torque impulses.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Impulses {
+    /// Mean rate [1/s].
+    pub rate: f64,
+    /// Force magnitude [N].
+    pub force: Dist,
+    /// Torque magnitude [N m].
+    pub torque: Dist,
+    /// Duration of each impulse [s].
+    pub duration: f64,
+}
+
+/// `[disturbances]`.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Disturbances {
+    /// Constant wind [m/s] (inertial frame); drag then acts on the airspeed.
+    #[serde(default)]
+    pub wind: [f64; 3],
+    /// Gusts on top of the wind.
+    pub gusts: Option<Gusts>,
+    /// Impulses.
+    pub impulses: Option<Impulses>,
+}
+
+/// `[outcome]`: when a drone counts as failed.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Outcome {
+    /// Ground contact below this altitude [m] (altitude = -z for A and Q, Z for B).
+    pub ground_altitude: f64,
+    /// Tilt limit [rad]: beyond it the drone has lost control.
+    pub max_tilt: f64,
+    /// Position error limit [m] against the controller's setpoint.
+    pub max_position_error: f64,
+}
+
+impl Default for Outcome {
+    fn default() -> Self {
+        Outcome {
+            ground_altitude: 0.0,
+            max_tilt: 1.2,
+            max_position_error: 10.0,
+        }
+    }
+}
+
+/// A whole scenario file.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// `[sim]`.
+    pub sim: Sim,
+    /// `[vehicle]`.
+    pub vehicle: Vehicle,
+    /// `[initial]`.
+    #[serde(default)]
+    pub initial: Initial,
+    /// `[actuators]`.
+    #[serde(default)]
+    pub actuators: Actuators,
+    /// `[controller]`; absent = hover at the initial mean position.
+    pub controller: Option<Controller>,
+    /// `[faults]`.
+    #[serde(default)]
+    pub faults: Faults,
+    /// `[disturbances]`.
+    #[serde(default)]
+    pub disturbances: Disturbances,
+    /// `[outcome]`.
+    #[serde(default)]
+    pub outcome: Outcome,
+}
+
+/// Streams of the counter-based RNG, one per kind of draw.
+mod stream {
+    pub(super) const VEHICLE: u32 = 100;
+    pub(super) const ROTOR_SPREAD: u32 = 101;
+    pub(super) const INITIAL: u32 = 102;
+}
+
+impl Scenario {
+    /// Parses TOML text; `origin` names the source in errors. Unknown keys and bad values are
+    /// errors naming their field path.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let de = toml::Deserializer::parse(text).map_err(|e| Error::Json {
+            path: origin.into(),
+            reason: e.to_string(),
+        })?;
+        let s: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
+            let field = e.path().to_string();
+            Error::Scenario {
+                file: origin.to_string(),
+                field,
+                reason: e.into_inner().message().to_string(),
+            }
+        })?;
+        s.validate()?;
+        Ok(s)
+    }
+
+    /// Reads and parses a scenario file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Actuator upper limit: `actuators.max`, else the preset's motor speed limit (model B:
+    /// the thrust `c_T w_max^2` at that speed). `None` without either.
+    pub fn actuator_max(&self) -> Option<f64> {
+        if let Some(m) = self.actuators.max {
+            return Some(m);
+        }
+        let preset = self.vehicle.preset.as_deref()?;
+        let w = crate::params::preset_max_speed(preset)?;
+        Some(match self.sim.model {
+            ModelKind::B => self.nominal()?.c_t * w * w,
+            _ => w,
+        })
+    }
+
+    /// The nominal vehicle (the preset's parameters).
+    pub fn nominal(&self) -> Option<ParamsA> {
+        self.vehicle
+            .preset
+            .as_deref()
+            .and_then(|p| ParamsA::preset(p).ok())
+    }
+
+    /// Checks every value; errors name the field path.
+    pub fn validate(&self) -> Result<()> {
+        let s = &self.sim;
+        positive("sim.dt", s.dt)?;
+        positive("sim.duration", s.duration)?;
+        positive("sim.control_rate", s.control_rate)?;
+        if s.drones == 0 {
+            return Err(bad("sim.drones", 0, "must be >= 1"));
+        }
+        let per = 1.0 / (s.dt * s.control_rate);
+        if (per - per.round()).abs() > 1e-9 * per || per.round() < 1.0 {
+            return Err(bad(
+                "sim.control_rate",
+                s.control_rate,
+                &format!("1/dt = {} Hz must be a whole multiple of it", 1.0 / s.dt),
+            ));
+        }
+        if s.duration / s.dt > u32::MAX as f64 {
+            return Err(bad("sim.duration", s.duration, "more than 2^32 - 1 steps"));
+        }
+        if !matches!(s.backend.as_str(), "auto" | "gpu" | "cpu" | "reference") {
+            return Err(bad(
+                "sim.backend",
+                &s.backend,
+                "expected auto, gpu, cpu or reference",
+            ));
+        }
+        let v = &self.vehicle;
+        let has_nominal = match &v.preset {
+            Some(p) => {
+                ParamsA::preset(p).map_err(|_| {
+                    bad(
+                        "vehicle.preset",
+                        p,
+                        "unknown preset; known: crazyflie2, f450",
+                    )
+                })?;
+                true
+            }
+            None => false,
+        };
+        let scalars: [(&str, &Option<Dist>); 7] = [
+            ("m", &v.m),
+            ("Ixx", &v.ixx),
+            ("Iyy", &v.iyy),
+            ("Izz", &v.izz),
+            ("l", &v.l),
+            ("c_T", &v.c_t),
+            ("c_Q", &v.c_q),
+        ];
+        for (name, d) in scalars {
+            let field = format!("vehicle.{name}");
+            match d {
+                Some(d) => d.validate(&field, has_nominal)?,
+                None if !has_nominal => {
+                    return Err(bad(&field, "missing", "required without vehicle.preset"));
+                }
+                None => {}
+            }
+        }
+        for (name, arr) in [("D_v", &v.d_v), ("D_omega", &v.d_omega)] {
+            if let Some(a) = arr {
+                for (k, d) in a.iter().enumerate() {
+                    d.validate(&format!("vehicle.{name}[{k}]"), has_nominal)?;
+                }
+            }
+        }
+        if let Some(g) = v.g {
+            nonneg("vehicle.g", g)?;
+        }
+        unit_interval_open("vehicle.rotor_c_T_spread", v.rotor_c_t_spread)?;
+        unit_interval_open("vehicle.rotor_c_Q_spread", v.rotor_c_q_spread)?;
+        // Every vehicle a distribution can produce must be physical.
+        let mut lo = self.sample_vehicle_with(|_, d, nominal| d.range(nominal).0)?;
+        lo.validate("vehicle (smallest draw)")?;
+        lo = self.sample_vehicle_with(|_, d, nominal| d.range(nominal).1)?;
+        lo.validate("vehicle (largest draw)")?;
+
+        let i = &self.initial;
+        for (name, arr) in [
+            ("position", &i.position),
+            ("velocity", &i.velocity),
+            ("attitude", &i.attitude),
+            ("rates", &i.rates),
+        ] {
+            for (k, d) in arr.iter().enumerate() {
+                d.validate(&format!("initial.{name}[{k}]"), false)?;
+            }
+        }
+        let a = &self.actuators;
+        nonneg("actuators.motor_time_constant", a.motor_time_constant)?;
+        nonneg("actuators.min", a.min)?;
+        if let Some(max) = a.max {
+            positive("actuators.max", max)?;
+            if max <= a.min {
+                return Err(bad(
+                    "actuators.max",
+                    max,
+                    &format!("must be > actuators.min ({})", a.min),
+                ));
+            }
+        }
+        match &self.controller {
+            Some(Controller::Pid { task, gains }) => {
+                validate_task(task)?;
+                let g = gains;
+                for (name, val) in [
+                    ("position_p", g.position_p),
+                    ("velocity_p", g.velocity_p),
+                    ("velocity_i", g.velocity_i),
+                    ("attitude_p", g.attitude_p),
+                    ("rate_p", g.rate_p),
+                    ("rate_i", g.rate_i),
+                    ("rate_d", g.rate_d),
+                    ("integral_limit", g.integral_limit),
+                ] {
+                    nonneg(&format!("controller.gains.{name}"), val)?;
+                }
+                positive("controller.gains.max_velocity", g.max_velocity)?;
+                positive("controller.gains.max_rate", g.max_rate)?;
+                positive("controller.gains.max_tilt", g.max_tilt)?;
+                if g.max_tilt >= std::f64::consts::FRAC_PI_2 {
+                    return Err(bad(
+                        "controller.gains.max_tilt",
+                        g.max_tilt,
+                        "must be < pi/2 rad",
+                    ));
+                }
+            }
+            Some(Controller::OpenLoop { schedule }) => {
+                if schedule.first().map(|e| e.t) != Some(0.0) {
+                    return Err(bad(
+                        "controller.schedule[0].t",
+                        "missing",
+                        "the first entry must start at t = 0",
+                    ));
+                }
+                for (k, e) in schedule.iter().enumerate() {
+                    nonneg(&format!("controller.schedule[{k}].t"), e.t)?;
+                    if k > 0 && e.t <= schedule[k - 1].t {
+                        return Err(bad(
+                            &format!("controller.schedule[{k}].t"),
+                            e.t,
+                            "times must increase",
+                        ));
+                    }
+                    for (j, u) in e.u.iter().enumerate() {
+                        nonneg(&format!("controller.schedule[{k}].u[{j}]"), *u)?;
+                    }
+                }
+            }
+            None => {}
+        }
+        for (name, f) in [
+            ("rotor_failure", &self.faults.rotor_failure),
+            ("loss_of_effectiveness", &self.faults.loss_of_effectiveness),
+            ("stuck_motor", &self.faults.stuck_motor),
+        ] {
+            if let Some(f) = f {
+                let p = format!("faults.{name}");
+                f.time.validate(&format!("{p}.time"), false)?;
+                if f.time.range(0.0).0 < 0.0 {
+                    return Err(bad(
+                        &format!("{p}.time"),
+                        f.time.range(0.0).0,
+                        "fault times must be >= 0 s",
+                    ));
+                }
+                if !(0.0..=1.0).contains(&f.probability) {
+                    return Err(bad(
+                        &format!("{p}.probability"),
+                        f.probability,
+                        "must lie in [0, 1]",
+                    ));
+                }
+                match (name, &f.fraction) {
+                    ("loss_of_effectiveness", None) => {
+                        return Err(bad(
+                            &format!("{p}.fraction"),
+                            "missing",
+                            "required for loss_of_effectiveness",
+                        ));
+                    }
+                    ("loss_of_effectiveness", Some(d)) => {
+                        d.validate(&format!("{p}.fraction"), false)?;
+                        let (lo, hi) = d.range(0.0);
+                        if lo < 0.0 || hi > 1.0 {
+                            return Err(bad(
+                                &format!("{p}.fraction"),
+                                format!("[{lo}, {hi}]"),
+                                "must lie in [0, 1]",
+                            ));
+                        }
+                    }
+                    (_, Some(_)) => {
+                        return Err(bad(
+                            &format!("{p}.fraction"),
+                            "given",
+                            "only loss_of_effectiveness takes a fraction",
+                        ));
+                    }
+                    _ => {}
+                }
+            }
+        }
+        let d = &self.disturbances;
+        for (k, w) in d.wind.iter().enumerate() {
+            finite(&format!("disturbances.wind[{k}]"), *w)?;
+        }
+        if let Some(g) = &d.gusts {
+            nonneg("disturbances.gusts.intensity", g.intensity)?;
+            positive("disturbances.gusts.time_constant", g.time_constant)?;
+        }
+        if let Some(i) = &d.impulses {
+            nonneg("disturbances.impulses.rate", i.rate)?;
+            positive("disturbances.impulses.duration", i.duration)?;
+            i.force.validate("disturbances.impulses.force", false)?;
+            i.torque.validate("disturbances.impulses.torque", false)?;
+        }
+        let o = &self.outcome;
+        finite("outcome.ground_altitude", o.ground_altitude)?;
+        positive("outcome.max_tilt", o.max_tilt)?;
+        positive("outcome.max_position_error", o.max_position_error)?;
+        Ok(())
+    }
+
+    /// Builds one vehicle, each parameter from `pick(name, dist, nominal)`.
+    fn sample_vehicle_with(&self, mut pick: impl FnMut(u32, &Dist, f64) -> f64) -> Result<ParamsA> {
+        let v = &self.vehicle;
+        let nominal = self.nominal();
+        let nom = |f: fn(&ParamsA) -> f64| nominal.as_ref().map_or(f64::NAN, f);
+        let mut draw = |k: u32, d: &Option<Dist>, n: f64| match d {
+            Some(d) => pick(k, d, n),
+            None => n,
+        };
+        let mut p = ParamsA {
+            m: draw(0, &v.m, nom(|p| p.m)),
+            g: v.g.unwrap_or_else(|| nom(|p| p.g)),
+            ixx: draw(1, &v.ixx, nom(|p| p.ixx)),
+            iyy: draw(2, &v.iyy, nom(|p| p.iyy)),
+            izz: draw(3, &v.izz, nom(|p| p.izz)),
+            l: draw(4, &v.l, nom(|p| p.l)),
+            c_t: draw(5, &v.c_t, nom(|p| p.c_t)),
+            c_q: draw(6, &v.c_q, nom(|p| p.c_q)),
+            d_v: nominal.map_or([0.0; 3], |p| p.d_v),
+            d_omega: nominal.map_or([0.0; 3], |p| p.d_omega),
+        };
+        if p.g.is_nan() {
+            p.g = crate::params::G;
+        }
+        for k in 0..3 {
+            if let Some(a) = &v.d_v {
+                p.d_v[k] = pick(7 + k as u32, &a[k], p.d_v[k]);
+            }
+            if let Some(a) = &v.d_omega {
+                p.d_omega[k] = pick(10 + k as u32, &a[k], p.d_omega[k]);
+            }
+        }
+        Ok(p)
+    }
+
+    /// Vehicle of drone `i` (model A/Q parameters; [`ParamsA::to_b`] for model B).
+    pub fn sample_vehicle(&self, seed: u64, i: u64) -> Result<ParamsA> {
+        let p = self.sample_vehicle_with(|k, d, nominal| {
+            d.sample(nominal, rng::uniform(seed, i, stream::VEHICLE, k))
+        })?;
+        p.validate(&format!("vehicle of drone {i}"))?;
+        Ok(p)
+    }
+
+    /// Per-rotor effectiveness factors `(c_T, c_Q)` of drone `i` from the manufacturing spread.
+    pub fn sample_rotor_factors(&self, seed: u64, i: u64) -> [[f64; 2]; 4] {
+        let v = &self.vehicle;
+        core::array::from_fn(|r| {
+            let u = |k: u32| rng::uniform(seed, i, stream::ROTOR_SPREAD, 2 * r as u32 + k);
+            [
+                1.0 - v.rotor_c_t_spread + 2.0 * v.rotor_c_t_spread * u(0),
+                1.0 - v.rotor_c_q_spread + 2.0 * v.rotor_c_q_spread * u(1),
+            ]
+        })
+    }
+
+    /// Initial state of drone `i` in model A layout `[x, y, z, vx, vy, vz, phi, theta, psi, p,
+    /// q, r]` (convert with [`crate::model::q::from_model_a`] for Q).
+    pub fn sample_initial(&self, seed: u64, i: u64) -> [f64; 12] {
+        let ini = &self.initial;
+        let blocks = [&ini.position, &ini.velocity, &ini.attitude, &ini.rates];
+        let mut x = [0.0; 12];
+        for (b, arr) in blocks.iter().enumerate() {
+            for (k, d) in arr.iter().enumerate() {
+                let c = 3 * b + k;
+                x[c] = d.sample(0.0, rng::uniform(seed, i, stream::INITIAL, c as u32));
+            }
+        }
+        x
+    }
+}
+
+fn validate_task(task: &Task) -> Result<()> {
+    let vec3 = |name: &str, v: &[f64; 3]| -> Result<()> {
+        for (k, x) in v.iter().enumerate() {
+            finite(&format!("controller.task.{name}[{k}]"), *x)?;
+        }
+        Ok(())
+    };
+    match task {
+        Task::Hover { position, yaw } => {
+            vec3("position", position)?;
+            finite("controller.task.yaw", *yaw)
+        }
+        Task::Waypoints { points, radius } => {
+            if points.is_empty() {
+                return Err(bad(
+                    "controller.task.points",
+                    "[]",
+                    "needs at least one point",
+                ));
+            }
+            for (k, p) in points.iter().enumerate() {
+                vec3(&format!("points[{k}]"), p)?;
+            }
+            positive("controller.task.radius", *radius)
+        }
+        Task::Step { from, to, at } => {
+            vec3("from", from)?;
+            vec3("to", to)?;
+            nonneg("controller.task.at", *at)
+        }
+    }
+}
+
+fn finite(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(bad(field, v, "must be finite"))
+    }
+}
+
+fn positive(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(bad(field, v, "must be finite and > 0"))
+    }
+}
+
+fn nonneg(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(bad(field, v, "must be finite and >= 0"))
+    }
+}
+
+fn unit_interval_open(field: &str, v: f64) -> Result<()> {
+    if (0.0..1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(bad(field, v, "must lie in [0, 1)"))
+    }
+}
