@@ -21,6 +21,7 @@
 pub mod backend;
 pub mod batch;
 pub mod bench;
+pub mod control;
 pub mod crosscheck;
 pub mod error;
 pub mod integrator;

@@ -7,6 +7,7 @@
 
 mod cli;
 mod common;
+mod control;
 mod cpu_vs_reference;
 mod errors;
 mod golden;

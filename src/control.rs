@@ -1,0 +1,369 @@
+//! Cascaded PID for the "+" layout of models A and Q: position -> velocity -> attitude
+//! (geometric, on rotation matrices) -> body rate -> mixer, with saturation of every setpoint
+//! and clamped integrators (anti-windup). Frames are model A's: NED inertial, FRD body, thrust
+//! along -z_B.
+//!
+//! As for the models, the controller exists twice with the same function names and order of
+//! operations: [`reference`] (f64, nalgebra) and [`twin`] (f32 over [`Lane`] values), the one a
+//! kernel transcribes. It uses the *nominal* vehicle of the scenario, not each drone's drawn
+//! parameters: a robustness study asks how the controller copes with the difference.
+//!
+//! Laws (setpoint position `p_ref`, yaw `psi_ref`, control period `h`):
+//! ```text
+//! v_sp  = clamp_norm(kp_pos (p_ref - p), max_velocity)
+//! e_v   = v_sp - v;  i_v = clamp(i_v + h e_v, +-integral_limit)
+//! f     = g e3 - (kp_vel e_v + ki_vel i_v)            // (T/m) R e3 wanted, z down
+//! f_z  >= g / 10;  |f_xy| <= f_z tan(max_tilt)
+//! b3 = f/|f|, b2 = (b3 x x_c)/|..|, b1 = b2 x b3,  x_c = (cos psi_ref, sin psi_ref, 0)
+//! e_R   = vee(R_d^T R - R^T R_d) / 2;  w_sp = clamp_norm(-kp_att e_R, max_rate)
+//! e_w   = w_sp - w;  i_w = clamp(i_w + h e_w, +-integral_limit)
+//! tau   = I (kp_rate e_w + ki_rate i_w) + w x I w;  T = m f . (R e3)
+//! mixer: S13 = (T + tau_psi/k)/2, S24 = (T - tau_psi/k)/2, k = c_Q/c_T
+//!        F1,3 = (S13 +- tau_theta/l)/2,  F2,4 = (S24 +- tau_phi/l)/2
+//! w_i   = sqrt(clamp(F_i / c_T, w_min^2, w_max^2))
+//! ```
+
+use crate::lane::{Lane, sin_cos};
+use crate::params::ParamsA;
+use crate::scenario::Gains;
+
+/// What the controller knows of the vehicle and its motors.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ControlVehicle {
+    /// Nominal parameters.
+    pub params: ParamsA,
+    /// Lowest motor speed [rad/s].
+    pub w_min: f64,
+    /// Highest motor speed [rad/s].
+    pub w_max: f64,
+}
+
+/// f64 reference (nalgebra).
+pub mod reference {
+    use super::*;
+    use nalgebra::{Matrix3, Vector3, Vector4};
+
+    /// Integrator states of one drone.
+    #[derive(Clone, Copy, Debug, Default, PartialEq)]
+    pub struct ControlState {
+        /// Velocity-error integral [m].
+        pub vel_int: Vector3<f64>,
+        /// Rate-error integral [rad].
+        pub rate_int: Vector3<f64>,
+    }
+
+    fn clamp_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
+        let n = v.norm();
+        if n > max { v * (max / n) } else { v }
+    }
+
+    fn clamp_each(v: Vector3<f64>, lim: f64) -> Vector3<f64> {
+        v.map(|x| x.clamp(-lim, lim))
+    }
+
+    /// Motor speeds [rad/s] for one control period of `h` [s]; updates the integrators.
+    /// `r` is the body -> inertial rotation, `w` the body rates [rad/s].
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the physical inputs of one control law"
+    )]
+    pub fn pid_control(
+        p: &Vector3<f64>,
+        v: &Vector3<f64>,
+        r: &Matrix3<f64>,
+        w: &Vector3<f64>,
+        p_ref: &Vector3<f64>,
+        psi_ref: f64,
+        veh: &ControlVehicle,
+        k: &Gains,
+        st: &mut ControlState,
+        h: f64,
+    ) -> Vector4<f64> {
+        let pa = &veh.params;
+        let v_sp = clamp_norm((p_ref - p) * k.position_p, k.max_velocity);
+        let e_v = v_sp - v;
+        st.vel_int = clamp_each(st.vel_int + e_v * h, k.integral_limit);
+        let a_sp = e_v * k.velocity_p + st.vel_int * k.velocity_i;
+        let mut f = Vector3::new(0.0, 0.0, pa.g) - a_sp;
+        f[2] = f[2].max(0.1 * pa.g);
+        let horiz = (f[0] * f[0] + f[1] * f[1]).sqrt();
+        let horiz_max = f[2] * k.max_tilt.tan();
+        if horiz > horiz_max {
+            f[0] *= horiz_max / horiz;
+            f[1] *= horiz_max / horiz;
+        }
+        let b3 = f / f.norm();
+        let xc = Vector3::new(psi_ref.cos(), psi_ref.sin(), 0.0);
+        let b2 = b3.cross(&xc).normalize();
+        let b1 = b2.cross(&b3);
+        let r_d = Matrix3::from_columns(&[b1, b2, b3]);
+        let e_m = r_d.transpose() * r - r.transpose() * r_d;
+        let e_r = Vector3::new(e_m[(2, 1)], e_m[(0, 2)], e_m[(1, 0)]) * 0.5;
+        let w_sp = clamp_norm(-e_r * k.attitude_p, k.max_rate);
+        let e_w = w_sp - w;
+        st.rate_int = clamp_each(st.rate_int + e_w * h, k.integral_limit);
+        let alpha = e_w * k.rate_p + st.rate_int * k.rate_i;
+        let inertia = Vector3::new(pa.ixx, pa.iyy, pa.izz);
+        let tau = inertia.component_mul(&alpha) + w.cross(&inertia.component_mul(w));
+        let thrust = pa.m * f.dot(&r.column(2));
+        mix(thrust, &tau, veh)
+    }
+
+    /// "+" mixer: collective thrust [N] and body torque [N m] to motor speeds [rad/s].
+    pub fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+        let pa = &veh.params;
+        let kq = pa.c_q / pa.c_t;
+        let s13 = (thrust + tau[2] / kq) * 0.5;
+        let s24 = (thrust - tau[2] / kq) * 0.5;
+        let f = Vector4::new(
+            (s13 + tau[1] / pa.l) * 0.5,
+            (s24 + tau[0] / pa.l) * 0.5,
+            (s13 - tau[1] / pa.l) * 0.5,
+            (s24 - tau[0] / pa.l) * 0.5,
+        );
+        let (lo, hi) = (veh.w_min * veh.w_min, veh.w_max * veh.w_max);
+        f.map(|fi| (fi / pa.c_t).clamp(lo, hi).sqrt())
+    }
+}
+
+/// f32 twin over lanes, same names and order of operations as [`reference`].
+pub mod twin {
+    use super::*;
+
+    type V3<R> = [R; 3];
+
+    /// Integrator states, one value per lane.
+    #[derive(Clone, Copy, Debug)]
+    pub struct ControlState<R> {
+        /// Velocity-error integral [m].
+        pub vel_int: V3<R>,
+        /// Rate-error integral [rad].
+        pub rate_int: V3<R>,
+    }
+
+    impl<R: Lane> Default for ControlState<R> {
+        fn default() -> Self {
+            ControlState {
+                vel_int: [R::splat(0.0); 3],
+                rate_int: [R::splat(0.0); 3],
+            }
+        }
+    }
+
+    /// Controller constants, one value per lane (the nominal vehicle and the gains).
+    #[derive(Clone, Copy, Debug)]
+    pub struct ControlParams<R> {
+        m: R,
+        g: R,
+        inertia: V3<R>,
+        l: R,
+        c_t: R,
+        kq: R,
+        w2_min: R,
+        w2_max: R,
+        position_p: R,
+        velocity_p: R,
+        velocity_i: R,
+        attitude_p: R,
+        rate_p: R,
+        rate_i: R,
+        max_velocity: R,
+        tan_max_tilt: R,
+        max_rate: R,
+        integral_limit: R,
+    }
+
+    impl<R: Lane> ControlParams<R> {
+        /// Rounds the nominal vehicle and the gains to f32 lanes.
+        pub fn new(veh: &ControlVehicle, k: &Gains) -> Self {
+            let s = |x: f64| R::splat(x as f32);
+            let pa = &veh.params;
+            ControlParams {
+                m: s(pa.m),
+                g: s(pa.g),
+                inertia: [s(pa.ixx), s(pa.iyy), s(pa.izz)],
+                l: s(pa.l),
+                c_t: s(pa.c_t),
+                kq: s(pa.c_q / pa.c_t),
+                w2_min: s(veh.w_min * veh.w_min),
+                w2_max: s(veh.w_max * veh.w_max),
+                position_p: s(k.position_p),
+                velocity_p: s(k.velocity_p),
+                velocity_i: s(k.velocity_i),
+                attitude_p: s(k.attitude_p),
+                rate_p: s(k.rate_p),
+                rate_i: s(k.rate_i),
+                max_velocity: s(k.max_velocity),
+                tan_max_tilt: s(k.max_tilt.tan()),
+                max_rate: s(k.max_rate),
+                integral_limit: s(k.integral_limit),
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn min<R: Lane>(a: R, b: R) -> R {
+        R::select(a.ge(b), b, a)
+    }
+    #[inline(always)]
+    fn max<R: Lane>(a: R, b: R) -> R {
+        R::select(a.ge(b), a, b)
+    }
+    #[inline(always)]
+    fn clamp<R: Lane>(x: R, lo: R, hi: R) -> R {
+        min(max(x, lo), hi)
+    }
+    #[inline(always)]
+    fn sub3<R: Lane>(a: V3<R>, b: V3<R>) -> V3<R> {
+        [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+    }
+    #[inline(always)]
+    fn scale3<R: Lane>(a: V3<R>, s: R) -> V3<R> {
+        [a[0] * s, a[1] * s, a[2] * s]
+    }
+    #[inline(always)]
+    fn dot3<R: Lane>(a: V3<R>, b: V3<R>) -> R {
+        a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    }
+    #[inline(always)]
+    fn cross3<R: Lane>(a: V3<R>, b: V3<R>) -> V3<R> {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    }
+    #[inline(always)]
+    fn clamp_norm<R: Lane>(v: V3<R>, max_n: R) -> V3<R> {
+        let n = dot3(v, v).sqrt();
+        let over = n.ge(max_n);
+        // Only divides where the norm exceeds the limit (> 0), so never by zero.
+        let s = R::select(
+            over,
+            max_n / R::select(over, n, R::splat(1.0)),
+            R::splat(1.0),
+        );
+        scale3(v, s)
+    }
+    #[inline(always)]
+    fn clamp_each<R: Lane>(v: V3<R>, lim: R) -> V3<R> {
+        v.map(|x| clamp(x, -lim, lim))
+    }
+
+    /// Motor speeds [rad/s] for one control period of `h` [s]; `r` is the body -> inertial
+    /// rotation as columns `[b1, b2, b3]`, `w` the body rates [rad/s].
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the physical inputs of one control law"
+    )]
+    #[inline(always)]
+    pub fn pid_control<R: Lane>(
+        p: V3<R>,
+        v: V3<R>,
+        r: [V3<R>; 3],
+        w: V3<R>,
+        p_ref: V3<R>,
+        psi_ref: R,
+        c: &ControlParams<R>,
+        st: &mut ControlState<R>,
+        h: R,
+    ) -> [R; 4] {
+        let v_sp = clamp_norm(scale3(sub3(p_ref, p), c.position_p), c.max_velocity);
+        let e_v = sub3(v_sp, v);
+        st.vel_int = clamp_each(
+            [
+                st.vel_int[0] + e_v[0] * h,
+                st.vel_int[1] + e_v[1] * h,
+                st.vel_int[2] + e_v[2] * h,
+            ],
+            c.integral_limit,
+        );
+        let a_sp: V3<R> =
+            core::array::from_fn(|k| e_v[k] * c.velocity_p + st.vel_int[k] * c.velocity_i);
+        let mut f = [-a_sp[0], -a_sp[1], c.g - a_sp[2]];
+        f[2] = max(f[2], R::splat(0.1) * c.g);
+        let horiz = (f[0] * f[0] + f[1] * f[1]).sqrt();
+        let horiz_max = f[2] * c.tan_max_tilt;
+        let over = horiz.ge(horiz_max);
+        let s = R::select(
+            over,
+            horiz_max / R::select(over, horiz, R::splat(1.0)),
+            R::splat(1.0),
+        );
+        f[0] = f[0] * s;
+        f[1] = f[1] * s;
+        let b3 = scale3(f, R::splat(1.0) / dot3(f, f).sqrt());
+        let (s_psi, c_psi) = sin_cos(psi_ref);
+        let xc = [c_psi, s_psi, R::splat(0.0)];
+        let b2u = cross3(b3, xc);
+        let b2 = scale3(b2u, R::splat(1.0) / dot3(b2u, b2u).sqrt());
+        let b1 = cross3(b2, b3);
+        let r_d = [b1, b2, b3];
+        // (R_d^T R - R^T R_d)_{ij} = r_d[i] . r[j] - r[i] . r_d[j]; vee picks (2,1), (0,2), (1,0).
+        let e_r = [
+            (dot3(r_d[2], r[1]) - dot3(r[2], r_d[1])) * R::splat(0.5),
+            (dot3(r_d[0], r[2]) - dot3(r[0], r_d[2])) * R::splat(0.5),
+            (dot3(r_d[1], r[0]) - dot3(r[1], r_d[0])) * R::splat(0.5),
+        ];
+        let w_sp = clamp_norm(scale3(e_r, -c.attitude_p), c.max_rate);
+        let e_w = sub3(w_sp, w);
+        st.rate_int = clamp_each(
+            [
+                st.rate_int[0] + e_w[0] * h,
+                st.rate_int[1] + e_w[1] * h,
+                st.rate_int[2] + e_w[2] * h,
+            ],
+            c.integral_limit,
+        );
+        let alpha: V3<R> = core::array::from_fn(|k| e_w[k] * c.rate_p + st.rate_int[k] * c.rate_i);
+        let iw = [
+            c.inertia[0] * w[0],
+            c.inertia[1] * w[1],
+            c.inertia[2] * w[2],
+        ];
+        let gyro = cross3(w, iw);
+        let tau: V3<R> = core::array::from_fn(|k| c.inertia[k] * alpha[k] + gyro[k]);
+        let thrust = c.m * dot3(f, r[2]);
+        mix(thrust, tau, c)
+    }
+
+    /// "+" mixer: collective thrust [N] and body torque [N m] to motor speeds [rad/s].
+    #[inline(always)]
+    pub fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+        let half = R::splat(0.5);
+        let s13 = (thrust + tau[2] / c.kq) * half;
+        let s24 = (thrust - tau[2] / c.kq) * half;
+        let f = [
+            (s13 + tau[1] / c.l) * half,
+            (s24 + tau[0] / c.l) * half,
+            (s13 - tau[1] / c.l) * half,
+            (s24 - tau[0] / c.l) * half,
+        ];
+        f.map(|fi| clamp(fi / c.c_t, c.w2_min, c.w2_max).sqrt())
+    }
+
+    /// Columns `[b1, b2, b3]` of the rotation of a unit quaternion `[qx, qy, qz, qw]`.
+    #[inline(always)]
+    pub fn rotation_from_quaternion<R: Lane>(q: [R; 4]) -> [V3<R>; 3] {
+        let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
+        let one = R::splat(1.0);
+        let two = R::splat(2.0);
+        [
+            [
+                one - two * (y * y + z * z),
+                two * (x * y + w * z),
+                two * (x * z - w * y),
+            ],
+            [
+                two * (x * y - w * z),
+                one - two * (x * x + z * z),
+                two * (y * z + w * x),
+            ],
+            [
+                two * (x * z + w * y),
+                two * (y * z - w * x),
+                one - two * (x * x + y * y),
+            ],
+        ]
+    }
+}
