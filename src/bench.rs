@@ -213,3 +213,90 @@ pub fn write_json(path: &Path, records: &[BenchRecord]) -> Result<()> {
     std::fs::write(&tmp, text).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
+
+/// Draws throughput against N (log-log), one line per backend, as SVG; written to a temporary
+/// name, then renamed.
+pub fn plot_svg(path: &Path, records: &[BenchRecord]) -> Result<()> {
+    use plotters::prelude::*;
+    let err = |e: String| Error::Io {
+        path: path.into(),
+        source: std::io::Error::other(e),
+    };
+    if records.is_empty() {
+        return Err(Error::invalid(
+            "--plot",
+            path.display(),
+            "no records to plot",
+        ));
+    }
+    let (n_lo, n_hi) = records.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), r| {
+        (lo.min(r.n as f64), hi.max(r.n as f64))
+    });
+    let (r_lo, r_hi) = records.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), r| {
+        (
+            lo.min(r.drone_steps_per_s_min),
+            hi.max(r.drone_steps_per_s_max),
+        )
+    });
+    let tmp = path.with_extension("svg.partial");
+    {
+        let root = SVGBackend::new(&tmp, (900, 560)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let first = &records[0];
+        let title = format!(
+            "model {}, {}, dt {} s, K = {}, {}",
+            first.model, first.integrator, first.dt, first.steps, first.precision
+        );
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(15)
+            .x_label_area_size(45)
+            .y_label_area_size(70)
+            .build_cartesian_2d(
+                (n_lo * 0.8..n_hi * 1.25).log_scale(),
+                (r_lo * 0.7..r_hi * 1.4).log_scale(),
+            )
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("drones N")
+            .y_desc("drone-steps / s")
+            .y_label_formatter(&|v| format!("{v:.0e}"))
+            .x_label_formatter(&|v| format!("{v:.0e}"))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        let mut backends: Vec<&str> = records.iter().map(|r| r.backend.as_str()).collect();
+        backends.dedup();
+        backends.sort_unstable();
+        backends.dedup();
+        for (k, b) in backends.iter().enumerate() {
+            let color = Palette99::pick(k).to_rgba();
+            let pts: Vec<(f64, f64)> = records
+                .iter()
+                .filter(|r| r.backend == *b)
+                .map(|r| (r.n as f64, r.drone_steps_per_s))
+                .collect();
+            let label = records
+                .iter()
+                .find(|r| r.backend == *b)
+                .map_or(b.to_string(), |r| r.device.clone());
+            chart
+                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                .map_err(|e| err(e.to_string()))?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))
+                .map_err(|e| err(e.to_string()))?;
+        }
+        chart
+            .configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE.mix(0.9))
+            .position(SeriesLabelPosition::LowerRight)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}

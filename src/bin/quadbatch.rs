@@ -138,6 +138,9 @@ enum Command {
         /// Write the records as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Draw throughput against N as SVG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
         /// Adapter name (substring, case-insensitive) for the GPU backend.
         #[arg(long, env = "QUADBATCH_ADAPTER")]
         adapter: Option<String>,
@@ -167,6 +170,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             dt,
             runs,
             json,
+            plot,
             adapter,
         } => {
             use quadbatch::bench::{Target, measure};
@@ -209,6 +213,10 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             quadbatch::bench::print_records(&records);
             if let Some(p) = json {
                 quadbatch::bench::write_json(&p, &records)?;
+                println!("wrote {}", p.display());
+            }
+            if let Some(p) = plot {
+                quadbatch::bench::plot_svg(&p, &records)?;
                 println!("wrote {}", p.display());
             }
             Ok(true)
