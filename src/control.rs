@@ -85,6 +85,7 @@ pub mod reference {
         st.vel_int = clamp_each(st.vel_int + e_v * h, k.integral_limit);
         let a_sp = e_v * k.velocity_p + st.vel_int * k.velocity_i;
         let mut f = Vector3::new(0.0, 0.0, pa.g) - a_sp;
+        // Validation keeps g > 0, so the floor keeps f away from zero.
         f[2] = f[2].max(0.1 * pa.g);
         let horiz = (f[0] * f[0] + f[1] * f[1]).sqrt();
         let horiz_max = f[2] * k.max_tilt.tan();
@@ -92,9 +93,10 @@ pub mod reference {
             f[0] *= horiz_max / horiz;
             f[1] *= horiz_max / horiz;
         }
-        let b3 = f / f.norm();
+        let b3 = f * (1.0 / f.norm());
         let xc = Vector3::new(psi_ref.cos(), psi_ref.sin(), 0.0);
-        let b2 = b3.cross(&xc).normalize();
+        let b2u = b3.cross(&xc);
+        let b2 = b2u * (1.0 / b2u.norm());
         let b1 = b2.cross(&b3);
         let r_d = Matrix3::from_columns(&[b1, b2, b3]);
         let e_m = r_d.transpose() * r - r.transpose() * r_d;
@@ -209,9 +211,15 @@ pub mod twin {
     fn max<R: Lane>(a: R, b: R) -> R {
         R::select(a.ge(b), a, b)
     }
+    /// Clamp that lets NaN through (as `f64::clamp` does), so a broken state stays visible.
     #[inline(always)]
     fn clamp<R: Lane>(x: R, lo: R, hi: R) -> R {
-        min(max(x, lo), hi)
+        R::select(x.eq(x), min(max(x, lo), hi), x)
+    }
+    /// `a > b`.
+    #[inline(always)]
+    fn gt<R: Lane>(a: R, b: R) -> R::Mask {
+        R::not(b.ge(a))
     }
     #[inline(always)]
     fn sub3<R: Lane>(a: V3<R>, b: V3<R>) -> V3<R> {
@@ -236,8 +244,8 @@ pub mod twin {
     #[inline(always)]
     fn clamp_norm<R: Lane>(v: V3<R>, max_n: R) -> V3<R> {
         let n = dot3(v, v).sqrt();
-        let over = n.ge(max_n);
-        // Only divides where the norm exceeds the limit (> 0), so never by zero.
+        let over = gt(n, max_n);
+        // Divides only where the norm exceeds the limit, which validation keeps > 0.
         let s = R::select(
             over,
             max_n / R::select(over, n, R::splat(1.0)),
@@ -284,7 +292,7 @@ pub mod twin {
         f[2] = max(f[2], R::splat(0.1) * c.g);
         let horiz = (f[0] * f[0] + f[1] * f[1]).sqrt();
         let horiz_max = f[2] * c.tan_max_tilt;
-        let over = horiz.ge(horiz_max);
+        let over = gt(horiz, horiz_max);
         let s = R::select(
             over,
             horiz_max / R::select(over, horiz, R::splat(1.0)),

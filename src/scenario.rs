@@ -12,16 +12,15 @@ use crate::integrator::Integrator;
 use crate::model::ModelKind;
 use crate::params::ParamsA;
 use crate::rng;
+use serde::Deserialize;
 use serde::de::{self, Deserializer};
-use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, Normal};
 use std::path::Path;
 
 /// A scalar that is either fixed or drawn per drone. In TOML: a number, or a table with
 /// `dist` = `uniform` {min, max}, `truncated_normal` {mean, std, min, max}, `lognormal`
 /// {median, sigma}, or `relative` {spread} (uniform within +-spread x the nominal value).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-#[serde(tag = "dist", rename_all = "snake_case")]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Dist {
     /// Always this value.
     Fixed {
@@ -140,6 +139,14 @@ fn bad(field: &str, value: impl std::fmt::Display, reason: &str) -> Error {
     Error::invalid(field, value, reason)
 }
 
+/// The uniform `u` in [0, 1) as the lognormal uses it: moved half a step of the RNG's 2^-24
+/// grid off 0 and clamped below 1, so the inverse normal CDF stays finite; `u = 1` gives the
+/// largest value any draw can reach.
+fn lognormal_u(u: f64) -> f64 {
+    let step = 1.0 / (1u32 << 24) as f64;
+    (u + 0.5 * step).min(1.0 - 0.5 * step)
+}
+
 impl Dist {
     /// A fixed value.
     pub const fn fixed(value: f64) -> Self {
@@ -169,6 +176,13 @@ impl Dist {
                         &format!("{field}.max"),
                         max,
                         &format!("must be >= min ({min})"),
+                    ));
+                }
+                if !(max - min).is_finite() {
+                    return Err(bad(
+                        field,
+                        format!("[{min}, {max}]"),
+                        "width must be finite",
                     ));
                 }
             }
@@ -245,14 +259,13 @@ impl Dist {
             } => match Normal::new(mean, std) {
                 Ok(n) => {
                     let (lo, hi) = (n.cdf(min), n.cdf(max));
-                    n.inverse_cdf(lo + (hi - lo) * u).clamp(min, max)
+                    n.inverse_cdf((lo + (hi - lo) * u).clamp(0.0, 1.0))
+                        .clamp(min, max)
                 }
                 Err(_) => mean,
             },
             Dist::LogNormal { median, sigma } => {
-                // u is in [0, 1); shift by half a step of the 2^-24 grid to stay off 0.
-                let z = Normal::standard().inverse_cdf(u + 0.5 / (1u32 << 24) as f64);
-                median * (sigma * z).exp()
+                median * (sigma * Normal::standard().inverse_cdf(lognormal_u(u))).exp()
             }
             Dist::Relative { spread } => nominal * (1.0 - spread + 2.0 * spread * u),
         }
@@ -264,9 +277,22 @@ impl Dist {
             Dist::Fixed { value } => (value, value),
             Dist::Uniform { min, max } | Dist::TruncatedNormal { min, max, .. } => (min, max),
             Dist::LogNormal { median, sigma } => {
-                (median * (-4.0 * sigma).exp(), median * (4.0 * sigma).exp())
+                let z = Normal::standard().inverse_cdf(lognormal_u(1.0));
+                (median * (-sigma * z).exp(), median * (sigma * z).exp())
             }
             Dist::Relative { spread } => (nominal * (1.0 - spread), nominal * (1.0 + spread)),
+        }
+    }
+
+    /// The centre of the distribution: fixed value, midpoint, mean (clamped to the window),
+    /// median, or `nominal` for `relative`.
+    pub fn center(&self, nominal: f64) -> f64 {
+        match *self {
+            Dist::Fixed { value } => value,
+            Dist::Uniform { min, max } => 0.5 * (min + max),
+            Dist::TruncatedNormal { mean, min, max, .. } => mean.clamp(min, max),
+            Dist::LogNormal { median, .. } => median,
+            Dist::Relative { .. } => nominal,
         }
     }
 
@@ -278,7 +304,7 @@ impl Dist {
 }
 
 /// `[sim]`: what to integrate and for how long.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Sim {
     /// Model: `a`, `b` or `q` (default `q`: no Euler singularity, needed after rotor failures).
@@ -322,7 +348,7 @@ fn default_backend() -> String {
 }
 
 /// `[vehicle]`: a preset and/or explicit parameters, each fixed or drawn per drone.
-#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Vehicle {
     /// `crazyflie2` or `f450`; gives every nominal value. Without it, every parameter is
@@ -364,7 +390,7 @@ pub struct Vehicle {
 }
 
 /// `[initial]`: distributions of the initial state (model A/Q frames: NED, z down).
-#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Initial {
     /// Position [m], x y z (z down: altitude is -z).
@@ -382,7 +408,7 @@ pub struct Initial {
 }
 
 /// `[actuators]`: motors between the controller and the rotors.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Actuators {
     /// First-order motor time constant [s]; 0 = instantaneous, as in the seed models.
@@ -406,35 +432,42 @@ impl Default for Actuators {
     }
 }
 
-/// What the controller tracks.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
-#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Task {
-    /// Hold a position [m] (NED) and yaw [rad].
-    Hover {
-        /// Target position [m].
-        position: [f64; 3],
-        /// Target yaw [rad] (default 0).
-        #[serde(default)]
-        yaw: f64,
-    },
-    /// Visit points in order [m]; a point is reached within `radius` [m].
-    Waypoints {
-        /// The points [m].
-        points: Vec<[f64; 3]>,
-        /// Acceptance radius [m] (default 0.2).
-        #[serde(default = "default_radius")]
-        radius: f64,
-    },
-    /// Hold `from`, then jump the setpoint to `to` at time `at` [s].
-    Step {
-        /// First setpoint [m].
-        from: [f64; 3],
-        /// Second setpoint [m].
-        to: [f64; 3],
-        /// Switch time [s].
-        at: f64,
-    },
+/// Kind of controller task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskKind {
+    /// Hold `position` and `yaw`.
+    Hover,
+    /// Visit `points` in order, each reached within `radius`.
+    Waypoints,
+    /// Hold `from`, switch to `to` at time `at`.
+    Step,
+}
+
+/// What the controller tracks (`controller.task`). Plain keys rather than a tagged enum, so
+/// that every error keeps its full field path.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Task {
+    /// `hover`, `waypoints` or `step`.
+    #[serde(rename = "type")]
+    pub kind: TaskKind,
+    /// Hover: target position [m] (NED).
+    pub position: Option<[f64; 3]>,
+    /// Target yaw [rad], |yaw| <= 2 pi (default 0).
+    #[serde(default)]
+    pub yaw: f64,
+    /// Waypoints: the points [m].
+    pub points: Option<Vec<[f64; 3]>>,
+    /// Waypoints: acceptance radius [m] (default 0.2).
+    #[serde(default = "default_radius")]
+    pub radius: f64,
+    /// Step: first setpoint [m].
+    pub from: Option<[f64; 3]>,
+    /// Step: second setpoint [m].
+    pub to: Option<[f64; 3]>,
+    /// Step: switch time [s].
+    pub at: Option<f64>,
 }
 
 fn default_radius() -> f64 {
@@ -442,7 +475,7 @@ fn default_radius() -> f64 {
 }
 
 /// One segment of an open-loop motor schedule: `u` from time `t` [s] on.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScheduleEntry {
     /// Start [s].
@@ -452,7 +485,7 @@ pub struct ScheduleEntry {
 }
 
 /// Gains of the cascaded PID (position -> velocity -> attitude -> body rate -> mixer).
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Gains {
     /// Position error to velocity setpoint [1/s].
@@ -467,8 +500,6 @@ pub struct Gains {
     pub rate_p: f64,
     /// Rate integral [1/s^2].
     pub rate_i: f64,
-    /// Rate derivative [-].
-    pub rate_d: f64,
     /// Velocity setpoint limit [m/s].
     pub max_velocity: f64,
     /// Tilt setpoint limit [rad].
@@ -488,7 +519,6 @@ impl Default for Gains {
             attitude_p: 8.0,
             rate_p: 20.0,
             rate_i: 1.0,
-            rate_d: 0.0,
             max_velocity: 5.0,
             max_tilt: 0.6,
             max_rate: 6.0,
@@ -497,27 +527,33 @@ impl Default for Gains {
     }
 }
 
+/// Kind of controller.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// Cascaded PID tracking `task`.
+    Pid,
+    /// Piecewise-constant motor `schedule`.
+    OpenLoop,
+}
+
 /// `[controller]`: closed-loop PID with a task, or an open-loop schedule.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Controller {
-    /// Cascaded PID.
-    Pid {
-        /// What to track.
-        task: Task,
-        /// Gains (defaults suit both presets).
-        #[serde(default)]
-        gains: Gains,
-    },
-    /// Piecewise-constant motor schedule.
-    OpenLoop {
-        /// Segments sorted by `t`, the first at t = 0.
-        schedule: Vec<ScheduleEntry>,
-    },
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Controller {
+    /// `pid` or `open_loop`.
+    pub kind: ControllerKind,
+    /// PID: what to track.
+    pub task: Option<Task>,
+    /// PID gains (defaults suit both presets).
+    #[serde(default)]
+    pub gains: Gains,
+    /// Open loop: segments sorted by `t`, the first at t = 0.
+    pub schedule: Option<Vec<ScheduleEntry>>,
 }
 
 /// Which rotor a fault hits.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RotorChoice {
     /// Rotor 1..4.
     Fixed(u8),
@@ -538,7 +574,7 @@ impl<'de> Deserialize<'de> for RotorChoice {
 }
 
 /// A fault of one rotor at a random time with a probability.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RotorFault {
     /// Which rotor.
@@ -557,7 +593,7 @@ fn one() -> f64 {
 }
 
 /// `[faults]`.
-#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Faults {
     /// The rotor stops producing thrust and torque.
@@ -569,7 +605,7 @@ pub struct Faults {
 }
 
 /// First-order Gauss-Markov gusts.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Gusts {
     /// Standard deviation of each gust component [m/s].
@@ -579,7 +615,7 @@ pub struct Gusts {
 }
 
 /// Random force/torque impulses.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Impulses {
     /// Mean rate [1/s].
@@ -593,7 +629,7 @@ pub struct Impulses {
 }
 
 /// `[disturbances]`.
-#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Disturbances {
     /// Constant wind [m/s] (inertial frame); drag then acts on the airspeed.
@@ -606,7 +642,7 @@ pub struct Disturbances {
 }
 
 /// `[outcome]`: when a drone counts as failed.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Outcome {
     /// Ground contact below this altitude [m] (altitude = -z for A and Q, Z for B).
@@ -628,7 +664,7 @@ impl Default for Outcome {
 }
 
 /// A whole scenario file.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
     /// `[sim]`.
@@ -677,7 +713,18 @@ impl Scenario {
                 reason: e.into_inner().message().to_string(),
             }
         })?;
-        s.validate()?;
+        s.validate().map_err(|e| match e {
+            Error::InvalidParameter {
+                field,
+                value,
+                reason,
+            } => Error::Scenario {
+                file: origin.to_string(),
+                field,
+                reason: format!("{value}: {reason}"),
+            },
+            other => other,
+        })?;
         Ok(s)
     }
 
@@ -696,17 +743,23 @@ impl Scenario {
         let preset = self.vehicle.preset.as_deref()?;
         let w = crate::params::preset_max_speed(preset)?;
         Some(match self.sim.model {
-            ModelKind::B => self.nominal()?.c_t * w * w,
+            ModelKind::B => self.nominal().ok()?.c_t * w * w,
             _ => w,
         })
     }
 
-    /// The nominal vehicle (the preset's parameters).
-    pub fn nominal(&self) -> Option<ParamsA> {
+    /// The preset's parameters, if a preset is named.
+    pub fn preset_params(&self) -> Option<ParamsA> {
         self.vehicle
             .preset
             .as_deref()
             .and_then(|p| ParamsA::preset(p).ok())
+    }
+
+    /// The nominal vehicle the controller assumes: every parameter at the centre of its
+    /// distribution (fixed value, midpoint, mean, median, or the preset value for `relative`).
+    pub fn nominal(&self) -> Result<ParamsA> {
+        self.sample_vehicle_with(|_, d, nominal| d.center(nominal))
     }
 
     /// Checks every value; errors name the field path.
@@ -719,7 +772,12 @@ impl Scenario {
             return Err(bad("sim.drones", 0, "must be >= 1"));
         }
         let per = 1.0 / (s.dt * s.control_rate);
-        if (per - per.round()).abs() > 1e-9 * per || per.round() < 1.0 {
+        let steps = s.duration / s.dt;
+        if !per.is_finite()
+            || (per - per.round()).abs() > 1e-9 * per
+            || per.round() < 1.0
+            || per > steps.max(1.0)
+        {
             return Err(bad(
                 "sim.control_rate",
                 s.control_rate,
@@ -781,11 +839,34 @@ impl Scenario {
         }
         unit_interval_open("vehicle.rotor_c_T_spread", v.rotor_c_t_spread)?;
         unit_interval_open("vehicle.rotor_c_Q_spread", v.rotor_c_q_spread)?;
-        // Every vehicle a distribution can produce must be physical.
-        let mut lo = self.sample_vehicle_with(|_, d, nominal| d.range(nominal).0)?;
-        lo.validate("vehicle (smallest draw)")?;
-        lo = self.sample_vehicle_with(|_, d, nominal| d.range(nominal).1)?;
-        lo.validate("vehicle (largest draw)")?;
+        // Every value a distribution can produce must be physical, checked at both ends.
+        let nom = self.preset_params();
+        let nominal_of = |f: fn(&ParamsA) -> f64| nom.as_ref().map_or(f64::NAN, f);
+        let ranged: [(&str, &Option<Dist>, f64, bool); 7] = [
+            ("m", &v.m, nominal_of(|p| p.m), true),
+            ("Ixx", &v.ixx, nominal_of(|p| p.ixx), true),
+            ("Iyy", &v.iyy, nominal_of(|p| p.iyy), true),
+            ("Izz", &v.izz, nominal_of(|p| p.izz), true),
+            ("l", &v.l, nominal_of(|p| p.l), true),
+            ("c_T", &v.c_t, nominal_of(|p| p.c_t), false),
+            ("c_Q", &v.c_q, nominal_of(|p| p.c_q), false),
+        ];
+        for (name, d, n, strictly) in ranged {
+            if let Some(d) = d {
+                check_range(&format!("vehicle.{name}"), d, n, strictly)?;
+            }
+        }
+        for (name, arr, base) in [
+            ("D_v", &v.d_v, nom.map_or([0.0; 3], |p| p.d_v)),
+            ("D_omega", &v.d_omega, nom.map_or([0.0; 3], |p| p.d_omega)),
+        ] {
+            if let Some(a) = arr {
+                for (k, d) in a.iter().enumerate() {
+                    check_range(&format!("vehicle.{name}[{k}]"), d, base[k], false)?;
+                }
+            }
+        }
+        self.nominal()?.validate("vehicle (nominal)")?;
 
         let i = &self.initial;
         for (name, arr) in [
@@ -803,64 +884,19 @@ impl Scenario {
         nonneg("actuators.min", a.min)?;
         if let Some(max) = a.max {
             positive("actuators.max", max)?;
-            if max <= a.min {
-                return Err(bad(
-                    "actuators.max",
-                    max,
-                    &format!("must be > actuators.min ({})", a.min),
-                ));
-            }
         }
-        match &self.controller {
-            Some(Controller::Pid { task, gains }) => {
-                validate_task(task)?;
-                let g = gains;
-                for (name, val) in [
-                    ("position_p", g.position_p),
-                    ("velocity_p", g.velocity_p),
-                    ("velocity_i", g.velocity_i),
-                    ("attitude_p", g.attitude_p),
-                    ("rate_p", g.rate_p),
-                    ("rate_i", g.rate_i),
-                    ("rate_d", g.rate_d),
-                    ("integral_limit", g.integral_limit),
-                ] {
-                    nonneg(&format!("controller.gains.{name}"), val)?;
-                }
-                positive("controller.gains.max_velocity", g.max_velocity)?;
-                positive("controller.gains.max_rate", g.max_rate)?;
-                positive("controller.gains.max_tilt", g.max_tilt)?;
-                if g.max_tilt >= std::f64::consts::FRAC_PI_2 {
-                    return Err(bad(
-                        "controller.gains.max_tilt",
-                        g.max_tilt,
-                        "must be < pi/2 rad",
-                    ));
-                }
-            }
-            Some(Controller::OpenLoop { schedule }) => {
-                if schedule.first().map(|e| e.t) != Some(0.0) {
-                    return Err(bad(
-                        "controller.schedule[0].t",
-                        "missing",
-                        "the first entry must start at t = 0",
-                    ));
-                }
-                for (k, e) in schedule.iter().enumerate() {
-                    nonneg(&format!("controller.schedule[{k}].t"), e.t)?;
-                    if k > 0 && e.t <= schedule[k - 1].t {
-                        return Err(bad(
-                            &format!("controller.schedule[{k}].t"),
-                            e.t,
-                            "times must increase",
-                        ));
-                    }
-                    for (j, u) in e.u.iter().enumerate() {
-                        nonneg(&format!("controller.schedule[{k}].u[{j}]"), *u)?;
-                    }
-                }
-            }
-            None => {}
+        if let Some(c) = &self.controller {
+            self.validate_controller(c)?;
+        }
+        let a = &self.actuators;
+        if let Some(max) = self.actuator_max()
+            && max <= a.min
+        {
+            return Err(bad(
+                "actuators.min",
+                a.min,
+                &format!("must be below the actuator maximum ({max})"),
+            ));
         }
         for (name, f) in [
             ("rotor_failure", &self.faults.rotor_failure),
@@ -925,8 +961,8 @@ impl Scenario {
         if let Some(i) = &d.impulses {
             nonneg("disturbances.impulses.rate", i.rate)?;
             positive("disturbances.impulses.duration", i.duration)?;
-            i.force.validate("disturbances.impulses.force", false)?;
-            i.torque.validate("disturbances.impulses.torque", false)?;
+            check_range("disturbances.impulses.force", &i.force, f64::NAN, false)?;
+            check_range("disturbances.impulses.torque", &i.torque, f64::NAN, false)?;
         }
         let o = &self.outcome;
         finite("outcome.ground_altitude", o.ground_altitude)?;
@@ -938,7 +974,7 @@ impl Scenario {
     /// Builds one vehicle, each parameter from `pick(name, dist, nominal)`.
     fn sample_vehicle_with(&self, mut pick: impl FnMut(u32, &Dist, f64) -> f64) -> Result<ParamsA> {
         let v = &self.vehicle;
-        let nominal = self.nominal();
+        let nominal = self.preset_params();
         let nom = |f: fn(&ParamsA) -> f64| nominal.as_ref().map_or(f64::NAN, f);
         let mut draw = |k: u32, d: &Option<Dist>, n: f64| match d {
             Some(d) => pick(k, d, n),
@@ -1007,19 +1043,169 @@ impl Scenario {
     }
 }
 
-fn validate_task(task: &Task) -> Result<()> {
+/// `d` validates and its whole range is >= 0 (> 0 when `strictly`).
+fn check_range(field: &str, d: &Dist, nominal: f64, strictly: bool) -> Result<()> {
+    d.validate(field, !nominal.is_nan())?;
+    let (lo, hi) = d.range(nominal);
+    let ok = if strictly { lo > 0.0 } else { lo >= 0.0 };
+    if !ok || !hi.is_finite() {
+        let want = if strictly { "> 0" } else { ">= 0" };
+        return Err(bad(
+            field,
+            format!("[{lo}, {hi}]"),
+            &format!("every draw must be finite and {want}"),
+        ));
+    }
+    Ok(())
+}
+
+impl Scenario {
+    fn validate_controller(&self, c: &Controller) -> Result<()> {
+        let absent = |key: &str, present: bool| -> Result<()> {
+            if present {
+                Err(bad(
+                    &format!("controller.{key}"),
+                    "given",
+                    "not used by this controller kind",
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        match c.kind {
+            ControllerKind::Pid => {
+                absent("schedule", c.schedule.is_some())?;
+                let task = c.task.as_ref().ok_or_else(|| {
+                    bad("controller.task", "missing", "required for kind = \"pid\"")
+                })?;
+                validate_task(task)?;
+                let g = &c.gains;
+                for (name, val) in [
+                    ("position_p", g.position_p),
+                    ("velocity_p", g.velocity_p),
+                    ("velocity_i", g.velocity_i),
+                    ("attitude_p", g.attitude_p),
+                    ("rate_p", g.rate_p),
+                    ("rate_i", g.rate_i),
+                    ("integral_limit", g.integral_limit),
+                ] {
+                    nonneg(&format!("controller.gains.{name}"), val)?;
+                }
+                positive("controller.gains.max_velocity", g.max_velocity)?;
+                positive("controller.gains.max_rate", g.max_rate)?;
+                positive("controller.gains.max_tilt", g.max_tilt)?;
+                if g.max_tilt >= std::f64::consts::FRAC_PI_2 {
+                    return Err(bad(
+                        "controller.gains.max_tilt",
+                        g.max_tilt,
+                        "must be < pi/2 rad",
+                    ));
+                }
+                // The controller divides by the nominal g, c_T, c_Q/c_T and l.
+                let n = self.nominal()?;
+                for (name, val) in [("g", n.g), ("c_T", n.c_t), ("c_Q", n.c_q), ("l", n.l)] {
+                    positive(
+                        &format!("vehicle.{name} (nominal, used by the pid controller)"),
+                        val,
+                    )?;
+                }
+                if self.actuator_max().is_none() {
+                    return Err(bad(
+                        "actuators.max",
+                        "missing",
+                        "required by the pid controller without a preset",
+                    ));
+                }
+            }
+            ControllerKind::OpenLoop => {
+                absent("task", c.task.is_some())?;
+                let schedule = c.schedule.as_ref().ok_or_else(|| {
+                    bad(
+                        "controller.schedule",
+                        "missing",
+                        "required for kind = \"open_loop\"",
+                    )
+                })?;
+                if schedule.first().map(|e| e.t) != Some(0.0) {
+                    return Err(bad(
+                        "controller.schedule[0].t",
+                        "missing",
+                        "the first entry must start at t = 0",
+                    ));
+                }
+                for (k, e) in schedule.iter().enumerate() {
+                    nonneg(&format!("controller.schedule[{k}].t"), e.t)?;
+                    if k > 0 && e.t <= schedule[k - 1].t {
+                        return Err(bad(
+                            &format!("controller.schedule[{k}].t"),
+                            e.t,
+                            "times must increase",
+                        ));
+                    }
+                    for (j, u) in e.u.iter().enumerate() {
+                        nonneg(&format!("controller.schedule[{k}].u[{j}]"), *u)?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn validate_task(t: &Task) -> Result<()> {
     let vec3 = |name: &str, v: &[f64; 3]| -> Result<()> {
         for (k, x) in v.iter().enumerate() {
             finite(&format!("controller.task.{name}[{k}]"), *x)?;
         }
         Ok(())
     };
-    match task {
-        Task::Hover { position, yaw } => {
-            vec3("position", position)?;
-            finite("controller.task.yaw", *yaw)
+    let need = |key: &str, present: bool| -> Result<()> {
+        if present {
+            Ok(())
+        } else {
+            Err(bad(
+                &format!("controller.task.{key}"),
+                "missing",
+                &format!("required for type = \"{:?}\"", t.kind).to_lowercase(),
+            ))
         }
-        Task::Waypoints { points, radius } => {
+    };
+    let unused = |key: &str, present: bool| -> Result<()> {
+        if present {
+            Err(bad(
+                &format!("controller.task.{key}"),
+                "given",
+                "not used by this task type",
+            ))
+        } else {
+            Ok(())
+        }
+    };
+    finite("controller.task.yaw", t.yaw)?;
+    if t.yaw.abs() > std::f64::consts::TAU {
+        return Err(bad(
+            "controller.task.yaw",
+            t.yaw,
+            "must lie within [-2 pi, 2 pi] rad",
+        ));
+    }
+    positive("controller.task.radius", t.radius)?;
+    match t.kind {
+        TaskKind::Hover => {
+            need("position", t.position.is_some())?;
+            unused("points", t.points.is_some())?;
+            unused("from", t.from.is_some())?;
+            unused("to", t.to.is_some())?;
+            unused("at", t.at.is_some())?;
+            vec3("position", t.position.as_ref().expect("checked above"))
+        }
+        TaskKind::Waypoints => {
+            need("points", t.points.is_some())?;
+            unused("position", t.position.is_some())?;
+            unused("from", t.from.is_some())?;
+            unused("to", t.to.is_some())?;
+            unused("at", t.at.is_some())?;
+            let points = t.points.as_ref().expect("checked above");
             if points.is_empty() {
                 return Err(bad(
                     "controller.task.points",
@@ -1030,12 +1216,17 @@ fn validate_task(task: &Task) -> Result<()> {
             for (k, p) in points.iter().enumerate() {
                 vec3(&format!("points[{k}]"), p)?;
             }
-            positive("controller.task.radius", *radius)
+            Ok(())
         }
-        Task::Step { from, to, at } => {
-            vec3("from", from)?;
-            vec3("to", to)?;
-            nonneg("controller.task.at", *at)
+        TaskKind::Step => {
+            need("from", t.from.is_some())?;
+            need("to", t.to.is_some())?;
+            need("at", t.at.is_some())?;
+            unused("position", t.position.is_some())?;
+            unused("points", t.points.is_some())?;
+            vec3("from", t.from.as_ref().expect("checked above"))?;
+            vec3("to", t.to.as_ref().expect("checked above"))?;
+            nonneg("controller.task.at", t.at.expect("checked above"))
         }
     }
 }

@@ -25,7 +25,14 @@ fn vehicle(name: &str) -> ControlVehicle {
 /// Runs model Q drones from `x0` (model A layout) towards `target` for `seconds`; returns the
 /// largest and the final position error [m] of each drone, on the CPU backend with the twin
 /// controller (`f64 = false`) or on the reference backend with the reference controller.
-fn fly(name: &str, x0: [f64; 12], target: [f64; 3], seconds: f64, f64_path: bool) -> (f64, f64) {
+fn fly(
+    name: &str,
+    x0: [f64; 12],
+    target: [f64; 3],
+    yaw: f64,
+    seconds: f64,
+    f64_path: bool,
+) -> (f64, f64) {
     let veh = vehicle(name);
     let gains = Gains::default();
     let cfg = StepConfig::new(Integrator::Rk4, DT);
@@ -51,7 +58,7 @@ fn fly(name: &str, x0: [f64; 12], target: [f64; 3], seconds: f64, f64_path: bool
                 &r,
                 &Vector3::new(x[10], x[11], x[12]),
                 &Vector3::from(target),
-                0.0,
+                yaw,
                 &veh,
                 &gains,
                 &mut s64,
@@ -67,7 +74,7 @@ fn fly(name: &str, x0: [f64; 12], target: [f64; 3], seconds: f64, f64_path: bool
                 r,
                 [f(10), f(11), f(12)],
                 target.map(|t| t as f32),
-                0.0,
+                yaw as f32,
                 &c32,
                 &mut s32,
                 h as f32,
@@ -89,7 +96,11 @@ fn fly(name: &str, x0: [f64; 12], target: [f64; 3], seconds: f64, f64_path: bool
                 .sqrt();
         assert!(e.is_finite(), "{name}: non-finite state at period {k}");
         worst = worst.max(e);
-        last = e;
+        // The last error also covers yaw [rad], so a wrong yaw loop cannot hide.
+        let (_, _, psi) = quadbatch::model::q::euler_from_quaternion([x[6], x[7], x[8], x[9]]);
+        let yaw_err = (psi - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        last = e.max(yaw_err.abs());
     }
     (worst, last)
 }
@@ -109,42 +120,114 @@ fn pid_holds_nominal_vehicles_within_a_centimetre_for_ten_seconds() {
         x0[6] = 0.01;
         x0[7] = -0.01;
         x0[8] = 0.1;
-        let mut worst_by_path = Vec::new();
         for f64_path in [false, true] {
-            let (worst, _) = fly(name, x0, [0.0, 0.0, -10.0], 10.0, f64_path);
+            let (worst, _) = fly(name, x0, [0.0, 0.0, -10.0], 0.0, 10.0, f64_path);
             println!("{name} (f64 {f64_path}): worst hover error {worst:e} m");
             assert!(worst <= 0.01, "{name}: hover error {worst} m > 1 cm");
-            worst_by_path.push(worst);
         }
-        // The f32 twin and the f64 reference fly the same loop: their excursions agree within
-        // the spec's f32 trajectory budget (5e-7 per step, SPEC 7.2) over the 10 000 steps.
-        let budget = quadbatch::validate::F32_PER_STEP_MIXED * 10_000.0;
-        let d = (worst_by_path[0] - worst_by_path[1]).abs();
-        assert!(
-            d <= budget,
-            "{name}: twin and reference differ by {d} m > {budget} m"
-        );
     }
 }
 
 #[test]
 fn pid_recovers_from_tilt_and_offset_and_reaches_the_setpoint() {
-    // From 2.2 m off with 0.3 rad of roll and some velocity. The slowest closed-loop mode comes
-    // from the velocity integrator (time constant ~ velocity_p / velocity_i = 6 s); after 20 s,
-    // more than three of them, the error must be below 1 cm (measured ~2 mm).
+    // From 2.2 m off with 0.3 rad of roll, some velocity and 0.1 rad of yaw, towards a setpoint
+    // with yaw 0.5 rad. The velocity integrator adds a slow pole near velocity_i / velocity_p
+    // = 1/6 per s, but its PI zero sits next to it and nearly cancels it, so the error decays
+    // with the faster modes: after 20 s it must be below 1 cm and 0.01 rad of yaw (measured:
+    // ~2 mm). A sign error in any loop, yaw included, would leave it far off.
     for name in ["f450", "crazyflie2"] {
         let mut x0 = [0.0; 12];
         x0[0] = -2.0;
         x0[2] = -9.0;
         x0[3] = 0.5;
         x0[6] = 0.3;
+        x0[8] = 0.1;
         for f64_path in [false, true] {
-            let (_, last) = fly(name, x0, [0.0, 1.0, -10.0], 20.0, f64_path);
-            println!("{name} (f64 {f64_path}): final error {last:e} m");
+            let (_, last) = fly(name, x0, [0.0, 1.0, -10.0], 0.5, 20.0, f64_path);
+            println!("{name} (f64 {f64_path}): final error {last:e} (m or rad)");
             assert!(
                 last <= 0.01,
-                "{name}: did not converge, {last} m off after 10 s"
+                "{name}: did not converge, {last} off after 20 s"
             );
         }
     }
+}
+
+#[test]
+fn twin_controller_matches_reference_on_random_inputs() {
+    // Same f32-rounded inputs into both: the only difference is f32 arithmetic. A formula or
+    // sign error moves a motor command by a sizeable fraction of w_max; f32 rounding (6e-8)
+    // amplified through the cascade's gains and the mixer's differences stays far below the
+    // bound 1e-3 w_max. The inputs span hover, large errors (saturated velocity, tilt and rate
+    // setpoints) and the motor limits.
+    let veh = vehicle("f450");
+    let gains = Gains::default();
+    let c32 = twin::ControlParams::<f32>::new(&veh, &gains);
+    let r = |k: u32, i: u64, lo: f64, hi: f64| {
+        (quadbatch::rng::uniform_in(9, i, 7, k, lo, hi) as f32) as f64
+    };
+    let mut worst = 0.0f64;
+    for i in 0..20_000u64 {
+        let p = [r(0, i, -5.0, 5.0), r(1, i, -5.0, 5.0), r(2, i, -15.0, -5.0)];
+        let v = [r(3, i, -3.0, 3.0), r(4, i, -3.0, 3.0), r(5, i, -3.0, 3.0)];
+        let q = quadbatch::model::q::quaternion_from_euler(
+            r(6, i, -0.8, 0.8),
+            r(7, i, -0.8, 0.8),
+            r(8, i, -3.0, 3.0),
+        )
+        .map(|c| (c as f32) as f64);
+        let w = [r(9, i, -3.0, 3.0), r(10, i, -3.0, 3.0), r(11, i, -3.0, 3.0)];
+        let target = [0.0, 0.0, -10.0];
+        let yaw = r(12, i, -3.0, 3.0);
+        let (vi, ri) = (
+            [r(13, i, -2.0, 2.0), 0.0, 0.0],
+            [0.0, r(14, i, -2.0, 2.0), 0.0],
+        );
+        let h = 2e-3;
+        let uq = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
+        let rm: Matrix3<f64> = *uq.to_rotation_matrix().matrix();
+        let mut s64 = reference::ControlState {
+            vel_int: Vector3::from(vi),
+            rate_int: Vector3::from(ri),
+        };
+        let u64v = reference::pid_control(
+            &Vector3::from(p),
+            &Vector3::from(v),
+            &rm,
+            &Vector3::from(w),
+            &Vector3::from(target),
+            yaw,
+            &veh,
+            &gains,
+            &mut s64,
+            h,
+        );
+        let f = |a: [f64; 3]| a.map(|x| x as f32);
+        let mut s32 = twin::ControlState::<f32> {
+            vel_int: f(vi),
+            rate_int: f(ri),
+        };
+        let rq = twin::rotation_from_quaternion(q.map(|c| c as f32));
+        let u32v = twin::pid_control(
+            f(p),
+            f(v),
+            rq,
+            f(w),
+            f(target),
+            yaw as f32,
+            &c32,
+            &mut s32,
+            h as f32,
+        );
+        for k in 0..4 {
+            let d = (u32v[k] as f64 - u64v[k]).abs();
+            assert!(!d.is_nan(), "drone {i} motor {k}: NaN");
+            worst = worst.max(d / veh.w_max);
+        }
+    }
+    println!("twin vs reference controller: worst |dw| / w_max = {worst:e}");
+    assert!(
+        worst <= 1e-3,
+        "twin and reference controllers differ: {worst:e} w_max"
+    );
 }

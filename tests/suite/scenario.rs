@@ -132,6 +132,29 @@ fn bad_values_name_their_field() {
         .expect_err("300 Hz at 1 kHz")
         .to_string();
     assert!(e.contains("sim.control_rate"), "{e}");
+    // Paths survive inside the controller table.
+    let pid =
+        "[controller]\nkind = \"pid\"\ntask = { type = \"hover\", position = [0.0, 0.0, -1.0] }\n";
+    let e = error_of(&format!("{pid}gains = {{ rate_pp = 1.0 }}"));
+    assert!(e.contains("controller.gains.rate_pp"), "{e}");
+    let e = error_of(
+        "[controller]\nkind = \"pid\"\ntask = { type = \"hover\", position = [0.0, \"x\", -1.0] }",
+    );
+    assert!(e.contains("controller.task.position"), "{e}");
+    let e = error_of("[controller]\nkind = \"pid\"\ntask = { type = \"hover\" }");
+    assert!(
+        e.contains("controller.task.position"),
+        "missing hover position: {e}"
+    );
+    let e = error_of(
+        "[controller]\nkind = \"pid\"\ntask = { type = \"hover\", position = [0.0, 0.0, -1.0], yaw = 100.0 }",
+    );
+    assert!(e.contains("controller.task.yaw"), "{e}");
+    // The actuator floor must stay below the preset's ceiling (880 rad/s for the F450).
+    let e = error_of("[actuators]\nmin = 1000.0");
+    assert!(e.contains("actuators.min"), "{e}");
+    // Validation errors carry the file name like parse errors do.
+    assert!(e.contains("test.toml"), "{e}");
     // Syntax errors are errors too, never panics.
     assert!(
         matches!(Scenario::from_toml("[sim", "t"), Err(Error::Json { .. })),
