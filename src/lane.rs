@@ -126,145 +126,83 @@ impl Lane for f32 {
     }
 }
 
-impl Lane for wide::f32x8 {
-    type Mask = wide::f32x8;
-    const WIDTH: usize = 8;
-    #[inline(always)]
-    fn splat(v: f32) -> Self {
-        wide::f32x8::splat(v)
-    }
-    #[inline(always)]
-    fn round_ties_even(self) -> Self {
-        wide::f32x8::round_ties_even(self)
-    }
-    #[inline(always)]
-    fn floor(self) -> Self {
-        wide::f32x8::floor(self)
-    }
-    #[inline(always)]
-    fn abs(self) -> Self {
-        wide::f32x8::abs(self)
-    }
-    #[inline(always)]
-    fn sqrt(self) -> Self {
-        wide::f32x8::sqrt(self)
-    }
-    #[inline(always)]
-    fn eq(self, other: Self) -> Self {
-        self.simd_eq(other)
-    }
-    #[inline(always)]
-    fn ge(self, other: Self) -> Self {
-        self.simd_ge(other)
-    }
-    #[inline(always)]
-    fn finite(self) -> Self {
-        self.is_finite()
-    }
-    #[inline(always)]
-    fn select(m: Self, a: Self, b: Self) -> Self {
-        m.select(a, b)
-    }
-    #[inline(always)]
-    fn and(a: Self, b: Self) -> Self {
-        a & b
-    }
-    #[inline(always)]
-    fn or(a: Self, b: Self) -> Self {
-        a | b
-    }
-    #[inline(always)]
-    fn not(a: Self) -> Self {
-        !a
-    }
-    #[inline(always)]
-    fn any(m: Self) -> bool {
-        m.any()
-    }
-    #[inline(always)]
-    fn load(s: &[f32]) -> Self {
-        let a: [f32; 8] = s[..8].try_into().expect("lane load needs 8 values");
-        wide::f32x8::new(a)
-    }
-    #[inline(always)]
-    fn store(self, s: &mut [f32]) {
-        s[..8].copy_from_slice(&self.to_array());
-    }
-    #[inline(always)]
-    fn mask_lane(m: Self, i: usize) -> bool {
-        m.to_array()[i].to_bits() != 0
-    }
+/// The `wide` vector types share one implementation.
+macro_rules! impl_wide_lane {
+    ($t:ty, $n:literal) => {
+        impl Lane for $t {
+            type Mask = $t;
+            const WIDTH: usize = $n;
+            #[inline(always)]
+            fn splat(v: f32) -> Self {
+                <$t>::splat(v)
+            }
+            #[inline(always)]
+            fn round_ties_even(self) -> Self {
+                <$t>::round_ties_even(self)
+            }
+            #[inline(always)]
+            fn floor(self) -> Self {
+                <$t>::floor(self)
+            }
+            #[inline(always)]
+            fn abs(self) -> Self {
+                <$t>::abs(self)
+            }
+            #[inline(always)]
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            #[inline(always)]
+            fn eq(self, other: Self) -> Self {
+                self.simd_eq(other)
+            }
+            #[inline(always)]
+            fn ge(self, other: Self) -> Self {
+                self.simd_ge(other)
+            }
+            #[inline(always)]
+            fn finite(self) -> Self {
+                self.is_finite()
+            }
+            #[inline(always)]
+            fn select(m: Self, a: Self, b: Self) -> Self {
+                m.select(a, b)
+            }
+            #[inline(always)]
+            fn and(a: Self, b: Self) -> Self {
+                a & b
+            }
+            #[inline(always)]
+            fn or(a: Self, b: Self) -> Self {
+                a | b
+            }
+            #[inline(always)]
+            fn not(a: Self) -> Self {
+                !a
+            }
+            #[inline(always)]
+            fn any(m: Self) -> bool {
+                m.any()
+            }
+            #[inline(always)]
+            fn load(s: &[f32]) -> Self {
+                let a: [f32; $n] = s[..$n].try_into().expect("lane load needs WIDTH values");
+                <$t>::new(a)
+            }
+            #[inline(always)]
+            fn store(self, s: &mut [f32]) {
+                s[..$n].copy_from_slice(&self.to_array());
+            }
+            #[inline(always)]
+            fn mask_lane(m: Self, i: usize) -> bool {
+                m.to_array()[i].to_bits() != 0
+            }
+        }
+    };
 }
 
-impl Lane for wide::f32x16 {
-    type Mask = wide::f32x16;
-    const WIDTH: usize = 16;
-    #[inline(always)]
-    fn splat(v: f32) -> Self {
-        wide::f32x16::splat(v)
-    }
-    #[inline(always)]
-    fn round_ties_even(self) -> Self {
-        wide::f32x16::round_ties_even(self)
-    }
-    #[inline(always)]
-    fn floor(self) -> Self {
-        wide::f32x16::floor(self)
-    }
-    #[inline(always)]
-    fn abs(self) -> Self {
-        wide::f32x16::abs(self)
-    }
-    #[inline(always)]
-    fn sqrt(self) -> Self {
-        wide::f32x16::sqrt(self)
-    }
-    #[inline(always)]
-    fn eq(self, other: Self) -> Self {
-        self.simd_eq(other)
-    }
-    #[inline(always)]
-    fn ge(self, other: Self) -> Self {
-        self.simd_ge(other)
-    }
-    #[inline(always)]
-    fn finite(self) -> Self {
-        self.is_finite()
-    }
-    #[inline(always)]
-    fn select(m: Self, a: Self, b: Self) -> Self {
-        m.select(a, b)
-    }
-    #[inline(always)]
-    fn and(a: Self, b: Self) -> Self {
-        a & b
-    }
-    #[inline(always)]
-    fn or(a: Self, b: Self) -> Self {
-        a | b
-    }
-    #[inline(always)]
-    fn not(a: Self) -> Self {
-        !a
-    }
-    #[inline(always)]
-    fn any(m: Self) -> bool {
-        m.any()
-    }
-    #[inline(always)]
-    fn load(s: &[f32]) -> Self {
-        let a: [f32; 16] = s[..16].try_into().expect("lane load needs 16 values");
-        wide::f32x16::new(a)
-    }
-    #[inline(always)]
-    fn store(self, s: &mut [f32]) {
-        s[..16].copy_from_slice(&self.to_array());
-    }
-    #[inline(always)]
-    fn mask_lane(m: Self, i: usize) -> bool {
-        m.to_array()[i].to_bits() != 0
-    }
-}
+impl_wide_lane!(wide::f32x8, 8);
+impl_wide_lane!(wide::f32x16, 16);
 
 // Cody-Waite split of pi/2 (cephes' sinf constants, doubled): the first two parts have few
 // mantissa bits, so `j * PIO2_1` and `j * PIO2_2` are exact for |j| < 2^13 and the reduction
