@@ -4,7 +4,7 @@
 //! along -z_B.
 //!
 //! As for the models, the controller exists twice with the same function names and order of
-//! operations: [`reference`] (f64, nalgebra) and [`twin`] (f32 over [`Lane`] values), the one a
+//! operations: [`mod@reference`] (f64, nalgebra) and [`twin`] (f32 over [`Lane`] values), the one a
 //! kernel transcribes. It uses the *nominal* vehicle of the scenario, not each drone's drawn
 //! parameters: a robustness study asks how the controller copes with the difference.
 //!
@@ -128,7 +128,7 @@ pub mod reference {
     }
 }
 
-/// f32 twin over lanes, same names and order of operations as [`reference`].
+/// f32 twin over lanes, same names and order of operations as [`mod@reference`].
 pub mod twin {
     use super::*;
 

@@ -17,6 +17,8 @@
 //! ```
 
 #![warn(missing_docs)]
+// Doc comments give units in brackets, `[kg]`, `[m/s]`, `[rad]`: SI units, not links.
+#![allow(rustdoc::broken_intra_doc_links)]
 
 pub mod backend;
 pub mod batch;

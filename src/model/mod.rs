@@ -2,7 +2,7 @@
 //! mathematics under the same function names:
 //!
 //! * `reference`: f64 with nalgebra, written for clarity; the ground truth.
-//! * `twin`: f32 over [`Lane`](crate::lane::Lane) values, written line by line like the WGSL
+//! * `twin`: f32 over [`Lane`] values, written line by line like the WGSL
 //!   kernel in `shaders/` so that a difference between them is a bug, not rounding.
 //!
 //! Frames: model A and Q use an inertial frame with z **down** (NED-like) and a body frame x
