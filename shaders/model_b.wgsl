@@ -7,16 +7,7 @@ const CONFIG_1: bool = true;
 const CONFIG_2: bool = false;
 const CONFIG_3: bool = false;
 
-fn load_state(i: u32) -> State {
-    return State(load3(0u, i), load3(3u, i), vec4<f32>(load3(6u, i), 0.0), load3(9u, i));
-}
-
-fn store_state(i: u32, x: State) {
-    store3(0u, i, x.b0);
-    store3(3u, i, x.b1);
-    store3(6u, i, x.b2.xyz);
-    store3(9u, i, x.b3);
-}
+// load_state / store_state: state12.wgsl.
 
 struct ParamsB {
     m: f32,

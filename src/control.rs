@@ -61,6 +61,11 @@ pub mod reference {
         v.map(|x| x.clamp(-lim, lim))
     }
 
+    /// `clamp_each(int + e h, lim)`: one integrator step with anti-windup.
+    fn integrate_clamped(int: Vector3<f64>, e: Vector3<f64>, h: f64, lim: f64) -> Vector3<f64> {
+        clamp_each(int + e * h, lim)
+    }
+
     /// Motor speeds [rad/s] for one control period of `h` [s]; updates the integrators.
     /// `r` is the body -> inertial rotation, `w` the body rates [rad/s].
     #[allow(
@@ -82,7 +87,7 @@ pub mod reference {
         let pa = &veh.params;
         let v_sp = clamp_norm((p_ref - p) * k.position_p, k.max_velocity);
         let e_v = v_sp - v;
-        st.vel_int = clamp_each(st.vel_int + e_v * h, k.integral_limit);
+        st.vel_int = integrate_clamped(st.vel_int, e_v, h, k.integral_limit);
         let a_sp = e_v * k.velocity_p + st.vel_int * k.velocity_i;
         let mut f = Vector3::new(0.0, 0.0, pa.g) - a_sp;
         // Validation keeps g > 0, so the floor keeps f away from zero.
@@ -103,7 +108,7 @@ pub mod reference {
         let e_r = Vector3::new(e_m[(2, 1)], e_m[(0, 2)], e_m[(1, 0)]) * 0.5;
         let w_sp = clamp_norm(-e_r * k.attitude_p, k.max_rate);
         let e_w = w_sp - w;
-        st.rate_int = clamp_each(st.rate_int + e_w * h, k.integral_limit);
+        st.rate_int = integrate_clamped(st.rate_int, e_w, h, k.integral_limit);
         let alpha = e_w * k.rate_p + st.rate_int * k.rate_i;
         let inertia = Vector3::new(pa.ixx, pa.iyy, pa.izz);
         let tau = inertia.component_mul(&alpha) + w.cross(&inertia.component_mul(w));
@@ -257,6 +262,14 @@ pub mod twin {
     fn clamp_each<R: Lane>(v: V3<R>, lim: R) -> V3<R> {
         v.map(|x| clamp(x, -lim, lim))
     }
+    /// `clamp_each(int + e h, lim)`: one integrator step with anti-windup.
+    #[inline(always)]
+    fn integrate_clamped<R: Lane>(int: V3<R>, e: V3<R>, h: R, lim: R) -> V3<R> {
+        clamp_each(
+            [int[0] + e[0] * h, int[1] + e[1] * h, int[2] + e[2] * h],
+            lim,
+        )
+    }
 
     /// Motor speeds [rad/s] for one control period of `h` [s]; `r` is the body -> inertial
     /// rotation as columns `[b1, b2, b3]`, `w` the body rates [rad/s].
@@ -278,14 +291,7 @@ pub mod twin {
     ) -> [R; 4] {
         let v_sp = clamp_norm(scale3(sub3(p_ref, p), c.position_p), c.max_velocity);
         let e_v = sub3(v_sp, v);
-        st.vel_int = clamp_each(
-            [
-                st.vel_int[0] + e_v[0] * h,
-                st.vel_int[1] + e_v[1] * h,
-                st.vel_int[2] + e_v[2] * h,
-            ],
-            c.integral_limit,
-        );
+        st.vel_int = integrate_clamped(st.vel_int, e_v, h, c.integral_limit);
         let a_sp: V3<R> =
             core::array::from_fn(|k| e_v[k] * c.velocity_p + st.vel_int[k] * c.velocity_i);
         let mut f = [-a_sp[0], -a_sp[1], c.g - a_sp[2]];
@@ -315,14 +321,7 @@ pub mod twin {
         ];
         let w_sp = clamp_norm(scale3(e_r, -c.attitude_p), c.max_rate);
         let e_w = sub3(w_sp, w);
-        st.rate_int = clamp_each(
-            [
-                st.rate_int[0] + e_w[0] * h,
-                st.rate_int[1] + e_w[1] * h,
-                st.rate_int[2] + e_w[2] * h,
-            ],
-            c.integral_limit,
-        );
+        st.rate_int = integrate_clamped(st.rate_int, e_w, h, c.integral_limit);
         let alpha: V3<R> = core::array::from_fn(|k| e_w[k] * c.rate_p + st.rate_int[k] * c.rate_i);
         let iw = [
             c.inertia[0] * w[0],

@@ -11,8 +11,9 @@
 //!   later) is a discontinuous decision, not arithmetic error, when its |theta| at the freeze
 //!   lies within the f32 budget of the limit: such drones are counted and left out.
 //! * Both against the reference with the spec's f32 budget on the mixed metric, per drone and
-//!   per state block: `F32_PER_STEP_MIXED * K` (SPEC 7.2: rounding of the state update grows
-//!   about linearly, ~5e-7 per step).
+//!   per state block: `K (F32_PER_STEP_MIXED + F32_DERIV_PER_MARGIN / margin)` (SPEC 7.2: the
+//!   rounding of the state update grows about linearly, ~5e-7 per step; SPEC 7.3-7.4: near the
+//!   Euler singularity each step adds the derivative's `2e-7 / margin`).
 
 use crate::backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
 use crate::batch::{Batch, Status, StepConfig};
@@ -21,7 +22,7 @@ use crate::integrator::Integrator;
 use crate::model::ModelKind;
 use crate::params::ParamsA;
 use crate::rng::uniform_in;
-use crate::validate::{F32_PER_STEP_MIXED, abs_diff};
+use crate::validate::{F32_DERIV_PER_MARGIN, F32_PER_STEP_MIXED, abs_diff};
 
 /// Relative GPU-vs-CPU tolerance per step: 8 f32 ulps (2^-23 each). Both run the same
 /// operations; they may differ by FMA contraction (one rounding per fused pair) and by
@@ -247,6 +248,52 @@ fn guard_boundary(a: &Batch<f64>, b: &Batch<f64>, i: usize, limit: f64, tol: f64
     first.status(i) == Status::PitchGuard && th - limit <= tol * th.max(1.0)
 }
 
+/// One pass over the drones not `excluded`: `err(i, a_i, b_i)` gives every component's error
+/// for drone `i`; per state block the largest, the p99 of the per-drone maxima, the worst
+/// element with both values, and the violations: elements above 1 (`drone_bound` = None) or
+/// drones whose block maximum exceeds `drone_bound`.
+fn block_stats(
+    a: &Batch<f64>,
+    b: &Batch<f64>,
+    excluded: &[bool],
+    drone_bound: Option<f64>,
+    err: impl Fn(usize, &[f64], &[f64]) -> Vec<f64>,
+) -> Vec<BlockStats> {
+    let blocks = a.model().blocks();
+    let mut stats = vec![BlockStats::default(); blocks.len()];
+    let mut worst = vec![-1.0f64; blocks.len()];
+    let mut per_drone: Vec<Vec<f64>> = vec![Vec::with_capacity(a.len()); blocks.len()];
+    for i in (0..a.len()).filter(|&i| !excluded[i]) {
+        let (xa, xb) = (a.state(i), b.state(i));
+        let e = err(i, &xa, &xb);
+        for (k, r) in blocks.iter().enumerate() {
+            let st = &mut stats[k];
+            let mut drone_max = 0.0f64;
+            for c in r.clone() {
+                if drone_bound.is_none() && e[c] > 1.0 {
+                    st.violations += 1;
+                }
+                drone_max = drone_max.max(e[c]);
+                if e[c] > worst[k] {
+                    worst[k] = e[c];
+                    st.worst_drone = i;
+                    st.worst_field = c;
+                    st.values = (xa[c], xb[c]);
+                }
+            }
+            if drone_bound.is_some_and(|bd| drone_max > bd) {
+                st.violations += 1;
+            }
+            per_drone[k].push(drone_max);
+        }
+    }
+    for (k, st) in stats.iter_mut().enumerate() {
+        st.max = worst[k].max(0.0);
+        st.p99 = percentile99(std::mem::take(&mut per_drone[k]));
+    }
+    stats
+}
+
 /// Per element, tight: `|a - b| / (K rtol (dt ACCEL_SCALE + S))` (module docs), violation
 /// above 1. `start` is the batch before the steps.
 pub fn compare_tight(
@@ -272,38 +319,16 @@ pub fn compare_tight(
         }
         None => 1.0,
     };
-    let blocks = model
-        .blocks()
-        .iter()
-        .map(|r| {
-            let mut st = BlockStats::default();
-            let mut per_drone = Vec::with_capacity(a.len());
-            let mut worst = -1.0f64;
-            for i in (0..a.len()).filter(|&i| !excluded[i]) {
-                let (x0, xa, xb) = (start.state(i), a.state(i), b.state(i));
-                let m = margin(&x0, &xa, &xb);
-                let mut drone_max = 0.0f64;
-                for c in r.clone() {
-                    let scale = xa[c].abs().max(xb[c].abs()) + (xa[c] - x0[c]).abs() / m;
-                    let e = abs_diff(xa[c], xb[c]) / (atol + rtol * scale);
-                    if e > 1.0 {
-                        st.violations += 1;
-                    }
-                    drone_max = drone_max.max(e);
-                    if e > worst {
-                        worst = e;
-                        st.worst_drone = i;
-                        st.worst_field = c;
-                        st.values = (xa[c], xb[c]);
-                    }
-                }
-                per_drone.push(drone_max);
-            }
-            st.max = worst.max(0.0);
-            st.p99 = percentile99(per_drone);
-            st
-        })
-        .collect();
+    let blocks = block_stats(a, b, &excluded, None, |i, xa, xb| {
+        let x0 = start.state(i);
+        let m = margin(&x0, xa, xb);
+        (0..xa.len())
+            .map(|c| {
+                let scale = xa[c].abs().max(xb[c].abs()) + (xa[c] - x0[c]).abs() / m;
+                abs_diff(xa[c], xb[c]) / (atol + rtol * scale)
+            })
+            .collect()
+    });
     Comparison {
         label: label.to_string(),
         metric: format!(
@@ -317,56 +342,49 @@ pub fn compare_tight(
     }
 }
 
-/// Per drone and block, the mixed metric against the reference, bound `F32_PER_STEP_MIXED * K`.
+/// Per drone and block, the mixed metric against the reference over its bound
+/// `K (F32_PER_STEP_MIXED + F32_DERIV_PER_MARGIN / margin)`: the spec's linear f32 growth
+/// (SPEC 7.2) plus, each step, the f32 derivative error that the rounding of theta causes near
+/// the Euler singularity (SPEC 7.3 and the `2e-7 / margin` term of 7.4), `margin = pi/2 -
+/// max |theta|` over start and end (1 for model Q). Violation above 1.
 pub fn compare_reference(
     label: &str,
+    start: &Batch<f64>,
     a: &Batch<f64>,
     reference: &Batch<f64>,
     cfg: &StepConfig,
     steps: u32,
 ) -> Comparison {
     let model = a.model();
-    let bound = F32_PER_STEP_MIXED * steps.max(1) as f64;
+    let k = steps.max(1) as f64;
+    let margin = |x0: &[f64], xa: &[f64], xr: &[f64]| match model.pitch_index() {
+        Some(t) => {
+            let th = x0[t].abs().max(xa[t].abs()).max(xr[t].abs());
+            (std::f64::consts::FRAC_PI_2 - th).clamp(f64::MIN_POSITIVE, 1.0)
+        }
+        None => 1.0,
+    };
+    let bound_of = |m: f64| k * (F32_PER_STEP_MIXED + F32_DERIV_PER_MARGIN / m);
     let excluded: Vec<bool> = (0..a.len())
-        .map(|i| guard_boundary(a, reference, i, cfg.pitch_limit, bound))
+        .map(|i| guard_boundary(a, reference, i, cfg.pitch_limit, F32_PER_STEP_MIXED * k))
         .collect();
-    let blocks = model
-        .blocks()
-        .iter()
-        .map(|r| {
-            let mut st = BlockStats::default();
-            let mut per_drone = Vec::with_capacity(a.len());
-            let mut worst = -1.0f64;
-            for i in (0..a.len()).filter(|&i| !excluded[i]) {
-                let (xa, xr) = (a.state(i), reference.state(i));
-                let scale = xr[r.clone()].iter().fold(1.0f64, |m, v| m.max(v.abs()));
-                let mut drone_max = 0.0f64;
-                for c in r.clone() {
-                    let e = abs_diff(xa[c], xr[c]) / scale;
-                    if e > drone_max {
-                        drone_max = e;
-                    }
-                    if e > worst {
-                        worst = e;
-                        st.worst_drone = i;
-                        st.worst_field = c;
-                        st.values = (xa[c], xr[c]);
-                    }
-                }
-                if drone_max > bound {
-                    st.violations += 1;
-                }
-                per_drone.push(drone_max);
+    let blocks = block_stats(a, reference, &excluded, Some(1.0), |i, xa, xr| {
+        let bound = bound_of(margin(&start.state(i), xa, xr));
+        let mut e = vec![0.0; xa.len()];
+        for r in model.blocks() {
+            let scale = xr[r.clone()].iter().fold(1.0f64, |m, v| m.max(v.abs()));
+            for c in r.clone() {
+                e[c] = abs_diff(xa[c], xr[c]) / scale / bound;
             }
-            st.max = worst.max(0.0);
-            st.p99 = percentile99(per_drone);
-            st
-        })
-        .collect();
+        }
+        e
+    });
     Comparison {
         label: label.to_string(),
-        metric: format!("mixed vs f64 per drone, bound {F32_PER_STEP_MIXED:.0e} * K, K = {steps}"),
-        bound,
+        metric: format!(
+            "mixed vs f64 per drone / (K ({F32_PER_STEP_MIXED:.0e} + {F32_DERIV_PER_MARGIN:.0e}/margin)), K = {steps}"
+        ),
+        bound: 1.0,
         blocks,
         status_mismatches: compare_status(a, reference, &excluded),
         boundary_excluded: excluded.iter().filter(|&&e| e).count(),
@@ -396,6 +414,7 @@ pub fn run_random(
     drop(cpu32);
     let mut out = vec![compare_reference(
         "cpu vs reference",
+        &start,
         &cpu,
         &reference,
         &cfg,
@@ -412,6 +431,7 @@ pub fn run_random(
         );
         out.push(compare_reference(
             "gpu vs reference",
+            &start,
             &gpu,
             &reference,
             &cfg,

@@ -9,6 +9,7 @@ pub const WORKGROUP_SIZE: u32 = 64;
 
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 const PARAMS_A: &str = include_str!("../../../shaders/params_a.wgsl");
+const STATE12: &str = include_str!("../../../shaders/state12.wgsl");
 const MODEL_A: &str = include_str!("../../../shaders/model_a.wgsl");
 const MODEL_B: &str = include_str!("../../../shaders/model_b.wgsl");
 const MODEL_Q: &str = include_str!("../../../shaders/model_q.wgsl");
@@ -41,8 +42,8 @@ pub fn prelude() -> String {
 /// The complete WGSL module of `model` (entry points `step` and `derivatives`).
 pub fn shader_source(model: ModelKind) -> String {
     let parts: &[&str] = match model {
-        ModelKind::A => &[COMMON, PARAMS_A, MODEL_A, INTEGRATE],
-        ModelKind::B => &[COMMON, MODEL_B, INTEGRATE],
+        ModelKind::A => &[COMMON, STATE12, PARAMS_A, MODEL_A, INTEGRATE],
+        ModelKind::B => &[COMMON, STATE12, MODEL_B, INTEGRATE],
         ModelKind::Q => &[COMMON, PARAMS_A, MODEL_Q, INTEGRATE],
     };
     let mut s = prelude();
