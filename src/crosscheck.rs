@@ -230,6 +230,17 @@ fn compare_status(a: &Batch<f64>, b: &Batch<f64>, excluded: &[bool]) -> usize {
         .count()
 }
 
+/// `pi/2 - max |theta|` over the given states, in (0, 1]; 1 for model Q (no singularity).
+fn pitch_margin(model: ModelKind, states: [&[f64]; 3]) -> f64 {
+    match model.pitch_index() {
+        Some(t) => {
+            let th = states.iter().fold(0.0f64, |m, x| m.max(x[t].abs()));
+            (std::f64::consts::FRAC_PI_2 - th).clamp(f64::MIN_POSITIVE, 1.0)
+        }
+        None => 1.0,
+    }
+}
+
 /// Drone `i` froze at the pitch guard on one side first (or alone) with |theta| within `tol`
 /// (relative, floor 1) of `limit`: see the module docs.
 fn guard_boundary(a: &Batch<f64>, b: &Batch<f64>, i: usize, limit: f64, tol: f64) -> bool {
@@ -312,16 +323,9 @@ pub fn compare_tight(
     let excluded: Vec<bool> = (0..a.len())
         .map(|i| guard_boundary(a, b, i, cfg.pitch_limit, boundary_tol))
         .collect();
-    let margin = |x0: &[f64], xa: &[f64], xb: &[f64]| match model.pitch_index() {
-        Some(t) => {
-            let th = x0[t].abs().max(xa[t].abs()).max(xb[t].abs());
-            (std::f64::consts::FRAC_PI_2 - th).clamp(f64::MIN_POSITIVE, 1.0)
-        }
-        None => 1.0,
-    };
     let blocks = block_stats(a, b, &excluded, None, |i, xa, xb| {
         let x0 = start.state(i);
-        let m = margin(&x0, xa, xb);
+        let m = pitch_margin(model, [&x0, xa, xb]);
         (0..xa.len())
             .map(|c| {
                 let scale = xa[c].abs().max(xb[c].abs()) + (xa[c] - x0[c]).abs() / m;
@@ -357,19 +361,12 @@ pub fn compare_reference(
 ) -> Comparison {
     let model = a.model();
     let k = steps.max(1) as f64;
-    let margin = |x0: &[f64], xa: &[f64], xr: &[f64]| match model.pitch_index() {
-        Some(t) => {
-            let th = x0[t].abs().max(xa[t].abs()).max(xr[t].abs());
-            (std::f64::consts::FRAC_PI_2 - th).clamp(f64::MIN_POSITIVE, 1.0)
-        }
-        None => 1.0,
-    };
     let bound_of = |m: f64| k * (F32_PER_STEP_MIXED + F32_DERIV_PER_MARGIN / m);
     let excluded: Vec<bool> = (0..a.len())
         .map(|i| guard_boundary(a, reference, i, cfg.pitch_limit, F32_PER_STEP_MIXED * k))
         .collect();
     let blocks = block_stats(a, reference, &excluded, Some(1.0), |i, xa, xr| {
-        let bound = bound_of(margin(&start.state(i), xa, xr));
+        let bound = bound_of(pitch_margin(model, [&start.state(i), xa, xr]));
         let mut e = vec![0.0; xa.len()];
         for r in model.blocks() {
             let scale = xr[r.clone()].iter().fold(1.0f64, |m, v| m.max(v.abs()));

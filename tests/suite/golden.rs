@@ -185,20 +185,27 @@ pub(crate) fn corrupt_derivative_a() -> (TempDir, std::path::PathBuf, String, f6
     (tmp, path, id, shift)
 }
 
+/// Asserts that the failing checks all belong to case `id` (and that there are some); returns
+/// them.
+fn assert_only_case_fails<'a>(results: &'a [CaseResult], id: &str) -> Vec<&'a CaseResult> {
+    let bad = failures(results);
+    let bad_ids: BTreeSet<&str> = bad.iter().map(|r| r.id.as_str()).collect();
+    assert_eq!(
+        bad_ids,
+        BTreeSet::from([id]),
+        "exactly the corrupted case must fail; failing:\n{}",
+        describe(&bad)
+    );
+    bad
+}
+
 #[test]
 fn corrupted_derivative_fails_exactly_that_case() {
     let (_tmp, path, id, shift) = corrupt_derivative_a();
     let results = validate::check_file(&path, &mut ReferenceBackend::new())
         .expect("the corrupted copy still parses")
         .expect("the corrupted copy still has a case schema");
-    let bad = failures(&results);
-    let bad_ids: BTreeSet<&str> = bad.iter().map(|r| r.id.as_str()).collect();
-    assert_eq!(
-        bad_ids,
-        BTreeSet::from([id.as_str()]),
-        "exactly the corrupted case must fail; failing:\n{}",
-        describe(&bad)
-    );
+    let bad = assert_only_case_fails(&results, &id);
     // The failing check is the derivative itself, and its metric is the injected shift up to
     // the f64 error of the implementation (<= the 1e-13 bound it passes uncorrupted).
     let r = bad
@@ -231,12 +238,5 @@ fn corrupted_trajectory_fails_exactly_that_case_on_cpu() {
     let results = validate::check_file(&path, &mut CpuBackend::new())
         .expect("the corrupted copy still parses")
         .expect("the corrupted copy still has a case schema");
-    let bad = failures(&results);
-    let bad_ids: BTreeSet<&str> = bad.iter().map(|r| r.id.as_str()).collect();
-    assert_eq!(
-        bad_ids,
-        BTreeSet::from([id.as_str()]),
-        "exactly the corrupted case must fail; failing:\n{}",
-        describe(&bad)
-    );
+    assert_only_case_fails(&results, &id);
 }
