@@ -1,33 +1,7 @@
 // Shared by every quadbatch kernel. Assembled after a prelude generated in src/backend/gpu/shaders.rs
-// (WORKGROUP_SIZE and the sin_cos constants come from Rust, never typed twice), before one
-// model file (model_a.wgsl, model_b.wgsl, model_q.wgsl) and integrate.wgsl.
-
-// Must stay in sync with `GpuStepUniforms` in src/backend/gpu/layout.rs (checked by a naga
-// reflection test).
-struct GpuStepUniforms {
-    // Drones in this chunk.
-    count: u32,
-    // Stride between columns of the SoA buffers (= count for a packed chunk).
-    stride: u32,
-    // Steps per dispatch.
-    steps: u32,
-    // Step count of the batch before this dispatch (for event_step).
-    base_step: u32,
-    // Step [s].
-    dt: f32,
-    // |theta| guard [rad] (models A, B).
-    pitch_limit: f32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-// Binding numbers: the table in src/backend/gpu/mod.rs (BINDINGS), checked by a naga test.
-@group(0) @binding(0) var<uniform> u: GpuStepUniforms;
-@group(0) @binding(1) var<storage, read_write> state: array<f32>;
-@group(0) @binding(2) var<storage, read> input: array<f32>;
-@group(0) @binding(3) var<storage, read> params: array<f32>;
-@group(0) @binding(4) var<storage, read_write> status: array<u32>;
-@group(0) @binding(5) var<storage, read_write> event_step: array<u32>;
+// (WORKGROUP_SIZE and the sin_cos constants come from Rust, never typed twice) and before the
+// kernel's bindings (step.wgsl or mc.wgsl), which declare `u` (with a `stride` field), `state` and
+// `params` as used here and by the model files.
 
 // A state vector in four blocks held in registers (function-scope arrays with loop indexing
 // end up in memory on some drivers: 30x slower on llvmpipe). Columns of the SoA buffers map to
@@ -77,9 +51,4 @@ fn store3(col: u32, i: u32, v: vec3<f32>) {
     state[col * n + i] = v.x;
     state[(col + 1u) * n + i] = v.y;
     state[(col + 2u) * n + i] = v.z;
-}
-
-fn load_input(i: u32) -> vec4<f32> {
-    let n = u.stride;
-    return vec4<f32>(input[i], input[n + i], input[2u * n + i], input[3u * n + i]);
 }

@@ -1,6 +1,6 @@
-// Integrators and entry points: transcription of `integrator::twin` (src/integrator.rs) and of
-// the CPU backend's lane loop (src/backend/cpu.rs). Assembled after a model file, which provides
-// CONFIG_0..3, Params, load_params, load_state, store_state, derivative, post_step and pitch_guard.
+// Integrators: transcription of `integrator::twin` (src/integrator.rs). Assembled after a model
+// file, which provides CONFIG_0..3, Params, load_params, load_state, store_state, derivative,
+// post_step and pitch_guard; the kernel's entry points (step.wgsl, mc.wgsl) come after.
 
 // 0 = euler, 1 = semi_implicit_euler, 2 = rk4 (`Integrator::code`), fixed per pipeline.
 override INTEGRATOR: u32 = 2u;
@@ -68,43 +68,4 @@ fn all_finite3(v: vec3<f32>) -> bool {
 // 2D dispatch: one dimension stops at 65535 workgroups.
 fn drone_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * (nwg.x * WORKGROUP_SIZE);
-}
-
-@compute @workgroup_size(WORKGROUP_SIZE)
-fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = drone_index(gid, nwg);
-    if (i >= u.count) {
-        return;
-    }
-    if (status[i] != STATUS_ACTIVE) {
-        return;
-    }
-    var x = load_state(i);
-    let w = load_input(i);
-    let p = load_params(i);
-    for (var s = 0u; s < u.steps; s++) {
-        let nx = integrate(x, w, p, u.dt);
-        if (!all_finite(nx)) {
-            status[i] = STATUS_NON_FINITE;
-            event_step[i] = u.base_step + s + 1u;
-            break;
-        }
-        x = nx;
-        if (pitch_guard(x, u.pitch_limit)) {
-            status[i] = STATUS_PITCH_GUARD;
-            event_step[i] = u.base_step + s + 1u;
-            break;
-        }
-    }
-    store_state(i, x);
-}
-
-// Overwrites each drone's state with its derivative xdot (validation only).
-@compute @workgroup_size(WORKGROUP_SIZE)
-fn derivatives(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = drone_index(gid, nwg);
-    if (i >= u.count) {
-        return;
-    }
-    store_state(i, derivative(load_state(i), load_input(i), load_params(i)));
 }

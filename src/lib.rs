@@ -28,6 +28,7 @@ pub mod crosscheck;
 pub mod error;
 pub mod integrator;
 pub mod lane;
+pub mod mc;
 pub mod model;
 pub mod oracle;
 pub mod params;

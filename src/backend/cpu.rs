@@ -14,9 +14,9 @@ use std::sync::Arc;
 /// Wide lane type of the CPU backend: 16 drones per instruction on AVX-512, 8 elsewhere
 /// (where `wide::f32x16` would be emulated with two or four narrower registers).
 #[cfg(target_feature = "avx512f")]
-type Wide = wide::f32x16;
+pub(crate) type Wide = wide::f32x16;
 #[cfg(not(target_feature = "avx512f"))]
-type Wide = wide::f32x8;
+pub(crate) type Wide = wide::f32x8;
 /// Most parameter columns of any model.
 const MAX_PARAMS: usize = 14;
 

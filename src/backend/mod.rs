@@ -5,7 +5,7 @@
 //!   fallback wherever no GPU adapter exists.
 //! * [`GpuBackend`]: the WGSL transcription of the CPU twin on any wgpu adapter.
 
-mod cpu;
+pub(crate) mod cpu;
 pub mod gpu;
 mod reference;
 

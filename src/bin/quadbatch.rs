@@ -66,8 +66,51 @@ struct SimulateArgs {
     adapter: Option<String>,
 }
 
+#[derive(clap::Args)]
+struct RunArgs {
+    /// The scenario (TOML, see docs/scenario.md).
+    scenario: PathBuf,
+    /// Output folder: summary.json, outcomes.parquet, run.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Drones in the study (overrides sim.drones).
+    #[arg(long)]
+    drones: Option<u64>,
+    /// Seed (overrides sim.seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Backend (overrides sim.backend): auto = a hardware GPU if there is one, else the CPU.
+    #[arg(long, value_enum, env = "QUADBATCH_BACKEND")]
+    backend: Option<BackendArg>,
+    /// Adapter name (substring, case-insensitive) for the GPU backend.
+    #[arg(long, env = "QUADBATCH_ADAPTER")]
+    adapter: Option<String>,
+    /// Simulate only shard k of M (k from 0): a contiguous slice of the drone indices.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Replace the results in an existing output folder.
+    #[arg(long)]
+    overwrite: bool,
+    /// Print nothing but errors.
+    #[arg(long)]
+    quiet: bool,
+}
+
 #[derive(Subcommand)]
 enum Command {
+    /// Run a Monte Carlo study from a scenario file into an output folder.
+    Run(RunArgs),
+    /// Merge shard folders of one study into OUT (equal to the unsharded run, byte for byte).
+    Merge {
+        /// Output folder.
+        out: PathBuf,
+        /// Shard folders.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Replace the results in an existing output folder.
+        #[arg(long)]
+        overwrite: bool,
+    },
     /// Simulate a batch of drones around hover with randomised initial tilt and print a summary.
     Simulate(SimulateArgs),
     /// Check every oracle-schema JSON file in a folder (`--golden`), or N random drones
@@ -147,6 +190,110 @@ enum Command {
     },
 }
 
+/// The Monte Carlo engine `backend` names, with its GPU context. `auto` takes a hardware
+/// adapter and falls back to the CPU engine, which is faster than a software rasteriser
+/// (llvmpipe) on the same cores.
+fn pick_engine(
+    backend: BackendArg,
+    adapter: Option<&str>,
+) -> quadbatch::Result<(
+    quadbatch::mc::EngineKind,
+    Option<quadbatch::backend::gpu::GpuContext>,
+    String,
+)> {
+    use quadbatch::backend::gpu::GpuContext;
+    use quadbatch::mc::EngineKind;
+    Ok(match backend {
+        BackendArg::Reference => (EngineKind::Reference, None, "f64 reference".into()),
+        BackendArg::Cpu => (EngineKind::Cpu, None, CpuBackend::new().describe()),
+        BackendArg::Gpu => {
+            let g = GpuContext::new(adapter)?;
+            let d = g.describe();
+            (EngineKind::Gpu, Some(g), d)
+        }
+        BackendArg::Auto | BackendArg::All => match GpuContext::new(adapter) {
+            Ok(g) if g.info.device_type != wgpu::DeviceType::Cpu || adapter.is_some() => {
+                let d = format!("auto picked {}", g.describe());
+                (EngineKind::Gpu, Some(g), d)
+            }
+            Ok(g) => (
+                EngineKind::Cpu,
+                None,
+                format!(
+                    "auto picked {} (the only adapter, {}, is a software one)",
+                    CpuBackend::new().describe(),
+                    g.info.name
+                ),
+            ),
+            Err(e) => (
+                EngineKind::Cpu,
+                None,
+                format!("auto picked {} (no GPU: {e})", CpuBackend::new().describe()),
+            ),
+        },
+    })
+}
+
+fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
+    use quadbatch::mc;
+    let scenario = quadbatch::scenario::Scenario::load(&a.scenario)?;
+    let plan = mc::Plan::new(&scenario, a.drones, a.seed)?;
+    let backend = match a.backend {
+        Some(b) => b,
+        None => match scenario.sim.backend.as_str() {
+            "gpu" => BackendArg::Gpu,
+            "cpu" => BackendArg::Cpu,
+            "reference" => BackendArg::Reference,
+            _ => BackendArg::Auto,
+        },
+    };
+    let range = match &a.shard {
+        Some(s) => {
+            let (k, m) = mc::parse_shard(s)?;
+            mc::shard_range(plan.drones, k, m)?
+        }
+        None => 0..plan.drones,
+    };
+    let (engine, ctx, described) = pick_engine(backend, a.adapter.as_deref())?;
+    if !a.quiet {
+        println!("backend: {described}");
+        println!(
+            "{}: drones {}..{} of {}, {} steps of {} s ({} s), model {}, {}",
+            a.scenario.display(),
+            range.start,
+            range.end,
+            plan.drones,
+            plan.steps,
+            plan.dt,
+            plan.steps as f64 * plan.dt,
+            plan.model,
+            plan.integrator
+        );
+    }
+    let report = mc::run_to_dir(
+        &plan,
+        range.clone(),
+        engine,
+        ctx.as_ref(),
+        &a.out,
+        a.overwrite,
+        &|_| {},
+    )?;
+    if !a.quiet {
+        print!("{}", mc::output::format_table(&report.summary));
+        let n = (range.end - range.start) as f64;
+        println!(
+            "simulated in {:.2} s: {:.3e} drone-steps/s ({} drone-steps; {:.3e} nominal N x steps / s)",
+            report.sim_seconds,
+            report.drone_steps as f64 / report.sim_seconds,
+            report.drone_steps,
+            n * plan.steps as f64 / report.sim_seconds
+        );
+        println!("wrote {}", a.out.display());
+    }
+    Ok(true)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match run(cli) {
@@ -219,6 +366,17 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 quadbatch::bench::plot_svg(&p, &records)?;
                 println!("wrote {}", p.display());
             }
+            Ok(true)
+        }
+        Command::Run(a) => run_study(a),
+        Command::Merge {
+            out,
+            dirs,
+            overwrite,
+        } => {
+            let s = quadbatch::mc::output::merge(&out, &dirs, overwrite)?;
+            print!("{}", quadbatch::mc::output::format_table(&s));
+            println!("wrote {}", out.display());
             Ok(true)
         }
         Command::Check { scenario } => {

@@ -59,8 +59,48 @@ pub mod reference {
         )
     }
 
+    /// What acts on the vehicle besides nominal rotors in still air (Monte Carlo runs): per-rotor
+    /// thrust and torque factors (manufacturing spread, faults), wind, external force and torque.
+    /// [`Env::still`] changes nothing, bit for bit (factors 1, zeros added).
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    pub struct Env {
+        /// Thrust factor of each rotor (1 = nominal, 0 = failed).
+        pub kt: Vector4<f64>,
+        /// Reaction-torque factor of each rotor.
+        pub kq: Vector4<f64>,
+        /// Wind velocity in the inertial frame [m/s]; drag acts on `v - wind`.
+        pub wind: Vector3<f64>,
+        /// External force, inertial frame [N].
+        pub force: Vector3<f64>,
+        /// External torque, body frame [N m].
+        pub torque: Vector3<f64>,
+    }
+
+    impl Env {
+        /// Nominal rotors, still air, no external force.
+        pub fn still() -> Self {
+            Env {
+                kt: Vector4::repeat(1.0),
+                kq: Vector4::repeat(1.0),
+                wind: Vector3::zeros(),
+                force: Vector3::zeros(),
+                torque: Vector3::zeros(),
+            }
+        }
+    }
+
     /// `xdot = f_A(x, u, params)`, SPEC eqs. (4)-(7).
     pub fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsA) -> SVector<f64, 12> {
+        derivative_env(x, u, p, &Env::still())
+    }
+
+    /// [`derivative`] with rotor factors, wind and external force/torque from `env`.
+    pub fn derivative_env(
+        x: &SVector<f64, 12>,
+        u: &Vector4<f64>,
+        p: &ParamsA,
+        env: &Env,
+    ) -> SVector<f64, 12> {
         let v = Vector3::new(x[3], x[4], x[5]);
         let (phi, theta, psi) = (x[6], x[7], x[8]);
         let w = Vector3::new(x[9], x[10], x[11]);
@@ -72,8 +112,9 @@ pub mod reference {
         let tth = sth * inv_cth;
 
         let (f, t) = rotor_forces(u, p);
+        let (f, t) = (f.component_mul(&env.kt), t.component_mul(&env.kq));
         let f_l = f[0] + f[1] + f[2] + f[3];
-        let tau = body_torque(&f, &t, p);
+        let tau = body_torque(&f, &t, p) + env.torque;
         // Third column of R = Rz(psi) Ry(theta) Rx(phi): the body z axis in the inertial frame.
         let re3 = Vector3::new(
             cph * sth * cps + sph * sps,
@@ -83,7 +124,9 @@ pub mod reference {
         let d_v = Vector3::from(p.d_v);
         let gravity = Vector3::new(0.0, 0.0, p.g);
         let inv_m = 1.0 / p.m;
-        let v_dot = gravity - re3 * (f_l * inv_m) - d_v.component_mul(&v) * inv_m;
+        let v_air = v - env.wind;
+        let v_dot =
+            gravity - re3 * (f_l * inv_m) - d_v.component_mul(&v_air) * inv_m + env.force * inv_m;
 
         let eta_dot = Vector3::new(
             w[0] + sph * tth * w[1] + cph * tth * w[2],
@@ -231,9 +274,56 @@ pub mod twin {
         ]
     }
 
+    /// Twin of [`reference::Env`]: hooks the derivative calls at the same points. [`Still`]
+    /// returns its inputs, so the plain derivative costs nothing extra.
+    pub trait Env<R: Lane> {
+        /// Per-rotor factors on thrusts `f` [N] and reaction torques `t` [N m].
+        fn rotors(&self, f: [R; 4], t: [R; 4]) -> ([R; 4], [R; 4]);
+        /// Body torque plus the external torque [N m].
+        fn torque(&self, tau: [R; 3]) -> [R; 3];
+        /// Velocity the drag acts on: `v - wind` [m/s].
+        fn airspeed(&self, v: [R; 3]) -> [R; 3];
+        /// Acceleration plus external force / m [m/s^2].
+        fn accel(&self, a: [R; 3], p: &ParamsA<R>) -> [R; 3];
+    }
+
+    /// Nominal rotors in still air.
+    #[derive(Clone, Copy, Debug, Default)]
+    pub struct Still;
+
+    impl<R: Lane> Env<R> for Still {
+        #[inline(always)]
+        fn rotors(&self, f: [R; 4], t: [R; 4]) -> ([R; 4], [R; 4]) {
+            (f, t)
+        }
+        #[inline(always)]
+        fn torque(&self, tau: [R; 3]) -> [R; 3] {
+            tau
+        }
+        #[inline(always)]
+        fn airspeed(&self, v: [R; 3]) -> [R; 3] {
+            v
+        }
+        #[inline(always)]
+        fn accel(&self, a: [R; 3], _p: &ParamsA<R>) -> [R; 3] {
+            a
+        }
+    }
+
     /// `xdot = f_A(x, u, params)`, same operations as [`reference::derivative`].
     #[inline(always)]
     pub fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &ParamsA<R>) -> [R; 12] {
+        derivative_env(x, u, p, &Still)
+    }
+
+    /// [`derivative`] with the hooks of `e`, same operations as [`reference::derivative_env`].
+    #[inline(always)]
+    pub fn derivative_env<R: Lane, E: Env<R>>(
+        x: &[R; 12],
+        u: &[R; 4],
+        p: &ParamsA<R>,
+        e: &E,
+    ) -> [R; 12] {
         let v = [x[3], x[4], x[5]];
         let w = [x[9], x[10], x[11]];
         let (sph, cph) = sin_cos(x[6]);
@@ -243,14 +333,15 @@ pub mod twin {
         let tth = sth * inv_cth;
 
         let (f, t) = rotor_forces(u, p);
+        let (f, t) = e.rotors(f, t);
         let f_l = f[0] + f[1] + f[2] + f[3];
-        let tau = body_torque(&f, &t, p);
+        let tau = e.torque(body_torque(&f, &t, p));
         let re3 = [
             cph * sth * cps + sph * sps,
             cph * sth * sps - sph * cps,
             cph * cth,
         ];
-        let v_dot = linear_accel(v, re3, f_l, p);
+        let v_dot = e.accel(linear_accel(e.airspeed(v), re3, f_l, p), p);
         let eta_dot = [
             w[0] + sph * tth * w[1] + cph * tth * w[2],
             cph * w[1] - sph * w[2],

@@ -53,7 +53,7 @@ pub fn from_model_a(x: &[f64]) -> [f64; 13] {
 /// f64 reference (nalgebra), written for clarity.
 pub mod reference {
     use super::*;
-    use crate::model::a::reference::{body_torque, rotor_forces};
+    use crate::model::a::reference::{Env, body_torque, rotor_forces};
     use crate::params::ParamsA;
 
     /// The attitude as a nalgebra quaternion (not renormalised).
@@ -63,12 +63,23 @@ pub mod reference {
 
     /// `xdot = f_Q(x, u, params)`: model A's forces, `qdot = q (x) (w, 0) / 2`.
     pub fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &ParamsA) -> SVector<f64, 13> {
+        derivative_env(x, u, p, &Env::still())
+    }
+
+    /// [`derivative`] with rotor factors, wind and external force/torque from `env`.
+    pub fn derivative_env(
+        x: &SVector<f64, 13>,
+        u: &Vector4<f64>,
+        p: &ParamsA,
+        env: &Env,
+    ) -> SVector<f64, 13> {
         let v = Vector3::new(x[3], x[4], x[5]);
         let w = Vector3::new(x[10], x[11], x[12]);
         let q = attitude(x);
         let (f, t) = rotor_forces(u, p);
+        let (f, t) = (f.component_mul(&env.kt), t.component_mul(&env.kq));
         let f_l = f[0] + f[1] + f[2] + f[3];
-        let tau = body_torque(&f, &t, p);
+        let tau = body_torque(&f, &t, p) + env.torque;
         // Third column of the rotation matrix of q (not assumed unit beyond the step).
         let (qx, qy, qz, qw) = (q.i, q.j, q.k, q.w);
         let re3 = Vector3::new(
@@ -79,7 +90,9 @@ pub mod reference {
         let d_v = Vector3::from(p.d_v);
         let gravity = Vector3::new(0.0, 0.0, p.g);
         let inv_m = 1.0 / p.m;
-        let v_dot = gravity - re3 * (f_l * inv_m) - d_v.component_mul(&v) * inv_m;
+        let v_air = v - env.wind;
+        let v_dot =
+            gravity - re3 * (f_l * inv_m) - d_v.component_mul(&v_air) * inv_m + env.force * inv_m;
         let q_dot = q * Quaternion::from_imag(w) * 0.5;
         let inv_inertia = Vector3::new(1.0 / p.ixx, 1.0 / p.iyy, 1.0 / p.izz);
         let d_w = Vector3::from(p.d_omega);
@@ -139,24 +152,38 @@ impl Reference<13> for ModelQ {
 /// f32 twin over lanes; `shaders/model_q.wgsl` is its transcription.
 pub mod twin {
     use super::*;
-    use crate::model::a::twin::{ParamsA, body_rate_dot, body_torque, linear_accel, rotor_forces};
+    use crate::model::a::twin::{
+        Env, ParamsA, Still, body_rate_dot, body_torque, linear_accel, rotor_forces,
+    };
 
     /// `xdot = f_Q(x, u, params)`, same operations as [`reference::derivative`].
     #[inline(always)]
     pub fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &ParamsA<R>) -> [R; 13] {
+        derivative_env(x, u, p, &Still)
+    }
+
+    /// [`derivative`] with the hooks of `e`, same operations as [`reference::derivative_env`].
+    #[inline(always)]
+    pub fn derivative_env<R: Lane, E: Env<R>>(
+        x: &[R; 13],
+        u: &[R; 4],
+        p: &ParamsA<R>,
+        e: &E,
+    ) -> [R; 13] {
         let v = [x[3], x[4], x[5]];
         let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
         let w = [x[10], x[11], x[12]];
         let (f, t) = rotor_forces(u, p);
+        let (f, t) = e.rotors(f, t);
         let f_l = f[0] + f[1] + f[2] + f[3];
-        let tau = body_torque(&f, &t, p);
+        let tau = e.torque(body_torque(&f, &t, p));
         let two = R::splat(2.0);
         let re3 = [
             two * (qx * qz + qw * qy),
             two * (qy * qz - qw * qx),
             R::splat(1.0) - two * (qx * qx + qy * qy),
         ];
-        let v_dot = linear_accel(v, re3, f_l, p);
+        let v_dot = e.accel(linear_accel(e.airspeed(v), re3, f_l, p), p);
         // q (x) (w, 0) / 2: vector part qw w + qv x w, scalar part -qv . w.
         let half = R::splat(0.5);
         let q_dot = [

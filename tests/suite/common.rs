@@ -2,9 +2,11 @@
 //! deterministic random generator and NaN-safe comparisons.
 
 use quadbatch::Batch;
+use quadbatch::backend::gpu::GpuContext;
 use quadbatch::batch::Scalar;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// The oracle's golden folder; panics with the path when it is missing.
 pub(crate) fn golden_dir() -> PathBuf {
@@ -131,4 +133,27 @@ pub(crate) fn subset<T: Scalar>(batch: &Batch<T>, idx: &[usize]) -> Batch<T> {
         out.set_input(j, &batch.input(i)).expect("finite");
     }
     out
+}
+
+/// One device for the whole test binary; lavapipe on 2 cores gains nothing from several.
+pub(crate) fn context() -> Option<Arc<GpuContext>> {
+    static CTX: OnceLock<Option<Arc<GpuContext>>> = OnceLock::new();
+    CTX.get_or_init(
+        || match GpuContext::new(std::env::var("QUADBATCH_ADAPTER").ok().as_deref()) {
+            Ok(c) => Some(Arc::new(c)),
+            Err(e) => {
+                if std::env::var("QUADBATCH_REQUIRE_GPU").as_deref() == Ok("1") {
+                    panic!("QUADBATCH_REQUIRE_GPU=1 but no GPU adapter: {e}");
+                }
+                None
+            }
+        },
+    )
+    .clone()
+}
+
+/// Serialises GPU tests: they share one device and one queue.
+pub(crate) fn lock() -> std::sync::MutexGuard<'static, ()> {
+    static L: Mutex<()> = Mutex::new(());
+    L.lock().unwrap_or_else(|e| e.into_inner())
 }

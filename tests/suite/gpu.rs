@@ -4,36 +4,12 @@
 //! Without an adapter each test prints one line and returns, unless QUADBATCH_REQUIRE_GPU=1,
 //! which CI sets: then a missing adapter fails.
 
-use quadbatch::backend::gpu::GpuContext;
+use crate::common::{context, lock};
 use quadbatch::crosscheck::{self, run_random};
 use quadbatch::validate::{Evaluator, check_file, default_golden_dir};
 use quadbatch::{
     Backend, Batch, CpuBackend, GpuBackend, Integrator, ModelKind, ParamsA, Status, StepConfig,
 };
-use std::sync::{Arc, Mutex, OnceLock};
-
-/// One device for the whole test binary; lavapipe on 2 cores gains nothing from several.
-fn context() -> Option<Arc<GpuContext>> {
-    static CTX: OnceLock<Option<Arc<GpuContext>>> = OnceLock::new();
-    CTX.get_or_init(
-        || match GpuContext::new(std::env::var("QUADBATCH_ADAPTER").ok().as_deref()) {
-            Ok(c) => Some(Arc::new(c)),
-            Err(e) => {
-                if std::env::var("QUADBATCH_REQUIRE_GPU").as_deref() == Ok("1") {
-                    panic!("QUADBATCH_REQUIRE_GPU=1 but no GPU adapter: {e}");
-                }
-                None
-            }
-        },
-    )
-    .clone()
-}
-
-/// Serialises GPU tests: they share one device and one queue.
-fn lock() -> std::sync::MutexGuard<'static, ()> {
-    static L: Mutex<()> = Mutex::new(());
-    L.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 fn gpu_or_skip() -> Option<GpuBackend> {
     match context() {

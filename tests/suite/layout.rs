@@ -5,9 +5,20 @@ use naga::valid::{Capabilities, ValidationFlags, Validator};
 use quadbatch::ModelKind;
 use quadbatch::backend::gpu::layout::{BINDINGS, GPU_STEP_UNIFORMS_FIELDS, GpuStepUniforms};
 use quadbatch::backend::gpu::{WORKGROUP_SIZE, shader_source};
+use quadbatch::mc::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms};
 
 fn module(model: ModelKind) -> naga::Module {
-    let src = shader_source(model);
+    parse(model, shader_source(model))
+}
+
+/// The Monte Carlo kernel of `model` (a or q).
+fn mc_module(model: ModelKind) -> naga::Module {
+    parse(model, quadbatch::mc::gpu::shader_source(model))
+}
+
+const MC_MODELS: [ModelKind; 2] = [ModelKind::A, ModelKind::Q];
+
+fn parse(model: ModelKind, src: String) -> naga::Module {
     let m = naga::front::wgsl::parse_str(&src)
         .unwrap_or_else(|e| panic!("model {model}: {}", e.emit_to_string(&src)));
     Validator::new(ValidationFlags::all(), Capabilities::empty())
@@ -23,12 +34,23 @@ fn every_shader_parses_and_validates() {
     for m in MODELS {
         module(m);
     }
+    for m in MC_MODELS {
+        mc_module(m);
+    }
 }
 
 #[test]
 fn every_wgsl_file_is_part_of_a_module() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
-    let sources: Vec<String> = MODELS.iter().map(|&m| shader_source(m)).collect();
+    let sources: Vec<String> = MODELS
+        .iter()
+        .map(|&m| shader_source(m))
+        .chain(
+            MC_MODELS
+                .iter()
+                .map(|&m| quadbatch::mc::gpu::shader_source(m)),
+        )
+        .collect();
     let mut n = 0;
     for e in std::fs::read_dir(&dir).expect("shaders/") {
         let p = e.expect("entry").path();
@@ -119,5 +141,64 @@ fn entry_points_use_the_rust_workgroup_size() {
                 e.name
             );
         }
+    }
+}
+
+fn struct_members(module: &naga::Module, name: &str) -> (u32, Vec<naga::StructMember>) {
+    module
+        .types
+        .iter()
+        .find_map(|(_, t)| match (&t.name, &t.inner) {
+            (Some(n), naga::TypeInner::Struct { members, span }) if n == name => {
+                Some((*span, members.clone()))
+            }
+            _ => None,
+        })
+        .unwrap_or_else(|| panic!("{name} in WGSL"))
+}
+
+#[test]
+fn monte_carlo_uniforms_bindings_and_entry_point_match_host() {
+    for m in MC_MODELS {
+        let module = mc_module(m);
+        let (span, members) = struct_members(&module, "McUniforms");
+        assert_eq!(
+            span as usize,
+            size_of::<McUniforms>(),
+            "model {m}: McUniforms size"
+        );
+        assert_eq!(
+            members.len(),
+            MC_UNIFORMS_FIELDS.len(),
+            "model {m}: member count"
+        );
+        for (mem, (name, off)) in members.iter().zip(MC_UNIFORMS_FIELDS) {
+            assert_eq!(mem.name.as_deref(), Some(name), "model {m}: member order");
+            assert_eq!(mem.offset as usize, off, "model {m}: offset of {name}");
+        }
+        let mut seen = 0;
+        for (_, g) in module.global_variables.iter() {
+            if let Some(b) = &g.binding {
+                let name = g.name.clone().unwrap_or_default();
+                let want = MC_BINDINGS
+                    .iter()
+                    .find(|(n, _)| *n == name)
+                    .unwrap_or_else(|| panic!("model {m}: {name} not in MC_BINDINGS"));
+                assert_eq!((b.group, b.binding), (0, want.1), "model {m}: {name}");
+                seen += 1;
+            }
+        }
+        assert_eq!(seen, MC_BINDINGS.len(), "model {m}: every binding declared");
+        let names: Vec<&str> = module
+            .entry_points
+            .iter()
+            .map(|e| e.name.as_str())
+            .collect();
+        assert_eq!(names, ["mc_step"], "model {m}: entry points");
+        assert_eq!(
+            module.entry_points[0].workgroup_size,
+            [WORKGROUP_SIZE, 1, 1],
+            "model {m}: workgroup size"
+        );
     }
 }

@@ -14,4 +14,5 @@ mod golden;
 mod gpu;
 mod invariants;
 mod layout;
+mod montecarlo;
 mod scenario;

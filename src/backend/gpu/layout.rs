@@ -1,10 +1,10 @@
 //! `#[repr(C)]` mirrors of the WGSL structs, with compile-time layout asserts; a naga reflection
-//! test (tests/suite/layout.rs) checks them against `shaders/common.wgsl` member by member.
+//! test (tests/suite/layout.rs) checks them against `shaders/step.wgsl` member by member.
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::{offset_of, size_of};
 
-/// Per-dispatch constants. Must stay in sync with `GpuStepUniforms` in `shaders/common.wgsl`.
+/// Per-dispatch constants. Must stay in sync with `GpuStepUniforms` in `shaders/step.wgsl`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct GpuStepUniforms {

@@ -1,4 +1,5 @@
-//! WGSL assembly: a prelude generated from Rust constants, then `common.wgsl`, the model file(s)
+//! WGSL assembly: a prelude generated from Rust constants, then `common.wgsl`, the kernel's
+//! bindings and entry points (`step.wgsl` or `mc.wgsl`), the model file(s), the environment hooks
 //! and `integrate.wgsl`. Constants flow from Rust to WGSL only.
 
 use crate::lane;
@@ -7,13 +8,15 @@ use crate::model::ModelKind;
 /// Invocations per workgroup of every kernel.
 pub const WORKGROUP_SIZE: u32 = 64;
 
-const COMMON: &str = include_str!("../../../shaders/common.wgsl");
-const PARAMS_A: &str = include_str!("../../../shaders/params_a.wgsl");
-const STATE12: &str = include_str!("../../../shaders/state12.wgsl");
-const MODEL_A: &str = include_str!("../../../shaders/model_a.wgsl");
-const MODEL_B: &str = include_str!("../../../shaders/model_b.wgsl");
-const MODEL_Q: &str = include_str!("../../../shaders/model_q.wgsl");
-const INTEGRATE: &str = include_str!("../../../shaders/integrate.wgsl");
+pub(crate) const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+pub(crate) const PARAMS_A: &str = include_str!("../../../shaders/params_a.wgsl");
+pub(crate) const STATE12: &str = include_str!("../../../shaders/state12.wgsl");
+pub(crate) const MODEL_A: &str = include_str!("../../../shaders/model_a.wgsl");
+pub(crate) const MODEL_B: &str = include_str!("../../../shaders/model_b.wgsl");
+pub(crate) const MODEL_Q: &str = include_str!("../../../shaders/model_q.wgsl");
+pub(crate) const INTEGRATE: &str = include_str!("../../../shaders/integrate.wgsl");
+const STEP: &str = include_str!("../../../shaders/step.wgsl");
+const ENV_STILL: &str = include_str!("../../../shaders/env_still.wgsl");
 
 /// The generated prelude: workgroup size and the `sin_cos` constants of [`crate::lane`].
 pub fn prelude() -> String {
@@ -42,9 +45,11 @@ pub fn prelude() -> String {
 /// The complete WGSL module of `model` (entry points `step` and `derivatives`).
 pub fn shader_source(model: ModelKind) -> String {
     let parts: &[&str] = match model {
-        ModelKind::A => &[COMMON, STATE12, PARAMS_A, MODEL_A, INTEGRATE],
-        ModelKind::B => &[COMMON, STATE12, MODEL_B, INTEGRATE],
-        ModelKind::Q => &[COMMON, PARAMS_A, MODEL_Q, INTEGRATE],
+        ModelKind::A => &[
+            COMMON, STEP, STATE12, PARAMS_A, ENV_STILL, MODEL_A, INTEGRATE,
+        ],
+        ModelKind::B => &[COMMON, STEP, STATE12, MODEL_B, INTEGRATE],
+        ModelKind::Q => &[COMMON, STEP, PARAMS_A, ENV_STILL, MODEL_Q, INTEGRATE],
     };
     let mut s = prelude();
     for p in parts {

@@ -1,0 +1,113 @@
+// Cascaded PID for the "+" layout: transcription of `control::twin` (src/control.rs), same names,
+// same order of operations. Constants come from `McUniforms` (mc.wgsl), which holds the fields of
+// `control::twin::ControlParams`.
+
+struct ControlState {
+    vel_int: vec3<f32>,
+    rate_int: vec3<f32>,
+}
+
+struct PidOut {
+    w: vec4<f32>,
+    st: ControlState,
+}
+
+fn min_l(a: f32, b: f32) -> f32 {
+    return select(a, b, a >= b);
+}
+
+fn max_l(a: f32, b: f32) -> f32 {
+    return select(b, a, a >= b);
+}
+
+fn clamp_l(x: f32, lo: f32, hi: f32) -> f32 {
+    return min_l(max_l(x, lo), hi);
+}
+
+fn dot3(a: vec3<f32>, b: vec3<f32>) -> f32 {
+    return a.x * b.x + a.y * b.y + a.z * b.z;
+}
+
+fn cross3(a: vec3<f32>, b: vec3<f32>) -> vec3<f32> {
+    return vec3<f32>(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
+}
+
+fn clamp_norm(v: vec3<f32>, max_n: f32) -> vec3<f32> {
+    let n = sqrt(dot3(v, v));
+    let over = !(max_n >= n);
+    let s = select(1.0, max_n / select(1.0, n, over), over);
+    return v * s;
+}
+
+fn clamp_each(v: vec3<f32>, lim: f32) -> vec3<f32> {
+    return vec3<f32>(clamp_l(v.x, -lim, lim), clamp_l(v.y, -lim, lim), clamp_l(v.z, -lim, lim));
+}
+
+fn integrate_clamped(int_: vec3<f32>, e: vec3<f32>, h: f32, lim: f32) -> vec3<f32> {
+    return clamp_each(vec3<f32>(int_.x + e.x * h, int_.y + e.y * h, int_.z + e.z * h), lim);
+}
+
+// `r` holds the columns [b1, b2, b3] of the body -> inertial rotation.
+fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: vec3<f32>, psi_ref: f32, st_in: ControlState, h: f32) -> PidOut {
+    var st = st_in;
+    let v_sp = clamp_norm((p_ref - p) * u.position_p, u.max_velocity);
+    let e_v = v_sp - v;
+    st.vel_int = integrate_clamped(st.vel_int, e_v, h, u.integral_limit);
+    let a_sp = vec3<f32>(
+        e_v.x * u.velocity_p + st.vel_int.x * u.velocity_i,
+        e_v.y * u.velocity_p + st.vel_int.y * u.velocity_i,
+        e_v.z * u.velocity_p + st.vel_int.z * u.velocity_i,
+    );
+    var f = vec3<f32>(-a_sp.x, -a_sp.y, u.ctrl_g - a_sp.z);
+    f.z = max_l(f.z, 0.1 * u.ctrl_g);
+    let horiz = sqrt(f.x * f.x + f.y * f.y);
+    let horiz_max = f.z * u.tan_max_tilt;
+    let over = !(horiz_max >= horiz);
+    let s = select(1.0, horiz_max / select(1.0, horiz, over), over);
+    f.x = f.x * s;
+    f.y = f.y * s;
+    let b3 = f * (1.0 / sqrt(dot3(f, f)));
+    let sc = sin_cos(psi_ref);
+    let xc = vec3<f32>(sc.y, sc.x, 0.0);
+    let b2u = cross3(b3, xc);
+    let b2 = b2u * (1.0 / sqrt(dot3(b2u, b2u)));
+    let b1 = cross3(b2, b3);
+    let e_r = vec3<f32>(
+        (dot3(b3, r[1]) - dot3(r[2], b2)) * 0.5,
+        (dot3(b1, r[2]) - dot3(r[0], b3)) * 0.5,
+        (dot3(b2, r[0]) - dot3(r[1], b1)) * 0.5,
+    );
+    let w_sp = clamp_norm(e_r * -u.attitude_p, u.max_rate);
+    let e_w = w_sp - w;
+    st.rate_int = integrate_clamped(st.rate_int, e_w, h, u.integral_limit);
+    let alpha = vec3<f32>(
+        e_w.x * u.rate_p + st.rate_int.x * u.rate_i,
+        e_w.y * u.rate_p + st.rate_int.y * u.rate_i,
+        e_w.z * u.rate_p + st.rate_int.z * u.rate_i,
+    );
+    let inertia = u.inertia.xyz;
+    let iw = vec3<f32>(inertia.x * w.x, inertia.y * w.y, inertia.z * w.z);
+    let gyro = cross3(w, iw);
+    let tau = vec3<f32>(inertia.x * alpha.x + gyro.x, inertia.y * alpha.y + gyro.y, inertia.z * alpha.z + gyro.z);
+    let thrust = u.ctrl_m * dot3(f, r[2]);
+    return PidOut(mix_motors(thrust, tau), st);
+}
+
+// "+" mixer (`mix` in the twin; WGSL has a builtin of that name).
+fn mix_motors(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
+    let half = 0.5;
+    let s13 = (thrust + tau.z / u.ctrl_kq) * half;
+    let s24 = (thrust - tau.z / u.ctrl_kq) * half;
+    let f = vec4<f32>(
+        (s13 + tau.y / u.ctrl_l) * half,
+        (s24 + tau.x / u.ctrl_l) * half,
+        (s13 - tau.y / u.ctrl_l) * half,
+        (s24 - tau.x / u.ctrl_l) * half,
+    );
+    return vec4<f32>(
+        sqrt(clamp_l(f.x / u.ctrl_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.y / u.ctrl_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.z / u.ctrl_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.w / u.ctrl_c_t, u.w2_min, u.w2_max)),
+    );
+}

@@ -1,0 +1,265 @@
+// Bindings and entry point of the Monte Carlo kernel: transcription of the lane-group loop of
+// `mc::cpu` (src/mc/cpu.rs), step for step (see the module documentation of src/mc/mod.rs).
+// Assembled after common.wgsl and before the model, mc_env.wgsl, integrate.wgsl, control.wgsl
+// and mc_model_*.wgsl.
+
+// Must stay in sync with `McUniforms` in src/mc/gpu.rs (checked by a naga reflection test).
+struct McUniforms {
+    count: u32,
+    stride: u32,
+    step_begin: u32,
+    step_end: u32,
+    // Physics steps per control period.
+    per: u32,
+    // TASK_* below.
+    task: u32,
+    n_points: u32,
+    switch_step: u32,
+    has_gust: u32,
+    n_segments: u32,
+    _pad0: u32,
+    _pad1: u32,
+    dt: f32,
+    h: f32,
+    motor_alpha: f32,
+    radius: f32,
+    yaw: f32,
+    gust_a: f32,
+    gust_b: f32,
+    gust_sigma: f32,
+    ground_altitude: f32,
+    cos_max_tilt: f32,
+    max_position_error: f32,
+    w_min: f32,
+    w_max: f32,
+    ctrl_m: f32,
+    ctrl_g: f32,
+    ctrl_l: f32,
+    ctrl_c_t: f32,
+    ctrl_kq: f32,
+    w2_min: f32,
+    w2_max: f32,
+    position_p: f32,
+    velocity_p: f32,
+    velocity_i: f32,
+    attitude_p: f32,
+    rate_p: f32,
+    rate_i: f32,
+    max_velocity: f32,
+    tan_max_tilt: f32,
+    max_rate: f32,
+    integral_limit: f32,
+    _pad2: f32,
+    _pad3: f32,
+    wind: vec4<f32>,
+    inertia: vec4<f32>,
+    points: array<vec4<f32>, 16>,
+    segments: array<vec4<f32>, 16>,
+    segment_steps: array<vec4<u32>, 4>,
+}
+
+const TASK_HOVER: u32 = 0u;
+const TASK_WAYPOINTS: u32 = 1u;
+const TASK_STEP: u32 = 2u;
+const TASK_OPEN_LOOP: u32 = 3u;
+
+// Binding numbers: MC_BINDINGS in src/mc/gpu.rs.
+@group(0) @binding(0) var<uniform> u: McUniforms;
+// Columns: the model state (N), then DYN_* offsets from N.
+@group(0) @binding(1) var<storage, read_write> state: array<f32>;
+// Columns: the 14 model parameters, c_T factors (4), c_Q factors (4), loss fraction.
+@group(0) @binding(2) var<storage, read> params: array<f32>;
+// Columns: status, event step, waypoint index.
+@group(0) @binding(3) var<storage, read_write> flags: array<u32>;
+// Columns: failure rotor, failure step, loss rotor, loss step, stuck rotor, stuck step, gust key.
+@group(0) @binding(4) var<storage, read> faults: array<u32>;
+
+// Offsets of the engine's own columns after the model state, in `state`.
+const DYN_W_ACT: u32 = 0u;
+const DYN_W_CMD: u32 = 4u;
+const DYN_VEL_INT: u32 = 8u;
+const DYN_RATE_INT: u32 = 11u;
+const DYN_GUST: u32 = 14u;
+const DYN_P_REF: u32 = 17u;
+const DYN_SUM_SQ: u32 = 20u;
+const DYN_MAX_E: u32 = 21u;
+const DYN_MIN_COS: u32 = 22u;
+
+fn col(c: u32, i: u32) -> f32 {
+    return state[c * u.stride + i];
+}
+
+fn load4(c: u32, i: u32) -> vec4<f32> {
+    return vec4<f32>(col(c, i), col(c + 1u, i), col(c + 2u, i), col(c + 3u, i));
+}
+
+fn store4(c: u32, i: u32, v: vec4<f32>) {
+    let n = u.stride;
+    state[c * n + i] = v.x;
+    state[(c + 1u) * n + i] = v.y;
+    state[(c + 2u) * n + i] = v.z;
+    state[(c + 3u) * n + i] = v.w;
+}
+
+fn pcol(c: u32, i: u32) -> f32 {
+    return params[c * u.stride + i];
+}
+
+// Twin of `rng::pcg_hash`.
+fn pcg_hash(x: u32) -> u32 {
+    let s = x * 747796405u + 2891336453u;
+    let word = ((s >> ((s >> 28u) + 4u)) ^ s) * 277803737u;
+    return (word >> 22u) ^ word;
+}
+
+// Twin of `rng::normal_keyed_f32`.
+fn normal_keyed(key: u32, c: u32) -> f32 {
+    let d0 = pcg_hash(key ^ pcg_hash(2u * c));
+    let d1 = pcg_hash(key ^ pcg_hash(2u * c + 1u));
+    let s = (d0 & 0xffffu) + (d0 >> 16u) + (d1 & 0xffffu) + (d1 >> 16u);
+    return (f32(s) * (1.0 / 65536.0) - 2.0) * SQRT_3;
+}
+
+fn schedule_at(s: u32) -> vec4<f32> {
+    var w = vec4<f32>(0.0);
+    for (var k = 0u; k < u.n_segments; k++) {
+        if (u.segment_steps[k / 4u][k % 4u] <= s) {
+            w = u.segments[k];
+        }
+    }
+    return w;
+}
+
+@compute @workgroup_size(WORKGROUP_SIZE)
+fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = drone_index(gid, nwg);
+    if (i >= u.count) {
+        return;
+    }
+    let n = u.stride;
+    if (flags[i] != STATUS_ACTIVE) {
+        return;
+    }
+    var wp = flags[2u * n + i];
+    var x = load_state(i);
+    let p = load_params(i);
+    let o = N_STATE;
+    var w_act = load4(o + DYN_W_ACT, i);
+    var w_cmd = load4(o + DYN_W_CMD, i);
+    var ctrl = ControlState(
+        vec3<f32>(col(o + DYN_VEL_INT, i), col(o + DYN_VEL_INT + 1u, i), col(o + DYN_VEL_INT + 2u, i)),
+        vec3<f32>(col(o + DYN_RATE_INT, i), col(o + DYN_RATE_INT + 1u, i), col(o + DYN_RATE_INT + 2u, i)),
+    );
+    var gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
+    var p_ref = vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i));
+    var sum_sq = col(o + DYN_SUM_SQ, i);
+    var max_e = col(o + DYN_MAX_E, i);
+    var min_cos = col(o + DYN_MIN_COS, i);
+    let kt0 = vec4<f32>(pcol(14u, i), pcol(15u, i), pcol(16u, i), pcol(17u, i));
+    let kq0 = vec4<f32>(pcol(18u, i), pcol(19u, i), pcol(20u, i), pcol(21u, i));
+    let loss_fraction = pcol(22u, i);
+    let fail_rotor = faults[i];
+    let fail_step = faults[n + i];
+    let loss_rotor = faults[2u * n + i];
+    let loss_step = faults[3u * n + i];
+    let stuck_rotor = faults[4u * n + i];
+    let stuck_step = faults[5u * n + i];
+    let gust_key = faults[6u * n + i];
+    var status = STATUS_ACTIVE;
+    var ev_step = 0u;
+    for (var s = u.step_begin; s < u.step_end; s++) {
+        if (s % u.per == 0u) {
+            let tick = s / u.per;
+            if (u.has_gust != 0u) {
+                for (var c = 0u; c < 3u; c++) {
+                    let nz = normal_keyed(gust_key, 3u * tick + c);
+                    gust[c] = select(u.gust_a * gust[c] + u.gust_b * nz, u.gust_sigma * nz, tick == 0u);
+                }
+            }
+            if (u.task == TASK_OPEN_LOOP) {
+                let sw = schedule_at(s);
+                w_cmd = vec4<f32>(
+                    select(select(u.w_min, sw.x, sw.x >= u.w_min), u.w_max, sw.x >= u.w_max),
+                    select(select(u.w_min, sw.y, sw.y >= u.w_min), u.w_max, sw.y >= u.w_max),
+                    select(select(u.w_min, sw.z, sw.z >= u.w_min), u.w_max, sw.z >= u.w_max),
+                    select(select(u.w_min, sw.w, sw.w >= u.w_min), u.w_max, sw.w >= u.w_max),
+                );
+            } else {
+                let pos = x.b0;
+                if (u.task == TASK_WAYPOINTS) {
+                    let q = u.points[wp].xyz;
+                    let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
+                    let dist = sqrt(dd.x * dd.x + dd.y * dd.y + dd.z * dd.z);
+                    if (wp + 1u < u.n_points && dist < u.radius) {
+                        wp = wp + 1u;
+                    }
+                    p_ref = u.points[wp].xyz;
+                } else {
+                    let k = select(0u, 1u, u.task == TASK_STEP && s >= u.switch_step);
+                    p_ref = u.points[k].xyz;
+                }
+                let po = pid_control(pos, x.b1, rotation(x), x.b3, p_ref, u.yaw, ctrl, u.h);
+                ctrl = po.st;
+                w_cmd = po.w;
+            }
+            if (s == 0u) {
+                w_act = w_cmd;
+            }
+        }
+        var kt = kt0;
+        var kq = kq0;
+        var lag = vec4<f32>(u.motor_alpha);
+        if (s >= fail_step) {
+            kt[fail_rotor] = kt[fail_rotor] * 0.0;
+            kq[fail_rotor] = kq[fail_rotor] * 0.0;
+        }
+        if (s >= loss_step) {
+            kt[loss_rotor] = kt[loss_rotor] * loss_fraction;
+            kq[loss_rotor] = kq[loss_rotor] * loss_fraction;
+        }
+        if (s >= stuck_step) {
+            lag[stuck_rotor] = 0.0;
+        }
+        w_act = w_act + lag * (w_cmd - w_act);
+        env = McEnv(kt, kq, u.wind.xyz + gust);
+        let nx = integrate(x, w_act, p, u.dt);
+        if (!all_finite(nx)) {
+            status = STATUS_DIVERGED;
+            ev_step = s + 1u;
+            break;
+        }
+        x = nx;
+        let d3 = x.b0 - p_ref;
+        let e = sqrt(d3.x * d3.x + d3.y * d3.y + d3.z * d3.z);
+        let ct = cos_tilt(x);
+        sum_sq = sum_sq + e * e;
+        max_e = select(max_e, e, e >= max_e);
+        min_cos = select(min_cos, ct, min_cos >= ct);
+        if (!(-x.b0.z >= u.ground_altitude)) {
+            status = STATUS_GROUND;
+        } else if (!(ct >= u.cos_max_tilt)) {
+            status = STATUS_TILT;
+        } else if (!(u.max_position_error >= e)) {
+            status = STATUS_POSITION_ERROR;
+        }
+        if (status != STATUS_ACTIVE) {
+            ev_step = s + 1u;
+            break;
+        }
+    }
+    store_state(i, x);
+    store4(o + DYN_W_ACT, i, w_act);
+    store4(o + DYN_W_CMD, i, w_cmd);
+    store3(o + DYN_VEL_INT, i, ctrl.vel_int);
+    store3(o + DYN_RATE_INT, i, ctrl.rate_int);
+    store3(o + DYN_GUST, i, gust);
+    store3(o + DYN_P_REF, i, p_ref);
+    state[(o + DYN_SUM_SQ) * n + i] = sum_sq;
+    state[(o + DYN_MAX_E) * n + i] = max_e;
+    state[(o + DYN_MIN_COS) * n + i] = min_cos;
+    flags[2u * n + i] = wp;
+    if (status != STATUS_ACTIVE) {
+        flags[i] = status;
+        flags[n + i] = ev_step;
+    }
+}

@@ -1,0 +1,420 @@
+//! f32 twin of the Monte Carlo engine over SIMD lanes ([`crate::lane::Lane`]): one lane group of
+//! drones is simulated from the first step to the last in registers, rayon spreads the groups
+//! over the cores. Same steps, names and order of operations as [`super::reference`];
+//! `shaders/mc.wgsl` transcribes it.
+
+use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, NEVER, Plan};
+use crate::backend::cpu::Wide;
+use crate::control::twin::{ControlParams, ControlState, pid_control, rotation_from_quaternion};
+use crate::error::Result;
+use crate::integrator::Integrator;
+use crate::integrator::twin::{Euler, Rk4, Scheme, SemiImplicitEuler};
+use crate::lane::{Lane, sin_cos};
+use crate::model::ModelKind;
+use crate::model::Twin;
+use crate::model::a::twin::{Env, ParamsA, params};
+use crate::rng;
+use crate::scenario::TaskKind;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+type V3<R> = [R; 3];
+
+/// The environment of one step: rotor factors and the wind on the airspeed.
+#[derive(Clone, Copy, Debug)]
+pub struct McEnv<R> {
+    /// Thrust factor per rotor.
+    pub kt: [R; 4],
+    /// Torque factor per rotor.
+    pub kq: [R; 4],
+    /// Wind plus gust [m/s].
+    pub wind: V3<R>,
+}
+
+impl<R: Lane> Env<R> for McEnv<R> {
+    #[inline(always)]
+    fn rotors(&self, f: [R; 4], t: [R; 4]) -> ([R; 4], [R; 4]) {
+        (
+            core::array::from_fn(|k| f[k] * self.kt[k]),
+            core::array::from_fn(|k| t[k] * self.kq[k]),
+        )
+    }
+    #[inline(always)]
+    fn torque(&self, tau: [R; 3]) -> [R; 3] {
+        tau
+    }
+    #[inline(always)]
+    fn airspeed(&self, v: [R; 3]) -> [R; 3] {
+        [
+            v[0] - self.wind[0],
+            v[1] - self.wind[1],
+            v[2] - self.wind[2],
+        ]
+    }
+    #[inline(always)]
+    fn accel(&self, a: [R; 3], _p: &ParamsA<R>) -> [R; 3] {
+        a
+    }
+}
+
+/// A model as the engine needs it.
+pub trait McTwin<const N: usize>: Twin<N, Params<Wide> = (ParamsA<Wide>, McEnv<Wide>)> {
+    /// Body -> inertial rotation as columns `[b1, b2, b3]`.
+    fn rotation<R: Lane>(x: &[R; N]) -> [V3<R>; 3];
+    /// Cosine of the tilt.
+    fn cos_tilt<R: Lane>(x: &[R; N]) -> R;
+}
+
+/// Model A in the engine.
+pub struct McA;
+/// Model Q in the engine.
+pub struct McQ;
+
+impl Twin<12> for McA {
+    type Params<R: Lane> = (ParamsA<R>, McEnv<R>);
+    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
+        still(p)
+    }
+    #[inline(always)]
+    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
+        crate::model::a::twin::derivative_env(x, u, &p.0, &p.1)
+    }
+    const CONFIG: [bool; 12] = <crate::model::a::ModelA as Twin<12>>::CONFIG;
+}
+
+impl Twin<13> for McQ {
+    type Params<R: Lane> = (ParamsA<R>, McEnv<R>);
+    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
+        still(p)
+    }
+    #[inline(always)]
+    fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &Self::Params<R>) -> [R; 13] {
+        crate::model::q::twin::derivative_env(x, u, &p.0, &p.1)
+    }
+    #[inline(always)]
+    fn post_step<R: Lane>(x: &mut [R; 13]) {
+        crate::model::q::twin::normalize_attitude(x);
+    }
+    const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Twin<13>>::CONFIG;
+}
+
+/// Parameters from the 14 model columns with nominal rotors in still air.
+fn still<R: Lane>(p: &[R]) -> (ParamsA<R>, McEnv<R>) {
+    (
+        params(p),
+        McEnv {
+            kt: [R::splat(1.0); 4],
+            kq: [R::splat(1.0); 4],
+            wind: [R::splat(0.0); 3],
+        },
+    )
+}
+
+/// Columns `[b1, b2, b3]` of `Rz(psi) Ry(theta) Rx(phi)`.
+#[inline(always)]
+pub fn rotation_from_euler<R: Lane>(phi: R, theta: R, psi: R) -> [V3<R>; 3] {
+    let (sph, cph) = sin_cos(phi);
+    let (sth, cth) = sin_cos(theta);
+    let (sps, cps) = sin_cos(psi);
+    [
+        [cth * cps, cth * sps, -sth],
+        [
+            sph * sth * cps - cph * sps,
+            sph * sth * sps + cph * cps,
+            sph * cth,
+        ],
+        [
+            cph * sth * cps + sph * sps,
+            cph * sth * sps - sph * cps,
+            cph * cth,
+        ],
+    ]
+}
+
+impl McTwin<12> for McA {
+    #[inline(always)]
+    fn rotation<R: Lane>(x: &[R; 12]) -> [V3<R>; 3] {
+        rotation_from_euler(x[6], x[7], x[8])
+    }
+    #[inline(always)]
+    fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
+        let (_, cph) = sin_cos(x[6]);
+        let (_, cth) = sin_cos(x[7]);
+        cph * cth
+    }
+}
+
+impl McTwin<13> for McQ {
+    #[inline(always)]
+    fn rotation<R: Lane>(x: &[R; 13]) -> [V3<R>; 3] {
+        rotation_from_quaternion([x[6], x[7], x[8], x[9]])
+    }
+    #[inline(always)]
+    fn cos_tilt<R: Lane>(x: &[R; 13]) -> R {
+        R::splat(1.0) - R::splat(2.0) * (x[6] * x[6] + x[7] * x[7])
+    }
+}
+
+const W: usize = Wide::WIDTH;
+
+/// One lane value from per-lane f32 values.
+#[inline(always)]
+fn gather(f: impl Fn(usize) -> f32) -> Wide {
+    let a: [f32; W] = core::array::from_fn(f);
+    Wide::load(&a)
+}
+
+#[inline(always)]
+fn lanes(v: Wide) -> [f32; W] {
+    let mut a = [0.0; W];
+    v.store(&mut a);
+    a
+}
+
+/// Thrust/torque factors and motor lag factors of each lane at step `s`.
+fn faults_at(plan: &Plan, d: &[&DroneSetup; W], s: u32) -> ([Wide; 4], [Wide; 4], [Wide; 4]) {
+    let mut kt = [[0f32; W]; 4];
+    let mut kq = [[0f32; W]; 4];
+    let mut lag = [[0f32; W]; 4];
+    for (l, d) in d.iter().enumerate() {
+        let (t, q, stuck) = super::reference::fault_factors_f32(d, s);
+        for r in 0..4 {
+            kt[r][l] = t[r];
+            kq[r][l] = q[r];
+            lag[r][l] = if stuck[r] {
+                0.0
+            } else {
+                plan.motor_alpha as f32
+            };
+        }
+    }
+    (
+        kt.map(|a| Wide::load(&a)),
+        kq.map(|a| Wide::load(&a)),
+        lag.map(|a| Wide::load(&a)),
+    )
+}
+
+/// First fault step after `s` over the lanes.
+fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
+    d.iter()
+        .flat_map(|d| [d.failure.step, d.loss.step, d.stuck.step])
+        .filter(|&t| t > s)
+        .min()
+        .unwrap_or(NEVER)
+}
+
+fn group<const N: usize, M: McTwin<N>, S: Scheme>(
+    plan: &Plan,
+    ctrl_params: Option<&ControlParams<Wide>>,
+    d: &[&DroneSetup; W],
+    live: usize,
+) -> Vec<DroneOutcome> {
+    let x0: Vec<Vec<f64>> = d.iter().map(|d| d.initial_state(plan.model)).collect();
+    let mut x: [Wide; N] = core::array::from_fn(|c| gather(|l| x0[l][c] as f32));
+    let pa = d.map(|d| d.params.to_array());
+    let pcols: [Wide; 14] = core::array::from_fn(|c| gather(|l| pa[l][c] as f32));
+    let p = params(&pcols);
+    let splat = |v: f64| Wide::splat(v as f32);
+    let dt = splat(plan.dt);
+    let h = splat(plan.h);
+    let wind0 = plan.wind.map(splat);
+    let (w_min, w_max) = (splat(plan.w_min), splat(plan.w_max));
+    let mut ctrl = ControlState::<Wide>::default();
+    let mut gust = [Wide::splat(0.0); 3];
+    let mut w_cmd = [Wide::splat(0.0); 4];
+    let mut w_act = [Wide::splat(0.0); 4];
+    let mut wp = [0usize; W];
+    let mut p_ref = [x[0], x[1], x[2]];
+    let (mut kt, mut kq, mut lag) = faults_at(plan, d, 0);
+    let mut next = next_fault(d, 0);
+    let mut status = [McStatus::Success; W];
+    let mut event = [plan.steps; W];
+    let mut active = gather(|l| if l < live { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
+    let mut sum_sq = Wide::splat(0.0);
+    let mut max_e = Wide::splat(0.0);
+    let mut min_cos = M::cos_tilt(&x);
+    let zero = Wide::splat(0.0);
+    for s in 0..plan.steps {
+        if s % plan.per == 0 {
+            let tick = s / plan.per;
+            if let Some((a, b, sigma)) = plan.gust {
+                for (c, g) in gust.iter_mut().enumerate() {
+                    let n = gather(|l| rng::normal_keyed_f32(d[l].gust_key, 3 * tick + c as u32));
+                    *g = if tick == 0 {
+                        splat(sigma) * n
+                    } else {
+                        splat(a) * *g + splat(b) * n
+                    };
+                }
+            }
+            w_cmd = match &plan.law {
+                ControlLaw::Pid {
+                    task,
+                    points,
+                    switch_step,
+                    radius,
+                    yaw,
+                    ..
+                } => {
+                    let c = ctrl_params.expect("built for a pid law");
+                    let pos = [x[0], x[1], x[2]];
+                    p_ref = if *task == TaskKind::Waypoints {
+                        let px = pos.map(lanes);
+                        for (l, k) in wp.iter_mut().enumerate() {
+                            let q = points[*k];
+                            let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
+                            let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
+                            if *k + 1 < points.len() && dist < *radius as f32 {
+                                *k += 1;
+                            }
+                        }
+                        core::array::from_fn(|j| gather(|l| points[wp[l]][j] as f32))
+                    } else {
+                        let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
+                        points[k].map(splat)
+                    };
+                    let v = [x[3], x[4], x[5]];
+                    let w = [x[N - 3], x[N - 2], x[N - 1]];
+                    pid_control(
+                        pos,
+                        v,
+                        M::rotation(&x),
+                        w,
+                        p_ref,
+                        splat(*yaw),
+                        c,
+                        &mut ctrl,
+                        h,
+                    )
+                }
+                ControlLaw::OpenLoop { segments } => super::reference::schedule_at(segments, s)
+                    .map(|u| {
+                        let u = splat(u);
+                        Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min))
+                    }),
+            };
+            if s == 0 {
+                w_act = w_cmd;
+            }
+        }
+        if s >= next {
+            (kt, kq, lag) = faults_at(plan, d, s);
+            next = next_fault(d, s);
+        }
+        for r in 0..4 {
+            w_act[r] = w_act[r] + lag[r] * (w_cmd[r] - w_act[r]);
+        }
+        let env = McEnv {
+            kt,
+            kq,
+            wind: [wind0[0] + gust[0], wind0[1] + gust[1], wind0[2] + gust[2]],
+        };
+        let nx = S::step::<Wide, N, M>(&x, &w_act, &(p, env), dt);
+        let fin = nx
+            .iter()
+            .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
+        let d3 = [nx[0] - p_ref[0], nx[1] - p_ref[1], nx[2] - p_ref[2]];
+        let e = (d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2]).sqrt();
+        let cos_tilt = M::cos_tilt(&nx);
+        let ok = Wide::and(active, fin);
+        for c in 0..N {
+            x[c] = Wide::select(ok, nx[c], x[c]);
+        }
+        sum_sq += Wide::select(ok, e * e, zero);
+        max_e = Wide::select(Wide::and(ok, e.ge(max_e)), e, max_e);
+        min_cos = Wide::select(Wide::and(ok, min_cos.ge(cos_tilt)), cos_tilt, min_cos);
+        let ground = Wide::not((-nx[2]).ge(splat(plan.ground_altitude)));
+        let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
+        let perr = Wide::not(splat(plan.max_position_error).ge(e));
+        let ev = Wide::and(
+            active,
+            Wide::or(Wide::not(fin), Wide::or(ground, Wide::or(tilt, perr))),
+        );
+        if Wide::any(ev) {
+            for l in 0..W {
+                if !Wide::mask_lane(ev, l) {
+                    continue;
+                }
+                status[l] = if !Wide::mask_lane(fin, l) {
+                    McStatus::Diverged
+                } else if Wide::mask_lane(ground, l) {
+                    McStatus::Ground
+                } else if Wide::mask_lane(tilt, l) {
+                    McStatus::Tilt
+                } else {
+                    McStatus::PositionError
+                };
+                event[l] = s + 1;
+            }
+            active = Wide::and(active, Wide::not(ev));
+            if !Wide::any(active) {
+                break;
+            }
+        }
+    }
+    let xs = x.map(lanes);
+    let (sum_sq, max_e, min_cos) = (lanes(sum_sq), lanes(max_e), lanes(min_cos));
+    (0..live)
+        .map(|l| DroneOutcome {
+            index: d[l].index,
+            status: status[l],
+            event_step: event[l],
+            sum_sq_error: sum_sq[l] as f64,
+            samples: super::samples(status[l], event[l]),
+            max_error: max_e[l] as f64,
+            min_cos_tilt: min_cos[l] as f64,
+            state: (0..N).map(|c| xs[c][l] as f64).collect(),
+        })
+        .collect()
+}
+
+fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DroneOutcome>> {
+    let ctrl = match &plan.law {
+        ControlLaw::Pid { vehicle, gains, .. } => Some(ControlParams::new(vehicle, gains)),
+        ControlLaw::OpenLoop { .. } => None,
+    };
+    let n = range.end - range.start;
+    let groups = n.div_ceil(W as u64);
+    let done = AtomicU64::new(0);
+    let parts: Vec<Vec<DroneOutcome>> = (0..groups)
+        .into_par_iter()
+        .map(|g| {
+            let first = range.start + g * W as u64;
+            let live = (range.end - first).min(W as u64) as usize;
+            let setups: Vec<DroneSetup> = (0..live)
+                .map(|l| plan.setup(first + l as u64))
+                .collect::<Result<_>>()?;
+            // Idle lanes repeat the last drone and are inactive from the start.
+            let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
+            let out = group::<N, M, S>(plan, ctrl.as_ref(), &d, live);
+            progress(done.fetch_add(live as u64, Ordering::Relaxed) + live as u64);
+            Ok(out)
+        })
+        .collect::<Result<_>>()?;
+    Ok(parts.into_iter().flatten().collect())
+}
+
+/// Simulates drones `range` (global indices) in index order.
+pub fn run(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DroneOutcome>> {
+    match (plan.model, plan.integrator) {
+        (ModelKind::Q, Integrator::Rk4) => run_with::<13, McQ, Rk4>(plan, range, progress),
+        (ModelKind::Q, Integrator::Euler) => run_with::<13, McQ, Euler>(plan, range, progress),
+        (ModelKind::Q, Integrator::SemiImplicitEuler) => {
+            run_with::<13, McQ, SemiImplicitEuler>(plan, range, progress)
+        }
+        (_, Integrator::Rk4) => run_with::<12, McA, Rk4>(plan, range, progress),
+        (_, Integrator::Euler) => run_with::<12, McA, Euler>(plan, range, progress),
+        (_, Integrator::SemiImplicitEuler) => {
+            run_with::<12, McA, SemiImplicitEuler>(plan, range, progress)
+        }
+    }
+}

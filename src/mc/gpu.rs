@@ -1,0 +1,710 @@
+//! The Monte Carlo engine on a wgpu adapter: `shaders/mc.wgsl` runs every drone's closed loop
+//! (controller, motors, faults, gusts drawn in the kernel, integrator, outcome checks) for a
+//! block of steps per dispatch; drones are streamed through the device in chunks that fit its
+//! binding limits, and each chunk is read back once at the end.
+
+use super::cpu::{McA, McQ, McTwin};
+use super::{ControlLaw, DroneOutcome, DroneSetup, MAX_TABLE, McStatus, Plan};
+use crate::backend::gpu::GpuContext;
+use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE};
+use crate::error::{Error, Result};
+use crate::model::ModelKind;
+use crate::scenario::TaskKind;
+use bytemuck::{Pod, Zeroable};
+use rayon::prelude::*;
+use std::num::NonZeroU64;
+use std::time::Duration;
+
+/// Engine columns after the model state in the `state` buffer (`DYN_*` in mc.wgsl).
+pub const DYN_COLUMNS: usize = 23;
+/// Columns of the `params` buffer: 14 model parameters, 4 + 4 rotor factors, loss fraction.
+pub const PARAM_COLUMNS: usize = 23;
+/// Columns of the `flags` buffer: status, event step, waypoint index.
+pub const FLAG_COLUMNS: usize = 3;
+/// Columns of the `faults` buffer.
+pub const FAULT_COLUMNS: usize = 7;
+
+/// Binding numbers of mc.wgsl, checked by a naga test.
+pub const MC_BINDINGS: [(&str, u32); 5] = [
+    ("u", 0),
+    ("state", 1),
+    ("params", 2),
+    ("flags", 3),
+    ("faults", 4),
+];
+
+/// Most drone-steps per dispatch: bounds one dispatch to well under a second on a CPU adapter
+/// and keeps desktop GPU watchdogs quiet.
+const DRONE_STEPS_PER_DISPATCH: u64 = 1 << 26;
+
+/// Per-dispatch constants of mc.wgsl; field for field `McUniforms` there.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct McUniforms {
+    /// Drones in the chunk.
+    pub count: u32,
+    /// Column stride of the SoA buffers.
+    pub stride: u32,
+    /// First physics step of the dispatch.
+    pub step_begin: u32,
+    /// One past the last physics step.
+    pub step_end: u32,
+    /// Physics steps per control period.
+    pub per: u32,
+    /// 0 hover, 1 waypoints, 2 step, 3 open loop.
+    pub task: u32,
+    /// Setpoints in `points`.
+    pub n_points: u32,
+    /// Step task: first step with the second setpoint.
+    pub switch_step: u32,
+    /// 1 with gusts.
+    pub has_gust: u32,
+    /// Segments in `segments`.
+    pub n_segments: u32,
+    /// Padding.
+    pub _pad0: u32,
+    /// Padding.
+    pub _pad1: u32,
+    /// Physics step [s].
+    pub dt: f32,
+    /// Control period [s].
+    pub h: f32,
+    /// Motor lag factor per step.
+    pub motor_alpha: f32,
+    /// Waypoint acceptance radius [m].
+    pub radius: f32,
+    /// Yaw setpoint [rad].
+    pub yaw: f32,
+    /// Gust decay per control period.
+    pub gust_a: f32,
+    /// Gust noise gain [m/s].
+    pub gust_b: f32,
+    /// Gust standard deviation [m/s].
+    pub gust_sigma: f32,
+    /// Ground altitude [m].
+    pub ground_altitude: f32,
+    /// Cosine of the tilt limit.
+    pub cos_max_tilt: f32,
+    /// Position error limit [m].
+    pub max_position_error: f32,
+    /// Lowest motor speed [rad/s].
+    pub w_min: f32,
+    /// Highest motor speed [rad/s].
+    pub w_max: f32,
+    /// Nominal mass [kg] (controller).
+    pub ctrl_m: f32,
+    /// Gravity [m/s^2] (controller).
+    pub ctrl_g: f32,
+    /// Arm [m] (controller).
+    pub ctrl_l: f32,
+    /// Thrust coefficient (controller).
+    pub ctrl_c_t: f32,
+    /// c_Q / c_T [m] (controller).
+    pub ctrl_kq: f32,
+    /// Lowest squared motor speed.
+    pub w2_min: f32,
+    /// Highest squared motor speed.
+    pub w2_max: f32,
+    /// Gain [1/s].
+    pub position_p: f32,
+    /// Gain [1/s].
+    pub velocity_p: f32,
+    /// Gain [1/s^2].
+    pub velocity_i: f32,
+    /// Gain [1/s].
+    pub attitude_p: f32,
+    /// Gain [1/s].
+    pub rate_p: f32,
+    /// Gain [1/s^2].
+    pub rate_i: f32,
+    /// Velocity setpoint limit [m/s].
+    pub max_velocity: f32,
+    /// tan of the tilt setpoint limit.
+    pub tan_max_tilt: f32,
+    /// Rate setpoint limit [rad/s].
+    pub max_rate: f32,
+    /// Integrator clamp.
+    pub integral_limit: f32,
+    /// Padding.
+    pub _pad2: f32,
+    /// Padding.
+    pub _pad3: f32,
+    /// Wind [m/s], w unused.
+    pub wind: [f32; 4],
+    /// Nominal inertia [kg m^2] (controller), w unused.
+    pub inertia: [f32; 4],
+    /// Setpoints [m], w unused.
+    pub points: [[f32; 4]; MAX_TABLE],
+    /// Open-loop motor speeds [rad/s].
+    pub segments: [[f32; 4]; MAX_TABLE],
+    /// First step of each segment.
+    pub segment_steps: [[u32; 4]; MAX_TABLE / 4],
+}
+
+/// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
+/// struct by a naga test).
+pub const MC_UNIFORMS_FIELDS: [(&str, usize); 49] = [
+    ("count", core::mem::offset_of!(McUniforms, count)),
+    ("stride", core::mem::offset_of!(McUniforms, stride)),
+    ("step_begin", core::mem::offset_of!(McUniforms, step_begin)),
+    ("step_end", core::mem::offset_of!(McUniforms, step_end)),
+    ("per", core::mem::offset_of!(McUniforms, per)),
+    ("task", core::mem::offset_of!(McUniforms, task)),
+    ("n_points", core::mem::offset_of!(McUniforms, n_points)),
+    (
+        "switch_step",
+        core::mem::offset_of!(McUniforms, switch_step),
+    ),
+    ("has_gust", core::mem::offset_of!(McUniforms, has_gust)),
+    ("n_segments", core::mem::offset_of!(McUniforms, n_segments)),
+    ("_pad0", core::mem::offset_of!(McUniforms, _pad0)),
+    ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
+    ("dt", core::mem::offset_of!(McUniforms, dt)),
+    ("h", core::mem::offset_of!(McUniforms, h)),
+    (
+        "motor_alpha",
+        core::mem::offset_of!(McUniforms, motor_alpha),
+    ),
+    ("radius", core::mem::offset_of!(McUniforms, radius)),
+    ("yaw", core::mem::offset_of!(McUniforms, yaw)),
+    ("gust_a", core::mem::offset_of!(McUniforms, gust_a)),
+    ("gust_b", core::mem::offset_of!(McUniforms, gust_b)),
+    ("gust_sigma", core::mem::offset_of!(McUniforms, gust_sigma)),
+    (
+        "ground_altitude",
+        core::mem::offset_of!(McUniforms, ground_altitude),
+    ),
+    (
+        "cos_max_tilt",
+        core::mem::offset_of!(McUniforms, cos_max_tilt),
+    ),
+    (
+        "max_position_error",
+        core::mem::offset_of!(McUniforms, max_position_error),
+    ),
+    ("w_min", core::mem::offset_of!(McUniforms, w_min)),
+    ("w_max", core::mem::offset_of!(McUniforms, w_max)),
+    ("ctrl_m", core::mem::offset_of!(McUniforms, ctrl_m)),
+    ("ctrl_g", core::mem::offset_of!(McUniforms, ctrl_g)),
+    ("ctrl_l", core::mem::offset_of!(McUniforms, ctrl_l)),
+    ("ctrl_c_t", core::mem::offset_of!(McUniforms, ctrl_c_t)),
+    ("ctrl_kq", core::mem::offset_of!(McUniforms, ctrl_kq)),
+    ("w2_min", core::mem::offset_of!(McUniforms, w2_min)),
+    ("w2_max", core::mem::offset_of!(McUniforms, w2_max)),
+    ("position_p", core::mem::offset_of!(McUniforms, position_p)),
+    ("velocity_p", core::mem::offset_of!(McUniforms, velocity_p)),
+    ("velocity_i", core::mem::offset_of!(McUniforms, velocity_i)),
+    ("attitude_p", core::mem::offset_of!(McUniforms, attitude_p)),
+    ("rate_p", core::mem::offset_of!(McUniforms, rate_p)),
+    ("rate_i", core::mem::offset_of!(McUniforms, rate_i)),
+    (
+        "max_velocity",
+        core::mem::offset_of!(McUniforms, max_velocity),
+    ),
+    (
+        "tan_max_tilt",
+        core::mem::offset_of!(McUniforms, tan_max_tilt),
+    ),
+    ("max_rate", core::mem::offset_of!(McUniforms, max_rate)),
+    (
+        "integral_limit",
+        core::mem::offset_of!(McUniforms, integral_limit),
+    ),
+    ("_pad2", core::mem::offset_of!(McUniforms, _pad2)),
+    ("_pad3", core::mem::offset_of!(McUniforms, _pad3)),
+    ("wind", core::mem::offset_of!(McUniforms, wind)),
+    ("inertia", core::mem::offset_of!(McUniforms, inertia)),
+    ("points", core::mem::offset_of!(McUniforms, points)),
+    ("segments", core::mem::offset_of!(McUniforms, segments)),
+    (
+        "segment_steps",
+        core::mem::offset_of!(McUniforms, segment_steps),
+    ),
+];
+
+const _: () = assert!(size_of::<McUniforms>() == 784, "McUniforms size");
+const _: () = assert!(
+    core::mem::offset_of!(McUniforms, wind) == 176,
+    "vec4 members start on 16 bytes"
+);
+const _: () = assert!(
+    core::mem::offset_of!(McUniforms, points) == 208,
+    "uniform arrays start on 16 bytes"
+);
+const _: () = assert!(
+    core::mem::offset_of!(McUniforms, segment_steps) == 720,
+    "uniform arrays start on 16 bytes"
+);
+
+fn uniforms(plan: &Plan) -> McUniforms {
+    let mut u = McUniforms::zeroed();
+    let f = |v: f64| v as f32;
+    u.per = plan.per;
+    u.dt = f(plan.dt);
+    u.h = f(plan.h);
+    u.motor_alpha = f(plan.motor_alpha);
+    if let Some((a, b, sigma)) = plan.gust {
+        u.has_gust = 1;
+        u.gust_a = f(a);
+        u.gust_b = f(b);
+        u.gust_sigma = f(sigma);
+    }
+    u.ground_altitude = f(plan.ground_altitude);
+    u.cos_max_tilt = f(plan.cos_max_tilt);
+    u.max_position_error = f(plan.max_position_error);
+    u.w_min = f(plan.w_min);
+    u.w_max = f(plan.w_max);
+    u.wind = [f(plan.wind[0]), f(plan.wind[1]), f(plan.wind[2]), 0.0];
+    match &plan.law {
+        ControlLaw::Pid {
+            vehicle,
+            gains: k,
+            task,
+            points,
+            switch_step,
+            radius,
+            yaw,
+        } => {
+            // The same roundings as `control::twin::ControlParams::new`.
+            let pa = &vehicle.params;
+            u.task = match task {
+                TaskKind::Hover => 0,
+                TaskKind::Waypoints => 1,
+                TaskKind::Step => 2,
+            };
+            u.n_points = points.len() as u32;
+            for (d, p) in u.points.iter_mut().zip(points) {
+                *d = [f(p[0]), f(p[1]), f(p[2]), 0.0];
+            }
+            u.switch_step = *switch_step;
+            u.radius = f(*radius);
+            u.yaw = f(*yaw);
+            u.ctrl_m = f(pa.m);
+            u.ctrl_g = f(pa.g);
+            u.ctrl_l = f(pa.l);
+            u.ctrl_c_t = f(pa.c_t);
+            u.ctrl_kq = f(pa.c_q / pa.c_t);
+            u.w2_min = f(vehicle.w_min * vehicle.w_min);
+            u.w2_max = f(vehicle.w_max * vehicle.w_max);
+            u.inertia = [f(pa.ixx), f(pa.iyy), f(pa.izz), 0.0];
+            u.position_p = f(k.position_p);
+            u.velocity_p = f(k.velocity_p);
+            u.velocity_i = f(k.velocity_i);
+            u.attitude_p = f(k.attitude_p);
+            u.rate_p = f(k.rate_p);
+            u.rate_i = f(k.rate_i);
+            u.max_velocity = f(k.max_velocity);
+            u.tan_max_tilt = f(k.max_tilt.tan());
+            u.max_rate = f(k.max_rate);
+            u.integral_limit = f(k.integral_limit);
+        }
+        ControlLaw::OpenLoop { segments } => {
+            u.task = 3;
+            u.n_segments = segments.len() as u32;
+            for (k, (s, w)) in segments.iter().enumerate() {
+                u.segments[k] = w.map(f);
+                u.segment_steps[k / 4][k % 4] = *s;
+            }
+        }
+    }
+    u
+}
+
+/// The complete WGSL module of the Monte Carlo kernel for `model` (entry point `mc_step`).
+pub fn shader_source(model: ModelKind) -> String {
+    let consts = format!(
+        "const N_STATE: u32 = {}u;\nconst SQRT_3: f32 = {:?};\nconst STATUS_DIVERGED: u32 = {}u;\nconst STATUS_GROUND: u32 = {}u;\nconst STATUS_TILT: u32 = {}u;\nconst STATUS_POSITION_ERROR: u32 = {}u;\n",
+        model.state_dim(),
+        crate::rng::SQRT_3 as f32,
+        McStatus::Diverged as u32,
+        McStatus::Ground as u32,
+        McStatus::Tilt as u32,
+        McStatus::PositionError as u32,
+    );
+    let parts: Vec<&str> = match model {
+        ModelKind::Q => vec![
+            shaders::COMMON,
+            MC,
+            shaders::PARAMS_A,
+            MC_ENV,
+            shaders::MODEL_Q,
+            shaders::INTEGRATE,
+            CONTROL,
+            MC_MODEL_Q,
+        ],
+        _ => vec![
+            shaders::COMMON,
+            MC,
+            shaders::STATE12,
+            shaders::PARAMS_A,
+            MC_ENV,
+            shaders::MODEL_A,
+            shaders::INTEGRATE,
+            CONTROL,
+            MC_MODEL_A,
+        ],
+    };
+    let mut s = shaders::prelude();
+    s.push_str(&consts);
+    for p in parts {
+        s.push('\n');
+        s.push_str(p);
+    }
+    s
+}
+
+const MC: &str = include_str!("../../shaders/mc.wgsl");
+const MC_ENV: &str = include_str!("../../shaders/mc_env.wgsl");
+const CONTROL: &str = include_str!("../../shaders/control.wgsl");
+const MC_MODEL_A: &str = include_str!("../../shaders/mc_model_a.wgsl");
+const MC_MODEL_Q: &str = include_str!("../../shaders/mc_model_q.wgsl");
+
+/// Drones per chunk the device can hold for `model`.
+pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
+    let widest = (model.state_dim() + DYN_COLUMNS).max(PARAM_COLUMNS) as u64 * 4;
+    let binding = ctx.limits.max_storage_buffer_binding_size;
+    let buffer = ctx.limits.max_buffer_size;
+    // The staging buffer holds the state and flag columns together.
+    let staging = (model.state_dim() + DYN_COLUMNS + FLAG_COLUMNS) as u64 * 4;
+    (binding / widest)
+        .min(buffer / staging)
+        .min(u32::MAX as u64) as usize
+}
+
+fn initial_cos_tilt(model: ModelKind, x: &[f32]) -> f32 {
+    match model {
+        ModelKind::Q => McQ::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+        _ => McA::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+    }
+}
+
+struct Host {
+    state: Vec<f32>,
+    params: Vec<f32>,
+    flags: Vec<u32>,
+    faults: Vec<u32>,
+}
+
+fn host_columns(plan: &Plan, setups: &[DroneSetup]) -> Host {
+    let n = setups.len();
+    let nd = plan.model.state_dim();
+    let mut h = Host {
+        state: vec![0.0; n * (nd + DYN_COLUMNS)],
+        params: vec![0.0; n * PARAM_COLUMNS],
+        flags: vec![0; n * FLAG_COLUMNS],
+        faults: vec![0; n * FAULT_COLUMNS],
+    };
+    for (i, d) in setups.iter().enumerate() {
+        let x: Vec<f32> = d
+            .initial_state(plan.model)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        for (c, &v) in x.iter().enumerate() {
+            h.state[c * n + i] = v;
+        }
+        for (k, &v) in x.iter().take(3).enumerate() {
+            h.state[(nd + 17 + k) * n + i] = v;
+        }
+        h.state[(nd + 22) * n + i] = initial_cos_tilt(plan.model, &x);
+        let p = d.params.to_array();
+        for (c, &v) in p.iter().enumerate() {
+            h.params[c * n + i] = v as f32;
+        }
+        for r in 0..4 {
+            h.params[(14 + r) * n + i] = d.kt[r] as f32;
+            h.params[(18 + r) * n + i] = d.kq[r] as f32;
+        }
+        h.params[22 * n + i] = d.loss.fraction as f32;
+        let f = [
+            d.failure.rotor,
+            d.failure.step,
+            d.loss.rotor,
+            d.loss.step,
+            d.stuck.rotor,
+            d.stuck.step,
+            d.gust_key,
+        ];
+        for (c, v) in f.into_iter().enumerate() {
+            h.faults[c * n + i] = v;
+        }
+    }
+    h
+}
+
+/// The Monte Carlo kernel on one device: pipeline and bind group layout for one plan.
+struct Engine<'a> {
+    ctx: &'a GpuContext,
+    pipeline: wgpu::ComputePipeline,
+    bgl: wgpu::BindGroupLayout,
+}
+
+impl<'a> Engine<'a> {
+    fn new(ctx: &'a GpuContext, plan: &Plan) -> Result<Self> {
+        let dev = &ctx.device;
+        let entries: Vec<wgpu::BindGroupLayoutEntry> = MC_BINDINGS
+            .iter()
+            .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: if name == "u" {
+                    wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: NonZeroU64::new(size_of::<McUniforms>() as u64),
+                    }
+                } else {
+                    wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage {
+                            read_only: matches!(name, "params" | "faults"),
+                        },
+                        has_dynamic_offset: false,
+                        min_binding_size: NonZeroU64::new(4),
+                    }
+                },
+                count: None,
+            })
+            .collect();
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
+        let bgl = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("quadbatch:mc_bgl"),
+            entries: &entries,
+        });
+        let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("quadbatch:mc_layout"),
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
+        let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("quadbatch:mc"),
+            source: wgpu::ShaderSource::Wgsl(shader_source(plan.model).into()),
+        });
+        let constants = [("INTEGRATOR", plan.integrator.code() as f64)];
+        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("quadbatch:mc_step"),
+            layout: Some(&layout),
+            module: &module,
+            entry_point: Some("mc_step"),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &constants,
+                ..Default::default()
+            },
+            cache: None,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!("Monte Carlo pipeline: {e}")));
+        }
+        ctx.take_errors()?;
+        Ok(Engine { ctx, pipeline, bgl })
+    }
+
+    fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
+        self.ctx
+            .device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(idx),
+                timeout: Some(Duration::from_secs(600)),
+            })
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        self.ctx.take_errors()
+    }
+
+    /// Runs one chunk to the end and returns its outcomes.
+    fn chunk(
+        &self,
+        plan: &Plan,
+        setups: &[DroneSetup],
+        progress: &dyn Fn(f64),
+    ) -> Result<Vec<DroneOutcome>> {
+        use wgpu::util::DeviceExt;
+        let dev = &self.ctx.device;
+        let n = setups.len();
+        let nd = plan.model.state_dim();
+        let host = host_columns(plan, setups);
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let storage = |label: &str, bytes: &[u8], extra: wgpu::BufferUsages| {
+            dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytes,
+                usage: wgpu::BufferUsages::STORAGE | extra,
+            })
+        };
+        let src = wgpu::BufferUsages::COPY_SRC;
+        let state = storage("quadbatch:mc_state", bytemuck::cast_slice(&host.state), src);
+        let params = storage(
+            "quadbatch:mc_params",
+            bytemuck::cast_slice(&host.params),
+            wgpu::BufferUsages::empty(),
+        );
+        let flags = storage("quadbatch:mc_flags", bytemuck::cast_slice(&host.flags), src);
+        let faults = storage(
+            "quadbatch:mc_faults",
+            bytemuck::cast_slice(&host.faults),
+            wgpu::BufferUsages::empty(),
+        );
+        drop(host);
+        let ubuf = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:mc_uniforms"),
+            size: size_of::<McUniforms>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let state_bytes = (n * (nd + DYN_COLUMNS) * 4) as u64;
+        let flag_bytes = (n * FLAG_COLUMNS * 4) as u64;
+        let staging = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:mc_staging"),
+            size: state_bytes + flag_bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let resources = [&ubuf, &state, &params, &flags, &faults];
+        let entries: Vec<wgpu::BindGroupEntry> = MC_BINDINGS
+            .iter()
+            .zip(resources)
+            .map(|(&(_, binding), b)| wgpu::BindGroupEntry {
+                binding,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        let bind_group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("quadbatch:mc_bind_group"),
+            layout: &self.bgl,
+            entries: &entries,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::BatchTooLarge {
+                requested: n as u64,
+                reason: format!("device allocation failed: {e}"),
+            });
+        }
+        let mut u = uniforms(plan);
+        u.count = n as u32;
+        u.stride = n as u32;
+        let limit = self.ctx.limits.max_compute_workgroups_per_dimension;
+        let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
+        let gx = wg.min(limit);
+        let gy = wg.div_ceil(gx);
+        let block = (DRONE_STEPS_PER_DISPATCH / n as u64).clamp(1, plan.steps.max(1) as u64) as u32;
+        let mut s = 0u32;
+        let mut last = None;
+        while s < plan.steps {
+            u.step_begin = s;
+            u.step_end = s.saturating_add(block).min(plan.steps);
+            self.ctx
+                .queue
+                .write_buffer(&ubuf, 0, bytemuck::bytes_of(&u));
+            let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("quadbatch:mc"),
+            });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("quadbatch:mc_step"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(&self.pipeline);
+                pass.set_bind_group(0, &bind_group, &[]);
+                pass.dispatch_workgroups(gx, gy, 1);
+            }
+            let idx = self.ctx.queue.submit([enc.finish()]);
+            // Wait on the previous dispatch: one in flight while the next is recorded.
+            if let Some(prev) = last.replace(idx) {
+                self.wait(prev)?;
+                progress(s as f64 / plan.steps as f64);
+            }
+            s = u.step_end;
+        }
+        let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("quadbatch:mc_readback"),
+        });
+        enc.copy_buffer_to_buffer(&state, 0, &staging, 0, state_bytes);
+        enc.copy_buffer_to_buffer(&flags, 0, &staging, state_bytes, flag_bytes);
+        let idx = self.ctx.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait(idx)?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
+        let (st, fl): (Vec<f32>, Vec<u32>) = {
+            let view = staging
+                .get_mapped_range(..)
+                .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+            let sb = state_bytes as usize;
+            (
+                bytemuck::allocation::pod_collect_to_vec(&view[..sb]),
+                bytemuck::allocation::pod_collect_to_vec(&view[sb..]),
+            )
+        };
+        staging.unmap();
+        progress(1.0);
+        (0..n)
+            .map(|i| {
+                let code = fl[i];
+                let status = McStatus::from_code(code)?;
+                let event_step = if status == McStatus::Success {
+                    plan.steps
+                } else {
+                    fl[n + i]
+                };
+                let c = |k: usize| st[k * n + i];
+                Ok(DroneOutcome {
+                    index: setups[i].index,
+                    status,
+                    event_step,
+                    sum_sq_error: c(nd + 20) as f64,
+                    samples: super::samples(status, event_step),
+                    max_error: c(nd + 21) as f64,
+                    min_cos_tilt: c(nd + 22) as f64,
+                    state: (0..nd).map(|k| c(k) as f64).collect(),
+                })
+            })
+            .collect()
+    }
+}
+
+/// Simulates drones `range` on the GPU, in chunks of at most `max_chunk` drones (the device's
+/// capacity when `None`).
+pub fn run_chunked(
+    ctx: &GpuContext,
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    max_chunk: Option<usize>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DroneOutcome>> {
+    let engine = Engine::new(ctx, plan)?;
+    let cap = chunk_capacity(ctx, plan.model);
+    if cap == 0 {
+        return Err(Error::BatchTooLarge {
+            requested: range.end - range.start,
+            reason: "the device cannot bind one drone's columns".into(),
+        });
+    }
+    let cap = max_chunk.map_or(cap, |m| m.clamp(1, cap)) as u64;
+    let total = range.end - range.start;
+    let mut out = Vec::with_capacity(total as usize);
+    let mut first = range.start;
+    while first < range.end {
+        let last = (first + cap).min(range.end);
+        let setups: Vec<DroneSetup> = (first..last)
+            .into_par_iter()
+            .map(|i| plan.setup(i))
+            .collect::<Result<_>>()?;
+        let done = first - range.start;
+        let len = last - first;
+        out.extend(engine.chunk(plan, &setups, &|f| progress(done + (f * len as f64) as u64))?);
+        first = last;
+    }
+    Ok(out)
+}
+
+/// Simulates drones `range` (global indices) on the GPU, in index order.
+pub fn run(
+    ctx: &GpuContext,
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DroneOutcome>> {
+    run_chunked(ctx, plan, range, None, progress)
+}

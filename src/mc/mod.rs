@@ -1,0 +1,599 @@
+//! Monte Carlo engine: a scenario compiled into a [`Plan`], per-drone draws ([`DroneSetup`]), and
+//! the closed-loop simulation of every drone (controller at its own rate, motors with lag and
+//! limits, faults, wind and gusts, outcome checks) on three engines with the same meaning:
+//!
+//! * [`reference`]: f64, nalgebra, one drone at a time; the ground truth.
+//! * [`cpu`]: the f32 twin over SIMD lanes, rayon over lane groups.
+//! * [`gpu`]: `shaders/mc.wgsl`, the WGSL transcription of the twin, everything in the kernel.
+//!
+//! One physics step `s` (time `s dt`) of one drone:
+//! 1. if `s` is a multiple of the control period: gusts advance (Gauss-Markov), the controller
+//!    (or the open-loop schedule) sets the motor commands, clamped to the actuator limits;
+//! 2. faults in effect at `s` set each rotor's thrust and torque factor (failure: 0, loss of
+//!    effectiveness: the fraction) and freeze a stuck motor's speed;
+//! 3. each motor moves towards its command, `w += (1 - exp(-dt/tau)) (w_cmd - w)` (exact first
+//!    order over the step; `tau = 0` takes the command), and is held over the step;
+//! 4. the integrator advances the state with the drone's own parameters, rotor factors, wind
+//!    plus gust on the airspeed;
+//! 5. the outcome checks run on the new state, in this order: non-finite (`diverged`), altitude
+//!    below the ground (`ground`), tilt beyond the limit (`tilt`), distance to the setpoint beyond
+//!    the limit (`position_error`). A drone with an event is frozen at that state.
+//!
+//! Draws: vehicles, rotor factors, faults and initial states are drawn on the host from the
+//! counter RNG keyed by (seed, drone index, stream, counter); gust noise is drawn inside the
+//! kernels from the same integer RNG ([`crate::rng::normal_keyed`]), so drone `i` sees the same
+//! numbers on every backend, whatever N, chunking or shard.
+
+pub mod cpu;
+pub mod gpu;
+pub mod output;
+pub mod reference;
+pub mod stats;
+
+use crate::control::ControlVehicle;
+use crate::error::{Error, Result};
+use crate::integrator::Integrator;
+use crate::model::ModelKind;
+use crate::params::ParamsA;
+use crate::rng;
+use crate::scenario::{ControllerKind, Gains, RotorChoice, RotorFault, Scenario, TaskKind};
+
+/// Outcome of one drone. Codes are shared with the kernels (`u32`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u32)]
+pub enum McStatus {
+    /// Flew the whole duration without an event.
+    Success = 0,
+    /// The state became non-finite.
+    Diverged = 1,
+    /// Altitude fell below `outcome.ground_altitude`.
+    Ground = 2,
+    /// Tilt exceeded `outcome.max_tilt`.
+    Tilt = 3,
+    /// Distance to the setpoint exceeded `outcome.max_position_error`.
+    PositionError = 4,
+}
+
+impl McStatus {
+    /// Every status, in code order.
+    pub const ALL: [McStatus; 5] = [
+        McStatus::Success,
+        McStatus::Diverged,
+        McStatus::Ground,
+        McStatus::Tilt,
+        McStatus::PositionError,
+    ];
+
+    /// Name used in summary.json and outcomes.parquet.
+    pub const fn name(self) -> &'static str {
+        match self {
+            McStatus::Success => "success",
+            McStatus::Diverged => "diverged",
+            McStatus::Ground => "ground",
+            McStatus::Tilt => "tilt",
+            McStatus::PositionError => "position_error",
+        }
+    }
+
+    /// Status of a kernel code; unknown codes are an error (a corrupted readback).
+    pub fn from_code(c: u32) -> Result<Self> {
+        Self::ALL
+            .get(c as usize)
+            .copied()
+            .ok_or_else(|| Error::Gpu(format!("kernel returned unknown status code {c}")))
+    }
+}
+
+/// No fault: the step at which it starts is never reached.
+pub const NEVER: u32 = u32::MAX;
+
+/// A fault of one drone: rotor (0-based) and the first physics step it acts on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FaultDraw {
+    /// Rotor index 0..4.
+    pub rotor: u32,
+    /// First step with the fault, or [`NEVER`].
+    pub step: u32,
+    /// Remaining effectiveness (loss of effectiveness only; 0 for a failure).
+    pub fraction: f64,
+}
+
+impl FaultDraw {
+    const NONE: FaultDraw = FaultDraw {
+        rotor: 0,
+        step: NEVER,
+        fraction: 1.0,
+    };
+
+    /// True when the drone gets this fault at all.
+    pub fn occurs(&self) -> bool {
+        self.step != NEVER
+    }
+}
+
+/// Everything drawn for one drone before the simulation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DroneSetup {
+    /// Global drone index.
+    pub index: u64,
+    /// Vehicle parameters.
+    pub params: ParamsA,
+    /// Per-rotor thrust factors (manufacturing spread).
+    pub kt: [f64; 4],
+    /// Per-rotor torque factors.
+    pub kq: [f64; 4],
+    /// Total rotor failure.
+    pub failure: FaultDraw,
+    /// Partial loss of effectiveness.
+    pub loss: FaultDraw,
+    /// Stuck motor.
+    pub stuck: FaultDraw,
+    /// Initial state in model A layout (Euler angles).
+    pub initial: [f64; 12],
+    /// Key of the gust noise stream ([`rng::stream_key`]).
+    pub gust_key: u32,
+}
+
+impl DroneSetup {
+    /// The initial state in the plan's model layout.
+    pub fn initial_state(&self, model: ModelKind) -> Vec<f64> {
+        match model {
+            ModelKind::Q => crate::model::q::from_model_a(&self.initial).to_vec(),
+            _ => self.initial.to_vec(),
+        }
+    }
+}
+
+/// What the drones track.
+#[derive(Clone, Debug, PartialEq)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "one per plan, never in a collection"
+)]
+pub enum ControlLaw {
+    /// Cascaded PID: nominal vehicle, gains, task.
+    Pid {
+        /// What the controller assumes.
+        vehicle: ControlVehicle,
+        /// Gains.
+        gains: Gains,
+        /// Task kind.
+        task: TaskKind,
+        /// Setpoints [m] (NED): hover 1, step 2 (from, to), waypoints n.
+        points: Vec<[f64; 3]>,
+        /// Step task: first physics step with the second setpoint.
+        switch_step: u32,
+        /// Waypoints: acceptance radius [m].
+        radius: f64,
+        /// Yaw setpoint [rad].
+        yaw: f64,
+    },
+    /// Piecewise-constant motor commands: (first physics step, speeds [rad/s]).
+    OpenLoop {
+        /// Segments sorted by step, the first at 0.
+        segments: Vec<(u32, [f64; 4])>,
+    },
+}
+
+/// Most waypoints / schedule segments (fixed-size tables in the kernel's uniforms).
+pub const MAX_TABLE: usize = 16;
+
+/// A scenario compiled for the engines: every time in steps, every derived constant computed
+/// once in f64.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// The scenario it came from.
+    pub scenario: Scenario,
+    /// Model (a or q).
+    pub model: ModelKind,
+    /// Integrator.
+    pub integrator: Integrator,
+    /// Physics step [s].
+    pub dt: f64,
+    /// Physics steps in the run.
+    pub steps: u32,
+    /// Physics steps per control period.
+    pub per: u32,
+    /// Control period [s].
+    pub h: f64,
+    /// Controller.
+    pub law: ControlLaw,
+    /// Lowest motor speed [rad/s].
+    pub w_min: f64,
+    /// Highest motor speed [rad/s].
+    pub w_max: f64,
+    /// Motor lag factor per physics step, `1 - exp(-dt/tau)` (1 without lag).
+    pub motor_alpha: f64,
+    /// Constant wind [m/s], inertial frame.
+    pub wind: [f64; 3],
+    /// Gusts: `(a, b, sigma)` with `g+ = a g + b n` per control period and `g0 = sigma n`.
+    pub gust: Option<(f64, f64, f64)>,
+    /// Ground contact altitude [m] (altitude = -z).
+    pub ground_altitude: f64,
+    /// Cosine of the tilt limit.
+    pub cos_max_tilt: f64,
+    /// Position error limit [m].
+    pub max_position_error: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Number of drones of the whole study.
+    pub drones: u64,
+}
+
+/// Streams of the counter RNG used by the engine (the scenario module uses 100..=102).
+mod stream {
+    pub(super) const FAULTS: u32 = 103;
+    pub(super) const GUST: u32 = 104;
+}
+
+/// First physics step at or after time `t` [s].
+fn step_at(t: f64, dt: f64) -> u32 {
+    let s = (t / dt - 1e-9).ceil().max(0.0);
+    if s >= NEVER as f64 {
+        NEVER - 1
+    } else {
+        s as u32
+    }
+}
+
+impl Plan {
+    /// Compiles `scenario` with optional overrides of drones and seed.
+    pub fn new(scenario: &Scenario, drones: Option<u64>, seed: Option<u64>) -> Result<Self> {
+        let s = scenario;
+        let field = |f: &str, v: &dyn std::fmt::Display, r: &str| Error::invalid(f, v, r);
+        if s.sim.model == ModelKind::B {
+            return Err(field(
+                "sim.model",
+                &"b",
+                "the Monte Carlo engine runs models a and q (model B's \"x\" layout controller is not built yet)",
+            ));
+        }
+        if s.disturbances.impulses.is_some() {
+            return Err(field(
+                "disturbances.impulses",
+                &"given",
+                "impulses are not simulated by `run` yet; remove the table",
+            ));
+        }
+        let dt = s.sim.dt;
+        let steps = (s.sim.duration / dt).round() as u32;
+        let per = (1.0 / (dt * s.sim.control_rate)).round() as u32;
+        let drones = drones.unwrap_or(s.sim.drones);
+        if drones == 0 {
+            return Err(field("drones", &0, "must be >= 1"));
+        }
+        if drones > u32::MAX as u64 {
+            return Err(field(
+                "drones",
+                &drones,
+                "at most 2^32 - 1 drones per study",
+            ));
+        }
+        let nominal = s.nominal()?;
+        let w_max = s
+            .actuator_max()
+            .ok_or_else(|| field("actuators.max", &"missing", "needed without a preset"))?;
+        let w_min = s.actuators.min;
+        let law = match &s.controller {
+            None => ControlLaw::Pid {
+                vehicle: ControlVehicle {
+                    params: nominal,
+                    w_min,
+                    w_max,
+                },
+                gains: Gains::default(),
+                task: TaskKind::Hover,
+                points: vec![core::array::from_fn(|k| s.initial.position[k].center(0.0))],
+                switch_step: NEVER,
+                radius: 0.2,
+                yaw: 0.0,
+            },
+            Some(c) => match c.kind {
+                ControllerKind::Pid => {
+                    let t = c.task.as_ref().expect("validated: pid has a task");
+                    let (points, switch_step) = match t.kind {
+                        TaskKind::Hover => (vec![t.position.expect("validated")], NEVER),
+                        TaskKind::Step => (
+                            vec![t.from.expect("validated"), t.to.expect("validated")],
+                            step_at(t.at.expect("validated"), dt),
+                        ),
+                        TaskKind::Waypoints => (t.points.clone().expect("validated"), NEVER),
+                    };
+                    if points.len() > MAX_TABLE {
+                        return Err(field(
+                            "controller.task.points",
+                            &points.len(),
+                            &format!("at most {MAX_TABLE} waypoints"),
+                        ));
+                    }
+                    ControlLaw::Pid {
+                        vehicle: ControlVehicle {
+                            params: nominal,
+                            w_min,
+                            w_max,
+                        },
+                        gains: c.gains.clone(),
+                        task: t.kind,
+                        points,
+                        switch_step,
+                        radius: t.radius,
+                        yaw: t.yaw,
+                    }
+                }
+                ControllerKind::OpenLoop => {
+                    let sched = c
+                        .schedule
+                        .as_ref()
+                        .expect("validated: open loop has a schedule");
+                    if sched.len() > MAX_TABLE {
+                        return Err(field(
+                            "controller.schedule",
+                            &sched.len(),
+                            &format!("at most {MAX_TABLE} segments"),
+                        ));
+                    }
+                    ControlLaw::OpenLoop {
+                        segments: sched.iter().map(|e| (step_at(e.t, dt), e.u)).collect(),
+                    }
+                }
+            },
+        };
+        let tau = s.actuators.motor_time_constant;
+        let motor_alpha = if tau > 0.0 {
+            -(-dt / tau).exp_m1()
+        } else {
+            1.0
+        };
+        let h = per as f64 * dt;
+        let gust = s.disturbances.gusts.as_ref().map(|g| {
+            let a = (-h / g.time_constant).exp();
+            (a, g.intensity * (1.0 - a * a).sqrt(), g.intensity)
+        });
+        let o = &s.outcome;
+        if s.sim.model == ModelKind::A && o.max_tilt >= 1.5 {
+            return Err(field(
+                "outcome.max_tilt",
+                &o.max_tilt,
+                "model a needs a tilt limit below 1.5 rad (its Euler angles are singular at pi/2); use model q",
+            ));
+        }
+        Ok(Plan {
+            scenario: s.clone(),
+            model: s.sim.model,
+            integrator: s.sim.integrator,
+            dt,
+            steps,
+            per,
+            h,
+            law,
+            w_min,
+            w_max,
+            motor_alpha,
+            wind: s.disturbances.wind,
+            gust,
+            ground_altitude: o.ground_altitude,
+            cos_max_tilt: o.max_tilt.cos(),
+            max_position_error: o.max_position_error,
+            seed: seed.unwrap_or(s.sim.seed),
+            drones,
+        })
+    }
+
+    fn fault(&self, f: &Option<RotorFault>, i: u64, base: u32) -> FaultDraw {
+        let Some(f) = f else {
+            return FaultDraw::NONE;
+        };
+        let u = |k: u32| rng::uniform(self.seed, i, stream::FAULTS, base + k);
+        if u(0) >= f.probability {
+            return FaultDraw::NONE;
+        }
+        let rotor = match f.rotor {
+            RotorChoice::Fixed(r) => r as u32 - 1,
+            RotorChoice::Random => ((u(1) * 4.0) as u32).min(3),
+        };
+        FaultDraw {
+            rotor,
+            step: step_at(f.time.sample(0.0, u(2)), self.dt),
+            fraction: f.fraction.map_or(0.0, |d| d.sample(0.0, u(3))),
+        }
+    }
+
+    /// Draws of drone `i` (global index).
+    pub fn setup(&self, i: u64) -> Result<DroneSetup> {
+        let s = &self.scenario;
+        let f = s.sample_rotor_factors(self.seed, i);
+        let faults = &s.faults;
+        Ok(DroneSetup {
+            index: i,
+            params: s.sample_vehicle(self.seed, i)?,
+            kt: core::array::from_fn(|r| f[r][0]),
+            kq: core::array::from_fn(|r| f[r][1]),
+            failure: self.fault(&faults.rotor_failure, i, 0),
+            loss: self.fault(&faults.loss_of_effectiveness, i, 4),
+            stuck: self.fault(&faults.stuck_motor, i, 8),
+            initial: s.sample_initial(self.seed, i),
+            gust_key: rng::stream_key(self.seed, i, stream::GUST),
+        })
+    }
+
+    /// Altitude [m] of a state of the plan's model (`-z`).
+    pub fn altitude(x: &[f64]) -> f64 {
+        -x[2]
+    }
+}
+
+/// Steps in the error statistics of a drone: all completed steps, less the step that
+/// diverged (its state is not kept).
+pub fn samples(status: McStatus, event_step: u32) -> u32 {
+    match status {
+        McStatus::Diverged => event_step - 1,
+        _ => event_step,
+    }
+}
+
+/// Result of one drone.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DroneOutcome {
+    /// Global index.
+    pub index: u64,
+    /// Outcome.
+    pub status: McStatus,
+    /// Physics steps completed when the event happened (the run length on success).
+    pub event_step: u32,
+    /// Sum over the recorded steps of the squared distance to the setpoint [m^2].
+    pub sum_sq_error: f64,
+    /// Steps in `sum_sq_error`.
+    pub samples: u32,
+    /// Largest distance to the setpoint [m].
+    pub max_error: f64,
+    /// Smallest cosine of the tilt (body z against the vertical).
+    pub min_cos_tilt: f64,
+    /// Final state (at the event for a failed drone) in the model's layout.
+    pub state: Vec<f64>,
+}
+
+impl DroneOutcome {
+    /// RMS distance to the setpoint [m] over the recorded steps.
+    pub fn rms_error(&self) -> f64 {
+        if self.samples == 0 {
+            0.0
+        } else {
+            (self.sum_sq_error / self.samples as f64).sqrt()
+        }
+    }
+
+    /// Largest tilt [rad].
+    pub fn max_tilt(&self) -> f64 {
+        self.min_cos_tilt.clamp(-1.0, 1.0).acos()
+    }
+}
+
+/// Which engine simulates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EngineKind {
+    /// f64 reference.
+    Reference,
+    /// f32 SIMD CPU twin.
+    Cpu,
+    /// WGSL kernel.
+    Gpu,
+}
+
+impl EngineKind {
+    /// Name as on the command line.
+    pub const fn name(self) -> &'static str {
+        match self {
+            EngineKind::Reference => "reference",
+            EngineKind::Cpu => "cpu",
+            EngineKind::Gpu => "gpu",
+        }
+    }
+}
+
+/// Simulates drones `range` of `plan` on `engine`, calling `progress(drones_done)` now and then.
+pub fn simulate(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: EngineKind,
+    gpu: Option<&crate::backend::gpu::GpuContext>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DroneOutcome>> {
+    match engine {
+        EngineKind::Reference => reference::run(plan, range, progress),
+        EngineKind::Cpu => cpu::run(plan, range, progress),
+        EngineKind::Gpu => {
+            let ctx = gpu.ok_or_else(|| Error::BackendUnavailable("no GPU context".into()))?;
+            gpu::run(ctx, plan, range, progress)
+        }
+    }
+}
+
+/// The drones of shard `k` of `m` of a study of `n`: a contiguous slice
+/// `[floor(k n / m), floor((k + 1) n / m))`.
+pub fn shard_range(n: u64, k: u64, m: u64) -> Result<core::ops::Range<u64>> {
+    if m == 0 || k >= m {
+        return Err(Error::invalid(
+            "--shard",
+            format!("{k}/{m}"),
+            "expected k/M with 0 <= k < M",
+        ));
+    }
+    if m > n {
+        return Err(Error::invalid(
+            "--shard",
+            format!("{k}/{m}"),
+            format!("more shards than drones ({n})"),
+        ));
+    }
+    let at = |j: u64| ((j as u128 * n as u128) / m as u128) as u64;
+    Ok(at(k)..at(k + 1))
+}
+
+/// Parses `k/M`.
+pub fn parse_shard(s: &str) -> Result<(u64, u64)> {
+    let bad = || Error::invalid("--shard", s, "expected k/M, e.g. 0/4 (k counts from 0)");
+    let (k, m) = s.split_once('/').ok_or_else(bad)?;
+    Ok((
+        k.trim().parse().map_err(|_| bad())?,
+        m.trim().parse().map_err(|_| bad())?,
+    ))
+}
+
+/// What a finished study reports besides its files.
+#[derive(Clone, Debug)]
+pub struct RunReport {
+    /// The summary written to `summary.json`.
+    pub summary: stats::Summary,
+    /// Wall time of the simulation alone [s].
+    pub sim_seconds: f64,
+    /// Physics steps simulated (frozen drones stop counting).
+    pub drone_steps: u64,
+}
+
+/// Simulates drones `range` of `plan` on `engine` and writes `summary.json`,
+/// `outcomes.parquet` and `run.json` into `out` (prepared with `overwrite`).
+pub fn run_to_dir(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: EngineKind,
+    gpu: Option<&crate::backend::gpu::GpuContext>,
+    out: &std::path::Path,
+    overwrite: bool,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<RunReport> {
+    output::prepare_dir(out, overwrite)?;
+    let t0 = std::time::Instant::now();
+    let outcomes = simulate(plan, range.clone(), engine, gpu, progress)?;
+    let sim_seconds = t0.elapsed().as_secs_f64();
+    let drone_steps = outcomes.iter().map(|o| o.event_step as u64).sum();
+    let summary = output::summarize(plan, engine, [range.start, range.end], &outcomes)?;
+    output::write_outcomes(&out.join(output::OUTCOMES), plan, &outcomes)?;
+    output::write_atomic(&out.join(output::SUMMARY), summary.to_json().as_bytes())?;
+    let info = serde_json::json!({
+        "quadbatch_version": env!("CARGO_PKG_VERSION"),
+        "engine": engine.name(),
+        "adapter": gpu.map(|g| g.describe()),
+        "threads": rayon::current_num_threads(),
+        "drone_range": [range.start, range.end],
+        "drones_total": plan.drones,
+        "steps": plan.steps,
+        "dt_s": plan.dt,
+        "integrator": plan.integrator.name(),
+        "model": plan.model.name(),
+        "precision": if engine == EngineKind::Reference { "f64" } else { "f32" },
+        "sim_seconds": sim_seconds,
+        "drone_steps_simulated": drone_steps,
+        "drone_steps_per_s": drone_steps as f64 / sim_seconds,
+        "nominal_drone_steps_per_s": (range.end - range.start) as f64 * plan.steps as f64 / sim_seconds,
+        "total_seconds": t0.elapsed().as_secs_f64(),
+    });
+    output::write_atomic(
+        &out.join(output::RUN),
+        (serde_json::to_string_pretty(&info).expect("json") + "\n").as_bytes(),
+    )?;
+    Ok(RunReport {
+        summary,
+        sim_seconds,
+        drone_steps,
+    })
+}

@@ -1,0 +1,281 @@
+//! f64 reference of the Monte Carlo engine: one drone at a time, nalgebra, written for clarity.
+//! The steps are those of the module documentation of [`crate::mc`]; [`super::cpu`] and
+//! `shaders/mc.wgsl` are its f32 twins.
+
+use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
+use crate::control::reference::{ControlState, pid_control};
+use crate::error::Result;
+use crate::integrator;
+use crate::model::a::reference::Env;
+use crate::model::{ModelKind, Reference};
+use crate::params::ParamsA;
+use crate::rng;
+use crate::scenario::TaskKind;
+use nalgebra::{Matrix3, SVector, Vector3, Vector4};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// A model as the engine needs it: derivative with an environment, rotation, tilt.
+trait McModel<const N: usize>: Reference<N, Params = (ParamsA, Env)> {
+    /// Body -> inertial rotation.
+    fn rotation(x: &SVector<f64, N>) -> Matrix3<f64>;
+    /// Cosine of the tilt: the vertical component of the body z axis.
+    fn cos_tilt(x: &SVector<f64, N>) -> f64;
+}
+
+struct McA;
+impl Reference<12> for McA {
+    type Params = (ParamsA, Env);
+    fn params(_p: &[f64]) -> Self::Params {
+        unreachable!("built by the engine")
+    }
+    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
+        crate::model::a::reference::derivative_env(x, u, &p.0, &p.1)
+    }
+    const CONFIG: [bool; 12] = crate::model::a::ModelA::CONFIG;
+}
+impl McModel<12> for McA {
+    fn rotation(x: &SVector<f64, 12>) -> Matrix3<f64> {
+        *crate::model::a::reference::rotation(x[6], x[7], x[8]).matrix()
+    }
+    fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
+        x[6].cos() * x[7].cos()
+    }
+}
+
+struct McQ;
+impl Reference<13> for McQ {
+    type Params = (ParamsA, Env);
+    fn params(_p: &[f64]) -> Self::Params {
+        unreachable!("built by the engine")
+    }
+    fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 13> {
+        crate::model::q::reference::derivative_env(x, u, &p.0, &p.1)
+    }
+    fn post_step(x: &mut SVector<f64, 13>) {
+        crate::model::q::reference::normalize_attitude(x);
+    }
+    const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Reference<13>>::CONFIG;
+}
+impl McModel<13> for McQ {
+    fn rotation(x: &SVector<f64, 13>) -> Matrix3<f64> {
+        let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
+        Matrix3::new(
+            1.0 - 2.0 * (qy * qy + qz * qz),
+            2.0 * (qx * qy - qw * qz),
+            2.0 * (qx * qz + qw * qy),
+            2.0 * (qx * qy + qw * qz),
+            1.0 - 2.0 * (qx * qx + qz * qz),
+            2.0 * (qy * qz - qw * qx),
+            2.0 * (qx * qz - qw * qy),
+            2.0 * (qy * qz + qw * qx),
+            1.0 - 2.0 * (qx * qx + qy * qy),
+        )
+    }
+    fn cos_tilt(x: &SVector<f64, 13>) -> f64 {
+        1.0 - 2.0 * (x[6] * x[6] + x[7] * x[7])
+    }
+}
+
+/// Thrust and torque factor of each rotor at step `s`, and which motors are stuck.
+pub(crate) fn fault_factors(d: &DroneSetup, s: u32) -> ([f64; 4], [f64; 4], [bool; 4]) {
+    let mut kt = d.kt;
+    let mut kq = d.kq;
+    let mut stuck = [false; 4];
+    for (f, frac) in [(&d.failure, 0.0), (&d.loss, d.loss.fraction)] {
+        if s >= f.step {
+            kt[f.rotor as usize] *= frac;
+            kq[f.rotor as usize] *= frac;
+        }
+    }
+    if s >= d.stuck.step {
+        stuck[d.stuck.rotor as usize] = true;
+    }
+    (kt, kq, stuck)
+}
+
+/// f32 twin of [`fault_factors`]: the factors rounded to f32 first, then multiplied in f32, as
+/// the kernel does.
+pub(crate) fn fault_factors_f32(d: &DroneSetup, s: u32) -> ([f32; 4], [f32; 4], [bool; 4]) {
+    let mut kt = d.kt.map(|v| v as f32);
+    let mut kq = d.kq.map(|v| v as f32);
+    let mut stuck = [false; 4];
+    for (f, frac) in [(&d.failure, 0.0), (&d.loss, d.loss.fraction as f32)] {
+        if s >= f.step {
+            kt[f.rotor as usize] *= frac;
+            kq[f.rotor as usize] *= frac;
+        }
+    }
+    if s >= d.stuck.step {
+        stuck[d.stuck.rotor as usize] = true;
+    }
+    (kt, kq, stuck)
+}
+
+/// Open-loop command at step `s`: the last segment that has started.
+pub(crate) fn schedule_at(segments: &[(u32, [f64; 4])], s: u32) -> [f64; 4] {
+    segments
+        .iter()
+        .rev()
+        .find(|(start, _)| *start <= s)
+        .map_or([0.0; 4], |(_, u)| *u)
+}
+
+fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
+    let mut x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
+    let mut ctrl = ControlState::default();
+    let mut gust = Vector3::zeros();
+    let mut w_cmd = Vector4::zeros();
+    let mut w_act = Vector4::zeros();
+    let mut wp = 0usize;
+    let mut p_ref = Vector3::new(x[0], x[1], x[2]);
+    let wind = Vector3::from(plan.wind);
+    let (mut status, mut event_step) = (McStatus::Success, plan.steps);
+    let (mut sum_sq, mut max_e, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
+    let mut samples = 0u32;
+    for s in 0..plan.steps {
+        if s % plan.per == 0 {
+            let tick = s / plan.per;
+            if let Some((a, b, sigma)) = plan.gust {
+                for c in 0..3 {
+                    let n = rng::normal_keyed(d.gust_key, 3 * tick + c as u32);
+                    gust[c] = if tick == 0 {
+                        sigma * n
+                    } else {
+                        a * gust[c] + b * n
+                    };
+                }
+            }
+            let cmd = match &plan.law {
+                ControlLaw::Pid {
+                    vehicle,
+                    gains,
+                    task,
+                    points,
+                    switch_step,
+                    radius,
+                    yaw,
+                } => {
+                    let pos = Vector3::new(x[0], x[1], x[2]);
+                    if *task == TaskKind::Waypoints
+                        && wp + 1 < points.len()
+                        && (pos - Vector3::from(points[wp])).norm() < *radius
+                    {
+                        wp += 1;
+                    }
+                    let k = if *task == TaskKind::Step && s >= *switch_step {
+                        1
+                    } else {
+                        wp
+                    };
+                    p_ref = Vector3::from(points[k]);
+                    let v = Vector3::new(x[3], x[4], x[5]);
+                    let w = Vector3::new(x[N - 3], x[N - 2], x[N - 1]);
+                    pid_control(
+                        &pos,
+                        &v,
+                        &M::rotation(&x),
+                        &w,
+                        &p_ref,
+                        *yaw,
+                        vehicle,
+                        gains,
+                        &mut ctrl,
+                        plan.h,
+                    )
+                }
+                ControlLaw::OpenLoop { segments } => {
+                    Vector4::from(schedule_at(segments, s)).map(|u| u.clamp(plan.w_min, plan.w_max))
+                }
+            };
+            w_cmd = cmd;
+            if s == 0 {
+                w_act = w_cmd;
+            }
+        }
+        let (kt, kq, stuck) = fault_factors(d, s);
+        for r in 0..4 {
+            if !stuck[r] {
+                w_act[r] += plan.motor_alpha * (w_cmd[r] - w_act[r]);
+            }
+        }
+        let env = Env {
+            kt: Vector4::from(kt),
+            kq: Vector4::from(kq),
+            wind: wind + gust,
+            force: Vector3::zeros(),
+            torque: Vector3::zeros(),
+        };
+        let nx = integrator::reference::step::<N, M>(
+            plan.integrator,
+            &x,
+            &w_act,
+            &(d.params, env),
+            plan.dt,
+        );
+        if !nx.iter().all(|v| v.is_finite()) {
+            status = McStatus::Diverged;
+            event_step = s + 1;
+            break;
+        }
+        x = nx;
+        let e = (Vector3::new(x[0], x[1], x[2]) - p_ref).norm();
+        let cos_tilt = M::cos_tilt(&x);
+        sum_sq += e * e;
+        samples += 1;
+        max_e = max_e.max(e);
+        min_cos = min_cos.min(cos_tilt);
+        let event = if Plan::altitude(x.as_slice()) < plan.ground_altitude {
+            Some(McStatus::Ground)
+        } else if cos_tilt < plan.cos_max_tilt {
+            Some(McStatus::Tilt)
+        } else if e > plan.max_position_error {
+            Some(McStatus::PositionError)
+        } else {
+            None
+        };
+        if let Some(ev) = event {
+            status = ev;
+            event_step = s + 1;
+            break;
+        }
+    }
+    DroneOutcome {
+        index: d.index,
+        status,
+        event_step,
+        sum_sq_error: sum_sq,
+        samples,
+        max_error: max_e,
+        min_cos_tilt: min_cos,
+        state: x.as_slice().to_vec(),
+    }
+}
+
+/// Simulates one drone from its draws.
+pub fn simulate_drone(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
+    match plan.model {
+        ModelKind::Q => drone::<13, McQ>(plan, d),
+        _ => drone::<12, McA>(plan, d),
+    }
+}
+
+/// Simulates drones `range` (global indices), in parallel, in index order.
+pub fn run(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DroneOutcome>> {
+    let done = AtomicU64::new(0);
+    range
+        .into_par_iter()
+        .map(|i| {
+            let o = simulate_drone(plan, &plan.setup(i)?);
+            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if n.is_multiple_of(256) {
+                progress(n);
+            }
+            Ok(o)
+        })
+        .collect()
+}

@@ -1,0 +1,385 @@
+//! Monte Carlo engine on every backend: the PID holds both presets, a waypoint task converges,
+//! a dead rotor crashes the nominal vehicle, reruns and merged shards reproduce summary.json
+//! byte for byte, CPU and GPU agree drone by drone, and the files are what they claim.
+//!
+//! GPU cases run on whatever adapter wgpu finds (lavapipe in CI) and print one line and return
+//! without one, unless QUADBATCH_REQUIRE_GPU=1.
+
+use crate::common::{TempDir, context, lock};
+use quadbatch::backend::gpu::GpuContext;
+use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan, output};
+use quadbatch::scenario::{Dist, Scenario};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+fn scenario(name: &str) -> Scenario {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(name);
+    Scenario::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+fn plan(s: &Scenario, drones: u64) -> Plan {
+    Plan::new(s, Some(drones), None).unwrap_or_else(|e| panic!("plan: {e}"))
+}
+
+/// Reference, CPU, and the GPU when an adapter exists.
+fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
+    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
+    match context() {
+        Some(c) => v.push((EngineKind::Gpu, Some(c))),
+        None => println!("gpu engine skipped: no wgpu adapter"),
+    }
+    v
+}
+
+fn sim(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
+    let _guard = (engine == EngineKind::Gpu).then(lock);
+    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {})
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+}
+
+fn fixed3(v: [f64; 3]) -> [Dist; 3] {
+    v.map(Dist::fixed)
+}
+
+#[test]
+fn pid_holds_both_presets_within_1_cm_for_10_s_on_every_backend() {
+    for preset in ["f450", "crazyflie2"] {
+        let mut s = scenario(&format!("hover_{preset}.toml"));
+        // Knock the vehicle off equilibrium so the controller has work to do: body rates and
+        // a yaw away from the setpoint.
+        s.initial.rates = fixed3([0.1, -0.1, 0.1]);
+        s.initial.attitude = fixed3([0.0, 0.0, 0.2]);
+        let p = plan(&s, 2);
+        assert_eq!(p.steps, 10_000, "10 s at 1 ms");
+        for (engine, ctx) in engines() {
+            for o in sim(&p, engine, ctx.as_deref()) {
+                let name = engine.name();
+                assert_eq!(o.status, McStatus::Success, "{preset} on {name}: {o:?}");
+                assert!(
+                    o.max_error < 0.01,
+                    "{preset} on {name}: max error {} m",
+                    o.max_error
+                );
+                // The perturbation is felt: a test that cannot see it could not fail.
+                assert!(o.max_error > 1e-4, "{preset} on {name}: {}", o.max_error);
+            }
+        }
+    }
+}
+
+#[test]
+fn waypoint_task_converges_on_every_backend() {
+    let text = r#"
+[sim]
+duration = 15.0
+drones = 2
+[vehicle]
+preset = "f450"
+[initial]
+position = [0.0, 0.0, -10.0]
+[controller]
+kind = "pid"
+task = { type = "waypoints", points = [[0.0, 0.0, -10.0], [3.0, 0.0, -10.0], [3.0, 3.0, -12.0]], radius = 0.2 }
+"#;
+    let s = Scenario::from_toml(text, "waypoints").expect("valid");
+    let p = plan(&s, 2);
+    let last = [3.0, 3.0, -12.0];
+    for (engine, ctx) in engines() {
+        for o in sim(&p, engine, ctx.as_deref()) {
+            assert_eq!(o.status, McStatus::Success, "{}: {o:?}", engine.name());
+            let d = (0..3)
+                .map(|k| (o.state[k] - last[k]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                d < 0.2,
+                "{}: ends {d} m from the last waypoint",
+                engine.name()
+            );
+        }
+    }
+}
+
+#[test]
+fn rotor_failure_crashes_the_nominal_vehicle_on_every_backend() {
+    for preset in ["f450", "crazyflie2"] {
+        let mut s = scenario(&format!("rotor_failure_{preset}.toml"));
+        s.vehicle.m = None;
+        let p = plan(&s, 4);
+        for (engine, ctx) in engines() {
+            for o in sim(&p, engine, ctx.as_deref()) {
+                let t = o.event_step as f64 * p.dt;
+                assert_ne!(o.status, McStatus::Success, "{preset} on {}", engine.name());
+                // The scenario kills the rotor at t ~ U[2, 4] s: no crash before it.
+                assert!(t > 2.0, "{preset} on {}: crashed at {t} s", engine.name());
+            }
+        }
+    }
+}
+
+fn statuses_agree(a: &[DroneOutcome], b: &[DroneOutcome]) -> usize {
+    assert_eq!(a.len(), b.len(), "same drones");
+    a.iter()
+        .zip(b)
+        .filter(|(x, y)| {
+            assert_eq!(x.index, y.index, "index order");
+            x.status == y.status
+        })
+        .count()
+}
+
+/// Hover with a spread of initial positions and rates: every drone succeeds.
+fn benign() -> Scenario {
+    let mut s = scenario("hover_f450.toml");
+    s.sim.duration = 4.0;
+    let u = |a: f64| Dist::Uniform { min: -a, max: a };
+    s.initial.position = [
+        u(0.5),
+        u(0.5),
+        Dist::Uniform {
+            min: -10.5,
+            max: -9.5,
+        },
+    ];
+    s.initial.rates = [u(0.5), u(0.5), u(0.5)];
+    s
+}
+
+/// The robustness study plus partial rotor losses and stuck motors on random rotors.
+fn chaotic() -> Scenario {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml");
+    let base = std::fs::read_to_string(&path).expect("read robustness_f450.toml");
+    let extra = r#"
+[faults]
+loss_of_effectiveness = { rotor = "random", time = { dist = "uniform", min = 1.0, max = 3.0 }, probability = 0.5, fraction = { dist = "uniform", min = 0.2, max = 0.9 } }
+stuck_motor = { rotor = "random", time = { dist = "uniform", min = 0.5, max = 4.0 }, probability = 0.3 }
+"#;
+    let mut s = Scenario::from_toml(&format!("{base}\n{extra}"), "chaotic").expect("valid");
+    s.sim.duration = 5.0;
+    s
+}
+
+#[test]
+fn cpu_and_reference_agree_on_every_drone_of_a_benign_study() {
+    let p = plan(&benign(), 64);
+    let r = sim(&p, EngineKind::Reference, None);
+    let c = sim(&p, EngineKind::Cpu, None);
+    assert!(
+        r.iter().all(|o| o.status == McStatus::Success),
+        "benign: every drone succeeds"
+    );
+    assert_eq!(statuses_agree(&r, &c), r.len(), "every status agrees");
+}
+
+#[test]
+fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
+    let Some(ctx) = context() else {
+        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        return;
+    };
+    let p = plan(&benign(), 512);
+    let c = sim(&p, EngineKind::Cpu, None);
+    let g = sim(&p, EngineKind::Gpu, Some(&ctx));
+    assert_eq!(
+        statuses_agree(&c, &g),
+        c.len(),
+        "benign: every status agrees"
+    );
+
+    let p = plan(&chaotic(), 4096);
+    let c = sim(&p, EngineKind::Cpu, None);
+    let g = sim(&p, EngineKind::Gpu, Some(&ctx));
+    let failed = c.iter().filter(|o| o.status != McStatus::Success).count();
+    let same = statuses_agree(&c, &g);
+    println!(
+        "chaotic: {failed} of {} drones fail on the CPU; {same} statuses agree",
+        c.len()
+    );
+    // The scenario must be chaotic enough to test anything.
+    assert!(failed >= 40, "only {failed} failures");
+    assert!(
+        same as f64 >= 0.999 * c.len() as f64,
+        "{} of {} statuses differ",
+        c.len() - same,
+        c.len()
+    );
+}
+
+#[test]
+fn gpu_chunking_does_not_change_any_bit() {
+    let Some(ctx) = context() else {
+        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        return;
+    };
+    let mut s = chaotic();
+    s.sim.duration = 1.5;
+    let p = plan(&s, 100);
+    let _g = lock();
+    let whole = mc::gpu::run_chunked(&ctx, &p, 0..100, None, &|_| {}).expect("run");
+    let chunked = mc::gpu::run_chunked(&ctx, &p, 0..100, Some(37), &|_| {}).expect("run");
+    assert_eq!(
+        whole, chunked,
+        "outcomes in chunks of 37 equal the single chunk"
+    );
+    let tail = mc::gpu::run_chunked(&ctx, &p, 60..100, Some(16), &|_| {}).expect("run");
+    assert_eq!(
+        &whole[60..],
+        &tail[..],
+        "a drone's result does not depend on its slice"
+    );
+}
+
+fn run_dir(p: &Plan, range: std::ops::Range<u64>, engine: EngineKind, dir: &Path) -> PathBuf {
+    let ctx = (engine == EngineKind::Gpu).then(context).flatten();
+    let _guard = (engine == EngineKind::Gpu).then(lock);
+    mc::run_to_dir(p, range, engine, ctx.as_deref(), dir, true, &|_| {})
+        .unwrap_or_else(|e| panic!("run: {e}"));
+    dir.join(output::SUMMARY)
+}
+
+#[test]
+fn reruns_give_byte_identical_summaries() {
+    let mut s = scenario("robustness_f450.toml");
+    s.sim.duration = 2.0;
+    let p = plan(&s, 96);
+    let tmp = TempDir::new("rerun");
+    let mut engines = vec![EngineKind::Cpu];
+    if context().is_some() {
+        engines.push(EngineKind::Gpu);
+    }
+    for engine in engines {
+        let a = run_dir(&p, 0..96, engine, &tmp.path().join("a"));
+        let b = run_dir(&p, 0..96, engine, &tmp.path().join("b"));
+        let (a, b) = (std::fs::read(a).expect("a"), std::fs::read(b).expect("b"));
+        assert!(!a.is_empty(), "summary written");
+        assert!(
+            a == b,
+            "{}: reruns give different summary.json",
+            engine.name()
+        );
+    }
+}
+
+fn read_parquet(path: &Path) -> Vec<arrow_array::RecordBatch> {
+    let f = std::fs::File::open(path).expect("open parquet");
+    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        .expect("parquet")
+        .build()
+        .expect("reader")
+        .collect::<Result<Vec<_>, _>>()
+        .expect("batches")
+}
+
+fn concat(b: &[arrow_array::RecordBatch]) -> arrow_array::RecordBatch {
+    arrow_select::concat::concat_batches(&b[0].schema(), b).expect("concat")
+}
+
+#[test]
+fn four_merged_shards_equal_the_whole_run() {
+    let mut s = scenario("robustness_f450.toml");
+    s.sim.duration = 2.0;
+    let n = 203;
+    let p = plan(&s, n);
+    let tmp = TempDir::new("shards");
+    let whole = run_dir(&p, 0..n, EngineKind::Cpu, &tmp.path().join("whole"));
+    let mut dirs = Vec::new();
+    // Merge takes the shards in any order.
+    for k in [2, 0, 3, 1] {
+        let r = mc::shard_range(n, k, 4).expect("shard");
+        let d = tmp.path().join(format!("shard{k}"));
+        run_dir(&p, r, EngineKind::Cpu, &d);
+        dirs.push(d);
+    }
+    let merged = tmp.path().join("merged");
+    output::merge(&merged, &dirs, false).expect("merge");
+    let (w, m) = (
+        std::fs::read_to_string(&whole).expect("whole"),
+        std::fs::read_to_string(merged.join(output::SUMMARY)).expect("merged"),
+    );
+    if w != m {
+        let _ = std::fs::write("/tmp/qb_whole.json", &w);
+        let _ = std::fs::write("/tmp/qb_merged.json", &m);
+    }
+    assert!(w == m, "merged summary.json differs from the unsharded one");
+    let a = concat(&read_parquet(
+        &tmp.path().join("whole").join(output::OUTCOMES),
+    ));
+    let b = concat(&read_parquet(&merged.join(output::OUTCOMES)));
+    assert_eq!(a.num_rows(), n as usize, "one row per drone");
+    assert_eq!(a, b, "merged outcome rows equal the unsharded ones");
+    // A gap between shards is refused.
+    let err = output::merge(&tmp.path().join("gap"), &dirs[..2], false)
+        .expect_err("shards 2 and 0 leave a gap");
+    assert!(err.to_string().contains("contiguous"), "{err}");
+}
+
+#[test]
+fn outcomes_parquet_holds_one_row_per_drone_as_simulated() {
+    let mut s = chaotic();
+    s.sim.duration = 2.0;
+    let p = plan(&s, 50);
+    let tmp = TempDir::new("parquet");
+    let outcomes = sim(&p, EngineKind::Cpu, None);
+    run_dir(&p, 0..50, EngineKind::Cpu, tmp.path());
+    let b = concat(&read_parquet(&tmp.path().join(output::OUTCOMES)));
+    assert_eq!(b.num_rows(), 50, "rows");
+    let col = |name: &str| {
+        b.column_by_name(name)
+            .unwrap_or_else(|| panic!("column {name}"))
+            .clone()
+    };
+    let index = col("index");
+    let index = index
+        .as_any()
+        .downcast_ref::<arrow_array::UInt64Array>()
+        .expect("u64");
+    let status = col("status");
+    let status = status
+        .as_any()
+        .downcast_ref::<arrow_array::StringArray>()
+        .expect("utf8");
+    let fz = col("final_z");
+    let fz = fz
+        .as_any()
+        .downcast_ref::<arrow_array::Float64Array>()
+        .expect("f64");
+    let mass = col("param_m");
+    let mass = mass
+        .as_any()
+        .downcast_ref::<arrow_array::Float64Array>()
+        .expect("f64");
+    for (i, o) in outcomes.iter().enumerate() {
+        assert_eq!(index.value(i), o.index, "index");
+        assert_eq!(status.value(i), o.status.name(), "status of drone {i}");
+        assert_eq!(fz.value(i), o.state[2], "final z of drone {i}");
+        let m = p.setup(o.index).expect("setup").params.m;
+        assert_eq!(mass.value(i), m, "sampled mass of drone {i}");
+    }
+}
+
+#[test]
+fn run_refuses_a_used_folder_and_bad_plans_name_the_field() {
+    let s = scenario("hover_f450.toml");
+    let p = plan(&s, 4);
+    let tmp = TempDir::new("refuse");
+    std::fs::write(tmp.path().join("keep.txt"), b"x").expect("write");
+    let e = mc::run_to_dir(&p, 0..4, EngineKind::Cpu, None, tmp.path(), false, &|_| {})
+        .expect_err("non-empty folder without --overwrite");
+    assert!(e.to_string().contains("--overwrite"), "{e}");
+    assert!(
+        !tmp.path().join(output::SUMMARY).exists(),
+        "nothing written into a refused folder"
+    );
+
+    let mut b = s.clone();
+    b.sim.model = quadbatch::ModelKind::B;
+    let e = Plan::new(&b, None, None).expect_err("model b");
+    assert!(e.to_string().contains("sim.model"), "{e}");
+    for bad in ["4/4", "1/0", "x/2", "3"] {
+        let e = mc::parse_shard(bad).and_then(|(k, m)| mc::shard_range(10, k, m));
+        assert!(e.is_err(), "--shard {bad} is refused");
+    }
+    assert_eq!(mc::shard_range(10, 3, 4).expect("ok"), 7..10, "last shard");
+}
