@@ -33,9 +33,9 @@ fn cross3(a: vec3<f32>, b: vec3<f32>) -> vec3<f32> {
 }
 
 fn clamp_norm(v: vec3<f32>, max_n: f32) -> vec3<f32> {
-    let n = sqrt(dot3(v, v));
-    let over = !(max_n >= n);
-    let s = select(1.0, max_n / select(1.0, n, over), over);
+    let n2 = dot3(v, v);
+    let over = !(max_n * max_n >= n2);
+    let s = select(1.0, max_n / sqrt(select(1.0, n2, over)), over);
     return v * s;
 }
 
@@ -48,7 +48,7 @@ fn integrate_clamped(int_: vec3<f32>, e: vec3<f32>, h: f32, lim: f32) -> vec3<f3
 }
 
 // `r` holds the columns [b1, b2, b3] of the body -> inertial rotation.
-fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: vec3<f32>, psi_ref: f32, st_in: ControlState, h: f32) -> PidOut {
+fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: vec3<f32>, heading: vec2<f32>, st_in: ControlState, h: f32) -> PidOut {
     var st = st_in;
     let v_sp = clamp_norm((p_ref - p) * u.position_p, u.max_velocity);
     let e_v = v_sp - v;
@@ -60,15 +60,14 @@ fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: 
     );
     var f = vec3<f32>(-a_sp.x, -a_sp.y, u.ctrl_g - a_sp.z);
     f.z = max_l(f.z, 0.1 * u.ctrl_g);
-    let horiz = sqrt(f.x * f.x + f.y * f.y);
+    let horiz2 = f.x * f.x + f.y * f.y;
     let horiz_max = f.z * u.tan_max_tilt;
-    let over = !(horiz_max >= horiz);
-    let s = select(1.0, horiz_max / select(1.0, horiz, over), over);
+    let over = !(horiz_max * horiz_max >= horiz2);
+    let s = select(1.0, horiz_max / sqrt(select(1.0, horiz2, over)), over);
     f.x = f.x * s;
     f.y = f.y * s;
     let b3 = f * (1.0 / sqrt(dot3(f, f)));
-    let sc = sin_cos(psi_ref);
-    let xc = vec3<f32>(sc.y, sc.x, 0.0);
+    let xc = vec3<f32>(heading.y, heading.x, 0.0);
     let b2u = cross3(b3, xc);
     let b2 = b2u * (1.0 / sqrt(dot3(b2u, b2u)));
     let b1 = cross3(b2, b3);
@@ -96,18 +95,18 @@ fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: 
 // "+" mixer (`mix` in the twin; WGSL has a builtin of that name).
 fn mix_motors(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
     let half = 0.5;
-    let s13 = (thrust + tau.z / u.ctrl_kq) * half;
-    let s24 = (thrust - tau.z / u.ctrl_kq) * half;
+    let s13 = (thrust + tau.z * u.ctrl_inv_kq) * half;
+    let s24 = (thrust - tau.z * u.ctrl_inv_kq) * half;
     let f = vec4<f32>(
-        (s13 + tau.y / u.ctrl_l) * half,
-        (s24 + tau.x / u.ctrl_l) * half,
-        (s13 - tau.y / u.ctrl_l) * half,
-        (s24 - tau.x / u.ctrl_l) * half,
+        (s13 + tau.y * u.ctrl_inv_l) * half,
+        (s24 + tau.x * u.ctrl_inv_l) * half,
+        (s13 - tau.y * u.ctrl_inv_l) * half,
+        (s24 - tau.x * u.ctrl_inv_l) * half,
     );
     return vec4<f32>(
-        sqrt(clamp_l(f.x / u.ctrl_c_t, u.w2_min, u.w2_max)),
-        sqrt(clamp_l(f.y / u.ctrl_c_t, u.w2_min, u.w2_max)),
-        sqrt(clamp_l(f.z / u.ctrl_c_t, u.w2_min, u.w2_max)),
-        sqrt(clamp_l(f.w / u.ctrl_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.x * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.y * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.z * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.w * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
     );
 }

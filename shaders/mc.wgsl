@@ -29,14 +29,15 @@ struct McUniforms {
     gust_sigma: f32,
     ground_altitude: f32,
     cos_max_tilt: f32,
-    max_position_error: f32,
+    // Squared position error limit [m^2].
+    max_position_error2: f32,
     w_min: f32,
     w_max: f32,
     ctrl_m: f32,
     ctrl_g: f32,
-    ctrl_l: f32,
-    ctrl_c_t: f32,
-    ctrl_kq: f32,
+    ctrl_inv_l: f32,
+    ctrl_inv_c_t: f32,
+    ctrl_inv_kq: f32,
     w2_min: f32,
     w2_max: f32,
     position_p: f32,
@@ -82,7 +83,7 @@ const DYN_RATE_INT: u32 = 11u;
 const DYN_GUST: u32 = 14u;
 const DYN_P_REF: u32 = 17u;
 const DYN_SUM_SQ: u32 = 20u;
-const DYN_MAX_E: u32 = 21u;
+const DYN_MAX_E2: u32 = 21u;
 const DYN_MIN_COS: u32 = 22u;
 
 fn col(c: u32, i: u32) -> f32 {
@@ -153,7 +154,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     var gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
     var p_ref = vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i));
     var sum_sq = col(o + DYN_SUM_SQ, i);
-    var max_e = col(o + DYN_MAX_E, i);
+    var max_e2 = col(o + DYN_MAX_E2, i);
     var min_cos = col(o + DYN_MIN_COS, i);
     let kt0 = vec4<f32>(pcol(14u, i), pcol(15u, i), pcol(16u, i), pcol(17u, i));
     let kq0 = vec4<f32>(pcol(18u, i), pcol(19u, i), pcol(20u, i), pcol(21u, i));
@@ -165,6 +166,8 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let stuck_rotor = faults[4u * n + i];
     let stuck_step = faults[5u * n + i];
     let gust_key = faults[6u * n + i];
+    // Constant per task, as in the twin.
+    let heading = sin_cos(u.yaw);
     var status = STATUS_ACTIVE;
     var ev_step = 0u;
     for (var s = u.step_begin; s < u.step_end; s++) {
@@ -198,7 +201,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     let k = select(0u, 1u, u.task == TASK_STEP && s >= u.switch_step);
                     p_ref = u.points[k].xyz;
                 }
-                let po = pid_control(pos, x.b1, rotation(x), x.b3, p_ref, u.yaw, ctrl, u.h);
+                let po = pid_control(pos, x.b1, rotation(x), x.b3, p_ref, heading, ctrl, u.h);
                 ctrl = po.st;
                 w_cmd = po.w;
             }
@@ -230,16 +233,16 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         }
         x = nx;
         let d3 = x.b0 - p_ref;
-        let e = sqrt(d3.x * d3.x + d3.y * d3.y + d3.z * d3.z);
+        let e2 = d3.x * d3.x + d3.y * d3.y + d3.z * d3.z;
         let ct = cos_tilt(x);
-        sum_sq = sum_sq + e * e;
-        max_e = select(max_e, e, e >= max_e);
+        sum_sq = sum_sq + e2;
+        max_e2 = select(max_e2, e2, e2 >= max_e2);
         min_cos = select(min_cos, ct, min_cos >= ct);
         if (!(-x.b0.z >= u.ground_altitude)) {
             status = STATUS_GROUND;
         } else if (!(ct >= u.cos_max_tilt)) {
             status = STATUS_TILT;
-        } else if (!(u.max_position_error >= e)) {
+        } else if (!(u.max_position_error2 >= e2)) {
             status = STATUS_POSITION_ERROR;
         }
         if (status != STATUS_ACTIVE) {
@@ -255,7 +258,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     store3(o + DYN_GUST, i, gust);
     store3(o + DYN_P_REF, i, p_ref);
     state[(o + DYN_SUM_SQ) * n + i] = sum_sq;
-    state[(o + DYN_MAX_E) * n + i] = max_e;
+    state[(o + DYN_MAX_E2) * n + i] = max_e2;
     state[(o + DYN_MIN_COS) * n + i] = min_cos;
     flags[2u * n + i] = wp;
     if (status != STATUS_ACTIVE) {

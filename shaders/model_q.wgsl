@@ -48,8 +48,8 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
 
 fn normalize_attitude(x: State) -> State {
     let q = x.b2;
-    let n = sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w);
-    return State(x.b0, x.b1, q / n, x.b3);
+    let inv_n = 1.0 / sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w);
+    return State(x.b0, x.b1, q * inv_n, x.b3);
 }
 
 fn post_step(x: State) -> State {

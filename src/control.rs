@@ -21,9 +21,10 @@
 //! mixer: S13 = (T + tau_psi/k)/2, S24 = (T - tau_psi/k)/2, k = c_Q/c_T
 //!        F1,3 = (S13 +- tau_theta/l)/2,  F2,4 = (S24 +- tau_phi/l)/2
 //! w_i   = sqrt(clamp(F_i / c_T, w_min^2, w_max^2))
+//! (every division by a constant is a product with its reciprocal, computed once)
 //! ```
 
-use crate::lane::{Lane, sin_cos};
+use crate::lane::Lane;
 use crate::params::ParamsA;
 use crate::scenario::Gains;
 
@@ -52,9 +53,14 @@ pub mod reference {
         pub rate_int: Vector3<f64>,
     }
 
+    /// Compares squares, so that the root and the division happen only when clamping.
     fn clamp_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
-        let n = v.norm();
-        if n > max { v * (max / n) } else { v }
+        let n2 = v.norm_squared();
+        if n2 > max * max {
+            v * (max / n2.sqrt())
+        } else {
+            v
+        }
     }
 
     fn clamp_each(v: Vector3<f64>, lim: f64) -> Vector3<f64> {
@@ -92,11 +98,12 @@ pub mod reference {
         let mut f = Vector3::new(0.0, 0.0, pa.g) - a_sp;
         // Validation keeps g > 0, so the floor keeps f away from zero.
         f[2] = f[2].max(0.1 * pa.g);
-        let horiz = (f[0] * f[0] + f[1] * f[1]).sqrt();
+        let horiz2 = f[0] * f[0] + f[1] * f[1];
         let horiz_max = f[2] * k.max_tilt.tan();
-        if horiz > horiz_max {
-            f[0] *= horiz_max / horiz;
-            f[1] *= horiz_max / horiz;
+        if horiz2 > horiz_max * horiz_max {
+            let s = horiz_max / horiz2.sqrt();
+            f[0] *= s;
+            f[1] *= s;
         }
         let b3 = f * (1.0 / f.norm());
         let xc = Vector3::new(psi_ref.cos(), psi_ref.sin(), 0.0);
@@ -119,17 +126,20 @@ pub mod reference {
     /// "+" mixer: collective thrust [N] and body torque [N m] to motor speeds [rad/s].
     pub fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
         let pa = &veh.params;
-        let kq = pa.c_q / pa.c_t;
-        let s13 = (thrust + tau[2] / kq) * 0.5;
-        let s24 = (thrust - tau[2] / kq) * 0.5;
+        // Reciprocals once (the twin holds them as constants): products in the loop.
+        let inv_kq = pa.c_t / pa.c_q;
+        let inv_l = 1.0 / pa.l;
+        let inv_c_t = 1.0 / pa.c_t;
+        let s13 = (thrust + tau[2] * inv_kq) * 0.5;
+        let s24 = (thrust - tau[2] * inv_kq) * 0.5;
         let f = Vector4::new(
-            (s13 + tau[1] / pa.l) * 0.5,
-            (s24 + tau[0] / pa.l) * 0.5,
-            (s13 - tau[1] / pa.l) * 0.5,
-            (s24 - tau[0] / pa.l) * 0.5,
+            (s13 + tau[1] * inv_l) * 0.5,
+            (s24 + tau[0] * inv_l) * 0.5,
+            (s13 - tau[1] * inv_l) * 0.5,
+            (s24 - tau[0] * inv_l) * 0.5,
         );
         let (lo, hi) = (veh.w_min * veh.w_min, veh.w_max * veh.w_max);
-        f.map(|fi| (fi / pa.c_t).clamp(lo, hi).sqrt())
+        f.map(|fi| (fi * inv_c_t).clamp(lo, hi).sqrt())
     }
 }
 
@@ -163,9 +173,9 @@ pub mod twin {
         m: R,
         g: R,
         inertia: V3<R>,
-        l: R,
-        c_t: R,
-        kq: R,
+        inv_l: R,
+        inv_c_t: R,
+        inv_kq: R,
         w2_min: R,
         w2_max: R,
         position_p: R,
@@ -189,9 +199,9 @@ pub mod twin {
                 m: s(pa.m),
                 g: s(pa.g),
                 inertia: [s(pa.ixx), s(pa.iyy), s(pa.izz)],
-                l: s(pa.l),
-                c_t: s(pa.c_t),
-                kq: s(pa.c_q / pa.c_t),
+                inv_l: s(1.0 / pa.l),
+                inv_c_t: s(1.0 / pa.c_t),
+                inv_kq: s(pa.c_t / pa.c_q),
                 w2_min: s(veh.w_min * veh.w_min),
                 w2_max: s(veh.w_max * veh.w_max),
                 position_p: s(k.position_p),
@@ -248,12 +258,17 @@ pub mod twin {
     }
     #[inline(always)]
     fn clamp_norm<R: Lane>(v: V3<R>, max_n: R) -> V3<R> {
-        let n = dot3(v, v).sqrt();
-        let over = gt(n, max_n);
+        let n2 = dot3(v, v);
+        let over = gt(n2, max_n * max_n);
+        // Lanes within the limit keep v exactly, so a group with none over skips the root and
+        // the division: the same result, faster.
+        if !R::any(over) {
+            return v;
+        }
         // Divides only where the norm exceeds the limit, which validation keeps > 0.
         let s = R::select(
             over,
-            max_n / R::select(over, n, R::splat(1.0)),
+            max_n / R::select(over, n2, R::splat(1.0)).sqrt(),
             R::splat(1.0),
         );
         scale3(v, s)
@@ -272,7 +287,8 @@ pub mod twin {
     }
 
     /// Motor speeds [rad/s] for one control period of `h` [s]; `r` is the body -> inertial
-    /// rotation as columns `[b1, b2, b3]`, `w` the body rates [rad/s].
+    /// rotation as columns `[b1, b2, b3]`, `w` the body rates [rad/s], `heading` the
+    /// `sin_cos` of the yaw setpoint (constant per task: the caller computes it once).
     #[allow(
         clippy::too_many_arguments,
         reason = "the physical inputs of one control law"
@@ -284,7 +300,7 @@ pub mod twin {
         r: [V3<R>; 3],
         w: V3<R>,
         p_ref: V3<R>,
-        psi_ref: R,
+        heading: (R, R),
         c: &ControlParams<R>,
         st: &mut ControlState<R>,
         h: R,
@@ -296,18 +312,20 @@ pub mod twin {
             core::array::from_fn(|k| e_v[k] * c.velocity_p + st.vel_int[k] * c.velocity_i);
         let mut f = [-a_sp[0], -a_sp[1], c.g - a_sp[2]];
         f[2] = max(f[2], R::splat(0.1) * c.g);
-        let horiz = (f[0] * f[0] + f[1] * f[1]).sqrt();
+        let horiz2 = f[0] * f[0] + f[1] * f[1];
         let horiz_max = f[2] * c.tan_max_tilt;
-        let over = gt(horiz, horiz_max);
-        let s = R::select(
-            over,
-            horiz_max / R::select(over, horiz, R::splat(1.0)),
-            R::splat(1.0),
-        );
-        f[0] = f[0] * s;
-        f[1] = f[1] * s;
+        let over = gt(horiz2, horiz_max * horiz_max);
+        if R::any(over) {
+            let s = R::select(
+                over,
+                horiz_max / R::select(over, horiz2, R::splat(1.0)).sqrt(),
+                R::splat(1.0),
+            );
+            f[0] = f[0] * s;
+            f[1] = f[1] * s;
+        }
         let b3 = scale3(f, R::splat(1.0) / dot3(f, f).sqrt());
-        let (s_psi, c_psi) = sin_cos(psi_ref);
+        let (s_psi, c_psi) = heading;
         let xc = [c_psi, s_psi, R::splat(0.0)];
         let b2u = cross3(b3, xc);
         let b2 = scale3(b2u, R::splat(1.0) / dot3(b2u, b2u).sqrt());
@@ -338,15 +356,15 @@ pub mod twin {
     #[inline(always)]
     pub fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
         let half = R::splat(0.5);
-        let s13 = (thrust + tau[2] / c.kq) * half;
-        let s24 = (thrust - tau[2] / c.kq) * half;
+        let s13 = (thrust + tau[2] * c.inv_kq) * half;
+        let s24 = (thrust - tau[2] * c.inv_kq) * half;
         let f = [
-            (s13 + tau[1] / c.l) * half,
-            (s24 + tau[0] / c.l) * half,
-            (s13 - tau[1] / c.l) * half,
-            (s24 - tau[0] / c.l) * half,
+            (s13 + tau[1] * c.inv_l) * half,
+            (s24 + tau[0] * c.inv_l) * half,
+            (s13 - tau[1] * c.inv_l) * half,
+            (s24 - tau[0] * c.inv_l) * half,
         ];
-        f.map(|fi| clamp(fi / c.c_t, c.w2_min, c.w2_max).sqrt())
+        f.map(|fi| clamp(fi * c.inv_c_t, c.w2_min, c.w2_max).sqrt())
     }
 
     /// Columns `[b1, b2, b3]` of the rotation of a unit quaternion `[qx, qy, qz, qw]`.

@@ -157,6 +157,41 @@ impl McTwin<13> for McQ {
 
 const W: usize = Wide::WIDTH;
 
+fn zero_f() -> Wide {
+    Wide::splat(0.0)
+}
+
+/// Integer lanes as wide as [`Wide`], for the in-kernel RNG.
+#[cfg(target_feature = "avx512f")]
+type WideU = wide::u32x16;
+#[cfg(target_feature = "avx512f")]
+type WideI = wide::i32x16;
+#[cfg(not(target_feature = "avx512f"))]
+type WideU = wide::u32x8;
+#[cfg(not(target_feature = "avx512f"))]
+type WideI = wide::i32x8;
+
+/// [`rng::pcg_hash`] on every lane.
+#[inline(always)]
+fn pcg_hash_lanes(x: WideU) -> WideU {
+    let state = x * WideU::splat(747_796_405) + WideU::splat(2_891_336_453);
+    let word = ((state >> ((state >> 28) + WideU::splat(4))) ^ state) * WideU::splat(277_803_737);
+    (word >> 22) ^ word
+}
+
+/// [`rng::normal_keyed_f32`] on every lane: the counter is the same for every drone of the
+/// group, so its hash is computed once.
+#[inline(always)]
+fn normal_lanes(keys: WideU, c: u32) -> Wide {
+    let d0 = pcg_hash_lanes(keys ^ WideU::splat(rng::pcg_hash(2 * c)));
+    let d1 = pcg_hash_lanes(keys ^ WideU::splat(rng::pcg_hash(2 * c + 1)));
+    let m = WideU::splat(0xffff);
+    let s = (d0 & m) + (d0 >> 16) + (d1 & m) + (d1 >> 16);
+    // s < 2^18: exact as i32 and as f32.
+    let sf = bytemuck::cast::<WideU, WideI>(s).round_float();
+    (sf * Wide::splat(1.0 / 65536.0) - Wide::splat(2.0)) * Wide::splat(rng::SQRT_3 as f32)
+}
+
 /// One lane value from per-lane f32 values.
 #[inline(always)]
 fn gather(f: impl Fn(usize) -> f32) -> Wide {
@@ -222,6 +257,11 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
     let (w_min, w_max) = (splat(plan.w_min), splat(plan.w_max));
     let mut ctrl = ControlState::<Wide>::default();
     let mut gust = [Wide::splat(0.0); 3];
+    let heading = match &plan.law {
+        ControlLaw::Pid { yaw, .. } => sin_cos(splat(*yaw)),
+        ControlLaw::OpenLoop { .. } => (zero_f(), zero_f()),
+    };
+    let gust_keys = WideU::new(core::array::from_fn(|l| d[l].gust_key));
     let mut w_cmd = [Wide::splat(0.0); 4];
     let mut w_act = [Wide::splat(0.0); 4];
     let mut wp = [0usize; W];
@@ -232,15 +272,20 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
     let mut event = [plan.steps; W];
     let mut active = gather(|l| if l < live { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
     let mut sum_sq = Wide::splat(0.0);
-    let mut max_e = Wide::splat(0.0);
+    let mut max_e2 = Wide::splat(0.0);
+    let max_err2 = splat(plan.max_position_error * plan.max_position_error);
     let mut min_cos = M::cos_tilt(&x);
     let zero = Wide::splat(0.0);
+    let (mut until_tick, mut next_tick) = (0u32, 0u32);
     for s in 0..plan.steps {
-        if s % plan.per == 0 {
-            let tick = s / plan.per;
+        // A countdown rather than `s % per`: an integer division per step costs ~10 % here.
+        if until_tick == 0 {
+            until_tick = plan.per;
+            let tick = next_tick;
+            next_tick += 1;
             if let Some((a, b, sigma)) = plan.gust {
                 for (c, g) in gust.iter_mut().enumerate() {
-                    let n = gather(|l| rng::normal_keyed_f32(d[l].gust_key, 3 * tick + c as u32));
+                    let n = normal_lanes(gust_keys, 3 * tick + c as u32);
                     *g = if tick == 0 {
                         splat(sigma) * n
                     } else {
@@ -254,7 +299,6 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
                     points,
                     switch_step,
                     radius,
-                    yaw,
                     ..
                 } => {
                     let c = ctrl_params.expect("built for a pid law");
@@ -276,17 +320,7 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
                     };
                     let v = [x[3], x[4], x[5]];
                     let w = [x[N - 3], x[N - 2], x[N - 1]];
-                    pid_control(
-                        pos,
-                        v,
-                        M::rotation(&x),
-                        w,
-                        p_ref,
-                        splat(*yaw),
-                        c,
-                        &mut ctrl,
-                        h,
-                    )
+                    pid_control(pos, v, M::rotation(&x), w, p_ref, heading, c, &mut ctrl, h)
                 }
                 ControlLaw::OpenLoop { segments } => super::reference::schedule_at(segments, s)
                     .map(|u| {
@@ -298,6 +332,7 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
                 w_act = w_cmd;
             }
         }
+        until_tick -= 1;
         if s >= next {
             (kt, kq, lag) = faults_at(plan, d, s);
             next = next_fault(d, s);
@@ -315,18 +350,18 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
             .iter()
             .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
         let d3 = [nx[0] - p_ref[0], nx[1] - p_ref[1], nx[2] - p_ref[2]];
-        let e = (d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2]).sqrt();
+        let e2 = d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2];
         let cos_tilt = M::cos_tilt(&nx);
         let ok = Wide::and(active, fin);
         for c in 0..N {
             x[c] = Wide::select(ok, nx[c], x[c]);
         }
-        sum_sq += Wide::select(ok, e * e, zero);
-        max_e = Wide::select(Wide::and(ok, e.ge(max_e)), e, max_e);
+        sum_sq += Wide::select(ok, e2, zero);
+        max_e2 = Wide::select(Wide::and(ok, e2.ge(max_e2)), e2, max_e2);
         min_cos = Wide::select(Wide::and(ok, min_cos.ge(cos_tilt)), cos_tilt, min_cos);
         let ground = Wide::not((-nx[2]).ge(splat(plan.ground_altitude)));
         let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
-        let perr = Wide::not(splat(plan.max_position_error).ge(e));
+        let perr = Wide::not(max_err2.ge(e2));
         let ev = Wide::and(
             active,
             Wide::or(Wide::not(fin), Wide::or(ground, Wide::or(tilt, perr))),
@@ -354,7 +389,7 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
         }
     }
     let xs = x.map(lanes);
-    let (sum_sq, max_e, min_cos) = (lanes(sum_sq), lanes(max_e), lanes(min_cos));
+    let (sum_sq, max_e2, min_cos) = (lanes(sum_sq), lanes(max_e2), lanes(min_cos));
     (0..live)
         .map(|l| DroneOutcome {
             index: d[l].index,
@@ -362,7 +397,7 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
             event_step: event[l],
             sum_sq_error: sum_sq[l] as f64,
             samples: super::samples(status[l], event[l]),
-            max_error: max_e[l] as f64,
+            max_error: (max_e2[l] as f64).sqrt(),
             min_cos_tilt: min_cos[l] as f64,
             state: (0..N).map(|c| xs[c][l] as f64).collect(),
         })
@@ -415,6 +450,23 @@ pub fn run(
         (_, Integrator::Euler) => run_with::<12, McA, Euler>(plan, range, progress),
         (_, Integrator::SemiImplicitEuler) => {
             run_with::<12, McA, SemiImplicitEuler>(plan, range, progress)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lane_normals_equal_the_scalar_draws_bit_for_bit() {
+        let keys: [u32; W] = core::array::from_fn(|l| rng::stream_key(9, l as u64 * 7919, 104));
+        for c in [0, 1, 2, 1000, 123_456] {
+            let v = lanes(normal_lanes(WideU::new(keys), c));
+            for l in 0..W {
+                let want = rng::normal_keyed_f32(keys[l], c);
+                assert_eq!(v[l].to_bits(), want.to_bits(), "lane {l}, counter {c}");
+            }
         }
     }
 }

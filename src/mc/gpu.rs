@@ -85,8 +85,8 @@ pub struct McUniforms {
     pub ground_altitude: f32,
     /// Cosine of the tilt limit.
     pub cos_max_tilt: f32,
-    /// Position error limit [m].
-    pub max_position_error: f32,
+    /// Squared position error limit [m^2].
+    pub max_position_error2: f32,
     /// Lowest motor speed [rad/s].
     pub w_min: f32,
     /// Highest motor speed [rad/s].
@@ -95,12 +95,12 @@ pub struct McUniforms {
     pub ctrl_m: f32,
     /// Gravity [m/s^2] (controller).
     pub ctrl_g: f32,
-    /// Arm [m] (controller).
-    pub ctrl_l: f32,
-    /// Thrust coefficient (controller).
-    pub ctrl_c_t: f32,
-    /// c_Q / c_T [m] (controller).
-    pub ctrl_kq: f32,
+    /// 1 / arm [1/m] (controller).
+    pub ctrl_inv_l: f32,
+    /// 1 / thrust coefficient (controller).
+    pub ctrl_inv_c_t: f32,
+    /// c_T / c_Q [1/m] (controller).
+    pub ctrl_inv_kq: f32,
     /// Lowest squared motor speed.
     pub w2_min: f32,
     /// Highest squared motor speed.
@@ -179,16 +179,22 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 49] = [
         core::mem::offset_of!(McUniforms, cos_max_tilt),
     ),
     (
-        "max_position_error",
-        core::mem::offset_of!(McUniforms, max_position_error),
+        "max_position_error2",
+        core::mem::offset_of!(McUniforms, max_position_error2),
     ),
     ("w_min", core::mem::offset_of!(McUniforms, w_min)),
     ("w_max", core::mem::offset_of!(McUniforms, w_max)),
     ("ctrl_m", core::mem::offset_of!(McUniforms, ctrl_m)),
     ("ctrl_g", core::mem::offset_of!(McUniforms, ctrl_g)),
-    ("ctrl_l", core::mem::offset_of!(McUniforms, ctrl_l)),
-    ("ctrl_c_t", core::mem::offset_of!(McUniforms, ctrl_c_t)),
-    ("ctrl_kq", core::mem::offset_of!(McUniforms, ctrl_kq)),
+    ("ctrl_inv_l", core::mem::offset_of!(McUniforms, ctrl_inv_l)),
+    (
+        "ctrl_inv_c_t",
+        core::mem::offset_of!(McUniforms, ctrl_inv_c_t),
+    ),
+    (
+        "ctrl_inv_kq",
+        core::mem::offset_of!(McUniforms, ctrl_inv_kq),
+    ),
     ("w2_min", core::mem::offset_of!(McUniforms, w2_min)),
     ("w2_max", core::mem::offset_of!(McUniforms, w2_max)),
     ("position_p", core::mem::offset_of!(McUniforms, position_p)),
@@ -251,7 +257,7 @@ fn uniforms(plan: &Plan) -> McUniforms {
     }
     u.ground_altitude = f(plan.ground_altitude);
     u.cos_max_tilt = f(plan.cos_max_tilt);
-    u.max_position_error = f(plan.max_position_error);
+    u.max_position_error2 = f(plan.max_position_error * plan.max_position_error);
     u.w_min = f(plan.w_min);
     u.w_max = f(plan.w_max);
     u.wind = [f(plan.wind[0]), f(plan.wind[1]), f(plan.wind[2]), 0.0];
@@ -281,9 +287,9 @@ fn uniforms(plan: &Plan) -> McUniforms {
             u.yaw = f(*yaw);
             u.ctrl_m = f(pa.m);
             u.ctrl_g = f(pa.g);
-            u.ctrl_l = f(pa.l);
-            u.ctrl_c_t = f(pa.c_t);
-            u.ctrl_kq = f(pa.c_q / pa.c_t);
+            u.ctrl_inv_l = f(1.0 / pa.l);
+            u.ctrl_inv_c_t = f(1.0 / pa.c_t);
+            u.ctrl_inv_kq = f(pa.c_t / pa.c_q);
             u.w2_min = f(vehicle.w_min * vehicle.w_min);
             u.w2_max = f(vehicle.w_max * vehicle.w_max);
             u.inertia = [f(pa.ixx), f(pa.iyy), f(pa.izz), 0.0];
@@ -655,7 +661,7 @@ impl<'a> Engine<'a> {
                     event_step,
                     sum_sq_error: c(nd + 20) as f64,
                     samples: super::samples(status, event_step),
-                    max_error: c(nd + 21) as f64,
+                    max_error: (c(nd + 21) as f64).sqrt(),
                     min_cos_tilt: c(nd + 22) as f64,
                     state: (0..nd).map(|k| c(k) as f64).collect(),
                 })

@@ -131,7 +131,7 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
     let mut p_ref = Vector3::new(x[0], x[1], x[2]);
     let wind = Vector3::from(plan.wind);
     let (mut status, mut event_step) = (McStatus::Success, plan.steps);
-    let (mut sum_sq, mut max_e, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
+    let (mut sum_sq, mut max_e2, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
     let mut samples = 0u32;
     for s in 0..plan.steps {
         if s % plan.per == 0 {
@@ -219,17 +219,17 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             break;
         }
         x = nx;
-        let e = (Vector3::new(x[0], x[1], x[2]) - p_ref).norm();
+        let e2 = (Vector3::new(x[0], x[1], x[2]) - p_ref).norm_squared();
         let cos_tilt = M::cos_tilt(&x);
-        sum_sq += e * e;
+        sum_sq += e2;
         samples += 1;
-        max_e = max_e.max(e);
+        max_e2 = max_e2.max(e2);
         min_cos = min_cos.min(cos_tilt);
         let event = if Plan::altitude(x.as_slice()) < plan.ground_altitude {
             Some(McStatus::Ground)
         } else if cos_tilt < plan.cos_max_tilt {
             Some(McStatus::Tilt)
-        } else if e > plan.max_position_error {
+        } else if e2 > plan.max_position_error * plan.max_position_error {
             Some(McStatus::PositionError)
         } else {
             None
@@ -246,7 +246,7 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
         event_step,
         sum_sq_error: sum_sq,
         samples,
-        max_error: max_e,
+        max_error: max_e2.sqrt(),
         min_cos_tilt: min_cos,
         state: x.as_slice().to_vec(),
     }

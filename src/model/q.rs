@@ -115,9 +115,10 @@ pub mod reference {
 
     /// Renormalises the quaternion.
     pub fn normalize_attitude(x: &mut SVector<f64, 13>) {
-        let n = (x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]).sqrt();
+        // One division, four products (the twin and the kernel do the same).
+        let inv_n = 1.0 / (x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]).sqrt();
         for i in 6..10 {
-            x[i] /= n;
+            x[i] *= inv_n;
         }
     }
 
@@ -202,9 +203,9 @@ pub mod twin {
     /// Renormalises the quaternion.
     #[inline(always)]
     pub fn normalize_attitude<R: Lane>(x: &mut [R; 13]) {
-        let n = (x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]).sqrt();
+        let inv_n = R::splat(1.0) / (x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9]).sqrt();
         for c in &mut x[6..10] {
-            *c = *c / n;
+            *c = *c * inv_n;
         }
     }
 }

@@ -3,6 +3,7 @@
 
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use quadbatch::control::{ControlVehicle, reference, twin};
+use quadbatch::lane::sin_cos;
 use quadbatch::scenario::Gains;
 use quadbatch::{
     Backend, Batch, CpuBackend, Integrator, ModelKind, ParamsA, ReferenceBackend, StepConfig,
@@ -74,7 +75,7 @@ fn fly(
                 r,
                 [f(10), f(11), f(12)],
                 target.map(|t| t as f32),
-                yaw as f32,
+                sin_cos(yaw as f32),
                 &c32,
                 &mut s32,
                 h as f32,
@@ -214,7 +215,7 @@ fn twin_controller_matches_reference_on_random_inputs() {
             rq,
             f(w),
             f(target),
-            yaw as f32,
+            sin_cos(yaw as f32),
             &c32,
             &mut s32,
             h as f32,
