@@ -17,8 +17,9 @@ struct McUniforms {
     switch_step: u32,
     has_gust: u32,
     n_segments: u32,
-    _pad0: u32,
-    _pad1: u32,
+    has_impulse: u32,
+    // An impulse starts when the draw is below this.
+    impulse_threshold: u32,
     dt: f32,
     h: f32,
     motor_alpha: f32,
@@ -50,13 +51,16 @@ struct McUniforms {
     tan_max_tilt: f32,
     max_rate: f32,
     integral_limit: f32,
-    _pad2: f32,
-    _pad3: f32,
+    impulse_steps: u32,
+    _pad0: u32,
     wind: vec4<f32>,
     inertia: vec4<f32>,
     points: array<vec4<f32>, 16>,
     segments: array<vec4<f32>, 16>,
     segment_steps: array<vec4<u32>, 4>,
+    // Impulse magnitudes at the quantiles k / 64, k = 0..=64.
+    force_q: array<vec4<f32>, 17>,
+    torque_q: array<vec4<f32>, 17>,
 }
 
 const TASK_HOVER: u32 = 0u;
@@ -70,9 +74,10 @@ const TASK_OPEN_LOOP: u32 = 3u;
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
 // Columns: the 14 model parameters, c_T factors (4), c_Q factors (4), loss fraction.
 @group(0) @binding(2) var<storage, read> params: array<f32>;
-// Columns: status, event step, waypoint index.
+// Columns: status, event step, waypoint index, end step of the impulse in effect.
 @group(0) @binding(3) var<storage, read_write> flags: array<u32>;
-// Columns: failure rotor, failure step, loss rotor, loss step, stuck rotor, stuck step, gust key.
+// Columns: failure rotor, failure step, loss rotor, loss step, stuck rotor, stuck step, gust key,
+// impulse key.
 @group(0) @binding(4) var<storage, read> faults: array<u32>;
 
 // Offsets of the engine's own columns after the model state, in `state`.
@@ -85,6 +90,8 @@ const DYN_P_REF: u32 = 17u;
 const DYN_SUM_SQ: u32 = 20u;
 const DYN_MAX_E2: u32 = 21u;
 const DYN_MIN_COS: u32 = 22u;
+const DYN_IMP_F: u32 = 23u;
+const DYN_IMP_T: u32 = 26u;
 
 fn col(c: u32, i: u32) -> f32 {
     return state[c * u.stride + i];
@@ -119,6 +126,35 @@ fn normal_keyed(key: u32, c: u32) -> f32 {
     let d1 = pcg_hash(key ^ pcg_hash(2u * c + 1u));
     let s = (d0 & 0xffffu) + (d0 >> 16u) + (d1 & 0xffffu) + (d1 >> 16u);
     return (f32(s) * (1.0 / 65536.0) - 2.0) * SQRT_3;
+}
+
+fn draw_keyed(key: u32, c: u32) -> u32 {
+    return pcg_hash(key ^ pcg_hash(c));
+}
+
+// Twin of `mc::table_lookup_f32`; `force` picks the table.
+fn table_lookup(force: bool, d: u32) -> f32 {
+    let x = f32(d >> 8u) * (1.0 / 16777216.0) * 64.0;
+    let k = min(u32(x), 63u);
+    let frac = x - f32(k);
+    var lo: f32;
+    var hi: f32;
+    if (force) {
+        lo = u.force_q[k / 4u][k % 4u];
+        hi = u.force_q[(k + 1u) / 4u][(k + 1u) % 4u];
+    } else {
+        lo = u.torque_q[k / 4u][k % 4u];
+        hi = u.torque_q[(k + 1u) / 4u][(k + 1u) % 4u];
+    }
+    return lo + (hi - lo) * frac;
+}
+
+// Twin of `mc::random_direction_f32`.
+fn random_direction(key: u32, c: u32) -> vec3<f32> {
+    let nz = vec3<f32>(normal_keyed(key, c), normal_keyed(key, c + 1u), normal_keyed(key, c + 2u));
+    let len = sqrt(nz.x * nz.x + nz.y * nz.y + nz.z * nz.z);
+    let inv = select(0.0, 1.0 / len, len > 0.0);
+    return nz * inv;
 }
 
 fn schedule_at(s: u32) -> vec4<f32> {
@@ -166,6 +202,10 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let stuck_rotor = faults[4u * n + i];
     let stuck_step = faults[5u * n + i];
     let gust_key = faults[6u * n + i];
+    let imp_key = faults[7u * n + i];
+    var imp_end = flags[3u * n + i];
+    var imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
+    var imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
     // Constant per task, as in the twin.
     let heading = sin_cos(u.yaw);
     var status = STATUS_ACTIVE;
@@ -178,6 +218,14 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     let nz = normal_keyed(gust_key, 3u * tick + c);
                     gust[c] = select(u.gust_a * gust[c] + u.gust_b * nz, u.gust_sigma * nz, tick == 0u);
                 }
+            }
+            if (u.has_impulse != 0u && s >= imp_end && draw_keyed(imp_key, 16u * tick) < u.impulse_threshold) {
+                let fm = table_lookup(true, draw_keyed(imp_key, 16u * tick + 1u));
+                let tm = table_lookup(false, draw_keyed(imp_key, 16u * tick + 2u));
+                imp_f = random_direction(imp_key, 8u * tick + 2u) * fm;
+                imp_t = random_direction(imp_key, 8u * tick + 5u) * tm;
+                let e = s + u.impulse_steps;
+                imp_end = select(e, 0xffffffffu, e < s);
             }
             if (u.task == TASK_OPEN_LOOP) {
                 let sw = schedule_at(s);
@@ -224,7 +272,8 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             lag[stuck_rotor] = 0.0;
         }
         w_act = w_act + lag * (w_cmd - w_act);
-        env = McEnv(kt, kq, u.wind.xyz + gust);
+        let on = s < imp_end;
+        env = McEnv(kt, kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
         let nx = integrate(x, w_act, p, u.dt);
         if (!all_finite(nx)) {
             status = STATUS_DIVERGED;
@@ -260,7 +309,10 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     state[(o + DYN_SUM_SQ) * n + i] = sum_sq;
     state[(o + DYN_MAX_E2) * n + i] = max_e2;
     state[(o + DYN_MIN_COS) * n + i] = min_cos;
+    store3(o + DYN_IMP_F, i, imp_f);
+    store3(o + DYN_IMP_T, i, imp_t);
     flags[2u * n + i] = wp;
+    flags[3u * n + i] = imp_end;
     if (status != STATUS_ACTIVE) {
         flags[i] = status;
         flags[n + i] = ev_step;

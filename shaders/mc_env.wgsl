@@ -5,6 +5,8 @@ struct McEnv {
     kt: vec4<f32>,
     kq: vec4<f32>,
     wind: vec3<f32>,
+    force: vec3<f32>,
+    torque: vec3<f32>,
 }
 
 var<private> env: McEnv;
@@ -14,7 +16,7 @@ fn env_rotors(rf: RotorForces) -> RotorForces {
 }
 
 fn env_torque(tau: vec3<f32>) -> vec3<f32> {
-    return tau;
+    return vec3<f32>(tau.x + env.torque.x, tau.y + env.torque.y, tau.z + env.torque.z);
 }
 
 fn env_airspeed(v: vec3<f32>) -> vec3<f32> {
@@ -22,5 +24,5 @@ fn env_airspeed(v: vec3<f32>) -> vec3<f32> {
 }
 
 fn env_accel(a: vec3<f32>, p: Params) -> vec3<f32> {
-    return a;
+    return vec3<f32>(a.x + env.force.x * p.inv_m, a.y + env.force.y * p.inv_m, a.z + env.force.z * p.inv_m);
 }

@@ -64,13 +64,15 @@ pub const SQRT_3: f64 = 1.732_050_807_568_877_2;
 /// subtraction and one multiplication, so CPU and GPU give the same bits.
 #[inline]
 pub fn normal_keyed(key: u32, c: u32) -> f64 {
-    let s = irwin_hall_sum(draw_keyed(key, 2 * c), draw_keyed(key, 2 * c + 1));
+    let c2 = c.wrapping_mul(2);
+    let s = irwin_hall_sum(draw_keyed(key, c2), draw_keyed(key, c2.wrapping_add(1)));
     (s as f64 * (1.0 / 65536.0) - 2.0) * SQRT_3
 }
 
 /// f32 twin of [`normal_keyed`] (the same integer sum; `s 2^-16 - 2` is exact in f32).
 #[inline]
 pub fn normal_keyed_f32(key: u32, c: u32) -> f32 {
-    let s = irwin_hall_sum(draw_keyed(key, 2 * c), draw_keyed(key, 2 * c + 1));
+    let c2 = c.wrapping_mul(2);
+    let s = irwin_hall_sum(draw_keyed(key, c2), draw_keyed(key, c2.wrapping_add(1)));
     (s as f32 * (1.0 / 65536.0) - 2.0) * SQRT_3 as f32
 }

@@ -29,6 +29,10 @@ pub struct McEnv<R> {
     pub kq: [R; 4],
     /// Wind plus gust [m/s].
     pub wind: V3<R>,
+    /// External force, inertial frame [N].
+    pub force: V3<R>,
+    /// External torque, body frame [N m].
+    pub torque: V3<R>,
 }
 
 impl<R: Lane> Env<R> for McEnv<R> {
@@ -41,7 +45,11 @@ impl<R: Lane> Env<R> for McEnv<R> {
     }
     #[inline(always)]
     fn torque(&self, tau: [R; 3]) -> [R; 3] {
-        tau
+        [
+            tau[0] + self.torque[0],
+            tau[1] + self.torque[1],
+            tau[2] + self.torque[2],
+        ]
     }
     #[inline(always)]
     fn airspeed(&self, v: [R; 3]) -> [R; 3] {
@@ -52,8 +60,12 @@ impl<R: Lane> Env<R> for McEnv<R> {
         ]
     }
     #[inline(always)]
-    fn accel(&self, a: [R; 3], _p: &ParamsA<R>) -> [R; 3] {
-        a
+    fn accel(&self, a: [R; 3], p: &ParamsA<R>) -> [R; 3] {
+        [
+            a[0] + self.force[0] * p.inv_m,
+            a[1] + self.force[1] * p.inv_m,
+            a[2] + self.force[2] * p.inv_m,
+        ]
     }
 }
 
@@ -106,6 +118,8 @@ fn still<R: Lane>(p: &[R]) -> (ParamsA<R>, McEnv<R>) {
             kt: [R::splat(1.0); 4],
             kq: [R::splat(1.0); 4],
             wind: [R::splat(0.0); 3],
+            force: [R::splat(0.0); 3],
+            torque: [R::splat(0.0); 3],
         },
     )
 }
@@ -262,6 +276,17 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
         ControlLaw::OpenLoop { .. } => (zero_f(), zero_f()),
     };
     let gust_keys = WideU::new(core::array::from_fn(|l| d[l].gust_key));
+    let imp_keys = WideU::new(core::array::from_fn(|l| d[l].impulse_key));
+    let imp_q = plan
+        .impulse
+        .as_ref()
+        .map(|ip| (ip.force_q.map(|v| v as f32), ip.torque_q.map(|v| v as f32)));
+    let mut imp_end = [0u32; W];
+    let mut imp_f = [[0f32; 3]; W];
+    let mut imp_t = [[0f32; 3]; W];
+    let mut f_now = [zero_f(); 3];
+    let mut t_now = [zero_f(); 3];
+    let mut imp_next_end = NEVER;
     let mut w_cmd = [Wide::splat(0.0); 4];
     let mut w_act = [Wide::splat(0.0); 4];
     let mut wp = [0usize; W];
@@ -285,12 +310,24 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
             next_tick += 1;
             if let Some((a, b, sigma)) = plan.gust {
                 for (c, g) in gust.iter_mut().enumerate() {
-                    let n = normal_lanes(gust_keys, 3 * tick + c as u32);
+                    let n = normal_lanes(gust_keys, tick.wrapping_mul(3).wrapping_add(c as u32));
                     *g = if tick == 0 {
                         splat(sigma) * n
                     } else {
                         splat(a) * *g + splat(b) * n
                     };
+                }
+            }
+            if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &imp_q) {
+                let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
+                let draws = pcg_hash_lanes(imp_keys ^ c).to_array();
+                for l in 0..live {
+                    if s >= imp_end[l] && draws[l] < ip.threshold {
+                        (imp_f[l], imp_t[l]) =
+                            super::impulse_draw_f32(fq, tq, d[l].impulse_key, tick);
+                        imp_end[l] = s.saturating_add(ip.steps);
+                        imp_next_end = s;
+                    }
                 }
             }
             w_cmd = match &plan.law {
@@ -340,10 +377,23 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
         for r in 0..4 {
             w_act[r] = w_act[r] + lag[r] * (w_cmd[r] - w_act[r]);
         }
+        if s >= imp_next_end {
+            let on: [bool; W] = core::array::from_fn(|l| s < imp_end[l]);
+            f_now = core::array::from_fn(|k| gather(|l| if on[l] { imp_f[l][k] } else { 0.0 }));
+            t_now = core::array::from_fn(|k| gather(|l| if on[l] { imp_t[l][k] } else { 0.0 }));
+            imp_next_end = imp_end
+                .iter()
+                .copied()
+                .filter(|&e| e > s)
+                .min()
+                .unwrap_or(NEVER);
+        }
         let env = McEnv {
             kt,
             kq,
             wind: [wind0[0] + gust[0], wind0[1] + gust[1], wind0[2] + gust[2]],
+            force: f_now,
+            torque: t_now,
         };
         let nx = S::step::<Wide, N, M>(&x, &w_act, &(p, env), dt);
         let fin = nx

@@ -16,13 +16,13 @@ use std::num::NonZeroU64;
 use std::time::Duration;
 
 /// Engine columns after the model state in the `state` buffer (`DYN_*` in mc.wgsl).
-pub const DYN_COLUMNS: usize = 23;
+pub const DYN_COLUMNS: usize = 29;
 /// Columns of the `params` buffer: 14 model parameters, 4 + 4 rotor factors, loss fraction.
 pub const PARAM_COLUMNS: usize = 23;
-/// Columns of the `flags` buffer: status, event step, waypoint index.
-pub const FLAG_COLUMNS: usize = 3;
-/// Columns of the `faults` buffer.
-pub const FAULT_COLUMNS: usize = 7;
+/// Columns of the `flags` buffer: status, event step, waypoint index, impulse end step.
+pub const FLAG_COLUMNS: usize = 4;
+/// Columns of the `faults` buffer: three faults (rotor, step), the gust and impulse keys.
+pub const FAULT_COLUMNS: usize = 8;
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
 pub const MC_BINDINGS: [(&str, u32); 5] = [
@@ -61,10 +61,10 @@ pub struct McUniforms {
     pub has_gust: u32,
     /// Segments in `segments`.
     pub n_segments: u32,
-    /// Padding.
-    pub _pad0: u32,
-    /// Padding.
-    pub _pad1: u32,
+    /// 1 with impulses.
+    pub has_impulse: u32,
+    /// An impulse starts when its draw is below this.
+    pub impulse_threshold: u32,
     /// Physics step [s].
     pub dt: f32,
     /// Control period [s].
@@ -125,10 +125,10 @@ pub struct McUniforms {
     pub max_rate: f32,
     /// Integrator clamp.
     pub integral_limit: f32,
+    /// Impulse duration [steps].
+    pub impulse_steps: u32,
     /// Padding.
-    pub _pad2: f32,
-    /// Padding.
-    pub _pad3: f32,
+    pub _pad0: u32,
     /// Wind [m/s], w unused.
     pub wind: [f32; 4],
     /// Nominal inertia [kg m^2] (controller), w unused.
@@ -139,11 +139,15 @@ pub struct McUniforms {
     pub segments: [[f32; 4]; MAX_TABLE],
     /// First step of each segment.
     pub segment_steps: [[u32; 4]; MAX_TABLE / 4],
+    /// Impulse force magnitudes [N] at the quantiles `k / 64`, padded.
+    pub force_q: [[f32; 4]; 17],
+    /// Impulse torque magnitudes [N m].
+    pub torque_q: [[f32; 4]; 17],
 }
 
 /// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
 /// struct by a naga test).
-pub const MC_UNIFORMS_FIELDS: [(&str, usize); 49] = [
+pub const MC_UNIFORMS_FIELDS: [(&str, usize); 51] = [
     ("count", core::mem::offset_of!(McUniforms, count)),
     ("stride", core::mem::offset_of!(McUniforms, stride)),
     ("step_begin", core::mem::offset_of!(McUniforms, step_begin)),
@@ -157,8 +161,14 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 49] = [
     ),
     ("has_gust", core::mem::offset_of!(McUniforms, has_gust)),
     ("n_segments", core::mem::offset_of!(McUniforms, n_segments)),
-    ("_pad0", core::mem::offset_of!(McUniforms, _pad0)),
-    ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
+    (
+        "has_impulse",
+        core::mem::offset_of!(McUniforms, has_impulse),
+    ),
+    (
+        "impulse_threshold",
+        core::mem::offset_of!(McUniforms, impulse_threshold),
+    ),
     ("dt", core::mem::offset_of!(McUniforms, dt)),
     ("h", core::mem::offset_of!(McUniforms, h)),
     (
@@ -216,8 +226,11 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 49] = [
         "integral_limit",
         core::mem::offset_of!(McUniforms, integral_limit),
     ),
-    ("_pad2", core::mem::offset_of!(McUniforms, _pad2)),
-    ("_pad3", core::mem::offset_of!(McUniforms, _pad3)),
+    (
+        "impulse_steps",
+        core::mem::offset_of!(McUniforms, impulse_steps),
+    ),
+    ("_pad0", core::mem::offset_of!(McUniforms, _pad0)),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
     ("inertia", core::mem::offset_of!(McUniforms, inertia)),
     ("points", core::mem::offset_of!(McUniforms, points)),
@@ -226,9 +239,11 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 49] = [
         "segment_steps",
         core::mem::offset_of!(McUniforms, segment_steps),
     ),
+    ("force_q", core::mem::offset_of!(McUniforms, force_q)),
+    ("torque_q", core::mem::offset_of!(McUniforms, torque_q)),
 ];
 
-const _: () = assert!(size_of::<McUniforms>() == 784, "McUniforms size");
+const _: () = assert!(size_of::<McUniforms>() == 1328, "McUniforms size");
 const _: () = assert!(
     core::mem::offset_of!(McUniforms, wind) == 176,
     "vec4 members start on 16 bytes"
@@ -261,6 +276,15 @@ fn uniforms(plan: &Plan) -> McUniforms {
     u.w_min = f(plan.w_min);
     u.w_max = f(plan.w_max);
     u.wind = [f(plan.wind[0]), f(plan.wind[1]), f(plan.wind[2]), 0.0];
+    if let Some(ip) = &plan.impulse {
+        u.has_impulse = 1;
+        u.impulse_threshold = ip.threshold;
+        u.impulse_steps = ip.steps;
+        for k in 0..ip.force_q.len() {
+            u.force_q[k / 4][k % 4] = f(ip.force_q[k]);
+            u.torque_q[k / 4][k % 4] = f(ip.torque_q[k]);
+        }
+    }
     match &plan.law {
         ControlLaw::Pid {
             vehicle,
@@ -430,6 +454,7 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup]) -> Host {
             d.stuck.rotor,
             d.stuck.step,
             d.gust_key,
+            d.impulse_key,
         ];
         for (c, v) in f.into_iter().enumerate() {
             h.faults[c * n + i] = v;

@@ -132,6 +132,8 @@ pub struct DroneSetup {
     pub initial: [f64; 12],
     /// Key of the gust noise stream ([`rng::stream_key`]).
     pub gust_key: u32,
+    /// Key of the impulse stream.
+    pub impulse_key: u32,
 }
 
 impl DroneSetup {
@@ -208,6 +210,8 @@ pub struct Plan {
     pub wind: [f64; 3],
     /// Gusts: `(a, b, sigma)` with `g+ = a g + b n` per control period and `g0 = sigma n`.
     pub gust: Option<(f64, f64, f64)>,
+    /// Random impulses.
+    pub impulse: Option<ImpulsePlan>,
     /// Ground contact altitude [m] (altitude = -z).
     pub ground_altitude: f64,
     /// Cosine of the tilt limit.
@@ -220,10 +224,103 @@ pub struct Plan {
     pub drones: u64,
 }
 
+/// Intervals of the impulse magnitude tables (piecewise-linear inverse CDFs).
+pub const IMPULSE_TABLE: usize = 64;
+
+/// Random force/torque impulses compiled for the engines. At each control tick a drone without
+/// an impulse in effect starts one with probability `rate h` (draw `16 tick` of its impulse
+/// stream below `threshold`); it lasts `steps` physics steps with a force of magnitude drawn
+/// from `force_q` (draw `16 tick + 1`) along a random direction (normals `8 tick + 2..5`),
+/// inertial frame, and a torque from `torque_q` (draw `16 tick + 2`, normals `8 tick + 5..8`),
+/// body frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImpulsePlan {
+    /// Start when the 32-bit draw is below this.
+    pub threshold: u32,
+    /// Duration in physics steps.
+    pub steps: u32,
+    /// Force magnitude [N] at the quantiles `k / IMPULSE_TABLE`.
+    pub force_q: [f64; IMPULSE_TABLE + 1],
+    /// Torque magnitude [N m] at the same quantiles.
+    pub torque_q: [f64; IMPULSE_TABLE + 1],
+}
+
+/// The uniform in [0, 1) of a draw (24 bits), as the tables use it.
+fn unit24(d: u32) -> f64 {
+    (d >> 8) as f64 * (1.0 / (1u32 << 24) as f64)
+}
+
+/// Magnitude for draw `d` from a quantile table, interpolated linearly.
+pub fn table_lookup(q: &[f64; IMPULSE_TABLE + 1], d: u32) -> f64 {
+    let x = unit24(d) * IMPULSE_TABLE as f64;
+    let k = (x as usize).min(IMPULSE_TABLE - 1);
+    let frac = x - k as f64;
+    q[k] + (q[k + 1] - q[k]) * frac
+}
+
+/// f32 twin of [`table_lookup`].
+pub fn table_lookup_f32(q: &[f32; IMPULSE_TABLE + 1], d: u32) -> f32 {
+    let x = (d >> 8) as f32 * (1.0 / (1u32 << 24) as f32) * IMPULSE_TABLE as f32;
+    let k = (x as usize).min(IMPULSE_TABLE - 1);
+    let frac = x - k as f32;
+    q[k] + (q[k + 1] - q[k]) * frac
+}
+
+/// Unit vector from normals `c, c + 1, c + 2` of `key` (zero in the measure-zero case of three
+/// zero draws).
+pub fn random_direction(key: u32, c: u32) -> [f64; 3] {
+    let n: [f64; 3] = core::array::from_fn(|k| rng::normal_keyed(key, c.wrapping_add(k as u32)));
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    let inv = if len > 0.0 { 1.0 / len } else { 0.0 };
+    n.map(|v| v * inv)
+}
+
+/// f32 twin of [`random_direction`].
+pub fn random_direction_f32(key: u32, c: u32) -> [f32; 3] {
+    let n: [f32; 3] =
+        core::array::from_fn(|k| rng::normal_keyed_f32(key, c.wrapping_add(k as u32)));
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    let inv = if len > 0.0 { 1.0 / len } else { 0.0 };
+    n.map(|v| v * inv)
+}
+
+/// An impulse that starts at tick `tick`: force [N] (inertial) and torque [N m] (body).
+pub fn impulse_draw(ip: &ImpulsePlan, key: u32, tick: u32) -> ([f64; 3], [f64; 3]) {
+    let t16 = tick.wrapping_mul(16);
+    let t8 = tick.wrapping_mul(8);
+    let fm = table_lookup(&ip.force_q, rng::draw_keyed(key, t16.wrapping_add(1)));
+    let tm = table_lookup(&ip.torque_q, rng::draw_keyed(key, t16.wrapping_add(2)));
+    let fd = random_direction(key, t8.wrapping_add(2));
+    let td = random_direction(key, t8.wrapping_add(5));
+    (fd.map(|v| v * fm), td.map(|v| v * tm))
+}
+
+/// f32 twin of [`impulse_draw`].
+pub fn impulse_draw_f32(
+    fq: &[f32; IMPULSE_TABLE + 1],
+    tq: &[f32; IMPULSE_TABLE + 1],
+    key: u32,
+    tick: u32,
+) -> ([f32; 3], [f32; 3]) {
+    let t16 = tick.wrapping_mul(16);
+    let t8 = tick.wrapping_mul(8);
+    let fm = table_lookup_f32(fq, rng::draw_keyed(key, t16.wrapping_add(1)));
+    let tm = table_lookup_f32(tq, rng::draw_keyed(key, t16.wrapping_add(2)));
+    let fd = random_direction_f32(key, t8.wrapping_add(2));
+    let td = random_direction_f32(key, t8.wrapping_add(5));
+    (fd.map(|v| v * fm), td.map(|v| v * tm))
+}
+
+/// Whether an impulse starts at tick `tick` (when none is in effect).
+pub fn impulse_starts(ip: &ImpulsePlan, key: u32, tick: u32) -> bool {
+    rng::draw_keyed(key, tick.wrapping_mul(16)) < ip.threshold
+}
+
 /// Streams of the counter RNG used by the engine (the scenario module uses 100..=102).
 mod stream {
     pub(super) const FAULTS: u32 = 103;
     pub(super) const GUST: u32 = 104;
+    pub(super) const IMPULSE: u32 = 105;
 }
 
 /// First physics step at or after time `t` [s].
@@ -246,13 +343,6 @@ impl Plan {
                 "sim.model",
                 &"b",
                 "the Monte Carlo engine runs models a and q (model B's \"x\" layout controller is not built yet)",
-            ));
-        }
-        if s.disturbances.impulses.is_some() {
-            return Err(field(
-                "disturbances.impulses",
-                &"given",
-                "impulses are not simulated by `run` yet; remove the table",
             ));
         }
         let dt = s.sim.dt;
@@ -349,6 +439,28 @@ impl Plan {
             let a = (-h / g.time_constant).exp();
             (a, g.intensity * (1.0 - a * a).sqrt(), g.intensity)
         });
+        let impulse = match &s.disturbances.impulses {
+            None => None,
+            Some(im) => {
+                let p = im.rate * h;
+                if p > 1.0 {
+                    return Err(field(
+                        "disturbances.impulses.rate",
+                        &im.rate,
+                        &format!("rate x control period ({h} s) must be <= 1"),
+                    ));
+                }
+                let table = |d: &crate::scenario::Dist| {
+                    core::array::from_fn(|k| d.sample(f64::NAN, k as f64 / IMPULSE_TABLE as f64))
+                };
+                Some(ImpulsePlan {
+                    threshold: (p * 4_294_967_296.0).round().min(u32::MAX as f64) as u32,
+                    steps: step_at(im.duration, dt).max(1),
+                    force_q: table(&im.force),
+                    torque_q: table(&im.torque),
+                })
+            }
+        };
         let o = &s.outcome;
         if s.sim.model == ModelKind::A && o.max_tilt >= 1.5 {
             return Err(field(
@@ -371,6 +483,7 @@ impl Plan {
             motor_alpha,
             wind: s.disturbances.wind,
             gust,
+            impulse,
             ground_altitude: o.ground_altitude,
             cos_max_tilt: o.max_tilt.cos(),
             max_position_error: o.max_position_error,
@@ -413,6 +526,7 @@ impl Plan {
             stuck: self.fault(&faults.stuck_motor, i, 8),
             initial: s.sample_initial(self.seed, i),
             gust_key: rng::stream_key(self.seed, i, stream::GUST),
+            impulse_key: rng::stream_key(self.seed, i, stream::IMPULSE),
         })
     }
 

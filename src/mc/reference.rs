@@ -125,6 +125,8 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
     let mut x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
     let mut ctrl = ControlState::default();
     let mut gust = Vector3::zeros();
+    let mut imp_end = 0u32;
+    let (mut imp_force, mut imp_torque) = (Vector3::zeros(), Vector3::zeros());
     let mut w_cmd = Vector4::zeros();
     let mut w_act = Vector4::zeros();
     let mut wp = 0usize;
@@ -138,13 +140,19 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             let tick = s / plan.per;
             if let Some((a, b, sigma)) = plan.gust {
                 for c in 0..3 {
-                    let n = rng::normal_keyed(d.gust_key, 3 * tick + c as u32);
-                    gust[c] = if tick == 0 {
-                        sigma * n
-                    } else {
-                        a * gust[c] + b * n
-                    };
+                    let n = rng::normal_keyed(d.gust_key, tick.wrapping_mul(3).wrapping_add(c));
+                    let g = &mut gust[c as usize];
+                    *g = if tick == 0 { sigma * n } else { a * *g + b * n };
                 }
+            }
+            if let Some(ip) = &plan.impulse
+                && s >= imp_end
+                && super::impulse_starts(ip, d.impulse_key, tick)
+            {
+                let (f, t) = super::impulse_draw(ip, d.impulse_key, tick);
+                imp_end = s.saturating_add(ip.steps);
+                imp_force = Vector3::from(f);
+                imp_torque = Vector3::from(t);
             }
             let cmd = match &plan.law {
                 ControlLaw::Pid {
@@ -203,8 +211,16 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             kt: Vector4::from(kt),
             kq: Vector4::from(kq),
             wind: wind + gust,
-            force: Vector3::zeros(),
-            torque: Vector3::zeros(),
+            force: if s < imp_end {
+                imp_force
+            } else {
+                Vector3::zeros()
+            },
+            torque: if s < imp_end {
+                imp_torque
+            } else {
+                Vector3::zeros()
+            },
         };
         let nx = integrator::reference::step::<N, M>(
             plan.integrator,

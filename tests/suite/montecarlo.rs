@@ -147,7 +147,8 @@ fn benign() -> Scenario {
     s
 }
 
-/// The robustness study plus partial rotor losses and stuck motors on random rotors.
+/// The robustness study plus partial rotor losses, stuck motors on random rotors and random
+/// impulses.
 fn chaotic() -> Scenario {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml");
     let base = std::fs::read_to_string(&path).expect("read robustness_f450.toml");
@@ -156,13 +157,16 @@ fn chaotic() -> Scenario {
 loss_of_effectiveness = { rotor = "random", time = { dist = "uniform", min = 1.0, max = 3.0 }, probability = 0.5, fraction = { dist = "uniform", min = 0.2, max = 0.9 } }
 stuck_motor = { rotor = "random", time = { dist = "uniform", min = 0.5, max = 4.0 }, probability = 0.3 }
 "#;
+    let impulses = "impulses = { rate = 0.5, force = { dist = \"uniform\", min = 0.5, max = 4.0 }, \
+                    torque = { dist = \"lognormal\", median = 0.02, sigma = 0.5 }, duration = 0.1 }\ngusts = {";
+    let base = base.replacen("gusts = {", impulses, 1);
     let mut s = Scenario::from_toml(&format!("{base}\n{extra}"), "chaotic").expect("valid");
     s.sim.duration = 5.0;
     s
 }
 
 #[test]
-fn cpu_and_reference_agree_on_every_drone_of_a_benign_study() {
+fn cpu_and_reference_agree_benign_every_drone_chaotic_99_percent() {
     let p = plan(&benign(), 64);
     let r = sim(&p, EngineKind::Reference, None);
     let c = sim(&p, EngineKind::Cpu, None);
@@ -171,6 +175,53 @@ fn cpu_and_reference_agree_on_every_drone_of_a_benign_study() {
         "benign: every drone succeeds"
     );
     assert_eq!(statuses_agree(&r, &c), r.len(), "every status agrees");
+
+    let mut s = chaotic();
+    s.sim.duration = 3.0;
+    let p = plan(&s, 256);
+    let r = sim(&p, EngineKind::Reference, None);
+    let c = sim(&p, EngineKind::Cpu, None);
+    let failed = r.iter().filter(|o| o.status != McStatus::Success).count();
+    let same = statuses_agree(&r, &c);
+    println!("chaotic vs f64: {failed} of 256 fail; {same} statuses agree");
+    assert!(failed >= 10, "only {failed} failures");
+    assert!(same >= 254, "{} of 256 statuses differ", 256 - same);
+}
+
+#[test]
+fn impulses_push_the_vehicle_on_every_backend() {
+    let text = r#"
+[sim]
+duration = 3.0
+drones = 64
+[vehicle]
+preset = "f450"
+[initial]
+position = [0.0, 0.0, -10.0]
+[disturbances]
+impulses = { rate = 2.0, force = { dist = "uniform", min = 2.0, max = 6.0 }, torque = 0.05, duration = 0.2 }
+[outcome]
+max_position_error = 0.5
+"#;
+    let s = Scenario::from_toml(text, "impulses").expect("valid");
+    let p = plan(&s, 64);
+    let mut counts = Vec::new();
+    for (engine, ctx) in engines() {
+        let out = sim(&p, engine, ctx.as_deref());
+        // Without impulses the nominal hover has no error at all (see the hold test); a push of
+        // 2-6 N for 0.2 s moves a 1.2 kg vehicle by decimetres.
+        let pushed = out.iter().filter(|o| o.max_error > 0.1).count();
+        assert!(
+            pushed >= 48,
+            "{}: only {pushed} of 64 pushed",
+            engine.name()
+        );
+        counts.push(out.iter().filter(|o| o.status != McStatus::Success).count());
+    }
+    assert!(counts[0] > 0, "some pushes exceed the 0.5 m limit");
+    for c in &counts[1..] {
+        assert!(c.abs_diff(counts[0]) <= 2, "failure counts {counts:?}");
+    }
 }
 
 #[test]
