@@ -129,3 +129,97 @@ fn simulate_runs_on_cpu() {
         "all 1000 drones should stay active:\n{stdout}"
     );
 }
+
+fn scenario_path(name: &str) -> String {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(name)
+        .to_str()
+        .expect("utf-8 path")
+        .to_string()
+}
+
+#[test]
+fn run_writes_its_files_refuses_to_overwrite_and_merge_reproduces_it() {
+    let tmp = crate::common::TempDir::new("cli-run");
+    let dir = |n: &str| tmp.path().join(n).to_str().expect("utf-8").to_string();
+    let hover = scenario_path("hover_f450.toml");
+    let whole = dir("whole");
+    let args = [
+        "run",
+        &hover,
+        "--drones",
+        "40",
+        "--backend",
+        "cpu",
+        "--out",
+        &whole,
+    ];
+    let out = quadbatch(&args);
+    let stdout = text(&out.stdout);
+    assert!(
+        out.status.success(),
+        "run failed:\n{stdout}\n{}",
+        text(&out.stderr)
+    );
+    assert!(stdout.contains("success probability 1.0000"), "{stdout}");
+    for f in ["summary.json", "outcomes.parquet", "run.json"] {
+        assert!(tmp.path().join("whole").join(f).is_file(), "{f} written");
+    }
+    let again = quadbatch(&args);
+    assert_eq!(
+        again.status.code(),
+        Some(2),
+        "second run into the same folder is refused"
+    );
+    assert!(
+        text(&again.stderr).contains("--overwrite"),
+        "{}",
+        text(&again.stderr)
+    );
+
+    // Two shards through the Slurm script (as array tasks 0 and 1 of 2), then merge.
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/slurm/montecarlo.sbatch");
+    for k in ["0", "1"] {
+        let out = Command::new("bash")
+            .arg(&script)
+            .env("SLURM_ARRAY_TASK_ID", k)
+            .env("SLURM_ARRAY_TASK_COUNT", "2")
+            .env("SLURM_ARRAY_TASK_MIN", "0")
+            .env("SCENARIO", &hover)
+            .env("OUT", dir("study"))
+            .env("DRONES", "40")
+            .env("BACKEND", "cpu")
+            .env("QUADBATCH", env!("CARGO_BIN_EXE_quadbatch"))
+            .output()
+            .expect("bash");
+        assert!(out.status.success(), "task {k}: {}", text(&out.stderr));
+    }
+    let merged = dir("merged");
+    let shard0 = format!("{}/shard-0", dir("study"));
+    let shard1 = format!("{}/shard-1", dir("study"));
+    let out = quadbatch(&["merge", &merged, &shard1, &shard0]);
+    assert!(out.status.success(), "merge: {}", text(&out.stderr));
+    let read = |d: &str| std::fs::read_to_string(format!("{d}/summary.json")).expect("summary");
+    assert!(
+        read(&whole) == read(&merged),
+        "merged shards equal the whole run"
+    );
+}
+
+#[test]
+fn kubernetes_job_runs_one_shard_per_index() {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/k8s/montecarlo-job.yaml");
+    let y = std::fs::read_to_string(&p).expect("read the manifest");
+    for want in [
+        "completionMode: Indexed",
+        "completions: 16",
+        "parallelism: 16",
+        "value: \"16\"",
+        "--shard \"$JOB_COMPLETION_INDEX/$SHARDS\"",
+        "quadbatch merge",
+    ] {
+        assert!(y.contains(want), "manifest lacks `{want}`");
+    }
+}
