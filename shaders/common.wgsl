@@ -15,6 +15,12 @@ struct State {
     b3: vec3<f32>,
 }
 
+// Rotor thrusts [N] and reaction torques [N m], as the environment hooks see them.
+struct RotorForces {
+    f: vec4<f32>,
+    t: vec4<f32>,
+}
+
 const STATUS_ACTIVE: u32 = 0u;
 const STATUS_NON_FINITE: u32 = 1u;
 const STATUS_PITCH_GUARD: u32 = 2u;

@@ -89,7 +89,7 @@ fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: 
     let gyro = cross3(w, iw);
     let tau = vec3<f32>(inertia.x * alpha.x + gyro.x, inertia.y * alpha.y + gyro.y, inertia.z * alpha.z + gyro.z);
     let thrust = u.ctrl_m * dot3(f, r[2]);
-    return PidOut(mix_motors(thrust, tau), st);
+    return PidOut(mixer(thrust, tau), st);
 }
 
 // "+" mixer (`mix` in the twin; WGSL has a builtin of that name).
@@ -108,5 +108,25 @@ fn mix_motors(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
         sqrt(clamp_l(f.y * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
         sqrt(clamp_l(f.z * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
         sqrt(clamp_l(f.w * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
+    );
+}
+
+// "x" mixer of model B: transcription of `control::twin::mix_x`.
+fn mix_x(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
+    let quarter = 0.25;
+    let bx = tau.x * u.two_over_b;
+    let by = tau.y * u.two_over_a;
+    let cz = -tau.z * u.inv_k_q_b;
+    let f = vec4<f32>(
+        (thrust + bx + by + cz) * quarter,
+        (thrust + bx - by - cz) * quarter,
+        (thrust - bx + by - cz) * quarter,
+        (thrust - bx - by + cz) * quarter,
+    );
+    return vec4<f32>(
+        clamp_l(f.x, u.w_min, u.w_max),
+        clamp_l(f.y, u.w_min, u.w_max),
+        clamp_l(f.z, u.w_min, u.w_max),
+        clamp_l(f.w, u.w_min, u.w_max),
     );
 }

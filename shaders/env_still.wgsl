@@ -13,6 +13,6 @@ fn env_airspeed(v: vec3<f32>) -> vec3<f32> {
     return v;
 }
 
-fn env_accel(a: vec3<f32>, p: Params) -> vec3<f32> {
+fn env_accel(a: vec3<f32>, inv_m: f32) -> vec3<f32> {
     return a;
 }

@@ -1,7 +1,8 @@
 // Bindings and entry point of the Monte Carlo kernel: transcription of the lane-group loop of
 // `mc::cpu` (src/mc/cpu.rs), step for step (see the module documentation of src/mc/mod.rs).
 // Assembled after common.wgsl and before the model, mc_env.wgsl, integrate.wgsl, control.wgsl
-// and mc_model_*.wgsl.
+// and mc_model_*.wgsl, which provides ctrl_pos, ctrl_vel, ctrl_rates, rotation (the
+// controller's NED / FRD view), altitude, cos_tilt and mixer.
 
 // Must stay in sync with `McUniforms` in src/mc/gpu.rs (checked by a naga reflection test).
 struct McUniforms {
@@ -52,7 +53,12 @@ struct McUniforms {
     max_rate: f32,
     integral_limit: f32,
     impulse_steps: u32,
+    // "x" mixer of model B: 2 / b, 2 / a [1/m], 1 / k_Q [1/m].
+    two_over_b: f32,
+    two_over_a: f32,
+    inv_k_q_b: f32,
     _pad0: u32,
+    _pad1: u32,
     wind: vec4<f32>,
     inertia: vec4<f32>,
     points: array<vec4<f32>, 16>,
@@ -236,7 +242,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     select(select(u.w_min, sw.w, sw.w >= u.w_min), u.w_max, sw.w >= u.w_max),
                 );
             } else {
-                let pos = x.b0;
+                let pos = ctrl_pos(x);
                 if (u.task == TASK_WAYPOINTS) {
                     let q = u.points[wp].xyz;
                     let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
@@ -249,7 +255,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     let k = select(0u, 1u, u.task == TASK_STEP && s >= u.switch_step);
                     p_ref = u.points[k].xyz;
                 }
-                let po = pid_control(pos, x.b1, rotation(x), x.b3, p_ref, heading, ctrl, u.h);
+                let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, ctrl, u.h);
                 ctrl = po.st;
                 w_cmd = po.w;
             }
@@ -281,13 +287,13 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             break;
         }
         x = nx;
-        let d3 = x.b0 - p_ref;
+        let d3 = ctrl_pos(x) - p_ref;
         let e2 = d3.x * d3.x + d3.y * d3.y + d3.z * d3.z;
         let ct = cos_tilt(x);
         sum_sq = sum_sq + e2;
         max_e2 = select(max_e2, e2, e2 >= max_e2);
         min_cos = select(min_cos, ct, min_cos >= ct);
-        if (!(-x.b0.z >= u.ground_altitude)) {
+        if (!(altitude(x) >= u.ground_altitude)) {
             status = STATUS_GROUND;
         } else if (!(ct >= u.cos_max_tilt)) {
             status = STATUS_TILT;

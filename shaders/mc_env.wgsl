@@ -23,6 +23,6 @@ fn env_airspeed(v: vec3<f32>) -> vec3<f32> {
     return vec3<f32>(v.x - env.wind.x, v.y - env.wind.y, v.z - env.wind.z);
 }
 
-fn env_accel(a: vec3<f32>, p: Params) -> vec3<f32> {
-    return vec3<f32>(a.x + env.force.x * p.inv_m, a.y + env.force.y * p.inv_m, a.z + env.force.z * p.inv_m);
+fn env_accel(a: vec3<f32>, inv_m: f32) -> vec3<f32> {
+    return vec3<f32>(a.x + env.force.x * inv_m, a.y + env.force.y * inv_m, a.z + env.force.z * inv_m);
 }

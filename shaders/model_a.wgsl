@@ -31,7 +31,7 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
     let f_l = rf.f.x + rf.f.y + rf.f.z + rf.f.w;
     let tau = env_torque(body_torque(rf.f, rf.t, p));
     let re3 = vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth);
-    let v_dot = env_accel(linear_accel(env_airspeed(v), re3, f_l, p), p);
+    let v_dot = env_accel(linear_accel(env_airspeed(v), re3, f_l, p), p.inv_m);
     let eta_dot = vec3<f32>(
         w.x + sph * tth * w.y + cph * tth * w.z,
         cph * w.y - sph * w.z,

@@ -34,7 +34,7 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
     let tau = env_torque(body_torque(rf.f, rf.t, p));
     let two = 2.0;
     let re3 = vec3<f32>(two * (qx * qz + qw * qy), two * (qy * qz - qw * qx), 1.0 - two * (qx * qx + qy * qy));
-    let v_dot = env_accel(linear_accel(env_airspeed(v), re3, f_l, p), p);
+    let v_dot = env_accel(linear_accel(env_airspeed(v), re3, f_l, p), p.inv_m);
     let half = 0.5;
     let q_dot = vec4<f32>(
         (qw * w.x + (qy * w.z - qz * w.y)) * half,

@@ -36,11 +36,6 @@ fn load_params(i: u32) -> Params {
     return p;
 }
 
-struct RotorForces {
-    f: vec4<f32>,
-    t: vec4<f32>,
-}
-
 fn rotor_forces(w: vec4<f32>, p: Params) -> RotorForces {
     let w2 = vec4<f32>(w.x * w.x, w.y * w.y, w.z * w.z, w.w * w.w);
     return RotorForces(w2 * p.c_t, w2 * p.c_q);

@@ -72,13 +72,13 @@ pub mod reference {
         clamp_each(int + e * h, lim)
     }
 
-    /// Motor speeds [rad/s] for one control period of `h` [s]; updates the integrators.
-    /// `r` is the body -> inertial rotation, `w` the body rates [rad/s].
+    /// Collective thrust [N] and body torque [N m] (FRD) for one control period of `h` [s];
+    /// updates the integrators. `r` is the body -> inertial rotation, `w` the body rates [rad/s].
     #[allow(
         clippy::too_many_arguments,
         reason = "the physical inputs of one control law"
     )]
-    pub fn pid_control(
+    pub fn pid_wrench(
         p: &Vector3<f64>,
         v: &Vector3<f64>,
         r: &Matrix3<f64>,
@@ -89,7 +89,7 @@ pub mod reference {
         k: &Gains,
         st: &mut ControlState,
         h: f64,
-    ) -> Vector4<f64> {
+    ) -> (f64, Vector3<f64>) {
         let pa = &veh.params;
         let v_sp = clamp_norm((p_ref - p) * k.position_p, k.max_velocity);
         let e_v = v_sp - v;
@@ -120,6 +120,27 @@ pub mod reference {
         let inertia = Vector3::new(pa.ixx, pa.iyy, pa.izz);
         let tau = inertia.component_mul(&alpha) + w.cross(&inertia.component_mul(w));
         let thrust = pa.m * f.dot(&r.column(2));
+        (thrust, tau)
+    }
+
+    /// [`pid_wrench`] then the "+" [`mix`]: motor speeds [rad/s] (models A and Q).
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the physical inputs of one control law"
+    )]
+    pub fn pid_control(
+        p: &Vector3<f64>,
+        v: &Vector3<f64>,
+        r: &Matrix3<f64>,
+        w: &Vector3<f64>,
+        p_ref: &Vector3<f64>,
+        psi_ref: f64,
+        veh: &ControlVehicle,
+        k: &Gains,
+        st: &mut ControlState,
+        h: f64,
+    ) -> Vector4<f64> {
+        let (thrust, tau) = pid_wrench(p, v, r, w, p_ref, psi_ref, veh, k, st, h);
         mix(thrust, &tau, veh)
     }
 
@@ -140,6 +161,24 @@ pub mod reference {
         );
         let (lo, hi) = (veh.w_min * veh.w_min, veh.w_max * veh.w_max);
         f.map(|fi| (fi * inv_c_t).clamp(lo, hi).sqrt())
+    }
+
+    /// "x" mixer of model B: collective thrust [N] and body torque [N m] in FRD to rotor thrusts
+    /// [N] (rotors 1 front-left, 2 rear-left, 3 front-right, 4 rear-right), clamped to
+    /// `[w_min, w_max]`, which are thrusts for model B. Inverts `tau_FLU = [b/2 (F1+F2-F3-F4),
+    /// -a/2 (F1-F2+F3-F4), k_Q (F1-F2-F3+F4)]` with `tau_FLU = (tau_x, -tau_y, -tau_z)`.
+    pub fn mix_x(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+        let pb = veh.params.to_b();
+        let bx = tau[0] * (2.0 / pb.b);
+        let by = tau[1] * (2.0 / pb.a);
+        let c = -tau[2] * (1.0 / pb.k_q);
+        let f = Vector4::new(
+            (thrust + bx + by + c) * 0.25,
+            (thrust + bx - by - c) * 0.25,
+            (thrust - bx + by - c) * 0.25,
+            (thrust - bx - by + c) * 0.25,
+        );
+        f.map(|fi| fi.clamp(veh.w_min, veh.w_max))
     }
 }
 
@@ -176,6 +215,11 @@ pub mod twin {
         inv_l: R,
         inv_c_t: R,
         inv_kq: R,
+        two_over_b: R,
+        two_over_a: R,
+        inv_k_q_b: R,
+        f_min: R,
+        f_max: R,
         w2_min: R,
         w2_max: R,
         position_p: R,
@@ -195,6 +239,7 @@ pub mod twin {
         pub fn new(veh: &ControlVehicle, k: &Gains) -> Self {
             let s = |x: f64| R::splat(x as f32);
             let pa = &veh.params;
+            let pb = pa.to_b();
             ControlParams {
                 m: s(pa.m),
                 g: s(pa.g),
@@ -202,6 +247,11 @@ pub mod twin {
                 inv_l: s(1.0 / pa.l),
                 inv_c_t: s(1.0 / pa.c_t),
                 inv_kq: s(pa.c_t / pa.c_q),
+                two_over_b: s(2.0 / pb.b),
+                two_over_a: s(2.0 / pb.a),
+                inv_k_q_b: s(1.0 / pb.k_q),
+                f_min: s(veh.w_min),
+                f_max: s(veh.w_max),
                 w2_min: s(veh.w_min * veh.w_min),
                 w2_max: s(veh.w_max * veh.w_max),
                 position_p: s(k.position_p),
@@ -286,15 +336,16 @@ pub mod twin {
         )
     }
 
-    /// Motor speeds [rad/s] for one control period of `h` [s]; `r` is the body -> inertial
-    /// rotation as columns `[b1, b2, b3]`, `w` the body rates [rad/s], `heading` the
-    /// `sin_cos` of the yaw setpoint (constant per task: the caller computes it once).
+    /// Collective thrust [N] and body torque [N m] (FRD) for one control period of `h` [s];
+    /// `r` is the body -> inertial rotation as columns `[b1, b2, b3]`, `w` the body rates
+    /// [rad/s], `heading` the `sin_cos` of the yaw setpoint (constant per task: the caller
+    /// computes it once).
     #[allow(
         clippy::too_many_arguments,
         reason = "the physical inputs of one control law"
     )]
     #[inline(always)]
-    pub fn pid_control<R: Lane>(
+    pub fn pid_wrench<R: Lane>(
         p: V3<R>,
         v: V3<R>,
         r: [V3<R>; 3],
@@ -304,7 +355,7 @@ pub mod twin {
         c: &ControlParams<R>,
         st: &mut ControlState<R>,
         h: R,
-    ) -> [R; 4] {
+    ) -> (R, V3<R>) {
         let v_sp = clamp_norm(scale3(sub3(p_ref, p), c.position_p), c.max_velocity);
         let e_v = sub3(v_sp, v);
         st.vel_int = integrate_clamped(st.vel_int, e_v, h, c.integral_limit);
@@ -349,6 +400,27 @@ pub mod twin {
         let gyro = cross3(w, iw);
         let tau: V3<R> = core::array::from_fn(|k| c.inertia[k] * alpha[k] + gyro[k]);
         let thrust = c.m * dot3(f, r[2]);
+        (thrust, tau)
+    }
+
+    /// [`pid_wrench`] then the "+" [`mix`]: motor speeds [rad/s] (models A and Q).
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the physical inputs of one control law"
+    )]
+    #[inline(always)]
+    pub fn pid_control<R: Lane>(
+        p: V3<R>,
+        v: V3<R>,
+        r: [V3<R>; 3],
+        w: V3<R>,
+        p_ref: V3<R>,
+        heading: (R, R),
+        c: &ControlParams<R>,
+        st: &mut ControlState<R>,
+        h: R,
+    ) -> [R; 4] {
+        let (thrust, tau) = pid_wrench(p, v, r, w, p_ref, heading, c, st, h);
         mix(thrust, tau, c)
     }
 
@@ -365,6 +437,22 @@ pub mod twin {
             (s24 - tau[0] * c.inv_l) * half,
         ];
         f.map(|fi| clamp(fi * c.inv_c_t, c.w2_min, c.w2_max).sqrt())
+    }
+
+    /// "x" mixer of model B, same operations as [`reference::mix_x`]: rotor thrusts [N].
+    #[inline(always)]
+    pub fn mix_x<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+        let quarter = R::splat(0.25);
+        let bx = tau[0] * c.two_over_b;
+        let by = tau[1] * c.two_over_a;
+        let cz = -tau[2] * c.inv_k_q_b;
+        let f = [
+            (thrust + bx + by + cz) * quarter,
+            (thrust + bx - by - cz) * quarter,
+            (thrust - bx + by - cz) * quarter,
+            (thrust - bx - by + cz) * quarter,
+        ];
+        f.map(|fi| clamp(fi, c.f_min, c.f_max))
     }
 
     /// Columns `[b1, b2, b3]` of the rotation of a unit quaternion `[qx, qy, qz, qw]`.

@@ -5,7 +5,9 @@
 
 use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, NEVER, Plan};
 use crate::backend::cpu::Wide;
-use crate::control::twin::{ControlParams, ControlState, pid_control, rotation_from_quaternion};
+use crate::control::twin::{
+    ControlParams, ControlState, mix, mix_x, pid_wrench, rotation_from_quaternion,
+};
 use crate::error::Result;
 use crate::integrator::Integrator;
 use crate::integrator::twin::{Euler, Rk4, Scheme, SemiImplicitEuler};
@@ -13,6 +15,7 @@ use crate::lane::{Lane, sin_cos};
 use crate::model::ModelKind;
 use crate::model::Twin;
 use crate::model::a::twin::{Env, ParamsA, params};
+use crate::model::b::twin::ParamsB;
 use crate::rng;
 use crate::scenario::TaskKind;
 use rayon::prelude::*;
@@ -60,32 +63,61 @@ impl<R: Lane> Env<R> for McEnv<R> {
         ]
     }
     #[inline(always)]
-    fn accel(&self, a: [R; 3], p: &ParamsA<R>) -> [R; 3] {
+    fn accel(&self, a: [R; 3], inv_m: R) -> [R; 3] {
         [
-            a[0] + self.force[0] * p.inv_m,
-            a[1] + self.force[1] * p.inv_m,
-            a[2] + self.force[2] * p.inv_m,
+            a[0] + self.force[0] * inv_m,
+            a[1] + self.force[1] * inv_m,
+            a[2] + self.force[2] * inv_m,
         ]
     }
 }
 
-/// A model as the engine needs it.
-pub trait McTwin<const N: usize>: Twin<N, Params<Wide> = (ParamsA<Wide>, McEnv<Wide>)> {
-    /// Body -> inertial rotation as columns `[b1, b2, b3]`.
-    fn rotation<R: Lane>(x: &[R; N]) -> [V3<R>; 3];
+/// What the controller sees of a state, in model A's frames: NED position [m] and velocity
+/// [m/s], the body (FRD) -> NED rotation as columns `[b1, b2, b3]`, FRD body rates [rad/s].
+pub struct CtrlView<R> {
+    /// Position [m].
+    pub p: V3<R>,
+    /// Velocity [m/s].
+    pub v: V3<R>,
+    /// Rotation columns.
+    pub r: [V3<R>; 3],
+    /// Body rates [rad/s].
+    pub w: V3<R>,
+}
+
+/// A model as the engine needs it: twin of `McModel` in [`super::reference`].
+pub trait McTwin<const N: usize>: Twin<N> {
+    /// The model's parameters, one value per lane.
+    type P<R: Lane>: Copy;
+    /// The model's parameter columns of a drone's vehicle (model B converts model A's).
+    fn columns(p: &crate::params::ParamsA) -> Vec<f64>;
+    /// Parameters from those columns, one value per lane.
+    fn load<R: Lane>(cols: &[R]) -> Self::P<R>;
+    /// The integrator's parameters in environment `e`.
+    fn pack<R: Lane>(p: Self::P<R>, e: McEnv<R>) -> Self::Params<R>;
+    /// The controller's view of `x`.
+    fn view<R: Lane>(x: &[R; N]) -> CtrlView<R>;
+    /// NED position [m] (the controller's `p`, without the rest of the view).
+    fn position<R: Lane>(x: &[R; N]) -> V3<R>;
+    /// Altitude [m].
+    fn altitude<R: Lane>(x: &[R; N]) -> R;
     /// Cosine of the tilt.
     fn cos_tilt<R: Lane>(x: &[R; N]) -> R;
+    /// Actuator commands from the controller's thrust [N] and FRD torque [N m].
+    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4];
 }
 
 /// Model A in the engine.
 pub struct McA;
 /// Model Q in the engine.
 pub struct McQ;
+/// Model B in the engine.
+pub struct McB;
 
 impl Twin<12> for McA {
     type Params<R: Lane> = (ParamsA<R>, McEnv<R>);
     fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
-        still(p)
+        (params(p), McEnv::still())
     }
     #[inline(always)]
     fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
@@ -97,7 +129,7 @@ impl Twin<12> for McA {
 impl Twin<13> for McQ {
     type Params<R: Lane> = (ParamsA<R>, McEnv<R>);
     fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
-        still(p)
+        (params(p), McEnv::still())
     }
     #[inline(always)]
     fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &Self::Params<R>) -> [R; 13] {
@@ -110,18 +142,29 @@ impl Twin<13> for McQ {
     const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Twin<13>>::CONFIG;
 }
 
-/// Parameters from the 14 model columns with nominal rotors in still air.
-fn still<R: Lane>(p: &[R]) -> (ParamsA<R>, McEnv<R>) {
-    (
-        params(p),
+impl Twin<12> for McB {
+    type Params<R: Lane> = (ParamsB<R>, McEnv<R>);
+    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
+        (crate::model::b::twin::params(p), McEnv::still())
+    }
+    #[inline(always)]
+    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
+        crate::model::b::twin::derivative_env(x, u, &p.0, &p.1)
+    }
+    const CONFIG: [bool; 12] = <crate::model::b::ModelB as Twin<12>>::CONFIG;
+}
+
+impl<R: Lane> McEnv<R> {
+    /// Nominal rotors in still air.
+    pub fn still() -> Self {
         McEnv {
             kt: [R::splat(1.0); 4],
             kq: [R::splat(1.0); 4],
             wind: [R::splat(0.0); 3],
             force: [R::splat(0.0); 3],
             torque: [R::splat(0.0); 3],
-        },
-    )
+        }
+    }
 }
 
 /// Columns `[b1, b2, b3]` of `Rz(psi) Ry(theta) Rx(phi)`.
@@ -146,9 +189,34 @@ pub fn rotation_from_euler<R: Lane>(phi: R, theta: R, psi: R) -> [V3<R>; 3] {
 }
 
 impl McTwin<12> for McA {
+    type P<R: Lane> = ParamsA<R>;
+    fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
+        p.to_array().to_vec()
+    }
     #[inline(always)]
-    fn rotation<R: Lane>(x: &[R; 12]) -> [V3<R>; 3] {
-        rotation_from_euler(x[6], x[7], x[8])
+    fn load<R: Lane>(cols: &[R]) -> ParamsA<R> {
+        params(cols)
+    }
+    #[inline(always)]
+    fn pack<R: Lane>(p: ParamsA<R>, e: McEnv<R>) -> Self::Params<R> {
+        (p, e)
+    }
+    #[inline(always)]
+    fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
+        CtrlView {
+            p: [x[0], x[1], x[2]],
+            v: [x[3], x[4], x[5]],
+            r: rotation_from_euler(x[6], x[7], x[8]),
+            w: [x[9], x[10], x[11]],
+        }
+    }
+    #[inline(always)]
+    fn position<R: Lane>(x: &[R; 12]) -> V3<R> {
+        [x[0], x[1], x[2]]
+    }
+    #[inline(always)]
+    fn altitude<R: Lane>(x: &[R; 12]) -> R {
+        -x[2]
     }
     #[inline(always)]
     fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
@@ -156,16 +224,100 @@ impl McTwin<12> for McA {
         let (_, cth) = sin_cos(x[7]);
         cph * cth
     }
+    #[inline(always)]
+    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+        mix(thrust, tau, c)
+    }
 }
 
 impl McTwin<13> for McQ {
+    type P<R: Lane> = ParamsA<R>;
+    fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
+        p.to_array().to_vec()
+    }
     #[inline(always)]
-    fn rotation<R: Lane>(x: &[R; 13]) -> [V3<R>; 3] {
-        rotation_from_quaternion([x[6], x[7], x[8], x[9]])
+    fn load<R: Lane>(cols: &[R]) -> ParamsA<R> {
+        params(cols)
+    }
+    #[inline(always)]
+    fn pack<R: Lane>(p: ParamsA<R>, e: McEnv<R>) -> Self::Params<R> {
+        (p, e)
+    }
+    #[inline(always)]
+    fn view<R: Lane>(x: &[R; 13]) -> CtrlView<R> {
+        CtrlView {
+            p: [x[0], x[1], x[2]],
+            v: [x[3], x[4], x[5]],
+            r: rotation_from_quaternion([x[6], x[7], x[8], x[9]]),
+            w: [x[10], x[11], x[12]],
+        }
+    }
+    #[inline(always)]
+    fn position<R: Lane>(x: &[R; 13]) -> V3<R> {
+        [x[0], x[1], x[2]]
+    }
+    #[inline(always)]
+    fn altitude<R: Lane>(x: &[R; 13]) -> R {
+        -x[2]
     }
     #[inline(always)]
     fn cos_tilt<R: Lane>(x: &[R; 13]) -> R {
         R::splat(1.0) - R::splat(2.0) * (x[6] * x[6] + x[7] * x[7])
+    }
+    #[inline(always)]
+    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+        mix(thrust, tau, c)
+    }
+}
+
+impl McTwin<12> for McB {
+    type P<R: Lane> = ParamsB<R>;
+    fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
+        p.to_b().to_array().to_vec()
+    }
+    #[inline(always)]
+    fn load<R: Lane>(cols: &[R]) -> ParamsB<R> {
+        crate::model::b::twin::params(cols)
+    }
+    #[inline(always)]
+    fn pack<R: Lane>(p: ParamsB<R>, e: McEnv<R>) -> Self::Params<R> {
+        (p, e)
+    }
+    /// Twin of the reference's view: Z up / FLU to NED / FRD.
+    #[inline(always)]
+    fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
+        let (sth, cth) = sin_cos(x[4]);
+        let (sph, cph) = sin_cos(x[5]);
+        let (psid, thd, phid) = (x[9], x[10], x[11]);
+        let w = [
+            -sth * psid + phid,
+            cth * sph * psid + cph * thd,
+            cth * cph * psid - sph * thd,
+        ];
+        CtrlView {
+            p: [x[0], -x[1], -x[2]],
+            v: [x[6], -x[7], -x[8]],
+            r: rotation_from_euler(x[5], -x[4], -x[3]),
+            w: [w[0], -w[1], -w[2]],
+        }
+    }
+    #[inline(always)]
+    fn position<R: Lane>(x: &[R; 12]) -> V3<R> {
+        [x[0], -x[1], -x[2]]
+    }
+    #[inline(always)]
+    fn altitude<R: Lane>(x: &[R; 12]) -> R {
+        x[2]
+    }
+    #[inline(always)]
+    fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
+        let (_, cth) = sin_cos(x[4]);
+        let (_, cph) = sin_cos(x[5]);
+        cph * cth
+    }
+    #[inline(always)]
+    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+        mix_x(thrust, tau, c)
     }
 }
 
@@ -261,9 +413,11 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
 ) -> Vec<DroneOutcome> {
     let x0: Vec<Vec<f64>> = d.iter().map(|d| d.initial_state(plan.model)).collect();
     let mut x: [Wide; N] = core::array::from_fn(|c| gather(|l| x0[l][c] as f32));
-    let pa = d.map(|d| d.params.to_array());
-    let pcols: [Wide; 14] = core::array::from_fn(|c| gather(|l| pa[l][c] as f32));
-    let p = params(&pcols);
+    let pa: Vec<Vec<f64>> = d.iter().map(|d| M::columns(&d.params)).collect();
+    let pcols: Vec<Wide> = (0..pa[0].len())
+        .map(|c| gather(|l| pa[l][c] as f32))
+        .collect();
+    let p = M::load(&pcols);
     let splat = |v: f64| Wide::splat(v as f32);
     let dt = splat(plan.dt);
     let h = splat(plan.h);
@@ -290,7 +444,7 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
     let mut w_cmd = [Wide::splat(0.0); 4];
     let mut w_act = [Wide::splat(0.0); 4];
     let mut wp = [0usize; W];
-    let mut p_ref = [x[0], x[1], x[2]];
+    let mut p_ref = M::position(&x);
     let (mut kt, mut kq, mut lag) = faults_at(plan, d, 0);
     let mut next = next_fault(d, 0);
     let mut status = [McStatus::Success; W];
@@ -339,7 +493,8 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
                     ..
                 } => {
                     let c = ctrl_params.expect("built for a pid law");
-                    let pos = [x[0], x[1], x[2]];
+                    let cv = M::view(&x);
+                    let pos = cv.p;
                     p_ref = if *task == TaskKind::Waypoints {
                         let px = pos.map(lanes);
                         for (l, k) in wp.iter_mut().enumerate() {
@@ -355,9 +510,9 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
                         let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
                         points[k].map(splat)
                     };
-                    let v = [x[3], x[4], x[5]];
-                    let w = [x[N - 3], x[N - 2], x[N - 1]];
-                    pid_control(pos, v, M::rotation(&x), w, p_ref, heading, c, &mut ctrl, h)
+                    let (thrust, tau) =
+                        pid_wrench(cv.p, cv.v, cv.r, cv.w, p_ref, heading, c, &mut ctrl, h);
+                    M::mix(thrust, tau, c)
                 }
                 ControlLaw::OpenLoop { segments } => super::reference::schedule_at(segments, s)
                     .map(|u| {
@@ -395,11 +550,12 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
             force: f_now,
             torque: t_now,
         };
-        let nx = S::step::<Wide, N, M>(&x, &w_act, &(p, env), dt);
+        let nx = S::step::<Wide, N, M>(&x, &w_act, &M::pack(p, env), dt);
         let fin = nx
             .iter()
             .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
-        let d3 = [nx[0] - p_ref[0], nx[1] - p_ref[1], nx[2] - p_ref[2]];
+        let pos = M::position(&nx);
+        let d3 = [pos[0] - p_ref[0], pos[1] - p_ref[1], pos[2] - p_ref[2]];
         let e2 = d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2];
         let cos_tilt = M::cos_tilt(&nx);
         let ok = Wide::and(active, fin);
@@ -409,7 +565,7 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
         sum_sq += Wide::select(ok, e2, zero);
         max_e2 = Wide::select(Wide::and(ok, e2.ge(max_e2)), e2, max_e2);
         min_cos = Wide::select(Wide::and(ok, min_cos.ge(cos_tilt)), cos_tilt, min_cos);
-        let ground = Wide::not((-nx[2]).ge(splat(plan.ground_altitude)));
+        let ground = Wide::not(M::altitude(&nx).ge(splat(plan.ground_altitude)));
         let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
         let perr = Wide::not(max_err2.ge(e2));
         let ev = Wide::and(
@@ -496,9 +652,14 @@ pub fn run(
         (ModelKind::Q, Integrator::SemiImplicitEuler) => {
             run_with::<13, McQ, SemiImplicitEuler>(plan, range, progress)
         }
-        (_, Integrator::Rk4) => run_with::<12, McA, Rk4>(plan, range, progress),
-        (_, Integrator::Euler) => run_with::<12, McA, Euler>(plan, range, progress),
-        (_, Integrator::SemiImplicitEuler) => {
+        (ModelKind::B, Integrator::Rk4) => run_with::<12, McB, Rk4>(plan, range, progress),
+        (ModelKind::B, Integrator::Euler) => run_with::<12, McB, Euler>(plan, range, progress),
+        (ModelKind::B, Integrator::SemiImplicitEuler) => {
+            run_with::<12, McB, SemiImplicitEuler>(plan, range, progress)
+        }
+        (ModelKind::A, Integrator::Rk4) => run_with::<12, McA, Rk4>(plan, range, progress),
+        (ModelKind::A, Integrator::Euler) => run_with::<12, McA, Euler>(plan, range, progress),
+        (ModelKind::A, Integrator::SemiImplicitEuler) => {
             run_with::<12, McA, SemiImplicitEuler>(plan, range, progress)
         }
     }

@@ -3,7 +3,7 @@
 //! block of steps per dispatch; drones are streamed through the device in chunks that fit its
 //! binding limits, and each chunk is read back once at the end.
 
-use super::cpu::{McA, McQ, McTwin};
+use super::cpu::{McA, McB, McQ, McTwin};
 use super::{ControlLaw, DroneOutcome, DroneSetup, MAX_TABLE, McStatus, Plan};
 use crate::backend::gpu::GpuContext;
 use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE};
@@ -127,8 +127,16 @@ pub struct McUniforms {
     pub integral_limit: f32,
     /// Impulse duration [steps].
     pub impulse_steps: u32,
+    /// Model B mixer: 2 / b [1/m].
+    pub two_over_b: f32,
+    /// Model B mixer: 2 / a [1/m].
+    pub two_over_a: f32,
+    /// Model B mixer: 1 / k_Q [1/m].
+    pub inv_k_q_b: f32,
     /// Padding.
     pub _pad0: u32,
+    /// Padding.
+    pub _pad1: u32,
     /// Wind [m/s], w unused.
     pub wind: [f32; 4],
     /// Nominal inertia [kg m^2] (controller), w unused.
@@ -147,7 +155,7 @@ pub struct McUniforms {
 
 /// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
 /// struct by a naga test).
-pub const MC_UNIFORMS_FIELDS: [(&str, usize); 51] = [
+pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
     ("count", core::mem::offset_of!(McUniforms, count)),
     ("stride", core::mem::offset_of!(McUniforms, stride)),
     ("step_begin", core::mem::offset_of!(McUniforms, step_begin)),
@@ -230,7 +238,11 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 51] = [
         "impulse_steps",
         core::mem::offset_of!(McUniforms, impulse_steps),
     ),
+    ("two_over_b", core::mem::offset_of!(McUniforms, two_over_b)),
+    ("two_over_a", core::mem::offset_of!(McUniforms, two_over_a)),
+    ("inv_k_q_b", core::mem::offset_of!(McUniforms, inv_k_q_b)),
     ("_pad0", core::mem::offset_of!(McUniforms, _pad0)),
+    ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
     ("inertia", core::mem::offset_of!(McUniforms, inertia)),
     ("points", core::mem::offset_of!(McUniforms, points)),
@@ -243,17 +255,17 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 51] = [
     ("torque_q", core::mem::offset_of!(McUniforms, torque_q)),
 ];
 
-const _: () = assert!(size_of::<McUniforms>() == 1328, "McUniforms size");
+const _: () = assert!(size_of::<McUniforms>() == 1344, "McUniforms size");
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, wind) == 176,
+    core::mem::offset_of!(McUniforms, wind) == 192,
     "vec4 members start on 16 bytes"
 );
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, points) == 208,
+    core::mem::offset_of!(McUniforms, points) == 224,
     "uniform arrays start on 16 bytes"
 );
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, segment_steps) == 720,
+    core::mem::offset_of!(McUniforms, segment_steps) == 736,
     "uniform arrays start on 16 bytes"
 );
 
@@ -317,6 +329,11 @@ fn uniforms(plan: &Plan) -> McUniforms {
             u.w2_min = f(vehicle.w_min * vehicle.w_min);
             u.w2_max = f(vehicle.w_max * vehicle.w_max);
             u.inertia = [f(pa.ixx), f(pa.iyy), f(pa.izz), 0.0];
+            // The same roundings as the x-mixer constants of `ControlParams::new`.
+            let pb = pa.to_b();
+            u.two_over_b = f(2.0 / pb.b);
+            u.two_over_a = f(2.0 / pb.a);
+            u.inv_k_q_b = f(1.0 / pb.k_q);
             u.position_p = f(k.position_p);
             u.velocity_p = f(k.velocity_p);
             u.velocity_i = f(k.velocity_i);
@@ -362,7 +379,17 @@ pub fn shader_source(model: ModelKind) -> String {
             CONTROL,
             MC_MODEL_Q,
         ],
-        _ => vec![
+        ModelKind::B => vec![
+            shaders::COMMON,
+            MC,
+            shaders::STATE12,
+            MC_ENV,
+            shaders::MODEL_B,
+            shaders::INTEGRATE,
+            CONTROL,
+            MC_MODEL_B,
+        ],
+        ModelKind::A => vec![
             shaders::COMMON,
             MC,
             shaders::STATE12,
@@ -388,6 +415,7 @@ const MC_ENV: &str = include_str!("../../shaders/mc_env.wgsl");
 const CONTROL: &str = include_str!("../../shaders/control.wgsl");
 const MC_MODEL_A: &str = include_str!("../../shaders/mc_model_a.wgsl");
 const MC_MODEL_Q: &str = include_str!("../../shaders/mc_model_q.wgsl");
+const MC_MODEL_B: &str = include_str!("../../shaders/mc_model_b.wgsl");
 
 /// Drones per chunk the device can hold for `model`.
 pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
@@ -404,7 +432,8 @@ pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
 fn initial_cos_tilt(model: ModelKind, x: &[f32]) -> f32 {
     match model {
         ModelKind::Q => McQ::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
-        _ => McA::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+        ModelKind::B => McB::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+        ModelKind::A => McA::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
     }
 }
 
@@ -433,11 +462,15 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup]) -> Host {
         for (c, &v) in x.iter().enumerate() {
             h.state[c * n + i] = v;
         }
-        for (k, &v) in x.iter().take(3).enumerate() {
-            h.state[(nd + 17 + k) * n + i] = v;
+        // The setpoint starts at the initial position, NED (model A layout) for every model.
+        for (k, &v) in d.initial.iter().take(3).enumerate() {
+            h.state[(nd + 17 + k) * n + i] = v as f32;
         }
         h.state[(nd + 22) * n + i] = initial_cos_tilt(plan.model, &x);
-        let p = d.params.to_array();
+        let p = match plan.model {
+            ModelKind::B => d.params.to_b().to_array().to_vec(),
+            _ => d.params.to_array().to_vec(),
+        };
         for (c, &v) in p.iter().enumerate() {
             h.params[c * n + i] = v as f32;
         }

@@ -141,7 +141,8 @@ impl DroneSetup {
     pub fn initial_state(&self, model: ModelKind) -> Vec<f64> {
         match model {
             ModelKind::Q => crate::model::q::from_model_a(&self.initial).to_vec(),
-            _ => self.initial.to_vec(),
+            ModelKind::B => crate::model::b::from_model_a(&self.initial).to_vec(),
+            ModelKind::A => self.initial.to_vec(),
         }
     }
 }
@@ -338,13 +339,6 @@ impl Plan {
     pub fn new(scenario: &Scenario, drones: Option<u64>, seed: Option<u64>) -> Result<Self> {
         let s = scenario;
         let field = |f: &str, v: &dyn std::fmt::Display, r: &str| Error::invalid(f, v, r);
-        if s.sim.model == ModelKind::B {
-            return Err(field(
-                "sim.model",
-                &"b",
-                "the Monte Carlo engine runs models a and q (model B's \"x\" layout controller is not built yet)",
-            ));
-        }
         let dt = s.sim.dt;
         let steps = (s.sim.duration / dt).round() as u32;
         let per = (1.0 / (dt * s.sim.control_rate)).round() as u32;
@@ -462,11 +456,11 @@ impl Plan {
             }
         };
         let o = &s.outcome;
-        if s.sim.model == ModelKind::A && o.max_tilt >= 1.5 {
+        if s.sim.model != ModelKind::Q && o.max_tilt >= 1.5 {
             return Err(field(
                 "outcome.max_tilt",
                 &o.max_tilt,
-                "model a needs a tilt limit below 1.5 rad (its Euler angles are singular at pi/2); use model q",
+                "models a and b need a tilt limit below 1.5 rad (their Euler angles are singular at pi/2); use model q",
             ));
         }
         Ok(Plan {
@@ -528,11 +522,6 @@ impl Plan {
             gust_key: rng::stream_key(self.seed, i, stream::GUST),
             impulse_key: rng::stream_key(self.seed, i, stream::IMPULSE),
         })
-    }
-
-    /// Altitude [m] of a state of the plan's model (`-z`).
-    pub fn altitude(x: &[f64]) -> f64 {
-        -x[2]
     }
 }
 

@@ -3,24 +3,51 @@
 //! `shaders/mc.wgsl` are its f32 twins.
 
 use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
-use crate::control::reference::{ControlState, pid_control};
+use crate::control::ControlVehicle;
+use crate::control::reference::{ControlState, mix, mix_x, pid_wrench};
 use crate::error::Result;
 use crate::integrator;
 use crate::model::a::reference::Env;
 use crate::model::{ModelKind, Reference};
-use crate::params::ParamsA;
+use crate::params::{ParamsA, ParamsB};
 use crate::rng;
 use crate::scenario::TaskKind;
 use nalgebra::{Matrix3, SVector, Vector3, Vector4};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-/// A model as the engine needs it: derivative with an environment, rotation, tilt.
-trait McModel<const N: usize>: Reference<N, Params = (ParamsA, Env)> {
-    /// Body -> inertial rotation.
-    fn rotation(x: &SVector<f64, N>) -> Matrix3<f64>;
+/// What the controller sees of a state, in model A's frames: NED position [m] and velocity
+/// [m/s], the body (FRD) -> NED rotation and the FRD body rates [rad/s].
+pub(crate) struct CtrlView {
+    pub(crate) p: Vector3<f64>,
+    pub(crate) v: Vector3<f64>,
+    pub(crate) r: Matrix3<f64>,
+    pub(crate) w: Vector3<f64>,
+}
+
+/// A model as the engine needs it: derivative with an environment, the controller's view,
+/// altitude, tilt and mixer.
+trait McModel<const N: usize>: Reference<N> {
+    /// The integrator's parameters of drone `d` in environment `env`.
+    fn make(d: &DroneSetup, env: Env) -> Self::Params;
+    /// The controller's view of `x`.
+    fn view(x: &SVector<f64, N>) -> CtrlView;
+    /// Altitude [m].
+    fn altitude(x: &SVector<f64, N>) -> f64;
     /// Cosine of the tilt: the vertical component of the body z axis.
     fn cos_tilt(x: &SVector<f64, N>) -> f64;
+    /// Actuator commands from the controller's thrust [N] and FRD torque [N m].
+    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64>;
+}
+
+/// Model A's view of NED states `[p, v, angles or quaternion, rates]`.
+fn view_ned<const N: usize>(x: &SVector<f64, N>, r: Matrix3<f64>) -> CtrlView {
+    CtrlView {
+        p: Vector3::new(x[0], x[1], x[2]),
+        v: Vector3::new(x[3], x[4], x[5]),
+        r,
+        w: Vector3::new(x[N - 3], x[N - 2], x[N - 1]),
+    }
 }
 
 struct McA;
@@ -35,11 +62,23 @@ impl Reference<12> for McA {
     const CONFIG: [bool; 12] = crate::model::a::ModelA::CONFIG;
 }
 impl McModel<12> for McA {
-    fn rotation(x: &SVector<f64, 12>) -> Matrix3<f64> {
-        *crate::model::a::reference::rotation(x[6], x[7], x[8]).matrix()
+    fn make(d: &DroneSetup, env: Env) -> Self::Params {
+        (d.params, env)
+    }
+    fn view(x: &SVector<f64, 12>) -> CtrlView {
+        view_ned(
+            x,
+            *crate::model::a::reference::rotation(x[6], x[7], x[8]).matrix(),
+        )
+    }
+    fn altitude(x: &SVector<f64, 12>) -> f64 {
+        -x[2]
     }
     fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
         x[6].cos() * x[7].cos()
+    }
+    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+        mix(thrust, tau, veh)
     }
 }
 
@@ -58,9 +97,12 @@ impl Reference<13> for McQ {
     const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Reference<13>>::CONFIG;
 }
 impl McModel<13> for McQ {
-    fn rotation(x: &SVector<f64, 13>) -> Matrix3<f64> {
+    fn make(d: &DroneSetup, env: Env) -> Self::Params {
+        (d.params, env)
+    }
+    fn view(x: &SVector<f64, 13>) -> CtrlView {
         let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
-        Matrix3::new(
+        let r = Matrix3::new(
             1.0 - 2.0 * (qy * qy + qz * qz),
             2.0 * (qx * qy - qw * qz),
             2.0 * (qx * qz + qw * qy),
@@ -70,10 +112,55 @@ impl McModel<13> for McQ {
             2.0 * (qx * qz - qw * qy),
             2.0 * (qy * qz + qw * qx),
             1.0 - 2.0 * (qx * qx + qy * qy),
-        )
+        );
+        view_ned(x, r)
+    }
+    fn altitude(x: &SVector<f64, 13>) -> f64 {
+        -x[2]
     }
     fn cos_tilt(x: &SVector<f64, 13>) -> f64 {
         1.0 - 2.0 * (x[6] * x[6] + x[7] * x[7])
+    }
+    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+        mix(thrust, tau, veh)
+    }
+}
+
+struct McB;
+impl Reference<12> for McB {
+    type Params = (ParamsB, Env);
+    fn params(_p: &[f64]) -> Self::Params {
+        unreachable!("built by the engine")
+    }
+    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
+        crate::model::b::reference::derivative_env(x, u, &p.0, &p.1)
+    }
+    const CONFIG: [bool; 12] = <crate::model::b::ModelB as Reference<12>>::CONFIG;
+}
+impl McModel<12> for McB {
+    fn make(d: &DroneSetup, env: Env) -> Self::Params {
+        (d.params.to_b(), env)
+    }
+    /// Z up / FLU to NED / FRD: `S = diag(1, -1, -1)` on positions, velocities and rates,
+    /// `R_NED = S R_B S = Rz(-psi) Ry(-theta) Rx(phi)`.
+    fn view(x: &SVector<f64, 12>) -> CtrlView {
+        let w = crate::model::b::reference::euler_rate_matrix(x[4], x[5])
+            * Vector3::new(x[9], x[10], x[11]);
+        CtrlView {
+            p: Vector3::new(x[0], -x[1], -x[2]),
+            v: Vector3::new(x[6], -x[7], -x[8]),
+            r: *crate::model::a::reference::rotation(x[5], -x[4], -x[3]).matrix(),
+            w: Vector3::new(w[0], -w[1], -w[2]),
+        }
+    }
+    fn altitude(x: &SVector<f64, 12>) -> f64 {
+        x[2]
+    }
+    fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
+        x[5].cos() * x[4].cos()
+    }
+    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+        mix_x(thrust, tau, veh)
     }
 }
 
@@ -130,7 +217,7 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
     let mut w_cmd = Vector4::zeros();
     let mut w_act = Vector4::zeros();
     let mut wp = 0usize;
-    let mut p_ref = Vector3::new(x[0], x[1], x[2]);
+    let mut p_ref = M::view(&x).p;
     let wind = Vector3::from(plan.wind);
     let (mut status, mut event_step) = (McStatus::Success, plan.steps);
     let (mut sum_sq, mut max_e2, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
@@ -164,10 +251,10 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
                     radius,
                     yaw,
                 } => {
-                    let pos = Vector3::new(x[0], x[1], x[2]);
+                    let cv = M::view(&x);
                     if *task == TaskKind::Waypoints
                         && wp + 1 < points.len()
-                        && (pos - Vector3::from(points[wp])).norm() < *radius
+                        && (cv.p - Vector3::from(points[wp])).norm() < *radius
                     {
                         wp += 1;
                     }
@@ -177,20 +264,10 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
                         wp
                     };
                     p_ref = Vector3::from(points[k]);
-                    let v = Vector3::new(x[3], x[4], x[5]);
-                    let w = Vector3::new(x[N - 3], x[N - 2], x[N - 1]);
-                    pid_control(
-                        &pos,
-                        &v,
-                        &M::rotation(&x),
-                        &w,
-                        &p_ref,
-                        *yaw,
-                        vehicle,
-                        gains,
-                        &mut ctrl,
-                        plan.h,
-                    )
+                    let (thrust, tau) = pid_wrench(
+                        &cv.p, &cv.v, &cv.r, &cv.w, &p_ref, *yaw, vehicle, gains, &mut ctrl, plan.h,
+                    );
+                    M::mix(thrust, &tau, vehicle)
                 }
                 ControlLaw::OpenLoop { segments } => {
                     Vector4::from(schedule_at(segments, s)).map(|u| u.clamp(plan.w_min, plan.w_max))
@@ -226,7 +303,7 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             plan.integrator,
             &x,
             &w_act,
-            &(d.params, env),
+            &M::make(d, env),
             plan.dt,
         );
         if !nx.iter().all(|v| v.is_finite()) {
@@ -235,13 +312,13 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             break;
         }
         x = nx;
-        let e2 = (Vector3::new(x[0], x[1], x[2]) - p_ref).norm_squared();
+        let e2 = (M::view(&x).p - p_ref).norm_squared();
         let cos_tilt = M::cos_tilt(&x);
         sum_sq += e2;
         samples += 1;
         max_e2 = max_e2.max(e2);
         min_cos = min_cos.min(cos_tilt);
-        let event = if Plan::altitude(x.as_slice()) < plan.ground_altitude {
+        let event = if M::altitude(&x) < plan.ground_altitude {
             Some(McStatus::Ground)
         } else if cos_tilt < plan.cos_max_tilt {
             Some(McStatus::Tilt)
@@ -272,7 +349,8 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
 pub fn simulate_drone(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
     match plan.model {
         ModelKind::Q => drone::<13, McQ>(plan, d),
-        _ => drone::<12, McA>(plan, d),
+        ModelKind::B => drone::<12, McB>(plan, d),
+        ModelKind::A => drone::<12, McA>(plan, d),
     }
 }
 

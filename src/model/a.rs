@@ -283,8 +283,8 @@ pub mod twin {
         fn torque(&self, tau: [R; 3]) -> [R; 3];
         /// Velocity the drag acts on: `v - wind` [m/s].
         fn airspeed(&self, v: [R; 3]) -> [R; 3];
-        /// Acceleration plus external force / m [m/s^2].
-        fn accel(&self, a: [R; 3], p: &ParamsA<R>) -> [R; 3];
+        /// Acceleration plus external force x `inv_m` [m/s^2].
+        fn accel(&self, a: [R; 3], inv_m: R) -> [R; 3];
     }
 
     /// Nominal rotors in still air.
@@ -305,7 +305,7 @@ pub mod twin {
             v
         }
         #[inline(always)]
-        fn accel(&self, a: [R; 3], _p: &ParamsA<R>) -> [R; 3] {
+        fn accel(&self, a: [R; 3], _inv_m: R) -> [R; 3] {
             a
         }
     }
@@ -341,7 +341,7 @@ pub mod twin {
             cph * sth * sps - sph * cps,
             cph * cth,
         ];
-        let v_dot = e.accel(linear_accel(e.airspeed(v), re3, f_l, p), p);
+        let v_dot = e.accel(linear_accel(e.airspeed(v), re3, f_l, p), p.inv_m);
         let eta_dot = [
             w[0] + sph * tth * w[1] + cph * tth * w[2],
             cph * w[1] - sph * w[2],

@@ -25,6 +25,23 @@ const CONFIG: [bool; 12] = [
     true, true, true, true, true, true, false, false, false, false, false, false,
 ];
 
+/// Model B state of the same motion as a model A state (NED, FRD, Euler angles, body rates):
+/// `S = diag(1, -1, -1)` flips y and z of positions, velocities and body rates, the angles
+/// become `(psi, theta, phi)_B = (-psi, -theta, phi)`, and the Euler-angle rates follow from the
+/// FLU body rates through `W^-1`.
+pub fn from_model_a(x: &[f64]) -> [f64; 12] {
+    let (phi, theta, psi) = (x[6], -x[7], -x[8]);
+    let w = [x[9], -x[10], -x[11]];
+    let (sth, cth) = theta.sin_cos();
+    let (sph, cph) = phi.sin_cos();
+    let psid = (sph * w[1] + cph * w[2]) / cth;
+    let thd = cph * w[1] - sph * w[2];
+    let phid = w[0] + sph * sth / cth * w[1] + cph * sth / cth * w[2];
+    [
+        x[0], -x[1], -x[2], psi, theta, phi, x[3], -x[4], -x[5], psid, thd, phid,
+    ]
+}
+
 /// Model B marker type; implements both [`Reference`] and [`Twin`].
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ModelB;
@@ -32,14 +49,21 @@ pub struct ModelB;
 /// f64 reference (nalgebra), written for clarity.
 pub mod reference {
     use super::*;
+    pub use crate::model::a::reference::Env;
     use crate::params::ParamsB;
 
     /// Body torque `[b/2 (F1+F2-F3-F4), -a/2 (F1-F2+F3-F4), k_Q (F1-F2-F3+F4)]` [N m].
     pub fn body_torque(u: &Vector4<f64>, p: &ParamsB) -> Vector3<f64> {
+        body_torque_ft(u, u, p)
+    }
+
+    /// [`body_torque`] from thrusts `f` (roll, pitch) and the thrusts `t` whose reaction torque
+    /// makes the yaw (equal without rotor factors).
+    pub fn body_torque_ft(f: &Vector4<f64>, t: &Vector4<f64>, p: &ParamsB) -> Vector3<f64> {
         Vector3::new(
-            p.b / 2.0 * (u[0] + u[1] - u[2] - u[3]),
-            -(p.a / 2.0) * (u[0] - u[1] + u[2] - u[3]),
-            p.k_q * (u[0] - u[1] - u[2] + u[3]),
+            p.b / 2.0 * (f[0] + f[1] - f[2] - f[3]),
+            -(p.a / 2.0) * (f[0] - f[1] + f[2] - f[3]),
+            p.k_q * (t[0] - t[1] - t[2] + t[3]),
         )
     }
 
@@ -87,6 +111,17 @@ pub mod reference {
 
     /// `xdot = f_B(x, u, params)` through the Newton-Euler route (SPEC sec. 2.5).
     pub fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsB) -> SVector<f64, 12> {
+        derivative_env(x, u, p, &Env::still())
+    }
+
+    /// [`derivative`] with per-rotor thrust and torque factors and an external force (inertial
+    /// frame, Z up) and torque (body FLU) from `env`. Model B has no drag: wind does not act.
+    pub fn derivative_env(
+        x: &SVector<f64, 12>,
+        u: &Vector4<f64>,
+        p: &ParamsB,
+        env: &Env,
+    ) -> SVector<f64, 12> {
         let (psi, theta, phi) = (x[3], x[4], x[5]);
         let (psid, thd, phid) = (x[9], x[10], x[11]);
         let (sps, cps) = psi.sin_cos();
@@ -95,15 +130,16 @@ pub mod reference {
         let inv_cth = 1.0 / cth;
         let tth = sth * inv_cth;
 
-        let f_s = u[0] + u[1] + u[2] + u[3];
-        let tau = body_torque(u, p);
+        let (f, t) = (u.component_mul(&env.kt), u.component_mul(&env.kq));
+        let f_s = f[0] + f[1] + f[2] + f[3];
+        let tau = body_torque_ft(&f, &t, p) + env.torque;
         let re3 = Vector3::new(
             cph * sth * cps + sph * sps,
             cph * sth * sps - sph * cps,
             cph * cth,
         );
         let gravity = Vector3::new(0.0, 0.0, p.g);
-        let r_ddot = re3 * (f_s * (1.0 / p.m)) - gravity;
+        let r_ddot = re3 * (f_s * (1.0 / p.m)) - gravity + env.force * (1.0 / p.m);
 
         // Body rates and Euler's equations.
         let w = Vector3::new(
@@ -186,6 +222,7 @@ impl Reference<12> for ModelB {
 /// f32 twin over lanes; `shaders/model_b.wgsl` is its transcription.
 pub mod twin {
     use super::*;
+    pub use crate::model::a::twin::{Env, Still};
 
     /// Model B parameters, one value per lane (field order = [`PARAM_NAMES`]).
     #[derive(Clone, Copy, Debug)]
@@ -236,18 +273,36 @@ pub mod twin {
     /// Body torque [N m].
     #[inline(always)]
     pub fn body_torque<R: Lane>(u: &[R; 4], p: &ParamsB<R>) -> [R; 3] {
+        body_torque_ft(u, u, p)
+    }
+
+    /// Body torque from thrusts `f` (roll, pitch) and `t` (yaw reaction) [N m].
+    #[inline(always)]
+    pub fn body_torque_ft<R: Lane>(f: &[R; 4], t: &[R; 4], p: &ParamsB<R>) -> [R; 3] {
         // `x * 0.5` equals `x / 2` exactly in binary floating point.
         let half = R::splat(0.5);
         [
-            p.b * half * (u[0] + u[1] - u[2] - u[3]),
-            -(p.a * half) * (u[0] - u[1] + u[2] - u[3]),
-            p.k_q * (u[0] - u[1] - u[2] + u[3]),
+            p.b * half * (f[0] + f[1] - f[2] - f[3]),
+            -(p.a * half) * (f[0] - f[1] + f[2] - f[3]),
+            p.k_q * (t[0] - t[1] - t[2] + t[3]),
         ]
     }
 
     /// `xdot = f_B(x, u, params)`, same operations as [`reference::derivative`].
     #[inline(always)]
     pub fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &ParamsB<R>) -> [R; 12] {
+        derivative_env(x, u, p, &Still)
+    }
+
+    /// [`derivative`] with the hooks of `e` (rotor factors, external force and torque; no
+    /// drag, so no airspeed), same operations as [`reference::derivative_env`].
+    #[inline(always)]
+    pub fn derivative_env<R: Lane, E: Env<R>>(
+        x: &[R; 12],
+        u: &[R; 4],
+        p: &ParamsB<R>,
+        e: &E,
+    ) -> [R; 12] {
         let (psid, thd, phid) = (x[9], x[10], x[11]);
         let (sps, cps) = sin_cos(x[3]);
         let (sth, cth) = sin_cos(x[4]);
@@ -255,15 +310,16 @@ pub mod twin {
         let inv_cth = R::splat(1.0) / cth;
         let tth = sth * inv_cth;
 
-        let f_s = u[0] + u[1] + u[2] + u[3];
-        let tau = body_torque(u, p);
+        let (f, t) = e.rotors(*u, *u);
+        let f_s = f[0] + f[1] + f[2] + f[3];
+        let tau = e.torque(body_torque_ft(&f, &t, p));
         let re3 = [
             cph * sth * cps + sph * sps,
             cph * sth * sps - sph * cps,
             cph * cth,
         ];
         let a = f_s * p.inv_m;
-        let r_ddot = [re3[0] * a, re3[1] * a, re3[2] * a - p.g];
+        let r_ddot = e.accel([re3[0] * a, re3[1] * a, re3[2] * a - p.g], p.inv_m);
 
         let w = [
             -sth * psid + phid,

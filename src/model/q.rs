@@ -184,7 +184,7 @@ pub mod twin {
             two * (qy * qz - qw * qx),
             R::splat(1.0) - two * (qx * qx + qy * qy),
         ];
-        let v_dot = e.accel(linear_accel(e.airspeed(v), re3, f_l, p), p);
+        let v_dot = e.accel(linear_accel(e.airspeed(v), re3, f_l, p), p.inv_m);
         // q (x) (w, 0) / 2: vector part qw w + qv x w, scalar part -qv . w.
         let half = R::splat(0.5);
         let q_dot = [

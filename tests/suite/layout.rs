@@ -16,7 +16,7 @@ fn mc_module(model: ModelKind) -> naga::Module {
     parse(model, quadbatch::mc::gpu::shader_source(model))
 }
 
-const MC_MODELS: [ModelKind; 2] = [ModelKind::A, ModelKind::Q];
+const MC_MODELS: [ModelKind; 3] = [ModelKind::A, ModelKind::B, ModelKind::Q];
 
 fn parse(model: ModelKind, src: String) -> naga::Module {
     let m = naga::front::wgsl::parse_str(&src)

@@ -6,6 +6,7 @@
 //! without one, unless QUADBATCH_REQUIRE_GPU=1.
 
 use crate::common::{TempDir, context, lock};
+use quadbatch::ModelKind;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan, output};
 use quadbatch::scenario::{Dist, Scenario};
@@ -43,10 +44,24 @@ fn fixed3(v: [f64; 3]) -> [Dist; 3] {
     v.map(Dist::fixed)
 }
 
+/// Position in NED of a final state of `model` (model B is Z up).
+fn ned(model: ModelKind, x: &[f64]) -> [f64; 3] {
+    match model {
+        ModelKind::B => [x[0], -x[1], -x[2]],
+        _ => [x[0], x[1], x[2]],
+    }
+}
+
+const MODELS: [ModelKind; 3] = [ModelKind::Q, ModelKind::A, ModelKind::B];
+
 #[test]
-fn pid_holds_both_presets_within_1_cm_for_10_s_on_every_backend() {
-    for preset in ["f450", "crazyflie2"] {
+fn pid_holds_both_presets_within_1_cm_for_10_s_on_every_backend_and_model() {
+    for (preset, model) in ["f450", "crazyflie2"]
+        .into_iter()
+        .flat_map(|p| MODELS.map(|m| (p, m)))
+    {
         let mut s = scenario(&format!("hover_{preset}.toml"));
+        s.sim.model = model;
         // Knock the vehicle off equilibrium so the controller has work to do: body rates and
         // a yaw away from the setpoint.
         s.initial.rates = fixed3([0.1, -0.1, 0.1]);
@@ -55,22 +70,18 @@ fn pid_holds_both_presets_within_1_cm_for_10_s_on_every_backend() {
         assert_eq!(p.steps, 10_000, "10 s at 1 ms");
         for (engine, ctx) in engines() {
             for o in sim(&p, engine, ctx.as_deref()) {
-                let name = engine.name();
-                assert_eq!(o.status, McStatus::Success, "{preset} on {name}: {o:?}");
-                assert!(
-                    o.max_error < 0.01,
-                    "{preset} on {name}: max error {} m",
-                    o.max_error
-                );
+                let name = format!("{preset}, model {model}, on {}", engine.name());
+                assert_eq!(o.status, McStatus::Success, "{name}: {o:?}");
+                assert!(o.max_error < 0.01, "{name}: max error {} m", o.max_error);
                 // The perturbation is felt: a test that cannot see it could not fail.
-                assert!(o.max_error > 1e-4, "{preset} on {name}: {}", o.max_error);
+                assert!(o.max_error > 1e-4, "{name}: {}", o.max_error);
             }
         }
     }
 }
 
 #[test]
-fn waypoint_task_converges_on_every_backend() {
+fn waypoint_task_converges_on_every_backend_and_model() {
     let text = r#"
 [sim]
 duration = 15.0
@@ -83,37 +94,40 @@ position = [0.0, 0.0, -10.0]
 kind = "pid"
 task = { type = "waypoints", points = [[0.0, 0.0, -10.0], [3.0, 0.0, -10.0], [3.0, 3.0, -12.0]], radius = 0.2 }
 "#;
-    let s = Scenario::from_toml(text, "waypoints").expect("valid");
-    let p = plan(&s, 2);
     let last = [3.0, 3.0, -12.0];
-    for (engine, ctx) in engines() {
-        for o in sim(&p, engine, ctx.as_deref()) {
-            assert_eq!(o.status, McStatus::Success, "{}: {o:?}", engine.name());
-            let d = (0..3)
-                .map(|k| (o.state[k] - last[k]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            assert!(
-                d < 0.2,
-                "{}: ends {d} m from the last waypoint",
-                engine.name()
-            );
+    for model in MODELS {
+        let mut s = Scenario::from_toml(text, "waypoints").expect("valid");
+        s.sim.model = model;
+        let p = plan(&s, 2);
+        for (engine, ctx) in engines() {
+            let name = format!("model {model} on {}", engine.name());
+            for o in sim(&p, engine, ctx.as_deref()) {
+                assert_eq!(o.status, McStatus::Success, "{name}: {o:?}");
+                let x = ned(model, &o.state);
+                let d = (0..3).map(|k| (x[k] - last[k]).powi(2)).sum::<f64>().sqrt();
+                assert!(d < 0.2, "{name}: ends {d} m from the last waypoint");
+            }
         }
     }
 }
 
 #[test]
-fn rotor_failure_crashes_the_nominal_vehicle_on_every_backend() {
-    for preset in ["f450", "crazyflie2"] {
+fn rotor_failure_crashes_the_nominal_vehicle_on_every_backend_and_model() {
+    for (preset, model) in ["f450", "crazyflie2"]
+        .into_iter()
+        .flat_map(|p| MODELS.map(|m| (p, m)))
+    {
         let mut s = scenario(&format!("rotor_failure_{preset}.toml"));
         s.vehicle.m = None;
+        s.sim.model = model;
         let p = plan(&s, 4);
         for (engine, ctx) in engines() {
             for o in sim(&p, engine, ctx.as_deref()) {
                 let t = o.event_step as f64 * p.dt;
-                assert_ne!(o.status, McStatus::Success, "{preset} on {}", engine.name());
+                let name = format!("{preset}, model {model}, on {}", engine.name());
+                assert_ne!(o.status, McStatus::Success, "{name}");
                 // The scenario kills the rotor at t ~ U[2, 4] s: no crash before it.
-                assert!(t > 2.0, "{preset} on {}: crashed at {t} s", engine.name());
+                assert!(t > 2.0, "{name}: crashed at {t} s");
             }
         }
     }
@@ -239,23 +253,27 @@ fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
         "benign: every status agrees"
     );
 
-    let p = plan(&chaotic(), 4096);
-    let c = sim(&p, EngineKind::Cpu, None);
-    let g = sim(&p, EngineKind::Gpu, Some(&ctx));
-    let failed = c.iter().filter(|o| o.status != McStatus::Success).count();
-    let same = statuses_agree(&c, &g);
-    println!(
-        "chaotic: {failed} of {} drones fail on the CPU; {same} statuses agree",
-        c.len()
-    );
-    // The scenario must be chaotic enough to test anything.
-    assert!(failed >= 40, "only {failed} failures");
-    assert!(
-        same as f64 >= 0.999 * c.len() as f64,
-        "{} of {} statuses differ",
-        c.len() - same,
-        c.len()
-    );
+    for (model, n) in [
+        (ModelKind::Q, 4096usize),
+        (ModelKind::A, 1024),
+        (ModelKind::B, 1024),
+    ] {
+        let mut s = chaotic();
+        s.sim.model = model;
+        let p = plan(&s, n as u64);
+        let c = sim(&p, EngineKind::Cpu, None);
+        let g = sim(&p, EngineKind::Gpu, Some(&ctx));
+        let failed = c.iter().filter(|o| o.status != McStatus::Success).count();
+        let same = statuses_agree(&c, &g);
+        println!("chaotic, model {model}: {failed} of {n} fail on the CPU; {same} statuses agree");
+        // The scenario must be chaotic enough to test anything.
+        assert!(failed >= n / 100, "model {model}: only {failed} failures");
+        assert!(
+            same as f64 >= 0.999 * n as f64,
+            "model {model}: {} of {n} statuses differ",
+            n - same
+        );
+    }
 }
 
 #[test]
@@ -425,9 +443,10 @@ fn run_refuses_a_used_folder_and_bad_plans_name_the_field() {
     );
 
     let mut b = s.clone();
-    b.sim.model = quadbatch::ModelKind::B;
-    let e = Plan::new(&b, None, None).expect_err("model b");
-    assert!(e.to_string().contains("sim.model"), "{e}");
+    b.sim.model = ModelKind::A;
+    b.outcome.max_tilt = 1.5;
+    let e = Plan::new(&b, None, None).expect_err("model a at its singularity");
+    assert!(e.to_string().contains("outcome.max_tilt"), "{e}");
     for bad in ["4/4", "1/0", "x/2", "3"] {
         let e = mc::parse_shard(bad).and_then(|(k, m)| mc::shard_range(10, k, m));
         assert!(e.is_err(), "--shard {bad} is refused");

@@ -48,7 +48,7 @@ pub fn shader_source(model: ModelKind) -> String {
         ModelKind::A => &[
             COMMON, STEP, STATE12, PARAMS_A, ENV_STILL, MODEL_A, INTEGRATE,
         ],
-        ModelKind::B => &[COMMON, STEP, STATE12, MODEL_B, INTEGRATE],
+        ModelKind::B => &[COMMON, STEP, STATE12, ENV_STILL, MODEL_B, INTEGRATE],
         ModelKind::Q => &[COMMON, STEP, PARAMS_A, ENV_STILL, MODEL_Q, INTEGRATE],
     };
     let mut s = prelude();
