@@ -16,9 +16,9 @@ struct McUniforms {
     task: u32,
     n_points: u32,
     switch_step: u32,
-    has_gust: u32,
+    _pad2: u32,
     n_segments: u32,
-    has_impulse: u32,
+    _pad3: u32,
     // An impulse starts when the draw is below this.
     impulse_threshold: u32,
     dt: f32,
@@ -68,6 +68,12 @@ struct McUniforms {
     force_q: array<vec4<f32>, 17>,
     torque_q: array<vec4<f32>, 17>,
 }
+
+// Fixed per pipeline, so that a CPU adapter, which runs untaken branches under a lane mask,
+// compiles away what the scenario does not use (`mc::gpu::Engine::new` sets them).
+override HAS_GUST: bool = false;
+override HAS_IMPULSE: bool = false;
+override OPEN_LOOP: bool = false;
 
 const TASK_HOVER: u32 = 0u;
 const TASK_WAYPOINTS: u32 = 1u;
@@ -163,6 +169,10 @@ fn random_direction(key: u32, c: u32) -> vec3<f32> {
     return nz * inv;
 }
 
+fn rotor_mask(r: u32) -> vec4<bool> {
+    return vec4<u32>(0u, 1u, 2u, 3u) == vec4<u32>(r);
+}
+
 fn schedule_at(s: u32) -> vec4<f32> {
     var w = vec4<f32>(0.0);
     for (var k = 0u; k < u.n_segments; k++) {
@@ -216,16 +226,30 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let heading = sin_cos(u.yaw);
     var status = STATUS_ACTIVE;
     var ev_step = 0u;
-    for (var s = u.step_begin; s < u.step_end; s++) {
-        if (s % u.per == 0u) {
-            let tick = s / u.per;
-            if (u.has_gust != 0u) {
-                for (var c = 0u; c < 3u; c++) {
-                    let nz = normal_keyed(gust_key, 3u * tick + c);
-                    gust[c] = select(u.gust_a * gust[c] + u.gust_b * nz, u.gust_sigma * nz, tick == 0u);
-                }
+    // A countdown rather than `s % per` per step: integer division has no SIMD form on CPU
+    // adapters and costs as much as the dynamics there (llvmpipe: 2x). One division per dispatch.
+    let per = u.per;
+    let phase = u.step_begin % per;
+    var until_tick = select(per - phase, 0u, phase == 0u);
+    var next_tick = u.step_begin / per + select(1u, 0u, phase == 0u);
+    // Ticks in the outer loop, physics steps in the inner one: what only the controller uses
+    // stays out of the hot loop's registers (llvmpipe: 2x).
+    var s = u.step_begin;
+    loop {
+        if (s >= u.step_end || status != STATUS_ACTIVE) {
+            break;
+        }
+        if (until_tick == 0u) {
+            until_tick = u.per;
+            let tick = next_tick;
+            next_tick = next_tick + 1u;
+            if (HAS_GUST) {
+                // Components spelled out: a dynamically indexed vector lands in memory on some
+                // drivers (llvmpipe), which costs far more than the three lines.
+                let nz = vec3<f32>(normal_keyed(gust_key, 3u * tick), normal_keyed(gust_key, 3u * tick + 1u), normal_keyed(gust_key, 3u * tick + 2u));
+                gust = select(u.gust_a * gust + u.gust_b * nz, u.gust_sigma * nz, tick == 0u);
             }
-            if (u.has_impulse != 0u && s >= imp_end && draw_keyed(imp_key, 16u * tick) < u.impulse_threshold) {
+            if (HAS_IMPULSE && s >= imp_end && draw_keyed(imp_key, 16u * tick) < u.impulse_threshold) {
                 let fm = table_lookup(true, draw_keyed(imp_key, 16u * tick + 1u));
                 let tm = table_lookup(false, draw_keyed(imp_key, 16u * tick + 2u));
                 imp_f = random_direction(imp_key, 8u * tick + 2u) * fm;
@@ -233,7 +257,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 let e = s + u.impulse_steps;
                 imp_end = select(e, 0xffffffffu, e < s);
             }
-            if (u.task == TASK_OPEN_LOOP) {
+            if (OPEN_LOOP) {
                 let sw = schedule_at(s);
                 w_cmd = vec4<f32>(
                     select(select(u.w_min, sw.x, sw.x >= u.w_min), u.w_max, sw.x >= u.w_max),
@@ -263,20 +287,18 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 w_act = w_cmd;
             }
         }
-        var kt = kt0;
-        var kq = kq0;
-        var lag = vec4<f32>(u.motor_alpha);
-        if (s >= fail_step) {
-            kt[fail_rotor] = kt[fail_rotor] * 0.0;
-            kq[fail_rotor] = kq[fail_rotor] * 0.0;
-        }
-        if (s >= loss_step) {
-            kt[loss_rotor] = kt[loss_rotor] * loss_fraction;
-            kq[loss_rotor] = kq[loss_rotor] * loss_fraction;
-        }
-        if (s >= stuck_step) {
-            lag[stuck_rotor] = 0.0;
-        }
+        let run_end = min(s + until_tick, u.step_end);
+        until_tick = until_tick - (run_end - s);
+        for (; s < run_end; s++) {
+        // Per-rotor factors by masks rather than kt[rotor] (see the gusts above).
+        let fail_on = (rotor_mask(fail_rotor) & vec4<bool>(s >= fail_step));
+        let loss_on = (rotor_mask(loss_rotor) & vec4<bool>(s >= loss_step));
+        let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
+        let kt1 = select(kt0, kt0 * 0.0, fail_on);
+        let kq1 = select(kq0, kq0 * 0.0, fail_on);
+        let kt = select(kt1, kt1 * loss_fraction, loss_on);
+        let kq = select(kq1, kq1 * loss_fraction, loss_on);
+        let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
         w_act = w_act + lag * (w_cmd - w_act);
         let on = s < imp_end;
         env = McEnv(kt, kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
@@ -303,6 +325,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         if (status != STATUS_ACTIVE) {
             ev_step = s + 1u;
             break;
+        }
         }
     }
     store_state(i, x);

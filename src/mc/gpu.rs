@@ -57,12 +57,12 @@ pub struct McUniforms {
     pub n_points: u32,
     /// Step task: first step with the second setpoint.
     pub switch_step: u32,
-    /// 1 with gusts.
-    pub has_gust: u32,
+    /// Padding (gusts are the `HAS_GUST` pipeline constant).
+    pub _pad2: u32,
     /// Segments in `segments`.
     pub n_segments: u32,
-    /// 1 with impulses.
-    pub has_impulse: u32,
+    /// Padding (impulses are the `HAS_IMPULSE` pipeline constant).
+    pub _pad3: u32,
     /// An impulse starts when its draw is below this.
     pub impulse_threshold: u32,
     /// Physics step [s].
@@ -167,12 +167,9 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
         "switch_step",
         core::mem::offset_of!(McUniforms, switch_step),
     ),
-    ("has_gust", core::mem::offset_of!(McUniforms, has_gust)),
+    ("_pad2", core::mem::offset_of!(McUniforms, _pad2)),
     ("n_segments", core::mem::offset_of!(McUniforms, n_segments)),
-    (
-        "has_impulse",
-        core::mem::offset_of!(McUniforms, has_impulse),
-    ),
+    ("_pad3", core::mem::offset_of!(McUniforms, _pad3)),
     (
         "impulse_threshold",
         core::mem::offset_of!(McUniforms, impulse_threshold),
@@ -277,7 +274,6 @@ fn uniforms(plan: &Plan) -> McUniforms {
     u.h = f(plan.h);
     u.motor_alpha = f(plan.motor_alpha);
     if let Some((a, b, sigma)) = plan.gust {
-        u.has_gust = 1;
         u.gust_a = f(a);
         u.gust_b = f(b);
         u.gust_sigma = f(sigma);
@@ -289,7 +285,6 @@ fn uniforms(plan: &Plan) -> McUniforms {
     u.w_max = f(plan.w_max);
     u.wind = [f(plan.wind[0]), f(plan.wind[1]), f(plan.wind[2]), 0.0];
     if let Some(ip) = &plan.impulse {
-        u.has_impulse = 1;
         u.impulse_threshold = ip.threshold;
         u.impulse_steps = ip.steps;
         for k in 0..ip.force_q.len() {
@@ -543,7 +538,16 @@ impl<'a> Engine<'a> {
             label: Some("quadbatch:mc"),
             source: wgpu::ShaderSource::Wgsl(shader_source(plan.model).into()),
         });
-        let constants = [("INTEGRATOR", plan.integrator.code() as f64)];
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        let constants = [
+            ("INTEGRATOR", plan.integrator.code() as f64),
+            ("HAS_GUST", flag(plan.gust.is_some())),
+            ("HAS_IMPULSE", flag(plan.impulse.is_some())),
+            (
+                "OPEN_LOOP",
+                flag(matches!(plan.law, ControlLaw::OpenLoop { .. })),
+            ),
+        ];
         let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some("quadbatch:mc_step"),
             layout: Some(&layout),
