@@ -619,17 +619,32 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
         ControlLaw::Pid { vehicle, gains, .. } => Some(ControlParams::new(vehicle, gains)),
         ControlLaw::OpenLoop { .. } => None,
     };
-    let n = range.end - range.start;
-    let groups = n.div_ceil(W as u64);
+    // A lane group runs until its last drone stops. Drones whose first fault comes at about
+    // the same time crash at about the same time, so grouping them by it keeps the lanes busy
+    // (a 10 s rotor-failure study: 76 % -> ~100 % of the lanes live). Lanes never interact, so
+    // the grouping changes no result; outcomes go back to index order at the end.
+    let faulty = {
+        let f = &plan.scenario.faults;
+        f.rotor_failure.is_some() || f.loss_of_effectiveness.is_some() || f.stuck_motor.is_some()
+    };
+    let order: Vec<u64> = if faulty {
+        let mut keyed: Vec<(u32, u64)> = range
+            .clone()
+            .into_par_iter()
+            .map(|i| (plan.first_fault_step(i), i))
+            .collect();
+        keyed.par_sort_unstable();
+        keyed.into_iter().map(|(_, i)| i).collect()
+    } else {
+        range.collect()
+    };
     let done = AtomicU64::new(0);
-    let parts: Vec<Vec<DroneOutcome>> = (0..groups)
-        .into_par_iter()
-        .map(|g| {
-            let first = range.start + g * W as u64;
-            let live = (range.end - first).min(W as u64) as usize;
-            let setups: Vec<DroneSetup> = (0..live)
-                .map(|l| plan.setup(first + l as u64))
-                .collect::<Result<_>>()?;
+    let parts: Vec<Vec<DroneOutcome>> = order
+        .par_chunks(W)
+        .map(|ids| {
+            let live = ids.len();
+            let setups: Vec<DroneSetup> =
+                ids.iter().map(|&i| plan.setup(i)).collect::<Result<_>>()?;
             // Idle lanes repeat the last drone and are inactive from the start.
             let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
             let out = group::<N, M, S>(plan, ctrl.as_ref(), &d, live);
@@ -637,7 +652,11 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
             Ok(out)
         })
         .collect::<Result<_>>()?;
-    Ok(parts.into_iter().flatten().collect())
+    let mut out: Vec<DroneOutcome> = parts.into_iter().flatten().collect();
+    if faulty {
+        out.par_sort_unstable_by_key(|o| o.index);
+    }
+    Ok(out)
 }
 
 /// Simulates drones `range` (global indices) in index order.

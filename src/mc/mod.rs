@@ -505,6 +505,19 @@ impl Plan {
         }
     }
 
+    /// First physics step at which drone `i` has any fault ([`NEVER`] without one).
+    pub fn first_fault_step(&self, i: u64) -> u32 {
+        let f = &self.scenario.faults;
+        [
+            self.fault(&f.rotor_failure, i, 0).step,
+            self.fault(&f.loss_of_effectiveness, i, 4).step,
+            self.fault(&f.stuck_motor, i, 8).step,
+        ]
+        .into_iter()
+        .min()
+        .unwrap_or(NEVER)
+    }
+
     /// Draws of drone `i` (global index).
     pub fn setup(&self, i: u64) -> Result<DroneSetup> {
         let s = &self.scenario;

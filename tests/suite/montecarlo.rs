@@ -277,6 +277,25 @@ fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
 }
 
 #[test]
+fn cpu_grouping_does_not_change_any_bit() {
+    // The CPU engine groups drones into SIMD lanes by fault time: a sub-range regroups them.
+    let mut s = chaotic();
+    s.sim.duration = 1.5;
+    let p = plan(&s, 100);
+    let whole = mc::cpu::run(&p, 0..100, &|_| {}).expect("run");
+    let tail = mc::cpu::run(&p, 37..100, &|_| {}).expect("run");
+    assert_eq!(
+        &whole[37..],
+        &tail[..],
+        "a drone's result does not depend on its lane group"
+    );
+    assert!(
+        whole.iter().enumerate().all(|(i, o)| o.index == i as u64),
+        "index order"
+    );
+}
+
+#[test]
 fn gpu_chunking_does_not_change_any_bit() {
     let Some(ctx) = context() else {
         println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
