@@ -2,6 +2,24 @@
 // same order of operations. Constants come from `McUniforms` (mc.wgsl), which holds the fields of
 // `control::twin::ControlParams`.
 
+// Columns [b1, b2, b3] of Rz(psi) Ry(theta) Rx(phi): `mc::cpu::rotation_from_euler`.
+fn rotation_from_euler(phi: f32, theta: f32, psi: f32) -> mat3x3<f32> {
+    let ph = sin_cos(phi);
+    let th = sin_cos(theta);
+    let ps = sin_cos(psi);
+    let sph = ph.x;
+    let cph = ph.y;
+    let sth = th.x;
+    let cth = th.y;
+    let sps = ps.x;
+    let cps = ps.y;
+    return mat3x3<f32>(
+        vec3<f32>(cth * cps, cth * sps, -sth),
+        vec3<f32>(sph * sth * cps - cph * sps, sph * sth * sps + cph * cps, sph * cth),
+        vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth),
+    );
+}
+
 struct ControlState {
     vel_int: vec3<f32>,
     rate_int: vec3<f32>,

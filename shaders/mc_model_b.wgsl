@@ -4,20 +4,7 @@
 // b2.xyz velocity, b3 Euler-angle rates.
 
 fn rotation(x: State) -> mat3x3<f32> {
-    let ph = sin_cos(x.b1.z);
-    let th = sin_cos(-x.b1.y);
-    let ps = sin_cos(-x.b1.x);
-    let sph = ph.x;
-    let cph = ph.y;
-    let sth = th.x;
-    let cth = th.y;
-    let sps = ps.x;
-    let cps = ps.y;
-    return mat3x3<f32>(
-        vec3<f32>(cth * cps, cth * sps, -sth),
-        vec3<f32>(sph * sth * cps - cph * sps, sph * sth * sps + cph * cps, sph * cth),
-        vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth),
-    );
+    return rotation_from_euler(x.b1.z, -x.b1.y, -x.b1.x);
 }
 
 fn cos_tilt(x: State) -> f32 {

@@ -19,22 +19,4 @@ fn cos_tilt(x: State) -> f32 {
     return 1.0 - 2.0 * (x.b2.x * x.b2.x + x.b2.y * x.b2.y);
 }
 
-fn ctrl_pos(x: State) -> vec3<f32> {
-    return x.b0;
-}
-
-fn ctrl_vel(x: State) -> vec3<f32> {
-    return x.b1;
-}
-
-fn ctrl_rates(x: State) -> vec3<f32> {
-    return x.b3;
-}
-
-fn altitude(x: State) -> f32 {
-    return -x.b0.z;
-}
-
-fn mixer(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
-    return mix_motors(thrust, tau);
-}
+// ctrl_pos, ctrl_vel, ctrl_rates, altitude, mixer: mc_ned.wgsl.

@@ -373,6 +373,7 @@ pub fn shader_source(model: ModelKind) -> String {
             shaders::INTEGRATE,
             CONTROL,
             MC_MODEL_Q,
+            MC_NED,
         ],
         ModelKind::B => vec![
             shaders::COMMON,
@@ -394,6 +395,7 @@ pub fn shader_source(model: ModelKind) -> String {
             shaders::INTEGRATE,
             CONTROL,
             MC_MODEL_A,
+            MC_NED,
         ],
     };
     let mut s = shaders::prelude();
@@ -411,6 +413,7 @@ const CONTROL: &str = include_str!("../../shaders/control.wgsl");
 const MC_MODEL_A: &str = include_str!("../../shaders/mc_model_a.wgsl");
 const MC_MODEL_Q: &str = include_str!("../../shaders/mc_model_q.wgsl");
 const MC_MODEL_B: &str = include_str!("../../shaders/mc_model_b.wgsl");
+const MC_NED: &str = include_str!("../../shaders/mc_ned.wgsl");
 
 /// Drones per chunk the device can hold for `model`.
 pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
