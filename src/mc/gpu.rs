@@ -13,7 +13,6 @@ use crate::scenario::TaskKind;
 use bytemuck::{Pod, Zeroable};
 use rayon::prelude::*;
 use std::num::NonZeroU64;
-use std::time::Duration;
 
 /// Engine columns after the model state in the `state` buffer (`DYN_*` in mc.wgsl).
 pub const DYN_COLUMNS: usize = 29;
@@ -570,14 +569,7 @@ impl<'a> Engine<'a> {
     }
 
     fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
-        self.ctx
-            .device
-            .poll(wgpu::PollType::Wait {
-                submission_index: Some(idx),
-                timeout: Some(Duration::from_secs(600)),
-            })
-            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
-        self.ctx.take_errors()
+        self.ctx.wait(idx)
     }
 
     /// Runs one chunk to the end and returns its outcomes.
@@ -628,20 +620,12 @@ impl<'a> Engine<'a> {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let resources = [&ubuf, &state, &params, &flags, &faults];
-        let entries: Vec<wgpu::BindGroupEntry> = MC_BINDINGS
-            .iter()
-            .zip(resources)
-            .map(|(&(_, binding), b)| wgpu::BindGroupEntry {
-                binding,
-                resource: b.as_entire_binding(),
-            })
-            .collect();
-        let bind_group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("quadbatch:mc_bind_group"),
-            layout: &self.bgl,
-            entries: &entries,
-        });
+        let bind_group = self.ctx.bind_buffers(
+            "quadbatch:mc_bind_group",
+            &self.bgl,
+            &MC_BINDINGS,
+            &[&ubuf, &state, &params, &flags, &faults],
+        );
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::BatchTooLarge {
                 requested: n as u64,

@@ -137,6 +137,40 @@ impl GpuContext {
         })
     }
 
+    /// Blocks until submission `idx` is done (at most 10 min), then reports recorded errors.
+    pub fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(idx),
+                timeout: Some(std::time::Duration::from_secs(600)),
+            })
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        self.take_errors()
+    }
+
+    /// A bind group of `buffers`, each bound whole at the binding its entry of `table` names.
+    pub fn bind_buffers(
+        &self,
+        label: &str,
+        layout: &wgpu::BindGroupLayout,
+        table: &[(&str, u32)],
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
+        let entries: Vec<wgpu::BindGroupEntry> = table
+            .iter()
+            .zip(buffers)
+            .map(|(&(_, binding), b)| wgpu::BindGroupEntry {
+                binding,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(label),
+            layout,
+            entries: &entries,
+        })
+    }
+
     /// One line: name, backend, type, driver.
     pub fn describe(&self) -> String {
         let i = &self.info;

@@ -22,7 +22,6 @@ use crate::model::ModelKind;
 use std::collections::HashMap;
 use std::num::NonZeroU64;
 use std::sync::Arc;
-use std::time::Duration;
 
 /// Which entry point of a model's module.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -65,8 +64,6 @@ impl std::fmt::Debug for GpuBackend {
     }
 }
 
-/// Wait limit for one chunk's dispatch and readback.
-const POLL_TIMEOUT: Duration = Duration::from_secs(600);
 /// Largest staging buffer for readback [bytes]: larger results come back in several rounds,
 /// so device memory stays close to the bytes of state, inputs and parameters.
 const READBACK_BYTES: usize = 16 << 20;
@@ -280,20 +277,12 @@ impl GpuBackend {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let resources = [&uniforms, &state, &input, &params, &status, &event];
-        let entries: Vec<wgpu::BindGroupEntry> = BINDINGS
-            .iter()
-            .zip(resources)
-            .map(|(&(_, binding), b)| wgpu::BindGroupEntry {
-                binding,
-                resource: b.as_entire_binding(),
-            })
-            .collect();
-        let bind_group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("quadbatch:bind_group"),
-            layout: &self.bgl,
-            entries: &entries,
-        });
+        let bind_group = self.ctx.bind_buffers(
+            "quadbatch:bind_group",
+            &self.bgl,
+            &BINDINGS,
+            &[&uniforms, &state, &input, &params, &status, &event],
+        );
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::BatchTooLarge {
                 requested: cap as u64,
@@ -376,14 +365,7 @@ impl GpuBackend {
     }
 
     fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
-        self.ctx
-            .device
-            .poll(wgpu::PollType::Wait {
-                submission_index: Some(idx),
-                timeout: Some(POLL_TIMEOUT),
-            })
-            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
-        self.ctx.take_errors()
+        self.ctx.wait(idx)
     }
 
     /// Submits `enc`, then copies the chunk's state, status and event columns back through
