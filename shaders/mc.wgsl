@@ -125,25 +125,6 @@ fn pcol(c: u32, i: u32) -> f32 {
     return params[c * u.stride + i];
 }
 
-// Twin of `rng::pcg_hash`.
-fn pcg_hash(x: u32) -> u32 {
-    let s = x * 747796405u + 2891336453u;
-    let word = ((s >> ((s >> 28u) + 4u)) ^ s) * 277803737u;
-    return (word >> 22u) ^ word;
-}
-
-// Twin of `rng::normal_keyed_f32`.
-fn normal_keyed(key: u32, c: u32) -> f32 {
-    let d0 = pcg_hash(key ^ pcg_hash(2u * c));
-    let d1 = pcg_hash(key ^ pcg_hash(2u * c + 1u));
-    let s = (d0 & 0xffffu) + (d0 >> 16u) + (d1 & 0xffffu) + (d1 >> 16u);
-    return (f32(s) * (1.0 / 65536.0) - 2.0) * SQRT_3;
-}
-
-fn draw_keyed(key: u32, c: u32) -> u32 {
-    return pcg_hash(key ^ pcg_hash(c));
-}
-
 // Twin of `mc::table_lookup_f32`; `force` picks the table.
 fn table_lookup(force: bool, d: u32) -> f32 {
     let x = f32(d >> 8u) * (1.0 / 16777216.0) * 64.0;

@@ -354,9 +354,9 @@ fn uniforms(plan: &Plan) -> McUniforms {
 /// The complete WGSL module of the Monte Carlo kernel for `model` (entry point `mc_step`).
 pub fn shader_source(model: ModelKind) -> String {
     let consts = format!(
-        "const N_STATE: u32 = {}u;\nconst SQRT_3: f32 = {:?};\nconst STATUS_DIVERGED: u32 = {}u;\nconst STATUS_GROUND: u32 = {}u;\nconst STATUS_TILT: u32 = {}u;\nconst STATUS_POSITION_ERROR: u32 = {}u;\n",
+        "{}const N_STATE: u32 = {}u;\nconst STATUS_DIVERGED: u32 = {}u;\nconst STATUS_GROUND: u32 = {}u;\nconst STATUS_TILT: u32 = {}u;\nconst STATUS_POSITION_ERROR: u32 = {}u;\n",
+        rng_prelude(),
         model.state_dim(),
-        crate::rng::SQRT_3 as f32,
         McStatus::Diverged as u32,
         McStatus::Ground as u32,
         McStatus::Tilt as u32,
@@ -373,6 +373,7 @@ pub fn shader_source(model: ModelKind) -> String {
             CONTROL,
             MC_MODEL_Q,
             MC_NED,
+            RNG_WGSL,
         ],
         ModelKind::B => vec![
             shaders::COMMON,
@@ -383,6 +384,7 @@ pub fn shader_source(model: ModelKind) -> String {
             shaders::INTEGRATE,
             CONTROL,
             MC_MODEL_B,
+            RNG_WGSL,
         ],
         ModelKind::A => vec![
             shaders::COMMON,
@@ -395,6 +397,7 @@ pub fn shader_source(model: ModelKind) -> String {
             CONTROL,
             MC_MODEL_A,
             MC_NED,
+            RNG_WGSL,
         ],
     };
     let mut s = shaders::prelude();
@@ -413,6 +416,13 @@ const MC_MODEL_A: &str = include_str!("../../shaders/mc_model_a.wgsl");
 const MC_MODEL_Q: &str = include_str!("../../shaders/mc_model_q.wgsl");
 const MC_MODEL_B: &str = include_str!("../../shaders/mc_model_b.wgsl");
 const MC_NED: &str = include_str!("../../shaders/mc_ned.wgsl");
+/// The kernels' RNG (`shaders/rng.wgsl`), needs `SQRT_3` from [`rng_prelude`].
+pub const RNG_WGSL: &str = include_str!("../../shaders/rng.wgsl");
+
+/// The constant `rng.wgsl` needs, as WGSL.
+pub fn rng_prelude() -> String {
+    format!("const SQRT_3: f32 = {:?};\n", crate::rng::SQRT_3 as f32)
+}
 
 /// Drones per chunk the device can hold for `model`.
 pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {

@@ -472,3 +472,92 @@ fn run_refuses_a_used_folder_and_bad_plans_name_the_field() {
     }
     assert_eq!(mc::shard_range(10, 3, 4).expect("ok"), 7..10, "last shard");
 }
+
+#[test]
+fn kernel_rng_gives_the_cpu_bits() {
+    let Some(ctx) = context() else {
+        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        return;
+    };
+    use wgpu::util::DeviceExt;
+    let _g = lock();
+    let src = format!(
+        "{}{}
+@group(0) @binding(0) var<storage, read> keys: array<u32>;
+@group(0) @binding(1) var<storage, read_write> out: array<u32>;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) g: vec3<u32>) {{
+    let i = g.x;
+    if (i >= arrayLength(&keys)) {{
+        return;
+    }}
+    out[2u * i] = draw_keyed(keys[i], i * 7u);
+    out[2u * i + 1u] = bitcast<u32>(normal_keyed(keys[i], i * 3u + 1000000u));
+}}",
+        mc::gpu::rng_prelude(),
+        mc::gpu::RNG_WGSL
+    );
+    let n = 4096u32;
+    let keys: Vec<u32> = (0..n as u64)
+        .map(|i| quadbatch::rng::stream_key(11, i * 977, 104))
+        .collect();
+    let dev = &ctx.device;
+    let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some("rng test"),
+        source: wgpu::ShaderSource::Wgsl(src.into()),
+    });
+    let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some("rng test"),
+        layout: None,
+        module: &module,
+        entry_point: Some("main"),
+        compilation_options: Default::default(),
+        cache: None,
+    });
+    let kb = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some("keys"),
+        contents: bytemuck::cast_slice(&keys),
+        usage: wgpu::BufferUsages::STORAGE,
+    });
+    let size = (2 * n * 4) as u64;
+    let ob = dev.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("out"),
+        size,
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+        mapped_at_creation: false,
+    });
+    let rb = dev.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("readback"),
+        size,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let bg = ctx.bind_buffers(
+        "rng test",
+        &pipeline.get_bind_group_layout(0),
+        &[("keys", 0), ("out", 1)],
+        &[&kb, &ob],
+    );
+    let mut enc = dev.create_command_encoder(&Default::default());
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(&pipeline);
+        pass.set_bind_group(0, &bg, &[]);
+        pass.dispatch_workgroups(n / 64, 1, 1);
+    }
+    enc.copy_buffer_to_buffer(&ob, 0, &rb, 0, size);
+    let idx = ctx.queue.submit([enc.finish()]);
+    rb.map_async(wgpu::MapMode::Read, .., |r| r.expect("map"));
+    ctx.wait(idx).expect("wait");
+    let got: Vec<u32> = bytemuck::cast_slice(&rb.get_mapped_range(..).expect("view")).to_vec();
+    for i in 0..n as usize {
+        let c = i as u32;
+        assert_eq!(
+            got[2 * i],
+            quadbatch::rng::draw_keyed(keys[i], c * 7),
+            "draw {i}"
+        );
+        let z = quadbatch::rng::normal_keyed_f32(keys[i], c * 3 + 1_000_000);
+        assert_eq!(got[2 * i + 1], z.to_bits(), "normal {i}: {z}");
+    }
+}
