@@ -270,6 +270,19 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
             plan.integrator
         );
     }
+    // A bar on stderr (drones done, rate, ETA); indicatif hides it when stderr is no terminal.
+    let bar = if a.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let b = indicatif::ProgressBar::new(range.end - range.start);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} drones, {per_sec}, ETA {eta}",
+            )
+            .expect("valid template"),
+        );
+        b
+    };
     let report = mc::run_to_dir(
         &plan,
         range.clone(),
@@ -277,8 +290,10 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
         ctx.as_ref(),
         &a.out,
         a.overwrite,
-        &|_| {},
-    )?;
+        &|done| bar.set_position(done),
+    );
+    bar.finish_and_clear();
+    let report = report?;
     if !a.quiet {
         print!("{}", mc::output::format_table(&report.summary));
         let n = (range.end - range.start) as f64;
