@@ -212,8 +212,17 @@ pub fn summarize(
     range: [u64; 2],
     outcomes: &[DroneOutcome],
 ) -> Result<Summary> {
-    let setups = setups_of(plan, outcomes)?;
-    let acc = Accumulators::new(plan, outcomes, &setups);
+    // In blocks, so that the re-drawn setups never all sit in memory; the accumulators add up
+    // exactly, so the blocks change nothing.
+    let mut acc: Option<Accumulators> = None;
+    for chunk in outcomes.chunks(ROW_GROUP) {
+        let part = Accumulators::new(plan, chunk, &setups_of(plan, chunk)?);
+        match &mut acc {
+            Some(a) => a.merge(&part)?,
+            None => acc = Some(part),
+        }
+    }
+    let acc = acc.unwrap_or_else(|| Accumulators::new(plan, &[], &[]));
     Ok(Summary::new(study(plan, engine), range, acc))
 }
 

@@ -367,8 +367,9 @@ fn concat(b: &[arrow_array::RecordBatch]) -> arrow_array::RecordBatch {
 #[test]
 fn four_merged_shards_equal_the_whole_run() {
     let mut s = scenario("robustness_f450.toml");
-    s.sim.duration = 2.0;
-    let n = 203;
+    // More drones than one summary block (65 536), so that block sums are merged too.
+    s.sim.duration = 0.2;
+    let n = 70_003;
     let p = plan(&s, n);
     let tmp = TempDir::new("shards");
     let whole = run_dir(&p, 0..n, EngineKind::Cpu, &tmp.path().join("whole"));
