@@ -396,6 +396,8 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
         }
         Command::Check { scenario } => {
             let s = quadbatch::scenario::Scenario::load(&scenario)?;
+            // What `run` would refuse (table sizes, impulse rate per tick, tilt limits) too.
+            let plan = quadbatch::mc::Plan::new(&s, None, None)?;
             println!("{}: ok", scenario.display());
             println!(
                 "  sim: model {}, {}, dt {} s, {} s, control {} Hz, {} drones, seed {}",
@@ -407,12 +409,21 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 s.sim.drones,
                 s.sim.seed
             );
-            let p = s.sample_vehicle(s.sim.seed, 0)?;
-            println!("  drone 0 vehicle: {p:?}");
             println!(
-                "  drone 0 initial state (model A layout): {:?}",
-                s.sample_initial(s.sim.seed, 0)
+                "  {} physics steps, controller every {} steps, actuators [{}, {}] ({})",
+                plan.steps,
+                plan.per,
+                plan.w_min,
+                plan.w_max,
+                if plan.model == ModelKind::B {
+                    "N"
+                } else {
+                    "rad/s"
+                }
             );
+            let d = plan.setup(0)?;
+            println!("  drone 0 vehicle: {:?}", d.params);
+            println!("  drone 0 initial state (model A layout): {:?}", d.initial);
             Ok(true)
         }
         Command::Info => {

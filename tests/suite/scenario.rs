@@ -47,7 +47,9 @@ fn every_shipped_scenario_parses_and_validates() {
         }
     }
     for f in files {
-        Scenario::load(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let s = Scenario::load(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        // And `run` accepts it.
+        quadbatch::mc::Plan::new(&s, None, None).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
     }
 }
 
