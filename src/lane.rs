@@ -49,6 +49,11 @@ pub trait Lane:
     fn not(a: Self::Mask) -> Self::Mask;
     /// True when any lane is set.
     fn any(m: Self::Mask) -> bool;
+    /// True when every lane is set.
+    #[inline(always)]
+    fn all(m: Self::Mask) -> bool {
+        !Self::any(Self::not(m))
+    }
     /// Load `WIDTH` consecutive values.
     fn load(s: &[f32]) -> Self;
     /// Store `WIDTH` consecutive values.
@@ -219,17 +224,30 @@ pub(crate) const COS_C1: f32 = 4.166_664_6e-2;
 pub(crate) const COS_C2: f32 = -1.388_731_6e-3;
 pub(crate) const COS_C3: f32 = 2.443_315_7e-5;
 
+/// The minimax polynomials of [`sin_cos`] on the reduced argument `r` in [-pi/4, pi/4].
+#[inline(always)]
+fn sin_cos_poly<R: Lane>(r: R) -> (R, R) {
+    let z = r * r;
+    let s = r + r * z * (R::splat(SIN_C1) + z * (R::splat(SIN_C2) + z * R::splat(SIN_C3)));
+    let c = R::splat(1.0) - R::splat(0.5) * z
+        + z * z * (R::splat(COS_C1) + z * (R::splat(COS_C2) + z * R::splat(COS_C3)));
+    (s, c)
+}
+
 /// `(sin x, cos x)` in f32, x in rad, to about 1 ulp for |x| below ~8e3 rad.
 ///
 /// Mirrors `sin_cos` in `shaders/common.wgsl` operation for operation.
 #[inline(always)]
 pub fn sin_cos<R: Lane>(x: R) -> (R, R) {
     let j = (x * R::splat(FRAC_2_PI)).round_ties_even();
+    // |x| <= pi/4 in every lane (roll and pitch nearly always): j = 0, so the reduction gives
+    // r = x exactly and the quadrant is 0; skipping both gives the same bits, ~40 % fewer
+    // operations. The kernels take the general path: same result.
+    if R::all(j.eq(R::splat(0.0))) {
+        return sin_cos_poly(x);
+    }
     let r = ((x - j * R::splat(PIO2_1)) - j * R::splat(PIO2_2)) - j * R::splat(PIO2_3);
-    let z = r * r;
-    let s = r + r * z * (R::splat(SIN_C1) + z * (R::splat(SIN_C2) + z * R::splat(SIN_C3)));
-    let c = R::splat(1.0) - R::splat(0.5) * z
-        + z * z * (R::splat(COS_C1) + z * (R::splat(COS_C2) + z * R::splat(COS_C3)));
+    let (s, c) = sin_cos_poly(r);
     // Quadrant k = j mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s).
     let k = j - R::splat(4.0) * (j * R::splat(0.25)).floor();
     let odd = (k - R::splat(2.0) * (k * R::splat(0.5)).floor()).eq(R::splat(1.0));
@@ -241,4 +259,26 @@ pub fn sin_cos<R: Lane>(x: R) -> (R, R) {
         R::select(sin_neg, -sin_abs, sin_abs),
         R::select(cos_neg, -cos_abs, cos_abs),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_angle_path_gives_the_general_paths_bits() {
+        // Lane 1 holds a large angle, so the group takes the general path; lane 0 alone (a
+        // scalar) takes the small-angle path. Both must agree bit for bit.
+        let n = 20_000;
+        for k in 0..=n {
+            let x = -core::f32::consts::FRAC_PI_4 * 1.01
+                + 2.02 * core::f32::consts::FRAC_PI_4 * k as f32 / n as f32;
+            let (s1, c1) = sin_cos(x);
+            let mut a = [3.0f32; 8];
+            a[0] = x;
+            let (s8, c8) = sin_cos(wide::f32x8::new(a));
+            assert_eq!(s1.to_bits(), s8.to_array()[0].to_bits(), "sin {x}");
+            assert_eq!(c1.to_bits(), c8.to_array()[0].to_bits(), "cos {x}");
+        }
+    }
 }
