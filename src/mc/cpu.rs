@@ -233,11 +233,11 @@ impl McTwin<12> for McA {
 impl McTwin<13> for McQ {
     type P<R: Lane> = ParamsA<R>;
     fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
-        p.to_array().to_vec()
+        McA::columns(p)
     }
     #[inline(always)]
     fn load<R: Lane>(cols: &[R]) -> ParamsA<R> {
-        params(cols)
+        McA::load(cols)
     }
     #[inline(always)]
     fn pack<R: Lane>(p: ParamsA<R>, e: McEnv<R>) -> Self::Params<R> {
@@ -602,7 +602,6 @@ fn group<const N: usize, M: McTwin<N>, S: Scheme>(
             status: status[l],
             event_step: event[l],
             sum_sq_error: sum_sq[l] as f64,
-            samples: super::samples(status[l], event[l]),
             max_error: (max_e2[l] as f64).sqrt(),
             min_cos_tilt: min_cos[l] as f64,
             state: (0..N).map(|c| xs[c][l] as f64).collect(),

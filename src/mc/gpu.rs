@@ -7,6 +7,7 @@ use super::cpu::{McA, McB, McQ, McTwin};
 use super::{ControlLaw, DroneOutcome, DroneSetup, MAX_TABLE, McStatus, Plan};
 use crate::backend::gpu::GpuContext;
 use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE};
+use crate::control::twin::ControlParams;
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
 use crate::scenario::TaskKind;
@@ -301,8 +302,6 @@ fn uniforms(plan: &Plan) -> McUniforms {
             radius,
             yaw,
         } => {
-            // The same roundings as `control::twin::ControlParams::new`.
-            let pa = &vehicle.params;
             u.task = match task {
                 TaskKind::Hover => 0,
                 TaskKind::Waypoints => 1,
@@ -315,29 +314,29 @@ fn uniforms(plan: &Plan) -> McUniforms {
             u.switch_step = *switch_step;
             u.radius = f(*radius);
             u.yaw = f(*yaw);
-            u.ctrl_m = f(pa.m);
-            u.ctrl_g = f(pa.g);
-            u.ctrl_inv_l = f(1.0 / pa.l);
-            u.ctrl_inv_c_t = f(1.0 / pa.c_t);
-            u.ctrl_inv_kq = f(pa.c_t / pa.c_q);
-            u.w2_min = f(vehicle.w_min * vehicle.w_min);
-            u.w2_max = f(vehicle.w_max * vehicle.w_max);
-            u.inertia = [f(pa.ixx), f(pa.iyy), f(pa.izz), 0.0];
-            // The same roundings as the x-mixer constants of `ControlParams::new`.
-            let pb = pa.to_b();
-            u.two_over_b = f(2.0 / pb.b);
-            u.two_over_a = f(2.0 / pb.a);
-            u.inv_k_q_b = f(1.0 / pb.k_q);
-            u.position_p = f(k.position_p);
-            u.velocity_p = f(k.velocity_p);
-            u.velocity_i = f(k.velocity_i);
-            u.attitude_p = f(k.attitude_p);
-            u.rate_p = f(k.rate_p);
-            u.rate_i = f(k.rate_i);
-            u.max_velocity = f(k.max_velocity);
-            u.tan_max_tilt = f(k.max_tilt.tan());
-            u.max_rate = f(k.max_rate);
-            u.integral_limit = f(k.integral_limit);
+            // The CPU twin's constants themselves, so the roundings cannot drift apart.
+            let c = ControlParams::<f32>::new(vehicle, k);
+            u.ctrl_m = c.m;
+            u.ctrl_g = c.g;
+            u.ctrl_inv_l = c.inv_l;
+            u.ctrl_inv_c_t = c.inv_c_t;
+            u.ctrl_inv_kq = c.inv_kq;
+            u.w2_min = c.w2_min;
+            u.w2_max = c.w2_max;
+            u.inertia = [c.inertia[0], c.inertia[1], c.inertia[2], 0.0];
+            u.two_over_b = c.two_over_b;
+            u.two_over_a = c.two_over_a;
+            u.inv_k_q_b = c.inv_k_q_b;
+            u.position_p = c.position_p;
+            u.velocity_p = c.velocity_p;
+            u.velocity_i = c.velocity_i;
+            u.attitude_p = c.attitude_p;
+            u.rate_p = c.rate_p;
+            u.rate_i = c.rate_i;
+            u.max_velocity = c.max_velocity;
+            u.tan_max_tilt = c.tan_max_tilt;
+            u.max_rate = c.max_rate;
+            u.integral_limit = c.integral_limit;
         }
         ControlLaw::OpenLoop { segments } => {
             u.task = 3;
@@ -719,7 +718,6 @@ impl<'a> Engine<'a> {
                     status,
                     event_step,
                     sum_sq_error: c(nd + 20) as f64,
-                    samples: super::samples(status, event_step),
                     max_error: (c(nd + 21) as f64).sqrt(),
                     min_cos_tilt: c(nd + 22) as f64,
                     state: (0..nd).map(|k| c(k) as f64).collect(),

@@ -558,8 +558,6 @@ pub struct DroneOutcome {
     pub event_step: u32,
     /// Sum over the recorded steps of the squared distance to the setpoint [m^2].
     pub sum_sq_error: f64,
-    /// Steps in `sum_sq_error`.
-    pub samples: u32,
     /// Largest distance to the setpoint [m].
     pub max_error: f64,
     /// Smallest cosine of the tilt (body z against the vertical).
@@ -571,10 +569,9 @@ pub struct DroneOutcome {
 impl DroneOutcome {
     /// RMS distance to the setpoint [m] over the recorded steps.
     pub fn rms_error(&self) -> f64 {
-        if self.samples == 0 {
-            0.0
-        } else {
-            (self.sum_sq_error / self.samples as f64).sqrt()
+        match samples(self.status, self.event_step) {
+            0 => 0.0,
+            n => (self.sum_sq_error / n as f64).sqrt(),
         }
     }
 
@@ -682,8 +679,13 @@ pub fn run_to_dir(
     let outcomes = simulate(plan, range.clone(), engine, gpu, progress)?;
     let sim_seconds = t0.elapsed().as_secs_f64();
     let drone_steps = outcomes.iter().map(|o| o.event_step as u64).sum();
-    let summary = output::summarize(plan, engine, [range.start, range.end], &outcomes)?;
-    output::write_outcomes(&out.join(output::OUTCOMES), plan, &outcomes)?;
+    let summary = output::write_outcomes_and_summarize(
+        out,
+        plan,
+        engine,
+        [range.start, range.end],
+        &outcomes,
+    )?;
     output::write_atomic(&out.join(output::SUMMARY), summary.to_json().as_bytes())?;
     let info = serde_json::json!({
         "quadbatch_version": env!("CARGO_PKG_VERSION"),

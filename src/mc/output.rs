@@ -183,47 +183,39 @@ fn writer_props() -> WriterProperties {
         .build()
 }
 
-/// Writes `outcomes.parquet` of drones `outcomes` (setups re-drawn from the plan).
-pub fn write_outcomes(path: &Path, plan: &Plan, outcomes: &[DroneOutcome]) -> Result<()> {
-    let tmp = tmp_name(path);
-    let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let schema = schema(plan);
-    let mut w = ArrowWriter::try_new(file, schema.clone(), Some(writer_props()))
-        .map_err(|e| parquet_err(&tmp, e))?;
-    for chunk in outcomes.chunks(ROW_GROUP) {
-        let setups = setups_of(plan, chunk)?;
-        let b = batch(plan, &schema, chunk, &setups).map_err(|e| parquet_err(&tmp, e))?;
-        w.write(&b).map_err(|e| parquet_err(&tmp, e))?;
-    }
-    w.close().map_err(|e| parquet_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
-/// The draws of the drones of `outcomes`, in parallel.
-pub fn setups_of(plan: &Plan, outcomes: &[DroneOutcome]) -> Result<Vec<DroneSetup>> {
-    use rayon::prelude::*;
-    outcomes.par_iter().map(|o| plan.setup(o.index)).collect()
-}
-
-/// The summary of drones `range` of `plan` from their outcomes.
-pub fn summarize(
+/// Writes `outcomes.parquet` of drones `outcomes` of drones `range` into `out` and returns their
+/// summary. One pass in row-group blocks: each block's draws are re-drawn from the plan once
+/// and feed both the rows and the statistics, so they never all sit in memory; the
+/// accumulators add up exactly, so the blocks change nothing.
+pub fn write_outcomes_and_summarize(
+    out: &Path,
     plan: &Plan,
     engine: EngineKind,
     range: [u64; 2],
     outcomes: &[DroneOutcome],
 ) -> Result<Summary> {
-    // In blocks, so that the re-drawn setups never all sit in memory; the accumulators add up
-    // exactly, so the blocks change nothing.
-    let mut acc: Option<Accumulators> = None;
+    let path = out.join(OUTCOMES);
+    let tmp = tmp_name(&path);
+    let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let schema = schema(plan);
+    let mut w = ArrowWriter::try_new(file, schema.clone(), Some(writer_props()))
+        .map_err(|e| parquet_err(&tmp, e))?;
+    let mut acc = Accumulators::new(plan, &[], &[]);
     for chunk in outcomes.chunks(ROW_GROUP) {
-        let part = Accumulators::new(plan, chunk, &setups_of(plan, chunk)?);
-        match &mut acc {
-            Some(a) => a.merge(&part)?,
-            None => acc = Some(part),
-        }
+        let setups = setups_of(plan, chunk)?;
+        acc.merge(&Accumulators::new(plan, chunk, &setups))?;
+        let b = batch(plan, &schema, chunk, &setups).map_err(|e| parquet_err(&tmp, e))?;
+        w.write(&b).map_err(|e| parquet_err(&tmp, e))?;
     }
-    let acc = acc.unwrap_or_else(|| Accumulators::new(plan, &[], &[]));
+    w.close().map_err(|e| parquet_err(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
     Ok(Summary::new(study(plan, engine), range, acc))
+}
+
+/// The draws of the drones of `outcomes`, in parallel.
+fn setups_of(plan: &Plan, outcomes: &[DroneOutcome]) -> Result<Vec<DroneSetup>> {
+    use rayon::prelude::*;
+    outcomes.par_iter().map(|o| plan.setup(o.index)).collect()
 }
 
 /// Reads a `summary.json`.

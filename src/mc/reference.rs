@@ -32,6 +32,8 @@ trait McModel<const N: usize>: Reference<N> {
     fn make(d: &DroneSetup, env: Env) -> Self::Params;
     /// The controller's view of `x`.
     fn view(x: &SVector<f64, N>) -> CtrlView;
+    /// NED position [m] (the view's `p`, without the rest).
+    fn position(x: &SVector<f64, N>) -> Vector3<f64>;
     /// Altitude [m].
     fn altitude(x: &SVector<f64, N>) -> f64;
     /// Cosine of the tilt: the vertical component of the body z axis.
@@ -70,6 +72,9 @@ impl McModel<12> for McA {
             x,
             *crate::model::a::reference::rotation(x[6], x[7], x[8]).matrix(),
         )
+    }
+    fn position(x: &SVector<f64, 12>) -> Vector3<f64> {
+        Vector3::new(x[0], x[1], x[2])
     }
     fn altitude(x: &SVector<f64, 12>) -> f64 {
         -x[2]
@@ -115,6 +120,9 @@ impl McModel<13> for McQ {
         );
         view_ned(x, r)
     }
+    fn position(x: &SVector<f64, 13>) -> Vector3<f64> {
+        Vector3::new(x[0], x[1], x[2])
+    }
     fn altitude(x: &SVector<f64, 13>) -> f64 {
         -x[2]
     }
@@ -147,11 +155,14 @@ impl McModel<12> for McB {
         let w = crate::model::b::reference::euler_rate_matrix(x[4], x[5])
             * Vector3::new(x[9], x[10], x[11]);
         CtrlView {
-            p: Vector3::new(x[0], -x[1], -x[2]),
+            p: Self::position(x),
             v: Vector3::new(x[6], -x[7], -x[8]),
             r: *crate::model::a::reference::rotation(x[5], -x[4], -x[3]).matrix(),
             w: Vector3::new(w[0], -w[1], -w[2]),
         }
+    }
+    fn position(x: &SVector<f64, 12>) -> Vector3<f64> {
+        Vector3::new(x[0], -x[1], -x[2])
     }
     fn altitude(x: &SVector<f64, 12>) -> f64 {
         x[2]
@@ -217,11 +228,10 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
     let mut w_cmd = Vector4::zeros();
     let mut w_act = Vector4::zeros();
     let mut wp = 0usize;
-    let mut p_ref = M::view(&x).p;
+    let mut p_ref = M::position(&x);
     let wind = Vector3::from(plan.wind);
     let (mut status, mut event_step) = (McStatus::Success, plan.steps);
     let (mut sum_sq, mut max_e2, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
-    let mut samples = 0u32;
     for s in 0..plan.steps {
         if s % plan.per == 0 {
             let tick = s / plan.per;
@@ -312,10 +322,9 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             break;
         }
         x = nx;
-        let e2 = (M::view(&x).p - p_ref).norm_squared();
+        let e2 = (M::position(&x) - p_ref).norm_squared();
         let cos_tilt = M::cos_tilt(&x);
         sum_sq += e2;
-        samples += 1;
         max_e2 = max_e2.max(e2);
         min_cos = min_cos.min(cos_tilt);
         let event = if M::altitude(&x) < plan.ground_altitude {
@@ -338,7 +347,6 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
         status,
         event_step,
         sum_sq_error: sum_sq,
-        samples,
         max_error: max_e2.sqrt(),
         min_cos_tilt: min_cos,
         state: x.as_slice().to_vec(),

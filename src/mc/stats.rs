@@ -40,8 +40,9 @@ fn bin_edges(b: u32) -> (f64, f64) {
 pub struct MetricAcc {
     /// Values seen (finite ones only).
     pub count: u64,
-    /// Sum in units of 2^-40, as a decimal string (i128 does not fit JSON numbers).
-    pub sum_fixed: String,
+    /// Sum in units of 2^-40; a decimal string in JSON (i128 does not fit JSON numbers).
+    #[serde(with = "i128_string")]
+    pub sum_fixed: i128,
     /// Largest value.
     pub max: f64,
     /// Histogram: bin -> count (log bins, 100 per decade from 1e-9).
@@ -52,18 +53,29 @@ impl Default for MetricAcc {
     fn default() -> Self {
         MetricAcc {
             count: 0,
-            sum_fixed: "0".into(),
+            sum_fixed: 0,
             max: 0.0,
             hist: BTreeMap::new(),
         }
     }
 }
 
-impl MetricAcc {
-    fn sum(&self) -> i128 {
-        self.sum_fixed.parse().unwrap_or(0)
+/// An `i128` as a decimal string.
+mod i128_string {
+    use serde::{Deserialize, Deserializer, Serializer, de};
+
+    pub(super) fn serialize<S: Serializer>(v: &i128, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&v.to_string())
     }
 
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<i128, D::Error> {
+        String::deserialize(d)?
+            .parse()
+            .map_err(|e| de::Error::custom(format!("sum_fixed: {e}")))
+    }
+}
+
+impl MetricAcc {
     /// Adds one value; non-finite values are not counted.
     pub fn add(&mut self, v: f64) {
         if !v.is_finite() {
@@ -71,7 +83,7 @@ impl MetricAcc {
         }
         let v = v.max(0.0);
         self.count += 1;
-        self.sum_fixed = (self.sum() + (v / QUANTUM).round() as i128).to_string();
+        self.sum_fixed += (v / QUANTUM).round() as i128;
         self.max = self.max.max(v);
         *self.hist.entry(bin_of(v)).or_insert(0) += 1;
     }
@@ -79,7 +91,7 @@ impl MetricAcc {
     /// Adds another accumulator.
     pub fn merge(&mut self, o: &MetricAcc) {
         self.count += o.count;
-        self.sum_fixed = (self.sum() + o.sum()).to_string();
+        self.sum_fixed += o.sum_fixed;
         self.max = self.max.max(o.max);
         for (b, c) in &o.hist {
             *self.hist.entry(*b).or_insert(0) += c;
@@ -115,7 +127,7 @@ impl MetricAcc {
         let mean = if self.count == 0 {
             f64::NAN
         } else {
-            (self.sum() as f64 * QUANTUM) / self.count as f64
+            (self.sum_fixed as f64 * QUANTUM) / self.count as f64
         };
         let opt = |v: f64| v.is_finite().then_some(v);
         MetricReport {
