@@ -16,9 +16,10 @@ struct McUniforms {
     task: u32,
     n_points: u32,
     switch_step: u32,
-    _pad2: u32,
+    // Recording: slot of this dispatch's sample in `rec`, and recorded drones in the chunk.
+    rec_slot: u32,
     n_segments: u32,
-    _pad3: u32,
+    rec_count: u32,
     // An impulse starts when the draw is below this.
     impulse_threshold: u32,
     dt: f32,
@@ -74,6 +75,8 @@ struct McUniforms {
 override HAS_GUST: bool = false;
 override HAS_IMPULSE: bool = false;
 override OPEN_LOOP: bool = false;
+// Recording dispatches cover one sample's `every` steps and write its row at the first.
+override RECORD: bool = false;
 
 const TASK_HOVER: u32 = 0u;
 const TASK_WAYPOINTS: u32 = 1u;
@@ -89,8 +92,36 @@ const TASK_OPEN_LOOP: u32 = 3u;
 // Columns: status, event step, waypoint index, end step of the impulse in effect.
 @group(0) @binding(3) var<storage, read_write> flags: array<u32>;
 // Columns: failure rotor, failure step, loss rotor, loss step, stuck rotor, stuck step, gust key,
-// impulse key.
+// impulse key, record index (REC_NONE: not recorded).
 @group(0) @binding(4) var<storage, read> faults: array<u32>;
+// Raw rows (src/mc/record.rs): value `f` of recorded drone `j` in slot `k` at
+// `(k * REC_WIDTH + f) * rec_count + j`.
+@group(0) @binding(5) var<storage, read_write> rec: array<f32>;
+
+const REC_NONE: u32 = 0xffffffffu;
+const REC_WIDTH: u32 = N_STATE + 12u;
+
+// The raw row of drone `i`: its state as stored (the dispatch has not stepped it yet), the
+// commands, speeds and setpoint held over the step, and the status.
+fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, status: u32) {
+    let j = faults[8u * u.stride + i];
+    if (j == REC_NONE) {
+        return;
+    }
+    let rc = u.rec_count;
+    let base = u.rec_slot * REC_WIDTH;
+    for (var c = 0u; c < N_STATE; c++) {
+        rec[(base + c) * rc + j] = col(c, i);
+    }
+    for (var r = 0u; r < 4u; r++) {
+        rec[(base + N_STATE + r) * rc + j] = w_cmd[r];
+        rec[(base + N_STATE + 4u + r) * rc + j] = w_act[r];
+    }
+    for (var k = 0u; k < 3u; k++) {
+        rec[(base + N_STATE + 8u + k) * rc + j] = p_ref[k];
+    }
+    rec[(base + N_STATE + 11u) * rc + j] = f32(status);
+}
 
 // Offsets of the engine's own columns after the model state, in `state`.
 const DYN_W_ACT: u32 = 0u;
@@ -172,6 +203,10 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     }
     let n = u.stride;
     if (flags[i] != STATUS_ACTIVE) {
+        if (RECORD) {
+            let o = N_STATE;
+            record_row(i, load4(o + DYN_W_CMD, i), load4(o + DYN_W_ACT, i), vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i)), flags[i]);
+        }
         return;
     }
     var wp = flags[2u * n + i];
@@ -281,6 +316,9 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         let kq = select(kq1, kq1 * loss_fraction, loss_on);
         let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
         w_act = w_act + lag * (w_cmd - w_act);
+        if (RECORD && s == u.step_begin) {
+            record_row(i, w_cmd, w_act, p_ref, STATUS_ACTIVE);
+        }
         let on = s < imp_end;
         env = McEnv(kt, kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
         let nx = integrate(x, w_act, p, u.dt);

@@ -222,6 +222,7 @@ pub fn plot_svg(path: &Path, records: &[BenchRecord]) -> Result<()> {
         path: path.into(),
         source: std::io::Error::other(e),
     };
+    crate::plot::register_font()?;
     if records.is_empty() {
         return Err(Error::invalid(
             "--plot",

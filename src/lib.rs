@@ -32,6 +32,7 @@ pub mod mc;
 pub mod model;
 pub mod oracle;
 pub mod params;
+pub mod plot;
 pub mod rng;
 pub mod scenario;
 pub mod validate;

@@ -688,6 +688,116 @@ pub struct Scenario {
     /// `[outcome]`.
     #[serde(default)]
     pub outcome: Outcome,
+    /// `[record]`: trajectory recording; absent = none (overridable on the command line).
+    pub record: Option<Record>,
+    /// The TOML text the scenario was parsed from (written into recorded datasets).
+    #[serde(skip)]
+    pub source: String,
+}
+
+/// A group of recorded fields (`[record] fields`); see `docs/datasets.md` for the columns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldGroup {
+    /// The model's own state vector, in its own frames and layout.
+    State,
+    /// Position [m], NED.
+    Position,
+    /// Velocity [m/s], NED.
+    Velocity,
+    /// Attitude quaternion (w, x, y, z), body FRD to NED.
+    Quaternion,
+    /// ZYX Euler angles roll, pitch, yaw [rad], FRD / NED.
+    Euler,
+    /// Body rates [rad/s], FRD.
+    BodyRates,
+    /// Tilt: angle between body z and the vertical [rad].
+    Tilt,
+    /// Motor commands after the actuator limits [rad/s] (model B: rotor thrusts [N]).
+    MotorCommands,
+    /// Actual motor speeds after the lag [rad/s] (model B: thrusts [N]).
+    MotorSpeeds,
+    /// The controller's position setpoint [m], NED.
+    Setpoint,
+}
+
+impl FieldGroup {
+    /// Every group, in column order.
+    pub const ALL: [FieldGroup; 10] = [
+        FieldGroup::State,
+        FieldGroup::Position,
+        FieldGroup::Velocity,
+        FieldGroup::Quaternion,
+        FieldGroup::Euler,
+        FieldGroup::BodyRates,
+        FieldGroup::Tilt,
+        FieldGroup::MotorCommands,
+        FieldGroup::MotorSpeeds,
+        FieldGroup::Setpoint,
+    ];
+}
+
+/// Dataset file format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RecordFormat {
+    /// `trajectories.parquet`: one row per drone and sample.
+    Parquet,
+    /// `trajectories.npz`: dense `[samples, drones, fields]` arrays.
+    Npy,
+}
+
+impl RecordFormat {
+    /// Name as in the scenario and on the command line.
+    pub const fn name(self) -> &'static str {
+        match self {
+            RecordFormat::Parquet => "parquet",
+            RecordFormat::Npy => "npy",
+        }
+    }
+}
+
+/// `[record]`: which drones and steps to record, and where.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Record {
+    /// Record every K-th physics step (steps 0, K, 2K, ... below the run length).
+    pub every: u32,
+    /// Fraction of the drones recorded, a deterministic sample by drone index (default 1).
+    #[serde(default = "default_fraction")]
+    pub fraction: f64,
+    /// File format (default parquet).
+    #[serde(default = "default_format")]
+    pub format: RecordFormat,
+    /// Field groups (default all).
+    #[serde(default = "default_fields")]
+    pub fields: Vec<FieldGroup>,
+}
+
+fn default_fraction() -> f64 {
+    1.0
+}
+fn default_format() -> RecordFormat {
+    RecordFormat::Parquet
+}
+fn default_fields() -> Vec<FieldGroup> {
+    FieldGroup::ALL.to_vec()
+}
+
+impl Record {
+    /// Checks the values; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.every == 0 {
+            return Err(bad("record.every", 0, "must be >= 1 (physics steps)"));
+        }
+        if !(self.fraction > 0.0 && self.fraction <= 1.0) {
+            return Err(bad("record.fraction", self.fraction, "must lie in (0, 1]"));
+        }
+        if self.fields.is_empty() {
+            return Err(bad("record.fields", "[]", "name at least one field group"));
+        }
+        Ok(())
+    }
 }
 
 /// Streams of the counter-based RNG, one per kind of draw.
@@ -713,6 +823,8 @@ impl Scenario {
                 reason: e.into_inner().message().to_string(),
             }
         })?;
+        let mut s = s;
+        s.source = text.to_string();
         s.validate().map_err(|e| match e {
             Error::InvalidParameter {
                 field,
@@ -968,6 +1080,9 @@ impl Scenario {
         finite("outcome.ground_altitude", o.ground_altitude)?;
         positive("outcome.max_tilt", o.max_tilt)?;
         positive("outcome.max_position_error", o.max_position_error)?;
+        if let Some(r) = &self.record {
+            r.validate()?;
+        }
         Ok(())
     }
 

@@ -94,6 +94,25 @@ struct RunArgs {
     /// Print nothing but errors.
     #[arg(long)]
     quiet: bool,
+    /// Record every K-th physics step into a dataset (overrides record.every; adds a
+    /// [record] section with every field group when the scenario has none).
+    #[arg(long, value_name = "K")]
+    record_every: Option<u32>,
+    /// Fraction of the drones recorded, a deterministic sample (overrides record.fraction).
+    #[arg(long, value_name = "F")]
+    record_fraction: Option<f64>,
+    /// Dataset format (overrides record.format): trajectories.parquet or trajectories.npz.
+    #[arg(long, value_enum)]
+    format: Option<FormatArg>,
+    /// Draw the figures into OUT/plots afterwards (as `quadbatch plot OUT`).
+    #[arg(long)]
+    plots: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum FormatArg {
+    Parquet,
+    Npy,
 }
 
 #[derive(Subcommand)]
@@ -110,6 +129,11 @@ enum Command {
         /// Replace the results in an existing output folder.
         #[arg(long)]
         overwrite: bool,
+    },
+    /// Draw the figures of a study folder (PNG and SVG into DIR/plots).
+    Plot {
+        /// Output folder of `quadbatch run`.
+        dir: PathBuf,
     },
     /// Simulate a batch of drones around hover with randomised initial tilt and print a summary.
     Simulate(SimulateArgs),
@@ -236,7 +260,40 @@ fn pick_engine(
 
 fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
     use quadbatch::mc;
-    let scenario = quadbatch::scenario::Scenario::load(&a.scenario)?;
+    use quadbatch::scenario::{FieldGroup, Record, RecordFormat};
+    let mut scenario = quadbatch::scenario::Scenario::load(&a.scenario)?;
+    if a.record_every.is_some() || a.record_fraction.is_some() || a.format.is_some() {
+        let mut r = match (scenario.record.take(), a.record_every) {
+            (Some(r), _) => r,
+            (None, Some(every)) => Record {
+                every,
+                fraction: 1.0,
+                format: RecordFormat::Parquet,
+                fields: FieldGroup::ALL.to_vec(),
+            },
+            (None, None) => {
+                return Err(quadbatch::Error::InvalidParameter {
+                    field: "--record-every".into(),
+                    value: "missing".into(),
+                    reason: "the scenario has no [record] section; say how often to record".into(),
+                });
+            }
+        };
+        if let Some(k) = a.record_every {
+            r.every = k;
+        }
+        if let Some(f) = a.record_fraction {
+            r.fraction = f;
+        }
+        if let Some(f) = a.format {
+            r.format = match f {
+                FormatArg::Parquet => RecordFormat::Parquet,
+                FormatArg::Npy => RecordFormat::Npy,
+            };
+        }
+        r.validate()?;
+        scenario.record = Some(r);
+    }
     let plan = mc::Plan::new(&scenario, a.drones, a.seed)?;
     let backend = match a.backend {
         Some(b) => b,
@@ -270,19 +327,39 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
             plan.integrator
         );
     }
-    // A bar on stderr (drones done, rate, ETA); indicatif hides it when stderr is no terminal.
+    // A bar on stderr counting nominal drone-steps (simulated time, rate, ETA); indicatif
+    // hides it when stderr is no terminal.
+    let n = range.end - range.start;
+    let duration = plan.steps as f64 * plan.dt;
     let bar = if a.quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        let b = indicatif::ProgressBar::new(range.end - range.start);
+        let b = indicatif::ProgressBar::new(n * plan.steps as u64);
         b.set_style(
             indicatif::ProgressStyle::with_template(
-                "{bar:40} {pos}/{len} drones, {per_sec}, ETA {eta}",
+                "{bar:32} {percent:>3}% | simulated {sim} | {rate} drone-steps/s | ETA {eta}",
             )
-            .expect("valid template"),
+            .expect("valid template")
+            .with_key(
+                "sim",
+                move |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(
+                        w,
+                        "{:.2} of {duration:.2} s",
+                        s.fraction() as f64 * duration
+                    );
+                },
+            )
+            .with_key(
+                "rate",
+                |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(w, "{:.2e}", s.per_sec());
+                },
+            ),
         );
         b
     };
+    let steps = plan.steps as u64;
     let report = mc::run_to_dir(
         &plan,
         range.clone(),
@@ -290,7 +367,7 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
         ctx.as_ref(),
         &a.out,
         a.overwrite,
-        &|done| bar.set_position(done),
+        &|done| bar.set_position(done * steps),
     );
     bar.finish_and_clear();
     let report = report?;
@@ -304,7 +381,20 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
             report.drone_steps,
             n * plan.steps as f64 / report.sim_seconds
         );
+        if let Some((path, rows)) = &report.dataset {
+            println!("recorded {rows} rows into {}", path.display());
+        }
         println!("wrote {}", a.out.display());
+    }
+    if a.plots {
+        let files = quadbatch::plot::plot_dir(&a.out)?;
+        if !a.quiet {
+            println!(
+                "drew {} figures into {}",
+                files.len(),
+                a.out.join("plots").display()
+            );
+        }
     }
     Ok(true)
 }
@@ -384,6 +474,13 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             Ok(true)
         }
         Command::Run(a) => run_study(a),
+        Command::Plot { dir } => {
+            let files = quadbatch::plot::plot_dir(&dir)?;
+            for f in &files {
+                println!("wrote {}", f.display());
+            }
+            Ok(true)
+        }
         Command::Merge {
             out,
             dirs,

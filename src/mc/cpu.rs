@@ -88,7 +88,7 @@ pub struct CtrlView<R> {
 /// A model as the engine needs it: twin of `McModel` in [`super::reference`].
 pub trait McTwin<const N: usize>: Twin<N> {
     /// The model's parameters, one value per lane.
-    type P<R: Lane>: Copy;
+    type P<R: Lane>: Copy + Send + Sync;
     /// The model's parameter columns of a drone's vehicle (model B converts model A's).
     fn columns(p: &crate::params::ParamsA) -> Vec<f64>;
     /// Parameters from those columns, one value per lane.
@@ -405,219 +405,394 @@ fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
         .unwrap_or(NEVER)
 }
 
-fn group<const N: usize, M: McTwin<N>, S: Scheme>(
-    plan: &Plan,
-    ctrl_params: Option<&ControlParams<Wide>>,
-    d: &[&DroneSetup; W],
+/// One lane group in flight: everything the step loop carries from one step to the next, so
+/// that a run can stop at any step and go on (recording runs advance every group one block of
+/// samples at a time).
+struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
+    plan: &'p Plan,
+    ctrl_params: Option<&'p ControlParams<Wide>>,
+    setups: Vec<DroneSetup>,
     live: usize,
-) -> Vec<DroneOutcome> {
-    let x0: Vec<Vec<f64>> = d.iter().map(|d| d.initial_state(plan.model)).collect();
-    let mut x: [Wide; N] = core::array::from_fn(|c| gather(|l| x0[l][c] as f32));
-    let pa: Vec<Vec<f64>> = d.iter().map(|d| M::columns(&d.params)).collect();
-    let pcols: Vec<Wide> = (0..pa[0].len())
-        .map(|c| gather(|l| pa[l][c] as f32))
-        .collect();
-    let p = M::load(&pcols);
-    let splat = |v: f64| Wide::splat(v as f32);
-    let dt = splat(plan.dt);
-    let h = splat(plan.h);
-    let wind0 = plan.wind.map(splat);
-    let (w_min, w_max) = (splat(plan.w_min), splat(plan.w_max));
-    let mut ctrl = ControlState::<Wide>::default();
-    let mut gust = [Wide::splat(0.0); 3];
-    let heading = match &plan.law {
-        ControlLaw::Pid { yaw, .. } => sin_cos(splat(*yaw)),
-        ControlLaw::OpenLoop { .. } => (zero_f(), zero_f()),
-    };
-    let gust_keys = WideU::new(core::array::from_fn(|l| d[l].gust_key));
-    let imp_keys = WideU::new(core::array::from_fn(|l| d[l].impulse_key));
-    let imp_q = plan
-        .impulse
-        .as_ref()
-        .map(|ip| (ip.force_q.map(|v| v as f32), ip.torque_q.map(|v| v as f32)));
-    let mut imp_end = [0u32; W];
-    let mut imp_f = [[0f32; 3]; W];
-    let mut imp_t = [[0f32; 3]; W];
-    let mut f_now = [zero_f(); 3];
-    let mut t_now = [zero_f(); 3];
-    let mut imp_next_end = NEVER;
-    let mut w_cmd = [Wide::splat(0.0); 4];
-    let mut w_act = [Wide::splat(0.0); 4];
-    let mut wp = [0usize; W];
-    let mut p_ref = M::position(&x);
-    let (mut kt, mut kq, mut lag) = faults_at(plan, d, 0);
-    let mut next = next_fault(d, 0);
-    let mut status = [McStatus::Success; W];
-    let mut event = [plan.steps; W];
-    let mut active = gather(|l| if l < live { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
-    let mut sum_sq = Wide::splat(0.0);
-    let mut max_e2 = Wide::splat(0.0);
-    let max_err2 = splat(plan.max_position_error * plan.max_position_error);
-    let mut min_cos = M::cos_tilt(&x);
-    let zero = Wide::splat(0.0);
-    let (mut until_tick, mut next_tick) = (0u32, 0u32);
-    for s in 0..plan.steps {
-        // A countdown rather than `s % per`: an integer division per step costs ~10 % here.
-        if until_tick == 0 {
-            until_tick = plan.per;
-            let tick = next_tick;
-            next_tick += 1;
-            if let Some((a, b, sigma)) = plan.gust {
-                for (c, g) in gust.iter_mut().enumerate() {
-                    let n = normal_lanes(gust_keys, tick.wrapping_mul(3).wrapping_add(c as u32));
-                    *g = if tick == 0 {
-                        splat(sigma) * n
-                    } else {
-                        splat(a) * *g + splat(b) * n
-                    };
-                }
-            }
-            if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &imp_q) {
-                let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
-                let draws = pcg_hash_lanes(imp_keys ^ c).to_array();
-                for l in 0..live {
-                    if s >= imp_end[l] && draws[l] < ip.threshold {
-                        (imp_f[l], imp_t[l]) =
-                            super::impulse_draw_f32(fq, tq, d[l].impulse_key, tick);
-                        imp_end[l] = s.saturating_add(ip.steps);
-                        imp_next_end = s;
-                    }
-                }
-            }
-            w_cmd = match &plan.law {
-                ControlLaw::Pid {
-                    task,
-                    points,
-                    switch_step,
-                    radius,
-                    ..
-                } => {
-                    let c = ctrl_params.expect("built for a pid law");
-                    let cv = M::view(&x);
-                    let pos = cv.p;
-                    p_ref = if *task == TaskKind::Waypoints {
-                        let px = pos.map(lanes);
-                        for (l, k) in wp.iter_mut().enumerate() {
-                            let q = points[*k];
-                            let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
-                            let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
-                            if *k + 1 < points.len() && dist < *radius as f32 {
-                                *k += 1;
-                            }
-                        }
-                        core::array::from_fn(|j| gather(|l| points[wp[l]][j] as f32))
-                    } else {
-                        let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
-                        points[k].map(splat)
-                    };
-                    let (thrust, tau) =
-                        pid_wrench(cv.p, cv.v, cv.r, cv.w, p_ref, heading, c, &mut ctrl, h);
-                    M::mix(thrust, tau, c)
-                }
-                ControlLaw::OpenLoop { segments } => super::reference::schedule_at(segments, s)
-                    .map(|u| {
-                        let u = splat(u);
-                        Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min))
-                    }),
-            };
-            if s == 0 {
-                w_act = w_cmd;
-            }
-        }
-        until_tick -= 1;
-        if s >= next {
-            (kt, kq, lag) = faults_at(plan, d, s);
-            next = next_fault(d, s);
-        }
-        for r in 0..4 {
-            w_act[r] = w_act[r] + lag[r] * (w_cmd[r] - w_act[r]);
-        }
-        if s >= imp_next_end {
-            let on: [bool; W] = core::array::from_fn(|l| s < imp_end[l]);
-            f_now = core::array::from_fn(|k| gather(|l| if on[l] { imp_f[l][k] } else { 0.0 }));
-            t_now = core::array::from_fn(|k| gather(|l| if on[l] { imp_t[l][k] } else { 0.0 }));
-            imp_next_end = imp_end
-                .iter()
-                .copied()
-                .filter(|&e| e > s)
-                .min()
-                .unwrap_or(NEVER);
-        }
-        let env = McEnv {
+    /// Lanes recorded, in index order.
+    rec_lanes: Vec<usize>,
+    x: [Wide; N],
+    p: M::P<Wide>,
+    ctrl: ControlState<Wide>,
+    gust: [Wide; 3],
+    heading: (Wide, Wide),
+    gust_keys: WideU,
+    imp_keys: WideU,
+    imp_q: Option<(
+        [f32; super::IMPULSE_TABLE + 1],
+        [f32; super::IMPULSE_TABLE + 1],
+    )>,
+    imp_end: [u32; W],
+    imp_f: [[f32; 3]; W],
+    imp_t: [[f32; 3]; W],
+    f_now: [Wide; 3],
+    t_now: [Wide; 3],
+    imp_next_end: u32,
+    w_cmd: [Wide; 4],
+    w_act: [Wide; 4],
+    wp: [usize; W],
+    p_ref: [Wide; 3],
+    kt: [Wide; 4],
+    kq: [Wide; 4],
+    lag: [Wide; 4],
+    next: u32,
+    status: [McStatus; W],
+    event: [u32; W],
+    active: <Wide as Lane>::Mask,
+    sum_sq: Wide,
+    max_e2: Wide,
+    min_cos: Wide,
+    until_tick: u32,
+    next_tick: u32,
+    /// Next physics step.
+    s: u32,
+    /// Commands, speeds and setpoint of each lane when its event happened.
+    frozen: [[f32; 11]; W],
+}
+
+impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
+    /// Idle lanes repeat the last drone and are inactive from the start.
+    fn new(
+        plan: &'p Plan,
+        ctrl_params: Option<&'p ControlParams<Wide>>,
+        setups: Vec<DroneSetup>,
+    ) -> Self {
+        let live = setups.len();
+        let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
+        let x0: Vec<Vec<f64>> = d.iter().map(|d| d.initial_state(plan.model)).collect();
+        let x: [Wide; N] = core::array::from_fn(|c| gather(|l| x0[l][c] as f32));
+        let pa: Vec<Vec<f64>> = d.iter().map(|d| M::columns(&d.params)).collect();
+        let pcols: Vec<Wide> = (0..pa[0].len())
+            .map(|c| gather(|l| pa[l][c] as f32))
+            .collect();
+        let splat = |v: f64| Wide::splat(v as f32);
+        let heading = match &plan.law {
+            ControlLaw::Pid { yaw, .. } => sin_cos(splat(*yaw)),
+            ControlLaw::OpenLoop { .. } => (zero_f(), zero_f()),
+        };
+        let (kt, kq, lag) = faults_at(plan, &d, 0);
+        let rec_lanes = (0..live)
+            .filter(|&l| plan.is_recorded(setups[l].index))
+            .collect();
+        LaneGroup {
+            plan,
+            ctrl_params,
+            live,
+            rec_lanes,
+            x,
+            p: M::load(&pcols),
+            ctrl: ControlState::<Wide>::default(),
+            gust: [zero_f(); 3],
+            heading,
+            gust_keys: WideU::new(core::array::from_fn(|l| d[l].gust_key)),
+            imp_keys: WideU::new(core::array::from_fn(|l| d[l].impulse_key)),
+            imp_q: plan
+                .impulse
+                .as_ref()
+                .map(|ip| (ip.force_q.map(|v| v as f32), ip.torque_q.map(|v| v as f32))),
+            imp_end: [0u32; W],
+            imp_f: [[0f32; 3]; W],
+            imp_t: [[0f32; 3]; W],
+            f_now: [zero_f(); 3],
+            t_now: [zero_f(); 3],
+            imp_next_end: NEVER,
+            w_cmd: [zero_f(); 4],
+            w_act: [zero_f(); 4],
+            wp: [0usize; W],
+            p_ref: M::position(&x),
             kt,
             kq,
-            wind: [wind0[0] + gust[0], wind0[1] + gust[1], wind0[2] + gust[2]],
-            force: f_now,
-            torque: t_now,
-        };
-        let nx = S::step::<Wide, N, M>(&x, &w_act, &M::pack(p, env), dt);
-        let fin = nx
-            .iter()
-            .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
-        let pos = M::position(&nx);
-        let d3 = [pos[0] - p_ref[0], pos[1] - p_ref[1], pos[2] - p_ref[2]];
-        let e2 = d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2];
-        let cos_tilt = M::cos_tilt(&nx);
-        let ok = Wide::and(active, fin);
-        for c in 0..N {
-            x[c] = Wide::select(ok, nx[c], x[c]);
-        }
-        sum_sq += Wide::select(ok, e2, zero);
-        max_e2 = Wide::select(Wide::and(ok, e2.ge(max_e2)), e2, max_e2);
-        min_cos = Wide::select(Wide::and(ok, min_cos.ge(cos_tilt)), cos_tilt, min_cos);
-        let ground = Wide::not(M::altitude(&nx).ge(splat(plan.ground_altitude)));
-        let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
-        let perr = Wide::not(max_err2.ge(e2));
-        let ev = Wide::and(
-            active,
-            Wide::or(Wide::not(fin), Wide::or(ground, Wide::or(tilt, perr))),
-        );
-        if Wide::any(ev) {
-            for l in 0..W {
-                if !Wide::mask_lane(ev, l) {
-                    continue;
-                }
-                status[l] = if !Wide::mask_lane(fin, l) {
-                    McStatus::Diverged
-                } else if Wide::mask_lane(ground, l) {
-                    McStatus::Ground
-                } else if Wide::mask_lane(tilt, l) {
-                    McStatus::Tilt
-                } else {
-                    McStatus::PositionError
-                };
-                event[l] = s + 1;
-            }
-            active = Wide::and(active, Wide::not(ev));
-            if !Wide::any(active) {
-                break;
-            }
+            lag,
+            next: next_fault(&d, 0),
+            status: [McStatus::Success; W],
+            event: [plan.steps; W],
+            active: gather(|l| if l < live { 1.0 } else { 0.0 }).ge(Wide::splat(0.5)),
+            sum_sq: zero_f(),
+            max_e2: zero_f(),
+            min_cos: M::cos_tilt(&x),
+            until_tick: 0,
+            next_tick: 0,
+            s: 0,
+            frozen: [[0f32; 11]; W],
+            setups,
         }
     }
-    let xs = x.map(lanes);
-    let (sum_sq, max_e2, min_cos) = (lanes(sum_sq), lanes(max_e2), lanes(min_cos));
-    (0..live)
-        .map(|l| DroneOutcome {
-            index: d[l].index,
-            status: status[l],
-            event_step: event[l],
-            sum_sq_error: sum_sq[l] as f64,
-            max_error: (max_e2[l] as f64).sqrt(),
-            min_cos_tilt: min_cos[l] as f64,
-            state: (0..N).map(|c| xs[c][l] as f64).collect(),
+
+    /// Commands, speeds and setpoint of every lane, as recorded.
+    fn motors_now(&self) -> [[f32; 11]; W] {
+        let (c, a, r) = (
+            self.w_cmd.map(lanes),
+            self.w_act.map(lanes),
+            self.p_ref.map(lanes),
+        );
+        core::array::from_fn(|l| {
+            core::array::from_fn(|k| match k {
+                0..4 => c[k][l],
+                4..8 => a[k - 4][l],
+                _ => r[k - 8][l],
+            })
         })
-        .collect()
+    }
+
+    /// Writes sample `k` (local index `k - first`) of the recorded lanes into `rec`
+    /// (`[recorded lane][sample][raw]`).
+    fn record(&self, rec: &mut [f32], first: u32, samples: u32, k: u32) {
+        use super::record::RAW_STATUS;
+        let raw = N + super::record::RAW_EXTRA;
+        let xs = self.x.map(lanes);
+        let now = self.motors_now();
+        for (j, &l) in self.rec_lanes.iter().enumerate() {
+            let o = (j * samples as usize + (k - first) as usize) * raw;
+            let row = &mut rec[o..o + raw];
+            for c in 0..N {
+                row[c] = xs[c][l];
+            }
+            let flying = Wide::mask_lane(self.active, l);
+            row[N..N + 11].copy_from_slice(if flying { &now[l] } else { &self.frozen[l] });
+            row[N + RAW_STATUS] = self.status[l] as u32 as f32;
+        }
+    }
+
+    /// Advances every lane to step `until`; with `rec = (rows, first, samples)` records the
+    /// samples on the way.
+    fn advance<S: Scheme>(&mut self, until: u32, mut rec: Option<(&mut [f32], u32, u32)>) {
+        let plan = self.plan;
+        let every = plan.record.as_ref().map_or(NEVER, |r| r.every);
+        let splat = |v: f64| Wide::splat(v as f32);
+        let dt = splat(plan.dt);
+        let h = splat(plan.h);
+        let wind0 = plan.wind.map(splat);
+        let (w_min, w_max) = (splat(plan.w_min), splat(plan.w_max));
+        let max_err2 = splat(plan.max_position_error * plan.max_position_error);
+        let zero = Wide::splat(0.0);
+        let mut until_rec = match &rec {
+            Some(_) => (every - self.s % every) % every,
+            None => NEVER,
+        };
+        // Held outside `self` while the loop mutates the rest of it.
+        let setups = std::mem::take(&mut self.setups);
+        let live = self.live;
+        let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
+        while self.s < until {
+            let s = self.s;
+            if !Wide::any(self.active) {
+                // Every lane is frozen: the remaining samples repeat the frozen rows.
+                if let Some((buf, first, samples)) = rec.as_mut() {
+                    let mut k = s.div_ceil(every);
+                    while k * every < until {
+                        self.record(buf, *first, *samples, k);
+                        k += 1;
+                    }
+                }
+                self.s = until;
+                break;
+            }
+            // A countdown rather than `s % per`: an integer division per step costs ~10 % here.
+            if self.until_tick == 0 {
+                self.until_tick = plan.per;
+                let tick = self.next_tick;
+                self.next_tick += 1;
+                if let Some((a, b, sigma)) = plan.gust {
+                    for (c, g) in self.gust.iter_mut().enumerate() {
+                        let n = normal_lanes(
+                            self.gust_keys,
+                            tick.wrapping_mul(3).wrapping_add(c as u32),
+                        );
+                        *g = if tick == 0 {
+                            splat(sigma) * n
+                        } else {
+                            splat(a) * *g + splat(b) * n
+                        };
+                    }
+                }
+                if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &self.imp_q) {
+                    let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
+                    let draws = pcg_hash_lanes(self.imp_keys ^ c).to_array();
+                    for l in 0..self.live {
+                        if s >= self.imp_end[l] && draws[l] < ip.threshold {
+                            (self.imp_f[l], self.imp_t[l]) =
+                                super::impulse_draw_f32(fq, tq, d[l].impulse_key, tick);
+                            self.imp_end[l] = s.saturating_add(ip.steps);
+                            self.imp_next_end = s;
+                        }
+                    }
+                }
+                self.w_cmd = match &plan.law {
+                    ControlLaw::Pid {
+                        task,
+                        points,
+                        switch_step,
+                        radius,
+                        ..
+                    } => {
+                        let c = self.ctrl_params.expect("built for a pid law");
+                        let cv = M::view(&self.x);
+                        let pos = cv.p;
+                        self.p_ref = if *task == TaskKind::Waypoints {
+                            let px = pos.map(lanes);
+                            for (l, k) in self.wp.iter_mut().enumerate() {
+                                let q = points[*k];
+                                let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
+                                let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
+                                if *k + 1 < points.len() && dist < *radius as f32 {
+                                    *k += 1;
+                                }
+                            }
+                            core::array::from_fn(|j| gather(|l| points[self.wp[l]][j] as f32))
+                        } else {
+                            let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
+                            points[k].map(splat)
+                        };
+                        let (thrust, tau) = pid_wrench(
+                            cv.p,
+                            cv.v,
+                            cv.r,
+                            cv.w,
+                            self.p_ref,
+                            self.heading,
+                            c,
+                            &mut self.ctrl,
+                            h,
+                        );
+                        M::mix(thrust, tau, c)
+                    }
+                    ControlLaw::OpenLoop { segments } => super::reference::schedule_at(segments, s)
+                        .map(|u| {
+                            let u = splat(u);
+                            Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min))
+                        }),
+                };
+                if s == 0 {
+                    self.w_act = self.w_cmd;
+                }
+            }
+            self.until_tick -= 1;
+            if s >= self.next {
+                (self.kt, self.kq, self.lag) = faults_at(plan, &d, s);
+                self.next = next_fault(&d, s);
+            }
+            for r in 0..4 {
+                self.w_act[r] = self.w_act[r] + self.lag[r] * (self.w_cmd[r] - self.w_act[r]);
+            }
+            if until_rec == 0 {
+                until_rec = every;
+                if let Some((buf, first, samples)) = rec.as_mut() {
+                    self.record(buf, *first, *samples, s / every);
+                }
+            }
+            until_rec -= 1;
+            if s >= self.imp_next_end {
+                let on: [bool; W] = core::array::from_fn(|l| s < self.imp_end[l]);
+                self.f_now = core::array::from_fn(|k| {
+                    gather(|l| if on[l] { self.imp_f[l][k] } else { 0.0 })
+                });
+                self.t_now = core::array::from_fn(|k| {
+                    gather(|l| if on[l] { self.imp_t[l][k] } else { 0.0 })
+                });
+                self.imp_next_end = self
+                    .imp_end
+                    .iter()
+                    .copied()
+                    .filter(|&e| e > s)
+                    .min()
+                    .unwrap_or(NEVER);
+            }
+            let g = self.gust;
+            let env = McEnv {
+                kt: self.kt,
+                kq: self.kq,
+                wind: [wind0[0] + g[0], wind0[1] + g[1], wind0[2] + g[2]],
+                force: self.f_now,
+                torque: self.t_now,
+            };
+            let nx = S::step::<Wide, N, M>(&self.x, &self.w_act, &M::pack(self.p, env), dt);
+            let fin = nx
+                .iter()
+                .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
+            let pos = M::position(&nx);
+            let pr = self.p_ref;
+            let d3 = [pos[0] - pr[0], pos[1] - pr[1], pos[2] - pr[2]];
+            let e2 = d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2];
+            let cos_tilt = M::cos_tilt(&nx);
+            let active = self.active;
+            let ok = Wide::and(active, fin);
+            for c in 0..N {
+                self.x[c] = Wide::select(ok, nx[c], self.x[c]);
+            }
+            self.sum_sq += Wide::select(ok, e2, zero);
+            self.max_e2 = Wide::select(Wide::and(ok, e2.ge(self.max_e2)), e2, self.max_e2);
+            self.min_cos = Wide::select(
+                Wide::and(ok, self.min_cos.ge(cos_tilt)),
+                cos_tilt,
+                self.min_cos,
+            );
+            let ground = Wide::not(M::altitude(&nx).ge(splat(plan.ground_altitude)));
+            let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
+            let perr = Wide::not(max_err2.ge(e2));
+            let ev = Wide::and(
+                active,
+                Wide::or(Wide::not(fin), Wide::or(ground, Wide::or(tilt, perr))),
+            );
+            self.s = s + 1;
+            if Wide::any(ev) {
+                let now = self.motors_now();
+                for l in 0..W {
+                    if !Wide::mask_lane(ev, l) {
+                        continue;
+                    }
+                    self.status[l] = if !Wide::mask_lane(fin, l) {
+                        McStatus::Diverged
+                    } else if Wide::mask_lane(ground, l) {
+                        McStatus::Ground
+                    } else if Wide::mask_lane(tilt, l) {
+                        McStatus::Tilt
+                    } else {
+                        McStatus::PositionError
+                    };
+                    self.event[l] = s + 1;
+                    self.frozen[l] = now[l];
+                }
+                self.active = Wide::and(active, Wide::not(ev));
+            }
+        }
+        self.setups = setups;
+    }
+
+    fn outcomes(&self) -> Vec<DroneOutcome> {
+        let xs = self.x.map(lanes);
+        let (sum_sq, max_e2, min_cos) =
+            (lanes(self.sum_sq), lanes(self.max_e2), lanes(self.min_cos));
+        (0..self.live)
+            .map(|l| DroneOutcome {
+                index: self.setups[l].index,
+                status: self.status[l],
+                event_step: self.event[l],
+                sum_sq_error: sum_sq[l] as f64,
+                max_error: (max_e2[l] as f64).sqrt(),
+                min_cos_tilt: min_cos[l] as f64,
+                state: (0..N).map(|c| xs[c][l] as f64).collect(),
+            })
+            .collect()
+    }
 }
 
 fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     let ctrl = match &plan.law {
         ControlLaw::Pid { vehicle, gains, .. } => Some(ControlParams::new(vehicle, gains)),
         ControlLaw::OpenLoop { .. } => None,
     };
+    if let Some(sink) = sink {
+        return run_recorded::<N, M, S>(plan, range, ctrl.as_ref(), progress, sink);
+    }
     // A lane group runs until its last drone stops. Drones whose first fault comes at about
     // the same time crash at about the same time, so grouping them by it keeps the lanes busy
     // (a 10 s rotor-failure study: 76 % -> ~100 % of the lanes live). Lanes never interact, so
@@ -644,11 +819,10 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
             let live = ids.len();
             let setups: Vec<DroneSetup> =
                 ids.iter().map(|&i| plan.setup(i)).collect::<Result<_>>()?;
-            // Idle lanes repeat the last drone and are inactive from the start.
-            let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
-            let out = group::<N, M, S>(plan, ctrl.as_ref(), &d, live);
+            let mut g = LaneGroup::<N, M>::new(plan, ctrl.as_ref(), setups);
+            g.advance::<S>(plan.steps, None);
             progress(done.fetch_add(live as u64, Ordering::Relaxed) + live as u64);
-            Ok(out)
+            Ok(g.outcomes())
         })
         .collect::<Result<_>>()?;
     let mut out: Vec<DroneOutcome> = parts.into_iter().flatten().collect();
@@ -658,27 +832,91 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
     Ok(out)
 }
 
-/// Simulates drones `range` (global indices) in index order.
+/// Every lane group advances one block of samples at a time, in index order, so that the
+/// recorded rows of a block are contiguous per group (`[drone][sample][raw]`).
+fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    ctrl: Option<&ControlParams<Wide>>,
+    progress: &(dyn Fn(u64) + Sync),
+    sink: &mut super::record::Sink,
+) -> Result<Vec<DroneOutcome>> {
+    let r = plan
+        .record
+        .as_ref()
+        .expect("sink only with a recording plan");
+    let ids: Vec<u64> = range.clone().collect();
+    let mut groups: Vec<LaneGroup<N, M>> = ids
+        .par_chunks(W)
+        .map(|ids| {
+            let setups = ids.iter().map(|&i| plan.setup(i)).collect::<Result<_>>()?;
+            Ok(LaneGroup::<N, M>::new(plan, ctrl, setups))
+        })
+        .collect::<Result<_>>()?;
+    let recorded: usize = groups.iter().map(|g| g.rec_lanes.len()).sum();
+    let per_block = super::record::samples_per_block(plan, recorded);
+    let raw = N + super::record::RAW_EXTRA;
+    let n = range.end - range.start;
+    let mut first = 0u32;
+    while first < r.samples {
+        let samples = per_block.min(r.samples - first);
+        let until = if first + samples >= r.samples {
+            plan.steps
+        } else {
+            (first + samples) * r.every
+        };
+        let mut data = vec![0f32; recorded * samples as usize * raw];
+        let mut slices: Vec<&mut [f32]> = Vec::with_capacity(groups.len());
+        let mut rest = data.as_mut_slice();
+        for g in &groups {
+            let (a, b) = rest.split_at_mut(g.rec_lanes.len() * samples as usize * raw);
+            slices.push(a);
+            rest = b;
+        }
+        groups
+            .par_iter_mut()
+            .zip(slices.into_par_iter())
+            .for_each(|(g, buf)| g.advance::<S>(until, Some((buf, first, samples))));
+        sink(super::record::RawBlock {
+            first,
+            samples,
+            data,
+        })?;
+        progress((n as f64 * until as f64 / plan.steps.max(1) as f64) as u64);
+        first += samples;
+    }
+    Ok(groups.iter().flat_map(|g| g.outcomes()).collect())
+}
+
+/// Simulates drones `range` (global indices) in index order; with `sink`, hands the recorded
+/// rows over block by block.
 pub fn run(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     match (plan.model, plan.integrator) {
-        (ModelKind::Q, Integrator::Rk4) => run_with::<13, McQ, Rk4>(plan, range, progress),
-        (ModelKind::Q, Integrator::Euler) => run_with::<13, McQ, Euler>(plan, range, progress),
+        (ModelKind::Q, Integrator::Rk4) => run_with::<13, McQ, Rk4>(plan, range, progress, sink),
+        (ModelKind::Q, Integrator::Euler) => {
+            run_with::<13, McQ, Euler>(plan, range, progress, sink)
+        }
         (ModelKind::Q, Integrator::SemiImplicitEuler) => {
-            run_with::<13, McQ, SemiImplicitEuler>(plan, range, progress)
+            run_with::<13, McQ, SemiImplicitEuler>(plan, range, progress, sink)
         }
-        (ModelKind::B, Integrator::Rk4) => run_with::<12, McB, Rk4>(plan, range, progress),
-        (ModelKind::B, Integrator::Euler) => run_with::<12, McB, Euler>(plan, range, progress),
+        (ModelKind::B, Integrator::Rk4) => run_with::<12, McB, Rk4>(plan, range, progress, sink),
+        (ModelKind::B, Integrator::Euler) => {
+            run_with::<12, McB, Euler>(plan, range, progress, sink)
+        }
         (ModelKind::B, Integrator::SemiImplicitEuler) => {
-            run_with::<12, McB, SemiImplicitEuler>(plan, range, progress)
+            run_with::<12, McB, SemiImplicitEuler>(plan, range, progress, sink)
         }
-        (ModelKind::A, Integrator::Rk4) => run_with::<12, McA, Rk4>(plan, range, progress),
-        (ModelKind::A, Integrator::Euler) => run_with::<12, McA, Euler>(plan, range, progress),
+        (ModelKind::A, Integrator::Rk4) => run_with::<12, McA, Rk4>(plan, range, progress, sink),
+        (ModelKind::A, Integrator::Euler) => {
+            run_with::<12, McA, Euler>(plan, range, progress, sink)
+        }
         (ModelKind::A, Integrator::SemiImplicitEuler) => {
-            run_with::<12, McA, SemiImplicitEuler>(plan, range, progress)
+            run_with::<12, McA, SemiImplicitEuler>(plan, range, progress, sink)
         }
     }
 }

@@ -21,16 +21,18 @@ pub const DYN_COLUMNS: usize = 29;
 pub const PARAM_COLUMNS: usize = 23;
 /// Columns of the `flags` buffer: status, event step, waypoint index, impulse end step.
 pub const FLAG_COLUMNS: usize = 4;
-/// Columns of the `faults` buffer: three faults (rotor, step), the gust and impulse keys.
-pub const FAULT_COLUMNS: usize = 8;
+/// Columns of the `faults` buffer: three faults (rotor, step), the gust and impulse keys, the
+/// drone's row in the recording (`u32::MAX`: not recorded).
+pub const FAULT_COLUMNS: usize = 9;
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
-pub const MC_BINDINGS: [(&str, u32); 5] = [
+pub const MC_BINDINGS: [(&str, u32); 6] = [
     ("u", 0),
     ("state", 1),
     ("params", 2),
     ("flags", 3),
     ("faults", 4),
+    ("rec", 5),
 ];
 
 /// Most drone-steps per dispatch: bounds one dispatch to well under a second on a CPU adapter
@@ -57,12 +59,12 @@ pub struct McUniforms {
     pub n_points: u32,
     /// Step task: first step with the second setpoint.
     pub switch_step: u32,
-    /// Padding (gusts are the `HAS_GUST` pipeline constant).
-    pub _pad2: u32,
+    /// Recording: slot of this dispatch's sample in the `rec` buffer.
+    pub rec_slot: u32,
     /// Segments in `segments`.
     pub n_segments: u32,
-    /// Padding (impulses are the `HAS_IMPULSE` pipeline constant).
-    pub _pad3: u32,
+    /// Recording: recorded drones in the chunk (the `rec` column stride).
+    pub rec_count: u32,
     /// An impulse starts when its draw is below this.
     pub impulse_threshold: u32,
     /// Physics step [s].
@@ -167,9 +169,9 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
         "switch_step",
         core::mem::offset_of!(McUniforms, switch_step),
     ),
-    ("_pad2", core::mem::offset_of!(McUniforms, _pad2)),
+    ("rec_slot", core::mem::offset_of!(McUniforms, rec_slot)),
     ("n_segments", core::mem::offset_of!(McUniforms, n_segments)),
-    ("_pad3", core::mem::offset_of!(McUniforms, _pad3)),
+    ("rec_count", core::mem::offset_of!(McUniforms, rec_count)),
     (
         "impulse_threshold",
         core::mem::offset_of!(McUniforms, impulse_threshold),
@@ -450,7 +452,7 @@ struct Host {
     faults: Vec<u32>,
 }
 
-fn host_columns(plan: &Plan, setups: &[DroneSetup]) -> Host {
+fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
     let n = setups.len();
     let nd = plan.model.state_dim();
     let mut h = Host {
@@ -494,6 +496,7 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup]) -> Host {
             d.stuck.step,
             d.gust_key,
             d.impulse_key,
+            rec_index[i],
         ];
         for (c, v) in f.into_iter().enumerate() {
             h.faults[c * n + i] = v;
@@ -509,8 +512,45 @@ struct Engine<'a> {
     bgl: wgpu::BindGroupLayout,
 }
 
+/// Row of an unrecorded drone in the `faults` record column, and `rec_slot` of a dispatch that
+/// records nothing (`REC_NONE` in mc.wgsl).
+const REC_NONE: u32 = u32::MAX;
+
+/// One chunk of drones resident on the device.
+struct Chunk {
+    setups: Vec<DroneSetup>,
+    state: wgpu::Buffer,
+    flags: wgpu::Buffer,
+    rec: wgpu::Buffer,
+    ubuf: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    u: McUniforms,
+    groups: (u32, u32),
+    /// Recorded drones in the chunk.
+    rec_count: usize,
+    /// Read-back buffers of the recording, used in turn.
+    rec_staging: Vec<wgpu::Buffer>,
+}
+
+/// Where a `map_async` callback reports.
+type MapReceiver = std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>;
+
+fn map_read(buf: &wgpu::Buffer) -> MapReceiver {
+    let (tx, rx) = std::sync::mpsc::channel();
+    buf.map_async(wgpu::MapMode::Read, .., move |r| {
+        let _ = tx.send(r);
+    });
+    rx
+}
+
+fn mapped(rx: &MapReceiver) -> Result<()> {
+    rx.recv()
+        .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
+        .map_err(|e| Error::Gpu(format!("map_async: {e}")))
+}
+
 impl<'a> Engine<'a> {
-    fn new(ctx: &'a GpuContext, plan: &Plan) -> Result<Self> {
+    fn new(ctx: &'a GpuContext, plan: &Plan, record: bool) -> Result<Self> {
         let dev = &ctx.device;
         let entries: Vec<wgpu::BindGroupLayoutEntry> = MC_BINDINGS
             .iter()
@@ -558,6 +598,7 @@ impl<'a> Engine<'a> {
                 "OPEN_LOOP",
                 flag(matches!(plan.law, ControlLaw::OpenLoop { .. })),
             ),
+            ("RECORD", flag(record)),
         ];
         let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some("quadbatch:mc_step"),
@@ -577,22 +618,20 @@ impl<'a> Engine<'a> {
         Ok(Engine { ctx, pipeline, bgl })
     }
 
-    fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
-        self.ctx.wait(idx)
-    }
-
-    /// Runs one chunk to the end and returns its outcomes.
-    fn chunk(
+    /// Uploads a chunk; `rec_index[i]` is drone `i`'s row in the recording, `rec_slots` the
+    /// samples its recording buffer holds (0 without recording).
+    fn load(
         &self,
         plan: &Plan,
-        setups: &[DroneSetup],
-        progress: &dyn Fn(f64),
-    ) -> Result<Vec<DroneOutcome>> {
+        setups: Vec<DroneSetup>,
+        rec_index: &[u32],
+        rec_slots: u32,
+    ) -> Result<Chunk> {
         use wgpu::util::DeviceExt;
         let dev = &self.ctx.device;
         let n = setups.len();
-        let nd = plan.model.state_dim();
-        let host = host_columns(plan, setups);
+        let host = host_columns(plan, &setups, rec_index);
+        let rec_count = rec_index.iter().filter(|&&j| j != REC_NONE).count();
         let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let storage = |label: &str, bytes: &[u8], extra: wgpu::BufferUsages| {
             dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -615,25 +654,39 @@ impl<'a> Engine<'a> {
             wgpu::BufferUsages::empty(),
         );
         drop(host);
+        let rec_bytes = (rec_slots as usize * super::record::raw_width(plan.model) * rec_count * 4)
+            .max(4) as u64;
+        let rec = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:mc_rec"),
+            size: rec_bytes,
+            usage: wgpu::BufferUsages::STORAGE | src,
+            mapped_at_creation: false,
+        });
+        let rec_staging = if rec_slots > 0 {
+            (0..2)
+                .map(|_| {
+                    dev.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("quadbatch:mc_rec_staging"),
+                        size: rec_bytes,
+                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    })
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         let ubuf = dev.create_buffer(&wgpu::BufferDescriptor {
             label: Some("quadbatch:mc_uniforms"),
             size: size_of::<McUniforms>() as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let state_bytes = (n * (nd + DYN_COLUMNS) * 4) as u64;
-        let flag_bytes = (n * FLAG_COLUMNS * 4) as u64;
-        let staging = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("quadbatch:mc_staging"),
-            size: state_bytes + flag_bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
         let bind_group = self.ctx.bind_buffers(
             "quadbatch:mc_bind_group",
             &self.bgl,
             &MC_BINDINGS,
-            &[&ubuf, &state, &params, &flags, &faults],
+            &[&ubuf, &state, &params, &flags, &faults, &rec],
         );
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::BatchTooLarge {
@@ -644,53 +697,117 @@ impl<'a> Engine<'a> {
         let mut u = uniforms(plan);
         u.count = n as u32;
         u.stride = n as u32;
+        u.rec_count = rec_count as u32;
         let limit = self.ctx.limits.max_compute_workgroups_per_dimension;
         let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
         let gx = wg.min(limit);
-        let gy = wg.div_ceil(gx);
-        let block = (DRONE_STEPS_PER_DISPATCH / n as u64).clamp(1, plan.steps.max(1) as u64) as u32;
+        Ok(Chunk {
+            setups,
+            state,
+            flags,
+            rec,
+            ubuf,
+            bind_group,
+            u,
+            groups: (gx, wg.div_ceil(gx)),
+            rec_count,
+            rec_staging,
+        })
+    }
+
+    /// Submits steps `s0..s1` of chunk `c`, recording the row of step `s0` in `slot`
+    /// ([`REC_NONE`]: none). `copy_rec` appends a copy of the recording to staging buffer `k`.
+    fn dispatch(
+        &self,
+        c: &mut Chunk,
+        s0: u32,
+        s1: u32,
+        slot: u32,
+        copy_rec: Option<usize>,
+    ) -> wgpu::SubmissionIndex {
+        c.u.step_begin = s0;
+        c.u.step_end = s1;
+        c.u.rec_slot = slot;
+        self.ctx
+            .queue
+            .write_buffer(&c.ubuf, 0, bytemuck::bytes_of(&c.u));
+        let mut enc = self
+            .ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("quadbatch:mc"),
+            });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("quadbatch:mc_step"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &c.bind_group, &[]);
+            pass.dispatch_workgroups(c.groups.0, c.groups.1, 1);
+        }
+        if let Some(k) = copy_rec {
+            enc.copy_buffer_to_buffer(&c.rec, 0, &c.rec_staging[k], 0, c.rec.size());
+        }
+        self.ctx.queue.submit([enc.finish()])
+    }
+
+    /// Steps per dispatch for a chunk of `n` drones.
+    fn block(plan: &Plan, n: usize) -> u32 {
+        (DRONE_STEPS_PER_DISPATCH / n.max(1) as u64).clamp(1, plan.steps.max(1) as u64) as u32
+    }
+
+    /// Runs chunk `c` from step 0 to the end, without recording.
+    fn run_chunk(&self, plan: &Plan, c: &mut Chunk, progress: &dyn Fn(f64)) -> Result<()> {
+        let block = Self::block(plan, c.setups.len());
         let mut s = 0u32;
         let mut last = None;
         while s < plan.steps {
-            u.step_begin = s;
-            u.step_end = s.saturating_add(block).min(plan.steps);
-            self.ctx
-                .queue
-                .write_buffer(&ubuf, 0, bytemuck::bytes_of(&u));
-            let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("quadbatch:mc"),
-            });
-            {
-                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("quadbatch:mc_step"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind_group, &[]);
-                pass.dispatch_workgroups(gx, gy, 1);
-            }
-            let idx = self.ctx.queue.submit([enc.finish()]);
+            let end = s.saturating_add(block).min(plan.steps);
+            let idx = self.dispatch(c, s, end, REC_NONE, None);
             // Wait on the previous dispatch: one in flight while the next is recorded.
             if let Some(prev) = last.replace(idx) {
-                self.wait(prev)?;
+                self.ctx.wait(prev)?;
                 progress(s as f64 / plan.steps as f64);
             }
-            s = u.step_end;
+            s = end;
+        }
+        if let Some(prev) = last {
+            self.ctx.wait(prev)?;
+        }
+        Ok(())
+    }
+
+    /// Reads chunk `c`'s final states and flags back as outcomes.
+    fn outcomes(&self, plan: &Plan, chunk: &Chunk) -> Result<Vec<DroneOutcome>> {
+        let dev = &self.ctx.device;
+        let c = chunk;
+        let n = c.setups.len();
+        let nd = plan.model.state_dim();
+        let state_bytes = (n * (nd + DYN_COLUMNS) * 4) as u64;
+        let flag_bytes = (n * FLAG_COLUMNS * 4) as u64;
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let staging = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:mc_staging"),
+            size: state_bytes + flag_bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::BatchTooLarge {
+                requested: n as u64,
+                reason: format!("device allocation failed: {e}"),
+            });
         }
         let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("quadbatch:mc_readback"),
         });
-        enc.copy_buffer_to_buffer(&state, 0, &staging, 0, state_bytes);
-        enc.copy_buffer_to_buffer(&flags, 0, &staging, state_bytes, flag_bytes);
+        enc.copy_buffer_to_buffer(&c.state, 0, &staging, 0, state_bytes);
+        enc.copy_buffer_to_buffer(&c.flags, 0, &staging, state_bytes, flag_bytes);
         let idx = self.ctx.queue.submit([enc.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait(idx)?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
+        let rx = map_read(&staging);
+        self.ctx.wait(idx)?;
+        mapped(&rx)?;
         let (st, fl): (Vec<f32>, Vec<u32>) = {
             let view = staging
                 .get_mapped_range(..)
@@ -702,7 +819,6 @@ impl<'a> Engine<'a> {
             )
         };
         staging.unmap();
-        progress(1.0);
         (0..n)
             .map(|i| {
                 let code = fl[i];
@@ -714,7 +830,7 @@ impl<'a> Engine<'a> {
                 };
                 let c = |k: usize| st[k * n + i];
                 Ok(DroneOutcome {
-                    index: setups[i].index,
+                    index: chunk.setups[i].index,
                     status,
                     event_step,
                     sum_sq_error: c(nd + 20) as f64,
@@ -735,39 +851,219 @@ pub fn run_chunked(
     range: core::ops::Range<u64>,
     max_chunk: Option<usize>,
     progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    let engine = Engine::new(ctx, plan)?;
-    let cap = chunk_capacity(ctx, plan.model);
+    let engine = Engine::new(ctx, plan, sink.is_some())?;
+    let mut cap = chunk_capacity(ctx, plan.model) as u64;
+    if sink.is_some() {
+        // A chunk's recording buffer holds at least one sample of all its drones.
+        let row = (super::record::raw_width(plan.model) * 4) as u64;
+        cap = cap.min(ctx.limits.max_storage_buffer_binding_size / row);
+    }
     if cap == 0 {
         return Err(Error::BatchTooLarge {
             requested: range.end - range.start,
             reason: "the device cannot bind one drone's columns".into(),
         });
     }
-    let cap = max_chunk.map_or(cap, |m| m.clamp(1, cap)) as u64;
-    let total = range.end - range.start;
-    let mut out = Vec::with_capacity(total as usize);
-    let mut first = range.start;
-    while first < range.end {
+    let cap = max_chunk.map_or(cap, |m| (m as u64).clamp(1, cap));
+    let starts: Vec<u64> = (range.start..range.end).step_by(cap as usize).collect();
+    let setups_of = |first: u64| -> Result<Vec<DroneSetup>> {
         let last = (first + cap).min(range.end);
-        let setups: Vec<DroneSetup> = (first..last)
+        (first..last)
             .into_par_iter()
             .map(|i| plan.setup(i))
-            .collect::<Result<_>>()?;
-        let done = first - range.start;
-        let len = last - first;
-        out.extend(engine.chunk(plan, &setups, &|f| progress(done + (f * len as f64) as u64))?);
-        first = last;
+            .collect()
+    };
+    let total = range.end - range.start;
+    let Some(sink) = sink else {
+        let mut out = Vec::with_capacity(total as usize);
+        for &first in &starts {
+            let setups = setups_of(first)?;
+            let len = setups.len() as u64;
+            let none = vec![REC_NONE; setups.len()];
+            let mut c = engine.load(plan, setups, &none, 0)?;
+            let done = first - range.start;
+            engine.run_chunk(plan, &mut c, &|f| progress(done + (f * len as f64) as u64))?;
+            out.extend(engine.outcomes(plan, &c)?);
+            progress(done + len);
+        }
+        return Ok(out);
+    };
+    run_recorded(&engine, plan, &range, &starts, &setups_of, progress, sink)
+}
+
+/// Every chunk resident at once, advanced one block of samples at a time: one dispatch per
+/// sample (its row written at the dispatch's first step), the recording copied to one of two
+/// staging buffers after each block and read while the device runs the next.
+fn run_recorded(
+    engine: &Engine,
+    plan: &Plan,
+    range: &core::ops::Range<u64>,
+    starts: &[u64],
+    setups_of: &dyn Fn(u64) -> Result<Vec<DroneSetup>>,
+    progress: &(dyn Fn(u64) + Sync),
+    sink: &mut super::record::Sink,
+) -> Result<Vec<DroneOutcome>> {
+    let r = plan
+        .record
+        .as_ref()
+        .expect("sink only with a recording plan");
+    let raw = super::record::raw_width(plan.model);
+    let mut chunks = Vec::with_capacity(starts.len());
+    let mut recorded = 0usize;
+    let mut loaded = Vec::new();
+    for &first in starts {
+        let setups = setups_of(first)?;
+        let mut j = 0u32;
+        let index: Vec<u32> = setups
+            .iter()
+            .map(|d| {
+                if plan.is_recorded(d.index) {
+                    j += 1;
+                    j - 1
+                } else {
+                    REC_NONE
+                }
+            })
+            .collect();
+        recorded += j as usize;
+        loaded.push((setups, index, j as usize));
+    }
+    let binding = engine.ctx.limits.max_storage_buffer_binding_size as usize;
+    let widest = loaded.iter().map(|l| l.2).max().unwrap_or(0).max(1);
+    let per_block = super::record::samples_per_block(plan, recorded)
+        .min((binding / (widest * raw * 4)).max(1) as u32);
+    for (setups, index, _) in loaded {
+        chunks.push(engine.load(plan, setups, &index, per_block)?);
+    }
+    let offsets: Vec<usize> = chunks
+        .iter()
+        .scan(0, |o, c| {
+            let at = *o;
+            *o += c.rec_count;
+            Some(at)
+        })
+        .collect();
+    let n = range.end - range.start;
+    // (first sample, samples, staging index, map receivers, last submission) of the block in
+    // flight.
+    type Pending = (
+        u32,
+        u32,
+        usize,
+        Vec<MapReceiver>,
+        Option<wgpu::SubmissionIndex>,
+    );
+    let mut pending: Option<Pending> = None;
+    let mut drain = |p: Pending, chunks: &[Chunk]| -> Result<()> {
+        let (first, samples, k, rxs, idx) = p;
+        // Waits for this block only; the next one is already queued behind it.
+        if let Some(idx) = idx {
+            engine.ctx.wait(idx)?;
+        }
+        let mut data = vec![0f32; recorded * samples as usize * raw];
+        for ((c, rx), &off) in chunks.iter().zip(&rxs).zip(&offsets) {
+            if c.rec_count == 0 {
+                continue;
+            }
+            mapped(rx)?;
+            let buf = &c.rec_staging[k];
+            {
+                let view = buf
+                    .get_mapped_range(..)
+                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+                let v: &[f32] = bytemuck::cast_slice(&view);
+                let rc = c.rec_count;
+                let slab = samples as usize * raw;
+                data[off * slab..(off + rc) * slab]
+                    .par_chunks_mut(slab)
+                    .enumerate()
+                    .for_each(|(j, out)| {
+                        for s in 0..samples as usize {
+                            for f in 0..raw {
+                                out[s * raw + f] = v[(s * raw + f) * rc + j];
+                            }
+                        }
+                    });
+            }
+            buf.unmap();
+        }
+        engine.ctx.take_errors()?;
+        sink(super::record::RawBlock {
+            first,
+            samples,
+            data,
+        })
+    };
+    let mut first = 0u32;
+    let mut k = 0usize;
+    while first < r.samples {
+        let samples = per_block.min(r.samples - first);
+        let mut rxs = Vec::with_capacity(chunks.len());
+        let mut idx = None;
+        for c in chunks.iter_mut() {
+            let block = Engine::block(plan, c.setups.len());
+            for slot in 0..samples {
+                let s0 = r.step_of(first + slot);
+                let s1 = if first + slot + 1 >= r.samples {
+                    plan.steps
+                } else {
+                    r.step_of(first + slot + 1)
+                };
+                let mut s = s0;
+                while s < s1 {
+                    let e = s.saturating_add(block).min(s1);
+                    let last = slot + 1 == samples && e == s1 && c.rec_count > 0;
+                    idx = Some(engine.dispatch(
+                        c,
+                        s,
+                        e,
+                        if s == s0 { slot } else { REC_NONE },
+                        last.then_some(k),
+                    ));
+                    s = e;
+                }
+            }
+            if c.rec_count > 0 {
+                rxs.push(map_read(&c.rec_staging[k]));
+            } else {
+                let (tx, rx) = std::sync::mpsc::channel();
+                let _ = tx.send(Ok(()));
+                rxs.push(rx);
+            }
+        }
+        if let Some(p) = pending.take() {
+            drain(p, &chunks)?;
+        }
+        let until = if first + samples >= r.samples {
+            plan.steps
+        } else {
+            r.step_of(first + samples)
+        };
+        progress((n as f64 * until as f64 / plan.steps.max(1) as f64) as u64);
+        pending = Some((first, samples, k, rxs, idx));
+        first += samples;
+        k ^= 1;
+    }
+    if let Some(p) = pending.take() {
+        drain(p, &chunks)?;
+    }
+    let mut out = Vec::with_capacity(n as usize);
+    for c in &chunks {
+        out.extend(engine.outcomes(plan, c)?);
     }
     Ok(out)
 }
 
-/// Simulates drones `range` (global indices) on the GPU, in index order.
+/// Simulates drones `range` (global indices) on the GPU, in index order; with `sink`, hands
+/// the recorded rows over block by block.
 pub fn run(
     ctx: &GpuContext,
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    run_chunked(ctx, plan, range, None, progress)
+    run_chunked(ctx, plan, range, None, progress, sink)
 }

@@ -27,6 +27,7 @@
 pub mod cpu;
 pub mod gpu;
 pub mod output;
+pub mod record;
 pub mod reference;
 pub mod stats;
 
@@ -223,6 +224,8 @@ pub struct Plan {
     pub seed: u64,
     /// Number of drones of the whole study.
     pub drones: u64,
+    /// Trajectory recording, if any.
+    pub record: Option<record::RecordPlan>,
 }
 
 /// Intervals of the impulse magnitude tables (piecewise-linear inverse CDFs).
@@ -483,6 +486,10 @@ impl Plan {
             max_position_error: o.max_position_error,
             seed: seed.unwrap_or(s.sim.seed),
             drones,
+            record: match &s.record {
+                Some(r) => Some(record::RecordPlan::new(r, steps)?),
+                None => None,
+            },
         })
     }
 
@@ -603,20 +610,30 @@ impl EngineKind {
     }
 }
 
-/// Simulates drones `range` of `plan` on `engine`, calling `progress(drones_done)` now and then.
+/// Simulates drones `range` of `plan` on `engine`, calling `progress(drones_done)` now and then
+/// (recording runs count drones times the fraction of the run done). With `sink`, the recorded
+/// drones' rows go to it block by block, in sample order ([`record`]).
 pub fn simulate(
     plan: &Plan,
     range: core::ops::Range<u64>,
     engine: EngineKind,
     gpu: Option<&crate::backend::gpu::GpuContext>,
     progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
+    if sink.is_some() && plan.record.is_none() {
+        return Err(Error::invalid(
+            "record",
+            "missing",
+            "a sink needs a plan with a [record] section",
+        ));
+    }
     match engine {
-        EngineKind::Reference => reference::run(plan, range, progress),
-        EngineKind::Cpu => cpu::run(plan, range, progress),
+        EngineKind::Reference => reference::run(plan, range, progress, sink),
+        EngineKind::Cpu => cpu::run(plan, range, progress, sink),
         EngineKind::Gpu => {
             let ctx = gpu.ok_or_else(|| Error::BackendUnavailable("no GPU context".into()))?;
-            gpu::run(ctx, plan, range, progress)
+            gpu::run(ctx, plan, range, progress, sink)
         }
     }
 }
@@ -661,6 +678,8 @@ pub struct RunReport {
     pub sim_seconds: f64,
     /// Physics steps simulated (frozen drones stop counting).
     pub drone_steps: u64,
+    /// The dataset written, with its row count (drones x samples).
+    pub dataset: Option<(std::path::PathBuf, u64)>,
 }
 
 /// Simulates drones `range` of `plan` on `engine` and writes `summary.json`,
@@ -676,7 +695,52 @@ pub fn run_to_dir(
 ) -> Result<RunReport> {
     output::prepare_dir(out, overwrite)?;
     let t0 = std::time::Instant::now();
-    let outcomes = simulate(plan, range.clone(), engine, gpu, progress)?;
+    let (outcomes, dataset) = match &plan.record {
+        None => (
+            simulate(plan, range.clone(), engine, gpu, progress, None)?,
+            None,
+        ),
+        Some(_) => {
+            let drones = plan.recorded_in(range.clone());
+            let meta = record::metadata(
+                plan,
+                engine,
+                gpu.map(|g| g.describe()),
+                &range,
+                drones.len(),
+            );
+            let writer = record::DatasetWriter::create(out, plan, drones, &meta)?;
+            // Two blocks in flight: one being written while the engine fills the next.
+            let (tx, rx) = std::sync::mpsc::sync_channel::<record::RawBlock>(1);
+            let handle = std::thread::Builder::new()
+                .name("quadbatch-writer".into())
+                .spawn(move || -> Result<(std::path::PathBuf, u64)> {
+                    let mut w = writer;
+                    for block in rx {
+                        w.write(&block)?;
+                    }
+                    w.finish()
+                })
+                .map_err(|e| Error::io(out, e))?;
+            let mut sink = |b: record::RawBlock| -> Result<()> {
+                // A closed channel means the writer failed; its error comes from join below.
+                tx.send(b)
+                    .map_err(|_| Error::invalid("record", "writer", "the dataset writer stopped"))
+            };
+            let sim = simulate(plan, range.clone(), engine, gpu, progress, Some(&mut sink));
+            drop(tx);
+            // The writer renames its file only once it has every row, so a failed simulation
+            // leaves nothing under the final name.
+            let written = handle
+                .join()
+                .map_err(|_| Error::invalid("record", "writer", "the dataset writer panicked"))?;
+            let outcomes = match (sim, written) {
+                (Ok(o), Ok(w)) => (o, Some(w)),
+                (Err(e), _) | (Ok(_), Err(e)) => return Err(e),
+            };
+            outcomes
+        }
+    };
     let sim_seconds = t0.elapsed().as_secs_f64();
     let drone_steps = outcomes.iter().map(|o| o.event_step as u64).sum();
     let summary = output::write_outcomes_and_summarize(
@@ -704,6 +768,10 @@ pub fn run_to_dir(
         "drone_steps_per_s": drone_steps as f64 / sim_seconds,
         "nominal_drone_steps_per_s": (range.end - range.start) as f64 * plan.steps as f64 / sim_seconds,
         "total_seconds": t0.elapsed().as_secs_f64(),
+        "dataset": dataset.as_ref().map(|(p, rows)| serde_json::json!({
+            "file": p.file_name().map(|n| n.to_string_lossy().into_owned()),
+            "rows": rows,
+        })),
     });
     output::write_atomic(
         &out.join(output::RUN),
@@ -713,5 +781,6 @@ pub fn run_to_dir(
         summary,
         sim_seconds,
         drone_steps,
+        dataset,
     })
 }

@@ -54,6 +54,26 @@ pub fn prepare_dir(dir: &Path, overwrite: bool) -> Result<()> {
                 "folder exists and is not empty; pass --overwrite to replace its results",
             ));
         }
+        // Results of an earlier run would otherwise sit beside the new ones as if they were
+        // part of them; other files are the user's and stay.
+        for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+            let path = entry.map_err(|e| Error::io(dir, e))?.path();
+            let name = path.file_name().unwrap_or_default().to_string_lossy();
+            let ours = [
+                SUMMARY,
+                OUTCOMES,
+                RUN,
+                super::record::PARQUET,
+                super::record::NPZ,
+            ]
+            .contains(&name.as_ref())
+                || name.ends_with(".partial");
+            if ours {
+                std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
+            } else if name == "plots" && path.is_dir() {
+                std::fs::remove_dir_all(&path).map_err(|e| Error::io(&path, e))?;
+            }
+        }
     } else {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }

@@ -5,7 +5,7 @@
 use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
 use crate::control::ControlVehicle;
 use crate::control::reference::{ControlState, mix, mix_x, pid_wrench};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::integrator;
 use crate::model::a::reference::Env;
 use crate::model::{ModelKind, Reference};
@@ -219,7 +219,46 @@ pub(crate) fn schedule_at(segments: &[(u32, [f64; 4])], s: u32) -> [f64; 4] {
         .map_or([0.0; 4], |(_, u)| *u)
 }
 
-fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
+/// The controller's view of state `x` of `model` (NED / FRD for every model).
+pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
+    match model {
+        ModelKind::Q => McQ::view(&SVector::<f64, 13>::from_column_slice(x)),
+        ModelKind::B => McB::view(&SVector::<f64, 12>::from_column_slice(x)),
+        ModelKind::A => McA::view(&SVector::<f64, 12>::from_column_slice(x)),
+    }
+}
+
+/// Writes one raw row ([`super::record`]) into `out`.
+fn raw_row<const N: usize>(
+    out: &mut [f32],
+    x: &SVector<f64, N>,
+    w_cmd: &Vector4<f64>,
+    w_act: &Vector4<f64>,
+    p_ref: &Vector3<f64>,
+    status: McStatus,
+) {
+    use super::record::{RAW_ACT, RAW_CMD, RAW_SETPOINT, RAW_STATUS};
+    for (o, v) in out.iter_mut().zip(x.iter()) {
+        *o = *v as f32;
+    }
+    for r in 0..4 {
+        out[N + RAW_CMD + r] = w_cmd[r] as f32;
+        out[N + RAW_ACT + r] = w_act[r] as f32;
+    }
+    for k in 0..3 {
+        out[N + RAW_SETPOINT + k] = p_ref[k] as f32;
+    }
+    out[N + RAW_STATUS] = status as u32 as f32;
+}
+
+/// Simulates one drone; with `rec`, writes its raw rows `[sample][raw]` of every sample.
+fn drone<const N: usize, M: McModel<N>>(
+    plan: &Plan,
+    d: &DroneSetup,
+    mut rec: Option<&mut [f32]>,
+) -> DroneOutcome {
+    let every = plan.record.as_ref().map_or(0, |r| r.every);
+    let raw = N + super::record::RAW_EXTRA;
     let mut x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
     let mut ctrl = ControlState::default();
     let mut gust = Vector3::zeros();
@@ -294,6 +333,19 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
                 w_act[r] += plan.motor_alpha * (w_cmd[r] - w_act[r]);
             }
         }
+        if let Some(out) = rec.as_deref_mut()
+            && s.is_multiple_of(every)
+        {
+            let k = (s / every) as usize;
+            raw_row(
+                &mut out[k * raw..(k + 1) * raw],
+                &x,
+                &w_cmd,
+                &w_act,
+                &p_ref,
+                status,
+            );
+        }
         let env = Env {
             kt: Vector4::from(kt),
             kq: Vector4::from(kq),
@@ -342,6 +394,19 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
             break;
         }
     }
+    if let Some(out) = rec {
+        // After an event the drone keeps its state, commands and setpoint.
+        for k in event_step.div_ceil(every.max(1)) as usize..out.len() / raw {
+            raw_row(
+                &mut out[k * raw..(k + 1) * raw],
+                &x,
+                &w_cmd,
+                &w_act,
+                &p_ref,
+                status,
+            );
+        }
+    }
     DroneOutcome {
         index: d.index,
         status,
@@ -355,15 +420,80 @@ fn drone<const N: usize, M: McModel<N>>(plan: &Plan, d: &DroneSetup) -> DroneOut
 
 /// Simulates one drone from its draws.
 pub fn simulate_drone(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
+    simulate_recorded(plan, d, None)
+}
+
+/// Simulates one drone, writing its raw rows `[sample][raw]` into `rec` when given.
+fn simulate_recorded(plan: &Plan, d: &DroneSetup, rec: Option<&mut [f32]>) -> DroneOutcome {
     match plan.model {
-        ModelKind::Q => drone::<13, McQ>(plan, d),
-        ModelKind::B => drone::<12, McB>(plan, d),
-        ModelKind::A => drone::<12, McA>(plan, d),
+        ModelKind::Q => drone::<13, McQ>(plan, d, rec),
+        ModelKind::B => drone::<12, McB>(plan, d, rec),
+        ModelKind::A => drone::<12, McA>(plan, d, rec),
     }
 }
 
-/// Simulates drones `range` (global indices), in parallel, in index order.
+/// Most bytes of raw rows the reference engine holds: it simulates each drone to the end, so
+/// the whole recording sits in memory before it is handed over as one block.
+const MAX_RECORDING_BYTES: usize = 1 << 30;
+
+/// Simulates drones `range` (global indices), in parallel, in index order; recorded drones'
+/// rows go to `sink` as one block.
 pub fn run(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut super::record::Sink>,
+) -> Result<Vec<DroneOutcome>> {
+    let Some(sink) = sink else {
+        return run_plain(plan, range, progress);
+    };
+    let r = plan
+        .record
+        .as_ref()
+        .expect("sink only with a recording plan");
+    let recorded = plan.recorded_in(range.clone());
+    let per_drone = r.samples as usize * super::record::raw_width(plan.model);
+    if recorded.len() * per_drone * 4 > MAX_RECORDING_BYTES {
+        return Err(Error::BatchTooLarge {
+            requested: recorded.len() as u64,
+            reason: format!(
+                "the reference engine holds the whole recording in memory ({} MiB > {} MiB); record with the cpu or gpu engine, fewer drones or a larger record.every",
+                recorded.len() * per_drone * 4 >> 20,
+                MAX_RECORDING_BYTES >> 20
+            ),
+        });
+    }
+    let mut data = vec![0f32; recorded.len() * per_drone];
+    let mut slots: Vec<Option<&mut [f32]>> = (range.end - range.start)
+        .try_into()
+        .map(|n: usize| (0..n).map(|_| None).collect())
+        .unwrap_or_default();
+    for (&i, chunk) in recorded.iter().zip(data.chunks_mut(per_drone.max(1))) {
+        slots[(i - range.start) as usize] = Some(chunk);
+    }
+    let done = AtomicU64::new(0);
+    let out: Vec<DroneOutcome> = slots
+        .into_par_iter()
+        .enumerate()
+        .map(|(k, slot)| {
+            let i = range.start + k as u64;
+            let o = simulate_recorded(plan, &plan.setup(i)?, slot);
+            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if n.is_multiple_of(256) {
+                progress(n);
+            }
+            Ok(o)
+        })
+        .collect::<Result<_>>()?;
+    sink(super::record::RawBlock {
+        first: 0,
+        samples: r.samples,
+        data,
+    })?;
+    Ok(out)
+}
+
+fn run_plain(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),

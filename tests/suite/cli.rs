@@ -223,3 +223,160 @@ fn kubernetes_job_runs_one_shard_per_index() {
         assert!(y.contains(want), "manifest lacks `{want}`");
     }
 }
+
+/// The Python block of docs/datasets.md.
+fn datasets_snippet() -> String {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/datasets.md");
+    let doc = std::fs::read_to_string(&path).expect("read docs/datasets.md");
+    let start = doc.find("```python\n").expect("a python block") + "```python\n".len();
+    let len = doc[start..].find("```").expect("the block ends");
+    doc[start..start + len].to_string()
+}
+
+#[test]
+fn the_datasets_doc_snippet_reads_both_formats() {
+    let probe = Command::new("python3")
+        .args(["-c", "import numpy, pandas, polars, pyarrow"])
+        .output();
+    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
+        assert!(
+            std::env::var("QUADBATCH_REQUIRE_PYTHON").as_deref() != Ok("1"),
+            "QUADBATCH_REQUIRE_PYTHON=1 but python3 with numpy, pandas, polars and pyarrow is missing"
+        );
+        println!(
+            "skipped: python3 with numpy, pandas, polars, pyarrow not found (set QUADBATCH_REQUIRE_PYTHON=1 to fail instead)"
+        );
+        return;
+    }
+    let dir = crate::common::TempDir::new("datasets-doc");
+    let pq_dir = dir.path().join("parquet");
+    let npz_dir = dir.path().join("npz");
+    let scenario = scenario_path("dataset_f450.toml");
+    for (out, extra) in [
+        (&pq_dir, vec![]),
+        (
+            &npz_dir,
+            vec![
+                "--format",
+                "npy",
+                "--record-fraction",
+                "0.25",
+                "--record-every",
+                "20",
+            ],
+        ),
+    ] {
+        let mut args = vec![
+            "run",
+            scenario.as_str(),
+            "--drones",
+            "200",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--out",
+            out.to_str().expect("utf-8 path"),
+        ];
+        args.extend(extra);
+        let o = quadbatch(&args);
+        assert!(o.status.success(), "run failed: {}", text(&o.stderr));
+    }
+    let o = Command::new("python3")
+        .arg("-c")
+        .arg(datasets_snippet())
+        .arg(&pq_dir)
+        .arg(&npz_dir)
+        .output()
+        .expect("run python3");
+    assert!(
+        o.status.success(),
+        "the docs snippet failed:\n{}\n{}",
+        text(&o.stdout),
+        text(&o.stderr)
+    );
+    let out = text(&o.stdout);
+    assert!(
+        out.contains("samples of 200 drones"),
+        "parquet part ran: {out}"
+    );
+    assert!(out.contains("largest tilt"), "npz part ran: {out}");
+}
+
+#[test]
+fn a_killed_recording_run_leaves_no_final_named_file() {
+    let dir = crate::common::TempDir::new("killed");
+    let out = dir.path().join("study");
+    let exe = env!("CARGO_BIN_EXE_quadbatch");
+    let mut child = Command::new(exe)
+        .args([
+            "run",
+            &scenario_path("robustness_f450.toml"),
+            "--drones",
+            "100000",
+            "--backend",
+            "cpu",
+            "--record-every",
+            "1",
+            "--quiet",
+            "--out",
+            out.to_str().expect("utf-8 path"),
+        ])
+        .spawn()
+        .expect("start quadbatch");
+    let partial = out.join("trajectories.parquet.partial");
+    let t0 = std::time::Instant::now();
+    // The writer opens its file before the first block; give it until the run is well
+    // underway, however slow the machine.
+    while !(partial.exists() && std::fs::metadata(&partial).is_ok_and(|m| m.len() > 0)) {
+        assert!(
+            child.try_wait().expect("poll child").is_none(),
+            "the run ended before it could be killed"
+        );
+        assert!(t0.elapsed().as_secs() < 300, "no partial file after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().expect("kill");
+    child.wait().expect("reap");
+    for name in [
+        "trajectories.parquet",
+        "summary.json",
+        "outcomes.parquet",
+        "run.json",
+    ] {
+        assert!(!out.join(name).exists(), "{name} exists after the kill");
+    }
+    // The folder is not empty (the partial file): refused without --overwrite ...
+    let o = quadbatch(&[
+        "run",
+        &scenario_path("hover_f450.toml"),
+        "--drones",
+        "16",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        out.to_str().expect("utf-8 path"),
+    ]);
+    assert!(!o.status.success(), "refused without --overwrite");
+    assert!(
+        text(&o.stderr).contains("--overwrite"),
+        "says how: {}",
+        text(&o.stderr)
+    );
+    // ... and cleaned up with it.
+    let o = quadbatch(&[
+        "run",
+        &scenario_path("hover_f450.toml"),
+        "--drones",
+        "16",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--overwrite",
+        "--out",
+        out.to_str().expect("utf-8 path"),
+    ]);
+    assert!(o.status.success(), "rerun: {}", text(&o.stderr));
+    assert!(!partial.exists(), "the stale partial file is gone");
+    assert!(out.join("summary.json").exists(), "a complete run's files");
+}

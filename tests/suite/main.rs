@@ -15,4 +15,6 @@ mod gpu;
 mod invariants;
 mod layout;
 mod montecarlo;
+mod plot;
+mod record;
 mod scenario;

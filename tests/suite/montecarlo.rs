@@ -36,7 +36,7 @@ fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
 
 fn sim(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
     let _guard = (engine == EngineKind::Gpu).then(lock);
-    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {})
+    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
 }
 
@@ -282,8 +282,8 @@ fn cpu_grouping_does_not_change_any_bit() {
     let mut s = chaotic();
     s.sim.duration = 1.5;
     let p = plan(&s, 100);
-    let whole = mc::cpu::run(&p, 0..100, &|_| {}).expect("run");
-    let tail = mc::cpu::run(&p, 37..100, &|_| {}).expect("run");
+    let whole = mc::cpu::run(&p, 0..100, &|_| {}, None).expect("run");
+    let tail = mc::cpu::run(&p, 37..100, &|_| {}, None).expect("run");
     assert_eq!(
         &whole[37..],
         &tail[..],
@@ -305,13 +305,13 @@ fn gpu_chunking_does_not_change_any_bit() {
     s.sim.duration = 1.5;
     let p = plan(&s, 100);
     let _g = lock();
-    let whole = mc::gpu::run_chunked(&ctx, &p, 0..100, None, &|_| {}).expect("run");
-    let chunked = mc::gpu::run_chunked(&ctx, &p, 0..100, Some(37), &|_| {}).expect("run");
+    let whole = mc::gpu::run_chunked(&ctx, &p, 0..100, None, &|_| {}, None).expect("run");
+    let chunked = mc::gpu::run_chunked(&ctx, &p, 0..100, Some(37), &|_| {}, None).expect("run");
     assert_eq!(
         whole, chunked,
         "outcomes in chunks of 37 equal the single chunk"
     );
-    let tail = mc::gpu::run_chunked(&ctx, &p, 60..100, Some(16), &|_| {}).expect("run");
+    let tail = mc::gpu::run_chunked(&ctx, &p, 60..100, Some(16), &|_| {}, None).expect("run");
     assert_eq!(
         &whole[60..],
         &tail[..],

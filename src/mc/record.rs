@@ -1,0 +1,719 @@
+//! Trajectory recording: which drones and steps are sampled, the raw rows the engines produce,
+//! and the writers of `trajectories.parquet` / `trajectories.npz`, streamed from a thread of
+//! their own while the engine simulates the next block.
+//!
+//! Sample `k` is taken at physics step `s = k every` (time `s dt`), for `s < steps`: the state
+//! at the start of step `s`, the motor commands and speeds held over step `s` (after the
+//! controller tick and the motor lag of that step) and the setpoint of the controller at `s`.
+//! A drone with an event keeps its last state, commands and setpoint from then on; its status
+//! column says which event. Rows come in the order (sample, drone index).
+
+use super::{EngineKind, Plan};
+use crate::error::{Error, Result};
+use crate::model::ModelKind;
+use crate::rng;
+use crate::scenario::{FieldGroup, Record, RecordFormat};
+use arrow_array::{ArrayRef, Float32Array, Float64Array, UInt8Array, UInt32Array};
+use arrow_schema::{DataType, Field, Schema};
+use parquet::arrow::ArrowSchemaConverter;
+use parquet::arrow::arrow_writer::{ArrowRowGroupWriterFactory, compute_leaves};
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::writer::SerializedFileWriter;
+use rayon::prelude::*;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Raw values per row after the model state: commands (4), speeds (4), setpoint (3), status.
+pub const RAW_EXTRA: usize = 12;
+/// Offset of the motor commands after the state in a raw row.
+pub const RAW_CMD: usize = 0;
+/// Offset of the motor speeds.
+pub const RAW_ACT: usize = 4;
+/// Offset of the setpoint (NED) [m].
+pub const RAW_SETPOINT: usize = 8;
+/// Offset of the status code (as f32).
+pub const RAW_STATUS: usize = 11;
+
+/// Raw values per row for `model`.
+pub const fn raw_width(model: ModelKind) -> usize {
+    model.state_dim() + RAW_EXTRA
+}
+
+/// Bytes of raw rows per block the engines hand over; a block holds at least one sample of
+/// every recorded drone.
+const BLOCK_BYTES: usize = 32 << 20;
+
+/// Stream of the counter RNG that picks the recorded drones.
+const STREAM_RECORD: u32 = 106;
+
+/// File names.
+pub const PARQUET: &str = "trajectories.parquet";
+/// Dense arrays.
+pub const NPZ: &str = "trajectories.npz";
+
+/// A `[record]` section compiled for the engines.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordPlan {
+    /// Physics steps between samples.
+    pub every: u32,
+    /// Fraction of the drones recorded.
+    pub fraction: f64,
+    /// File format.
+    pub format: RecordFormat,
+    /// Field groups, in column order, without repeats.
+    pub fields: Vec<FieldGroup>,
+    /// Samples per drone: `ceil(steps / every)`.
+    pub samples: u32,
+}
+
+impl RecordPlan {
+    /// Compiles `r` for a run of `steps` physics steps.
+    pub fn new(r: &Record, steps: u32) -> Result<Self> {
+        r.validate()?;
+        let mut fields: Vec<FieldGroup> = FieldGroup::ALL
+            .into_iter()
+            .filter(|g| r.fields.contains(g))
+            .collect();
+        fields.dedup();
+        Ok(RecordPlan {
+            every: r.every,
+            fraction: r.fraction,
+            format: r.format,
+            fields,
+            samples: steps.div_ceil(r.every),
+        })
+    }
+
+    /// Physics step of sample `k`.
+    pub fn step_of(&self, k: u32) -> u32 {
+        k * self.every
+    }
+}
+
+impl Plan {
+    /// Whether drone `i` is recorded: all with fraction 1, otherwise a draw of its own, so
+    /// the sample does not depend on N, shards or the engine.
+    pub fn is_recorded(&self, i: u64) -> bool {
+        match &self.record {
+            None => false,
+            Some(r) if r.fraction >= 1.0 => true,
+            Some(r) => rng::uniform(self.seed, i, STREAM_RECORD, 0) < r.fraction,
+        }
+    }
+
+    /// Recorded drones of `range`, in index order.
+    pub fn recorded_in(&self, range: core::ops::Range<u64>) -> Vec<u64> {
+        if self.record.is_none() {
+            return Vec::new();
+        }
+        range
+            .into_par_iter()
+            .filter(|&i| self.is_recorded(i))
+            .collect()
+    }
+}
+
+/// Samples per block for `drones` recorded drones of `model`.
+pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
+    let Some(r) = &plan.record else { return 0 };
+    let row = raw_width(plan.model) * 4;
+    let per = BLOCK_BYTES / (row * drones.max(1));
+    (per.max(1) as u32).min(r.samples.max(1))
+}
+
+/// Raw rows of samples `first..first + samples` of every recorded drone, laid out
+/// `[drone][sample][raw value]` (f32, the model state in its own layout).
+#[derive(Clone, Debug, Default)]
+pub struct RawBlock {
+    /// First sample.
+    pub first: u32,
+    /// Samples in the block.
+    pub samples: u32,
+    /// Values.
+    pub data: Vec<f32>,
+}
+
+/// One output column: name and unit.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Column {
+    /// Column name.
+    pub name: String,
+    /// Unit, `1` for dimensionless.
+    pub unit: &'static str,
+}
+
+fn state_units(model: ModelKind) -> Vec<&'static str> {
+    let ang = "rad";
+    match model {
+        ModelKind::A => vec![
+            "m", "m", "m", "m/s", "m/s", "m/s", ang, ang, ang, "rad/s", "rad/s", "rad/s",
+        ],
+        ModelKind::Q => vec![
+            "m", "m", "m", "m/s", "m/s", "m/s", "1", "1", "1", "1", "rad/s", "rad/s", "rad/s",
+        ],
+        ModelKind::B => vec![
+            "m", "m", "m", ang, ang, ang, "m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s",
+        ],
+    }
+}
+
+/// The f32 columns of `plan`'s recording, after `step`, `time_s`, `drone` and `status`.
+pub fn columns(plan: &Plan) -> Vec<Column> {
+    let Some(r) = &plan.record else {
+        return Vec::new();
+    };
+    let motor = if plan.model == ModelKind::B {
+        "N"
+    } else {
+        "rad/s"
+    };
+    let mut out = Vec::new();
+    let mut push = |names: &[&str], unit: &'static str| {
+        for n in names {
+            out.push(Column {
+                name: (*n).to_string(),
+                unit,
+            });
+        }
+    };
+    for g in &r.fields {
+        match g {
+            FieldGroup::State => {
+                let units = state_units(plan.model);
+                for (n, u) in plan.model.state_names().iter().zip(units) {
+                    push(&[&format!("state_{n}")], u);
+                }
+            }
+            FieldGroup::Position => push(&["pos_n", "pos_e", "pos_d"], "m"),
+            FieldGroup::Velocity => push(&["vel_n", "vel_e", "vel_d"], "m/s"),
+            FieldGroup::Quaternion => push(&["quat_w", "quat_x", "quat_y", "quat_z"], "1"),
+            FieldGroup::Euler => push(&["roll", "pitch", "yaw"], "rad"),
+            FieldGroup::BodyRates => push(&["rate_x", "rate_y", "rate_z"], "rad/s"),
+            FieldGroup::Tilt => push(&["tilt"], "rad"),
+            FieldGroup::MotorCommands => push(
+                &["motor_cmd_1", "motor_cmd_2", "motor_cmd_3", "motor_cmd_4"],
+                motor,
+            ),
+            FieldGroup::MotorSpeeds => push(&["motor_1", "motor_2", "motor_3", "motor_4"], motor),
+            FieldGroup::Setpoint => push(&["setpoint_n", "setpoint_e", "setpoint_d"], "m"),
+        }
+    }
+    out
+}
+
+/// Fills `out` (one value per column) from a raw row.
+fn fill_row(model: ModelKind, fields: &[FieldGroup], raw: &[f32], out: &mut [f32]) {
+    let nd = model.state_dim();
+    let derived = fields.iter().any(|g| {
+        matches!(
+            g,
+            FieldGroup::Position
+                | FieldGroup::Velocity
+                | FieldGroup::Quaternion
+                | FieldGroup::Euler
+                | FieldGroup::BodyRates
+                | FieldGroup::Tilt
+        )
+    });
+    let view = derived.then(|| {
+        let mut x = [0f64; 13];
+        for (d, &v) in x.iter_mut().zip(&raw[..nd]) {
+            *d = v as f64;
+        }
+        super::reference::ned_view(model, &x[..nd])
+    });
+    let mut k = 0;
+    let mut put = |v: f64| {
+        out[k] = v as f32;
+        k += 1;
+    };
+    for g in fields {
+        match g {
+            FieldGroup::State => raw[..nd].iter().for_each(|&v| put(v as f64)),
+            FieldGroup::MotorCommands => raw[nd + RAW_CMD..nd + RAW_CMD + 4]
+                .iter()
+                .for_each(|&v| put(v as f64)),
+            FieldGroup::MotorSpeeds => raw[nd + RAW_ACT..nd + RAW_ACT + 4]
+                .iter()
+                .for_each(|&v| put(v as f64)),
+            FieldGroup::Setpoint => raw[nd + RAW_SETPOINT..nd + RAW_SETPOINT + 3]
+                .iter()
+                .for_each(|&v| put(v as f64)),
+            g => {
+                let v = view.as_ref().expect("derived fields need the view");
+                match g {
+                    FieldGroup::Position => v.p.iter().for_each(|&c| put(c)),
+                    FieldGroup::Velocity => v.v.iter().for_each(|&c| put(c)),
+                    FieldGroup::BodyRates => v.w.iter().for_each(|&c| put(c)),
+                    FieldGroup::Tilt => put(v.r[(2, 2)].clamp(-1.0, 1.0).acos()),
+                    FieldGroup::Quaternion => {
+                        let rot = nalgebra::Rotation3::from_matrix_unchecked(v.r);
+                        let q = nalgebra::UnitQuaternion::from_rotation_matrix(&rot);
+                        // One sign for one attitude: w >= 0.
+                        let s = if q.w < 0.0 { -1.0 } else { 1.0 };
+                        [q.w, q.i, q.j, q.k].iter().for_each(|&c| put(s * c));
+                    }
+                    FieldGroup::Euler => {
+                        let rot = nalgebra::Rotation3::from_matrix_unchecked(v.r);
+                        let (roll, pitch, yaw) = rot.euler_angles();
+                        [roll, pitch, yaw].iter().for_each(|&c| put(c));
+                    }
+                    _ => unreachable!("handled above"),
+                }
+            }
+        }
+    }
+}
+
+/// What the dataset files carry about the run.
+pub fn metadata(
+    plan: &Plan,
+    engine: EngineKind,
+    adapter: Option<String>,
+    range: &core::ops::Range<u64>,
+    drones: usize,
+) -> serde_json::Value {
+    let r = plan.record.as_ref().expect("recording plan");
+    serde_json::json!({
+        "quadbatch_version": env!("CARGO_PKG_VERSION"),
+        "git_revision": env!("QUADBATCH_GIT_REVISION"),
+        "scenario_toml": plan.scenario.source,
+        "seed": plan.seed,
+        "backend": engine.name(),
+        "adapter": adapter,
+        "precision": if engine == EngineKind::Reference { "f64, stored as f32" } else { "f32" },
+        "model": plan.model.name(),
+        "integrator": plan.integrator.name(),
+        "dt_s": plan.dt,
+        "steps": plan.steps,
+        "drones_total": plan.drones,
+        "drone_range": [range.start, range.end],
+        "drones_recorded": drones,
+        "record_every_steps": r.every,
+        "record_fraction": r.fraction,
+        "samples": r.samples,
+        "row_order": "sample (step), then drone index",
+        "sample_semantics": "state at the start of the step; motor commands and speeds held over it; the controller's setpoint; status 0 while flying, else the event code (1 diverged, 2 ground, 3 tilt, 4 position_error) with the state frozen at the event",
+        "columns": columns(plan).iter().map(|c| serde_json::json!({"name": c.name, "unit": c.unit})).collect::<Vec<_>>(),
+    })
+}
+
+fn tmp_name(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".partial");
+    path.with_file_name(name)
+}
+
+/// A dataset writer: receives blocks in sample order, converts them and writes them.
+pub struct DatasetWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    model: ModelKind,
+    fields: Vec<FieldGroup>,
+    ncols: usize,
+    drones: Vec<u64>,
+    dt: f64,
+    every: u32,
+    samples: u32,
+    kind: Kind,
+    rows: u64,
+}
+
+enum Kind {
+    Parquet {
+        writer: Box<SerializedFileWriter<BufWriter<File>>>,
+        schema: Arc<Schema>,
+        factory: ArrowRowGroupWriterFactory,
+        groups: usize,
+    },
+    Npz(Box<zip::ZipWriter<BufWriter<File>>>),
+}
+
+/// Converted rows of one piece of a block.
+struct Piece {
+    len: usize,
+    values: Vec<f32>,
+    status: Vec<u8>,
+}
+
+fn parquet_io(path: &Path, e: parquet::errors::ParquetError) -> Error {
+    // Disk full and permission errors surface as the operating system's error on the path.
+    if let parquet::errors::ParquetError::External(inner) = e {
+        return match inner.downcast::<std::io::Error>() {
+            Ok(io) => Error::io(path, *io),
+            Err(other) => Error::Json {
+                path: path.to_path_buf(),
+                reason: format!("parquet: {other}"),
+            },
+        };
+    }
+    Error::Json {
+        path: path.to_path_buf(),
+        reason: format!("parquet: {e}"),
+    }
+}
+
+fn zip_err(path: &Path, e: zip::result::ZipError) -> Error {
+    match e {
+        zip::result::ZipError::Io(io) => Error::io(path, io),
+        other => Error::Json {
+            path: path.to_path_buf(),
+            reason: format!("npz: {other}"),
+        },
+    }
+}
+
+/// The NPY v2 header of an array (`descr` as numpy spells it), padded to 64 bytes.
+fn npy_header(descr: &str, shape: &[usize]) -> Vec<u8> {
+    let dims = match shape {
+        [] => String::new(),
+        [n] => format!("{n},"),
+        s => s
+            .iter()
+            .map(|d| d.to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+    };
+    let dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({dims}), }}");
+    let mut h = b"\x93NUMPY\x02\x00".to_vec();
+    let unpadded = h.len() + 4 + dict.len() + 1;
+    let pad = unpadded.div_ceil(64) * 64 - unpadded;
+    let len = (dict.len() + pad + 1) as u32;
+    h.extend_from_slice(&len.to_le_bytes());
+    h.extend_from_slice(dict.as_bytes());
+    h.extend(std::iter::repeat_n(b' ', pad));
+    h.push(b'\n');
+    h
+}
+
+/// A numpy unicode array (`<U{width}`) of `items`.
+fn npy_strings(items: &[&str], scalar: bool) -> Vec<u8> {
+    let width = items
+        .iter()
+        .map(|s| s.chars().count())
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let shape: Vec<usize> = if scalar { vec![] } else { vec![items.len()] };
+    let mut out = npy_header(&format!("<U{width}"), &shape);
+    for s in items {
+        let mut n = 0;
+        for c in s.chars() {
+            out.extend_from_slice(&(c as u32).to_le_bytes());
+            n += 1;
+        }
+        for _ in n..width {
+            out.extend_from_slice(&0u32.to_le_bytes());
+        }
+    }
+    out
+}
+
+impl DatasetWriter {
+    /// Creates the writer of `plan`'s recording of `drones` (global indices) in `dir`.
+    pub fn create(
+        dir: &Path,
+        plan: &Plan,
+        drones: Vec<u64>,
+        meta: &serde_json::Value,
+    ) -> Result<Self> {
+        let r = plan.record.as_ref().expect("recording plan");
+        let cols = columns(plan);
+        let name = match r.format {
+            RecordFormat::Parquet => PARQUET,
+            RecordFormat::Npy => NPZ,
+        };
+        let path = dir.join(name);
+        let tmp = tmp_name(&path);
+        let file =
+            BufWriter::with_capacity(4 << 20, File::create(&tmp).map_err(|e| Error::io(&tmp, e))?);
+        let meta_text = serde_json::to_string(meta).expect("json");
+        let kind = match r.format {
+            RecordFormat::Parquet => {
+                let mut fields = vec![
+                    Field::new("step", DataType::UInt32, false),
+                    Field::new("time_s", DataType::Float64, false),
+                    Field::new("drone", DataType::UInt32, false),
+                    Field::new("status", DataType::UInt8, false),
+                ];
+                for c in &cols {
+                    fields.push(Field::new(&c.name, DataType::Float32, false));
+                }
+                let schema = Arc::new(Schema::new(fields));
+                // Floats as byte-stream-split pages: zstd then finds the exponents' redundancy;
+                // dictionaries would be tried and dropped on every page of floats.
+                let props = WriterProperties::builder()
+                    .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("level 1")))
+                    .set_dictionary_enabled(false)
+                    .set_statistics_enabled(EnabledStatistics::Chunk)
+                    .set_key_value_metadata(Some(vec![KeyValue::new(
+                        "quadbatch".to_string(),
+                        meta_text,
+                    )]));
+                let props = cols
+                    .iter()
+                    .fold(props, |p, c| {
+                        p.set_column_encoding(
+                            c.name.as_str().into(),
+                            parquet::basic::Encoding::BYTE_STREAM_SPLIT,
+                        )
+                    })
+                    .build();
+                let props = Arc::new(props);
+                let pschema = ArrowSchemaConverter::new()
+                    .with_coerce_types(props.coerce_types())
+                    .convert(&schema)
+                    .map_err(|e| parquet_io(&tmp, e))?;
+                let writer = SerializedFileWriter::new(file, pschema.root_schema_ptr(), props)
+                    .map_err(|e| parquet_io(&tmp, e))?;
+                let factory = ArrowRowGroupWriterFactory::try_new(&writer, schema.clone())
+                    .map_err(|e| parquet_io(&tmp, e))?;
+                Kind::Parquet {
+                    writer: Box::new(writer),
+                    schema,
+                    factory,
+                    groups: 0,
+                }
+            }
+            RecordFormat::Npy => {
+                let mut z = zip::ZipWriter::new(file);
+                let opts = zip::write::SimpleFileOptions::default()
+                    .compression_method(zip::CompressionMethod::Stored)
+                    .large_file(true);
+                let s = r.samples as usize;
+                let mut entry = |name: &str, bytes: &[u8]| -> Result<()> {
+                    z.start_file(name, opts).map_err(|e| zip_err(&tmp, e))?;
+                    z.write_all(bytes).map_err(|e| Error::io(&tmp, e))
+                };
+                let mut b = npy_header("<u4", &[s]);
+                (0..r.samples).for_each(|k| b.extend_from_slice(&r.step_of(k).to_le_bytes()));
+                entry("step.npy", &b)?;
+                let mut b = npy_header("<f8", &[s]);
+                (0..r.samples).for_each(|k| {
+                    b.extend_from_slice(&(r.step_of(k) as f64 * plan.dt).to_le_bytes())
+                });
+                entry("time_s.npy", &b)?;
+                let mut b = npy_header("<u8", &[drones.len()]);
+                drones
+                    .iter()
+                    .for_each(|d| b.extend_from_slice(&d.to_le_bytes()));
+                entry("drone.npy", &b)?;
+                let mut names: Vec<&str> = cols.iter().map(|c| c.name.as_str()).collect();
+                names.push("status");
+                entry("fields.npy", &npy_strings(&names, false))?;
+                let mut units: Vec<&str> = cols.iter().map(|c| c.unit).collect();
+                units.push("1");
+                entry("units.npy", &npy_strings(&units, false))?;
+                entry("metadata.npy", &npy_strings(&[&meta_text], true))?;
+                z.start_file("data.npy", opts)
+                    .map_err(|e| zip_err(&tmp, e))?;
+                z.write_all(&npy_header("<f4", &[s, drones.len(), cols.len() + 1]))
+                    .map_err(|e| Error::io(&tmp, e))?;
+                Kind::Npz(Box::new(z))
+            }
+        };
+        Ok(DatasetWriter {
+            path,
+            tmp,
+            model: plan.model,
+            fields: r.fields.clone(),
+            ncols: cols.len(),
+            drones,
+            dt: plan.dt,
+            every: r.every,
+            samples: r.samples,
+            kind,
+            rows: 0,
+        })
+    }
+
+    /// Converts block `b` in parallel, in pieces of rows in (sample, drone) order: each
+    /// piece column by column (Parquet) or row by row with the status last (NPY).
+    fn convert(&self, b: &RawBlock, row_major: bool) -> Vec<Piece> {
+        const ROWS: usize = 4096;
+        let nd = self.model.state_dim();
+        let raw = raw_width(self.model);
+        let n = self.drones.len();
+        let s = b.samples as usize;
+        let nc = self.ncols;
+        let total = s * n;
+        // Groups that are slices of the raw row are copied; the others need the NED view.
+        let copies: Option<Vec<(usize, usize)>> = self
+            .fields
+            .iter()
+            .map(|g| match g {
+                FieldGroup::State => Some((0, nd)),
+                FieldGroup::MotorCommands => Some((nd + RAW_CMD, 4)),
+                FieldGroup::MotorSpeeds => Some((nd + RAW_ACT, 4)),
+                FieldGroup::Setpoint => Some((nd + RAW_SETPOINT, 3)),
+                _ => None,
+            })
+            .collect();
+        (0..total.div_ceil(ROWS))
+            .into_par_iter()
+            .map(|p| {
+                let r0 = p * ROWS;
+                let len = ROWS.min(total - r0);
+                let mut values = vec![0f32; len * (nc + usize::from(row_major))];
+                let mut status = vec![0u8; len];
+                let mut row = [0f32; 64];
+                // Rows (k, j) of the piece, without a division per row.
+                let (mut k, mut j) = (r0 / n, r0 % n);
+                for t in 0..len {
+                    let r = &b.data[(j * s + k) * raw..(j * s + k + 1) * raw];
+                    status[t] = r[nd + RAW_STATUS] as u8;
+                    if let Some(copies) = &copies {
+                        let mut c = 0;
+                        for &(from, count) in copies {
+                            row[c..c + count].copy_from_slice(&r[from..from + count]);
+                            c += count;
+                        }
+                    } else {
+                        fill_row(self.model, &self.fields, r, &mut row[..nc]);
+                    }
+                    if row_major {
+                        let o = t * (nc + 1);
+                        values[o..o + nc].copy_from_slice(&row[..nc]);
+                        values[o + nc] = r[nd + RAW_STATUS];
+                    } else {
+                        for c in 0..nc {
+                            values[c * len + t] = row[c];
+                        }
+                    }
+                    j += 1;
+                    if j == n {
+                        (k, j) = (k + 1, 0);
+                    }
+                }
+                Piece {
+                    len,
+                    values,
+                    status,
+                }
+            })
+            .collect()
+    }
+
+    /// Converts and writes one block: one Parquet row group, its columns encoded in parallel,
+    /// or the next rows of the NPY array.
+    pub fn write(&mut self, b: &RawBlock) -> Result<()> {
+        let raw = raw_width(self.model);
+        let n = self.drones.len();
+        let s = b.samples as usize;
+        if b.data.len() != n * s * raw {
+            return Err(Error::LengthMismatch {
+                field: "recorded block".into(),
+                expected: n * s * raw,
+                got: b.data.len(),
+            });
+        }
+        let nc = self.ncols;
+        let total = s * n;
+        let pieces = self.convert(b, matches!(self.kind, Kind::Npz(_)));
+        match &mut self.kind {
+            Kind::Parquet {
+                writer,
+                schema,
+                factory,
+                groups,
+            } => {
+                let steps: Vec<u32> = (0..s)
+                    .flat_map(|k| std::iter::repeat_n((b.first + k as u32) * self.every, n))
+                    .collect();
+                let time: Vec<f64> = steps.iter().map(|&st| st as f64 * self.dt).collect();
+                // Plans hold at most 2^32 - 1 drones.
+                let drone: Vec<u32> = (0..s)
+                    .flat_map(|_| self.drones.iter().map(|&d| d as u32))
+                    .collect();
+                let status: Vec<u8> = pieces
+                    .iter()
+                    .flat_map(|p| p.status.iter().copied())
+                    .collect();
+                let mut arrays: Vec<ArrayRef> = vec![
+                    Arc::new(UInt32Array::from(steps)),
+                    Arc::new(Float64Array::from(time)),
+                    Arc::new(UInt32Array::from(drone)),
+                    Arc::new(UInt8Array::from(status)),
+                ];
+                arrays.extend(
+                    (0..nc)
+                        .into_par_iter()
+                        .map(|c| {
+                            let mut v = Vec::with_capacity(total);
+                            for p in &pieces {
+                                v.extend_from_slice(&p.values[c * p.len..(c + 1) * p.len]);
+                            }
+                            Arc::new(Float32Array::from(v)) as ArrayRef
+                        })
+                        .collect::<Vec<_>>(),
+                );
+                drop(pieces);
+                let tmp = &self.tmp;
+                let writers = factory
+                    .create_column_writers(*groups)
+                    .map_err(|e| parquet_io(tmp, e))?;
+                let chunks = writers
+                    .into_par_iter()
+                    .zip(arrays.par_iter().zip(schema.fields().par_iter()))
+                    .map(|(mut w, (a, f))| {
+                        for leaf in compute_leaves(f, a)? {
+                            w.write(&leaf)?;
+                        }
+                        w.close()
+                    })
+                    .collect::<std::result::Result<Vec<_>, _>>()
+                    .map_err(|e| parquet_io(tmp, e))?;
+                let mut rg = writer.next_row_group().map_err(|e| parquet_io(tmp, e))?;
+                for c in chunks {
+                    c.append_to_row_group(&mut rg)
+                        .map_err(|e| parquet_io(tmp, e))?;
+                }
+                rg.close().map_err(|e| parquet_io(tmp, e))?;
+                *groups += 1;
+            }
+            Kind::Npz(z) => {
+                for p in &pieces {
+                    z.write_all(bytemuck::cast_slice(&p.values))
+                        .map_err(|e| Error::io(&self.tmp, e))?;
+                }
+            }
+        }
+        self.rows += total as u64;
+        Ok(())
+    }
+
+    /// Finishes the file and renames it to its final name; returns its path and row count. A
+    /// writer that did not get every row keeps its temporary name and returns an error.
+    pub fn finish(self) -> Result<(PathBuf, u64)> {
+        let tmp = &self.tmp;
+        let expected = self.drones.len() as u64 * self.samples as u64;
+        if self.rows != expected {
+            return Err(Error::LengthMismatch {
+                field: format!("{} rows", self.path.display()),
+                expected: expected as usize,
+                got: self.rows as usize,
+            });
+        }
+        match self.kind {
+            Kind::Parquet { writer, .. } => {
+                let mut inner = writer.into_inner().map_err(|e| parquet_io(tmp, e))?;
+                inner.flush().map_err(|e| Error::io(tmp, e))?;
+                inner.get_ref().sync_all().map_err(|e| Error::io(tmp, e))?;
+            }
+            Kind::Npz(z) => {
+                let mut inner = z.finish().map_err(|e| zip_err(tmp, e))?;
+                inner.flush().map_err(|e| Error::io(tmp, e))?;
+                inner.get_ref().sync_all().map_err(|e| Error::io(tmp, e))?;
+            }
+        }
+        std::fs::rename(tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        Ok((self.path, self.rows))
+    }
+}
+
+/// The sink the engines hand their blocks to.
+pub type Sink<'a> = dyn FnMut(RawBlock) -> Result<()> + 'a;

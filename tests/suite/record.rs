@@ -1,0 +1,558 @@
+//! Trajectory recording: on every engine a recorded sample is the state a run stopped at that
+//! step ends with (bit for bit), recording changes no outcome, the Parquet file reads back equal
+//! to the rows the engine produced, the NPZ arrays have the documented header and shape, the
+//! recorded sample does not depend on shards, and a failing disk is a typed error naming the
+//! file while nothing appears under the final name.
+//!
+//! GPU cases run on whatever adapter wgpu finds (lavapipe in CI) and print one line and return
+//! without one, unless QUADBATCH_REQUIRE_GPU=1.
+
+use crate::common::{TempDir, context, lock};
+use arrow_array::{Array, Float32Array, Float64Array, RecordBatch, UInt8Array, UInt32Array};
+use quadbatch::ModelKind;
+use quadbatch::backend::gpu::GpuContext;
+use quadbatch::mc::record::{self, RawBlock};
+use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan};
+use quadbatch::scenario::{FieldGroup, Record, RecordFormat, Scenario};
+use std::io::Read;
+use std::path::Path;
+
+/// The robustness study with a dead rotor for a third of the drones and random impulses, so
+/// that rows after events (frozen drones) are exercised.
+fn study(model: ModelKind, every: u32, fraction: f64, format: RecordFormat) -> Scenario {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml");
+    let base = std::fs::read_to_string(&path).expect("read robustness_f450.toml");
+    let impulses = "impulses = { rate = 1.0, force = { dist = \"uniform\", min = 0.5, max = 4.0 }, \
+                    torque = { dist = \"uniform\", min = 0.005, max = 0.05 }, duration = 0.05 }\ngusts = {";
+    let base = base.replacen("gusts = {", impulses, 1);
+    let extra = r#"
+[faults]
+rotor_failure = { rotor = "random", time = { dist = "uniform", min = 0.2, max = 0.8 }, probability = 0.35 }
+"#;
+    let mut s = Scenario::from_toml(&format!("{base}\n{extra}"), "recorded").expect("valid");
+    s.sim.model = model;
+    s.sim.duration = 1.2;
+    s.record = Some(Record {
+        every,
+        fraction,
+        format,
+        fields: FieldGroup::ALL.to_vec(),
+    });
+    s
+}
+
+fn plan(s: &Scenario, drones: u64) -> Plan {
+    Plan::new(s, Some(drones), None).unwrap_or_else(|e| panic!("plan: {e}"))
+}
+
+/// Outcomes and the recorded raw rows, assembled `[drone][sample][raw]`.
+fn record_run(
+    p: &Plan,
+    engine: EngineKind,
+    ctx: Option<&GpuContext>,
+) -> (Vec<DroneOutcome>, Vec<f32>) {
+    let _guard = (engine == EngineKind::Gpu).then(lock);
+    let mut blocks: Vec<RawBlock> = Vec::new();
+    let mut sink = |b: RawBlock| {
+        blocks.push(b);
+        Ok(())
+    };
+    let out = mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, Some(&mut sink))
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
+    let r = p.record.as_ref().expect("recording plan");
+    let raw = record::raw_width(p.model);
+    let drones = p.recorded_in(0..p.drones).len();
+    let samples = r.samples as usize;
+    let mut all = vec![f32::NAN; drones * samples * raw];
+    let mut next = 0;
+    for b in &blocks {
+        assert_eq!(b.first, next, "blocks arrive in sample order");
+        let bs = b.samples as usize;
+        assert_eq!(b.data.len(), drones * bs * raw, "block size");
+        for j in 0..drones {
+            for k in 0..bs {
+                let src = &b.data[(j * bs + k) * raw..(j * bs + k + 1) * raw];
+                let at = (j * samples + b.first as usize + k) * raw;
+                all[at..at + raw].copy_from_slice(src);
+            }
+        }
+        next += b.samples;
+    }
+    assert_eq!(next, r.samples, "every sample arrived");
+    (out, all)
+}
+
+fn run_plain(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
+    let _guard = (engine == EngineKind::Gpu).then(lock);
+    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+}
+
+/// Sample `k` of a run is what a run of `k every` steps ends with: same engine, same bits.
+fn check_samples_against_short_runs(
+    model: ModelKind,
+    engine: EngineKind,
+    ctx: Option<&GpuContext>,
+) {
+    let every = 40;
+    let s = study(model, every, 0.6, RecordFormat::Parquet);
+    let p = plan(&s, 48);
+    let (outcomes, rows) = record_run(&p, engine, ctx);
+    assert_eq!(
+        outcomes,
+        run_plain(&p, engine, ctx),
+        "{}: recording changes no outcome",
+        engine.name()
+    );
+    let failed = outcomes
+        .iter()
+        .filter(|o| o.status != McStatus::Success)
+        .count();
+    assert!(failed > 0, "the study has events (got none of 48)");
+    let ids = p.recorded_in(0..p.drones);
+    let r = p.record.as_ref().expect("recording plan");
+    let raw = record::raw_width(model);
+    let nd = model.state_dim();
+    let samples = r.samples as usize;
+    for k in [1u32, 7, 15, r.samples - 1] {
+        let mut short = s.clone();
+        short.sim.duration = (k * every) as f64 * s.sim.dt;
+        short.record = None;
+        let sp = plan(&short, 48);
+        assert_eq!(sp.steps, k * every, "short run length");
+        let end = run_plain(&sp, engine, ctx);
+        for (j, &i) in ids.iter().enumerate() {
+            let row = &rows[(j * samples + k as usize) * raw..(j * samples + k as usize + 1) * raw];
+            let o = &end[i as usize];
+            for c in 0..nd {
+                assert_eq!(
+                    row[c].to_bits(),
+                    (o.state[c] as f32).to_bits(),
+                    "{} model {model}: drone {i} sample {k} state[{c}]",
+                    engine.name()
+                );
+            }
+            assert_eq!(
+                row[nd + record::RAW_STATUS] as u32,
+                o.status as u32,
+                "{} model {model}: drone {i} sample {k} status",
+                engine.name()
+            );
+        }
+    }
+}
+
+#[test]
+fn recorded_samples_are_the_states_of_shorter_runs_on_cpu_and_reference() {
+    for model in [ModelKind::Q, ModelKind::A, ModelKind::B] {
+        check_samples_against_short_runs(model, EngineKind::Cpu, None);
+    }
+    check_samples_against_short_runs(ModelKind::Q, EngineKind::Reference, None);
+}
+
+#[test]
+fn recorded_samples_are_the_states_of_shorter_runs_on_gpu() {
+    let Some(ctx) = context() else {
+        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        return;
+    };
+    for model in [ModelKind::Q, ModelKind::A, ModelKind::B] {
+        check_samples_against_short_runs(model, EngineKind::Gpu, Some(&ctx));
+    }
+}
+
+#[test]
+fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
+    let Some(ctx) = context() else {
+        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        return;
+    };
+    let s = study(ModelKind::Q, 10, 1.0, RecordFormat::Parquet);
+    let p = plan(&s, 70);
+    let (whole, rows) = record_run(&p, EngineKind::Gpu, Some(&ctx));
+    let _g = lock();
+    let mut blocks: Vec<RawBlock> = Vec::new();
+    let mut sink = |b: RawBlock| {
+        blocks.push(b);
+        Ok(())
+    };
+    let chunked = mc::gpu::run_chunked(&ctx, &p, 0..70, Some(16), &|_| {}, Some(&mut sink))
+        .expect("chunked run");
+    assert_eq!(whole, chunked, "outcomes in chunks of 16");
+    let raw = record::raw_width(p.model);
+    let samples = p.record.as_ref().expect("plan").samples as usize;
+    for b in &blocks {
+        for j in 0..70 {
+            for k in 0..b.samples as usize {
+                let got = &b.data[(j * b.samples as usize + k) * raw..][..raw];
+                let want = &rows[(j * samples + b.first as usize + k) * raw..][..raw];
+                assert!(
+                    got.iter()
+                        .zip(want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "drone {j} sample {} in chunks of 16",
+                    b.first as usize + k
+                );
+            }
+        }
+    }
+}
+
+fn read_parquet(path: &Path) -> (Vec<RecordBatch>, serde_json::Value) {
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let b = ParquetRecordBatchReaderBuilder::try_new(f).expect("parquet reader");
+    let meta = b
+        .metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .and_then(|kv| kv.iter().find(|k| k.key == "quadbatch"))
+        .and_then(|k| k.value.clone())
+        .expect("quadbatch metadata");
+    let batches = b
+        .build()
+        .expect("reader")
+        .collect::<Result<Vec<_>, _>>()
+        .expect("batches");
+    (
+        batches,
+        serde_json::from_str(&meta).expect("metadata is JSON"),
+    )
+}
+
+fn f32_col<'a>(b: &'a RecordBatch, name: &str) -> &'a Float32Array {
+    b.column_by_name(name)
+        .unwrap_or_else(|| panic!("column {name}"))
+        .as_any()
+        .downcast_ref()
+        .unwrap_or_else(|| panic!("{name} is Float32"))
+}
+
+#[test]
+fn parquet_reads_back_equal_to_the_engine_rows() {
+    let dir = TempDir::new("record-parquet");
+    let s = study(ModelKind::Q, 25, 0.5, RecordFormat::Parquet);
+    let p = plan(&s, 100);
+    let (_, rows) = record_run(&p, EngineKind::Cpu, None);
+    let report = mc::run_to_dir(
+        &p,
+        0..100,
+        EngineKind::Cpu,
+        None,
+        dir.path(),
+        false,
+        &|_| {},
+    )
+    .expect("run");
+    let (path, n_rows) = report.dataset.expect("a dataset");
+    assert_eq!(path, dir.path().join(record::PARQUET), "file name");
+    let ids = p.recorded_in(0..100);
+    let r = p.record.as_ref().expect("plan");
+    let samples = r.samples as usize;
+    assert_eq!(
+        n_rows,
+        (ids.len() * samples) as u64,
+        "rows = drones x samples"
+    );
+    let (batches, meta) = read_parquet(&path);
+    assert_eq!(
+        meta["scenario_toml"], s.source,
+        "scenario text in the metadata"
+    );
+    assert_eq!(meta["seed"], p.seed, "seed");
+    assert_eq!(
+        meta["quadbatch_version"],
+        env!("CARGO_PKG_VERSION"),
+        "version"
+    );
+    assert_eq!(meta["backend"], "cpu", "backend");
+    assert!(
+        meta["git_revision"].as_str().is_some_and(|g| !g.is_empty()),
+        "git revision: {}",
+        meta["git_revision"]
+    );
+    let raw = record::raw_width(p.model);
+    let nd = p.model.state_dim();
+    let eps = f32::EPSILON;
+    let mut row = 0usize;
+    for b in &batches {
+        let step: &UInt32Array = b
+            .column_by_name("step")
+            .expect("step")
+            .as_any()
+            .downcast_ref()
+            .expect("u32");
+        let time: &Float64Array = b
+            .column_by_name("time_s")
+            .expect("time")
+            .as_any()
+            .downcast_ref()
+            .expect("f64");
+        let drone: &UInt32Array = b
+            .column_by_name("drone")
+            .expect("drone")
+            .as_any()
+            .downcast_ref()
+            .expect("u32");
+        let status: &UInt8Array = b
+            .column_by_name("status")
+            .expect("status")
+            .as_any()
+            .downcast_ref()
+            .expect("u8");
+        let state: Vec<&Float32Array> = p
+            .model
+            .state_names()
+            .iter()
+            .map(|n| f32_col(b, &format!("state_{n}")))
+            .collect();
+        let quat = ["quat_w", "quat_x", "quat_y", "quat_z"].map(|n| f32_col(b, n));
+        let pos = ["pos_n", "pos_e", "pos_d"].map(|n| f32_col(b, n));
+        let cmd =
+            ["motor_cmd_1", "motor_cmd_2", "motor_cmd_3", "motor_cmd_4"].map(|n| f32_col(b, n));
+        let act = ["motor_1", "motor_2", "motor_3", "motor_4"].map(|n| f32_col(b, n));
+        let sp = ["setpoint_n", "setpoint_e", "setpoint_d"].map(|n| f32_col(b, n));
+        let tilt = f32_col(b, "tilt");
+        for i in 0..b.num_rows() {
+            let (k, j) = (row / ids.len(), row % ids.len());
+            assert_eq!(
+                step.value(i),
+                k as u32 * r.every,
+                "row {row}: (sample, drone) order"
+            );
+            assert_eq!(
+                time.value(i),
+                (k as u32 * r.every) as f64 * p.dt,
+                "row {row}: time"
+            );
+            assert_eq!(drone.value(i) as u64, ids[j], "row {row}: drone");
+            let src = &rows[(j * samples + k) * raw..(j * samples + k + 1) * raw];
+            for c in 0..nd {
+                assert_eq!(
+                    state[c].value(i).to_bits(),
+                    src[c].to_bits(),
+                    "row {row} state[{c}]"
+                );
+            }
+            for c in 0..3 {
+                assert_eq!(
+                    pos[c].value(i),
+                    src[c],
+                    "row {row}: model q's position is its state"
+                );
+                assert_eq!(
+                    sp[c].value(i),
+                    src[nd + record::RAW_SETPOINT + c],
+                    "row {row} setpoint"
+                );
+            }
+            for m in 0..4 {
+                assert_eq!(
+                    cmd[m].value(i),
+                    src[nd + record::RAW_CMD + m],
+                    "row {row} command"
+                );
+                assert_eq!(
+                    act[m].value(i),
+                    src[nd + record::RAW_ACT + m],
+                    "row {row} speed"
+                );
+            }
+            assert_eq!(
+                status.value(i) as f32,
+                src[nd + record::RAW_STATUS],
+                "row {row} status"
+            );
+            // The quaternion goes through a rotation matrix in f64 and back: a few f32
+            // roundings of unit-size values; the sign is fixed by w >= 0.
+            // Model q stores (qx, qy, qz, qw); the columns are (w, x, y, z).
+            let q: [f32; 4] = [src[9], src[6], src[7], src[8]];
+            let sign = if q[0] < 0.0 { -1.0 } else { 1.0 };
+            for m in 0..4 {
+                assert!(
+                    (quat[m].value(i) - sign * q[m]).abs() <= 8.0 * eps,
+                    "row {row} quaternion[{m}]: {} vs {}",
+                    quat[m].value(i),
+                    sign * q[m]
+                );
+            }
+            // acos is ill-conditioned near 0: compare cosines (body z against the vertical).
+            let cos_tilt = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]);
+            assert!(
+                (tilt.value(i).cos() - cos_tilt).abs() <= 8.0 * eps,
+                "row {row} tilt"
+            );
+            row += 1;
+        }
+    }
+    assert_eq!(row as u64, n_rows, "every row read back");
+}
+
+fn zip_entry(path: &Path, name: &str) -> Vec<u8> {
+    let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut z = zip::ZipArchive::new(f).expect("a zip archive");
+    let mut e = z.by_name(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let mut v = Vec::new();
+    e.read_to_end(&mut v).expect("read entry");
+    v
+}
+
+/// Header dict and data offset of an NPY file.
+fn npy_header(bytes: &[u8]) -> (String, usize) {
+    assert_eq!(&bytes[..6], b"\x93NUMPY", "NPY magic");
+    assert_eq!(bytes[6], 2, "NPY format version 2");
+    let len = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes")) as usize;
+    assert_eq!((12 + len) % 64, 0, "the data starts 64-byte aligned");
+    (
+        String::from_utf8(bytes[12..12 + len].to_vec()).expect("ascii header"),
+        12 + len,
+    )
+}
+
+#[test]
+fn npz_has_the_documented_header_shape_and_values() {
+    let s = study(ModelKind::A, 30, 0.4, RecordFormat::Npy);
+    let p = plan(&s, 60);
+    let dir = TempDir::new("record-npz");
+    mc::run_to_dir(&p, 0..60, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
+    let mut sp = s.clone();
+    sp.record.as_mut().expect("record").format = RecordFormat::Parquet;
+    let pp = plan(&sp, 60);
+    let dir2 = TempDir::new("record-npz-parquet");
+    mc::run_to_dir(
+        &pp,
+        0..60,
+        EngineKind::Cpu,
+        None,
+        dir2.path(),
+        false,
+        &|_| {},
+    )
+    .expect("run");
+    let path = dir.path().join(record::NPZ);
+    let ids = p.recorded_in(0..60);
+    let samples = p.record.as_ref().expect("plan").samples as usize;
+    let cols = record::columns(&p);
+    let data = zip_entry(&path, "data.npy");
+    let (h, at) = npy_header(&data);
+    let shape = format!("({}, {}, {})", samples, ids.len(), cols.len() + 1);
+    assert!(h.contains("'descr': '<f4'"), "f32 little-endian: {h}");
+    assert!(h.contains("'fortran_order': False"), "C order: {h}");
+    assert!(
+        h.contains(&format!("'shape': {shape}")),
+        "shape {shape}: {h}"
+    );
+    assert!(h.ends_with('\n'), "header ends with a newline");
+    assert_eq!(
+        data.len() - at,
+        samples * ids.len() * (cols.len() + 1) * 4,
+        "data bytes"
+    );
+    let (fh, _) = npy_header(&zip_entry(&path, "fields.npy"));
+    assert!(
+        fh.contains(&format!("'shape': ({},)", cols.len() + 1)),
+        "fields: {fh}"
+    );
+    let (dh, dat) = npy_header(&zip_entry(&path, "drone.npy"));
+    assert!(dh.contains("'descr': '<u8'"), "drone indices u64: {dh}");
+    let drones = zip_entry(&path, "drone.npy");
+    let got: Vec<u64> = drones[dat..]
+        .chunks(8)
+        .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+        .collect();
+    assert_eq!(got, ids, "drone indices");
+    // Same values as the Parquet file of the same run, row for row.
+    let (batches, _) = read_parquet(&dir2.path().join(record::PARQUET));
+    let values: Vec<f32> = data[at..]
+        .chunks(4)
+        .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+        .collect();
+    let width = cols.len() + 1;
+    let mut row = 0usize;
+    for b in &batches {
+        let status: &UInt8Array = b
+            .column_by_name("status")
+            .expect("status")
+            .as_any()
+            .downcast_ref()
+            .expect("u8");
+        for i in 0..b.num_rows() {
+            for (c, col) in cols.iter().enumerate() {
+                assert_eq!(
+                    values[row * width + c].to_bits(),
+                    f32_col(b, &col.name).value(i).to_bits(),
+                    "row {row} {}",
+                    col.name
+                );
+            }
+            assert_eq!(
+                values[row * width + cols.len()],
+                status.value(i) as f32,
+                "status"
+            );
+            row += 1;
+        }
+    }
+    assert_eq!(row, samples * ids.len(), "rows");
+}
+
+#[test]
+fn the_recorded_sample_does_not_depend_on_shards() {
+    let s = study(ModelKind::Q, 10, 0.25, RecordFormat::Parquet);
+    let p = plan(&s, 20_000);
+    let all = p.recorded_in(0..20_000);
+    let mut parts = Vec::new();
+    for k in 0..3 {
+        parts.extend(p.recorded_in(mc::shard_range(20_000, k, 3).expect("shard")));
+    }
+    assert_eq!(all, parts, "shards record the same drones");
+    // Binomial(20000, 0.25): sd 61; 5 sd either side.
+    let n = all.len() as f64;
+    assert!(
+        (n - 5000.0).abs() < 5.0 * 61.3,
+        "about a quarter recorded: {n}"
+    );
+}
+
+#[test]
+fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() {
+    let dir = TempDir::new("record-full");
+    let s = study(ModelKind::Q, 1, 1.0, RecordFormat::Parquet);
+    let p = plan(&s, 64);
+    let tmp = dir.path().join(format!("{}.partial", record::PARQUET));
+    std::os::unix::fs::symlink("/dev/full", &tmp).expect("symlink to /dev/full");
+    let ids = p.recorded_in(0..64);
+    let meta = serde_json::json!({});
+    let mut w = record::DatasetWriter::create(dir.path(), &p, ids, &meta).expect("create");
+    let raw = record::raw_width(p.model);
+    let per = 4u32;
+    let mut first = 0;
+    let mut err = None;
+    while first < p.record.as_ref().expect("plan").samples {
+        let b = RawBlock {
+            first,
+            samples: per,
+            data: vec![0.5; 64 * per as usize * raw],
+        };
+        if let Err(e) = w.write(&b) {
+            err = Some(e);
+            break;
+        }
+        first += per;
+    }
+    let err = match err {
+        Some(e) => e,
+        None => w.finish().expect_err("writing to a full disk fails"),
+    };
+    match &err {
+        quadbatch::Error::Io { path, source } => {
+            assert_eq!(path, &tmp, "names the file: {err}");
+            assert_eq!(source.raw_os_error(), Some(28), "ENOSPC: {err}");
+        }
+        other => panic!("expected an Io error, got {other}"),
+    }
+    assert!(
+        !dir.path().join(record::PARQUET).exists(),
+        "no final-named file"
+    );
+}
