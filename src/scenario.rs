@@ -757,6 +757,18 @@ impl RecordFormat {
     }
 }
 
+/// Compression of `trajectories.parquet` pages.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RecordCompression {
+    /// zstd level 1: about 1.5x smaller than raw floats.
+    Zstd,
+    /// LZ4 (raw): faster, larger.
+    Lz4,
+    /// Uncompressed pages.
+    None,
+}
+
 /// `[record]`: which drones and steps to record, and where.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -772,6 +784,13 @@ pub struct Record {
     /// Field groups (default all).
     #[serde(default = "default_fields")]
     pub fields: Vec<FieldGroup>,
+    /// Parquet page compression (default zstd).
+    #[serde(default = "default_compression")]
+    pub compression: RecordCompression,
+}
+
+fn default_compression() -> RecordCompression {
+    RecordCompression::Zstd
 }
 
 fn default_fraction() -> f64 {

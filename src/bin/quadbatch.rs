@@ -260,7 +260,7 @@ fn pick_engine(
 
 fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
     use quadbatch::mc;
-    use quadbatch::scenario::{FieldGroup, Record, RecordFormat};
+    use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat};
     let mut scenario = quadbatch::scenario::Scenario::load(&a.scenario)?;
     if a.record_every.is_some() || a.record_fraction.is_some() || a.format.is_some() {
         let mut r = match (scenario.record.take(), a.record_every) {
@@ -270,6 +270,7 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
                 fraction: 1.0,
                 format: RecordFormat::Parquet,
                 fields: FieldGroup::ALL.to_vec(),
+                compression: RecordCompression::Zstd,
             },
             (None, None) => {
                 return Err(quadbatch::Error::InvalidParameter {

@@ -415,6 +415,8 @@ struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
     live: usize,
     /// Lanes recorded, in index order.
     rec_lanes: Vec<usize>,
+    /// Recorded drones before this group's first (its rows' offset in a block).
+    rec_base: usize,
     x: [Wide; N],
     p: M::P<Wide>,
     ctrl: ControlState<Wide>,
@@ -483,6 +485,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             ctrl_params,
             live,
             rec_lanes,
+            rec_base: 0,
             x,
             p: M::load(&pcols),
             ctrl: ControlState::<Wide>::default(),
@@ -538,28 +541,60 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
         })
     }
 
-    /// Writes sample `k` (local index `k - first`) of the recorded lanes into `rec`
-    /// (`[recorded lane][sample][raw]`).
-    fn record(&self, rec: &mut [f32], first: u32, samples: u32, k: u32) {
-        use super::record::RAW_STATUS;
-        let raw = N + super::record::RAW_EXTRA;
+    /// Writes sample `k` of the recorded lanes into `out`.
+    fn record(&self, out: &super::record::BlockOut, k: u32) {
+        let m = self.rec_lanes.len();
+        if m == 0 {
+            return;
+        }
         let xs = self.x.map(lanes);
-        let now = self.motors_now();
-        for (j, &l) in self.rec_lanes.iter().enumerate() {
-            let o = (j * samples as usize + (k - first) as usize) * raw;
-            let row = &mut rec[o..o + raw];
-            for c in 0..N {
-                row[c] = xs[c][l];
+        let j0 = self.rec_base;
+        // Usually every lane is recorded and flying: each value is one run of lanes.
+        let all = m == W && (0..W).all(|l| Wide::mask_lane(self.active, l));
+        if all {
+            let extra: [Wide; 11] = core::array::from_fn(|c| match c {
+                0..4 => self.w_cmd[c],
+                4..8 => self.w_act[c - 4],
+                _ => self.p_ref[c - 8],
+            });
+            // SAFETY: recorded drones `j0..j0 + W` belong to this lane group alone.
+            unsafe {
+                for (c, x) in xs.iter().enumerate() {
+                    out.put_run(k, c, j0, x);
+                }
+                for (c, v) in extra.iter().enumerate() {
+                    out.put_run(k, N + c, j0, &lanes(*v));
+                }
+                out.put_run(k, N + super::record::RAW_STATUS, j0, &[0.0; W]);
             }
+            return;
+        }
+        let now = self.motors_now();
+        for (jj, &l) in self.rec_lanes.iter().enumerate() {
+            let j = j0 + jj;
             let flying = Wide::mask_lane(self.active, l);
-            row[N..N + 11].copy_from_slice(if flying { &now[l] } else { &self.frozen[l] });
-            row[N + RAW_STATUS] = self.status[l] as u32 as f32;
+            let extra = if flying { &now[l] } else { &self.frozen[l] };
+            // SAFETY: recorded drone `j` belongs to this lane group alone.
+            unsafe {
+                for (c, x) in xs.iter().enumerate() {
+                    out.put(k, c, j, x[l]);
+                }
+                for (c, &v) in extra.iter().enumerate() {
+                    out.put(k, N + c, j, v);
+                }
+                out.put(
+                    k,
+                    N + super::record::RAW_STATUS,
+                    j,
+                    self.status[l] as u32 as f32,
+                );
+            }
         }
     }
 
     /// Advances every lane to step `until`; with `rec = (rows, first, samples)` records the
     /// samples on the way.
-    fn advance<S: Scheme>(&mut self, until: u32, mut rec: Option<(&mut [f32], u32, u32)>) {
+    fn advance<S: Scheme>(&mut self, until: u32, rec: Option<&super::record::BlockOut>) {
         let plan = self.plan;
         let every = plan.record.as_ref().map_or(NEVER, |r| r.every);
         let splat = |v: f64| Wide::splat(v as f32);
@@ -581,10 +616,10 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             let s = self.s;
             if !Wide::any(self.active) {
                 // Every lane is frozen: the remaining samples repeat the frozen rows.
-                if let Some((buf, first, samples)) = rec.as_mut() {
+                if let Some(out) = rec {
                     let mut k = s.div_ceil(every);
                     while k * every < until {
-                        self.record(buf, *first, *samples, k);
+                        self.record(out, k);
                         k += 1;
                     }
                 }
@@ -680,8 +715,8 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             }
             if until_rec == 0 {
                 until_rec = every;
-                if let Some((buf, first, samples)) = rec.as_mut() {
-                    self.record(buf, *first, *samples, s / every);
+                if let Some(out) = rec {
+                    self.record(out, s / every);
                 }
             }
             until_rec -= 1;
@@ -720,8 +755,8 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             let cos_tilt = M::cos_tilt(&nx);
             let active = self.active;
             let ok = Wide::and(active, fin);
-            for c in 0..N {
-                self.x[c] = Wide::select(ok, nx[c], self.x[c]);
+            for (x, n) in self.x.iter_mut().zip(nx) {
+                *x = Wide::select(ok, n, *x);
             }
             self.sum_sq += Wide::select(ok, e2, zero);
             self.max_e2 = Wide::select(Wide::and(ok, e2.ge(self.max_e2)), e2, self.max_e2);
@@ -740,7 +775,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             self.s = s + 1;
             if Wide::any(ev) {
                 let now = self.motors_now();
-                for l in 0..W {
+                for (l, now) in now.iter().enumerate() {
                     if !Wide::mask_lane(ev, l) {
                         continue;
                     }
@@ -754,7 +789,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                         McStatus::PositionError
                     };
                     self.event[l] = s + 1;
-                    self.frozen[l] = now[l];
+                    self.frozen[l] = *now;
                 }
                 self.active = Wide::and(active, Wide::not(ev));
             }
@@ -832,8 +867,8 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
     Ok(out)
 }
 
-/// Every lane group advances one block of samples at a time, in index order, so that the
-/// recorded rows of a block are contiguous per group (`[drone][sample][raw]`).
+/// Every lane group advances one block of samples at a time, writing its recorded drones'
+/// values into the block.
 fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
     plan: &Plan,
     range: core::ops::Range<u64>,
@@ -853,11 +888,16 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
             Ok(LaneGroup::<N, M>::new(plan, ctrl, setups))
         })
         .collect::<Result<_>>()?;
-    let recorded: usize = groups.iter().map(|g| g.rec_lanes.len()).sum();
+    let mut recorded = 0;
+    for g in groups.iter_mut() {
+        g.rec_base = recorded;
+        recorded += g.rec_lanes.len();
+    }
     let per_block = super::record::samples_per_block(plan, recorded);
     let raw = N + super::record::RAW_EXTRA;
     let n = range.end - range.start;
     let mut first = 0u32;
+    let mut spare = None;
     while first < r.samples {
         let samples = per_block.min(r.samples - first);
         let until = if first + samples >= r.samples {
@@ -865,19 +905,14 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
         } else {
             (first + samples) * r.every
         };
-        let mut data = vec![0f32; recorded * samples as usize * raw];
-        let mut slices: Vec<&mut [f32]> = Vec::with_capacity(groups.len());
-        let mut rest = data.as_mut_slice();
-        for g in &groups {
-            let (a, b) = rest.split_at_mut(g.rec_lanes.len() * samples as usize * raw);
-            slices.push(a);
-            rest = b;
+        let mut data = super::record::block_buffer(spare.take(), recorded * samples as usize * raw);
+        {
+            let out = super::record::BlockOut::new(&mut data, recorded, raw, first);
+            groups
+                .par_iter_mut()
+                .for_each(|g| g.advance::<S>(until, Some(&out)));
         }
-        groups
-            .par_iter_mut()
-            .zip(slices.into_par_iter())
-            .for_each(|(g, buf)| g.advance::<S>(until, Some((buf, first, samples))));
-        sink(super::record::RawBlock {
+        spare = sink(super::record::RawBlock {
             first,
             samples,
             data,

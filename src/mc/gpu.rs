@@ -956,13 +956,14 @@ fn run_recorded(
         Option<wgpu::SubmissionIndex>,
     );
     let mut pending: Option<Pending> = None;
+    let mut spare = None;
     let mut drain = |p: Pending, chunks: &[Chunk]| -> Result<()> {
         let (first, samples, k, rxs, idx) = p;
         // Waits for this block only; the next one is already queued behind it.
         if let Some(idx) = idx {
             engine.ctx.wait(idx)?;
         }
-        let mut data = vec![0f32; recorded * samples as usize * raw];
+        let mut data = super::record::block_buffer(spare.take(), recorded * samples as usize * raw);
         for ((c, rx), &off) in chunks.iter().zip(&rxs).zip(&offsets) {
             if c.rec_count == 0 {
                 continue;
@@ -975,26 +976,21 @@ fn run_recorded(
                     .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
                 let v: &[f32] = bytemuck::cast_slice(&view);
                 let rc = c.rec_count;
-                let slab = samples as usize * raw;
-                data[off * slab..(off + rc) * slab]
-                    .par_chunks_mut(slab)
-                    .enumerate()
-                    .for_each(|(j, out)| {
-                        for s in 0..samples as usize {
-                            for f in 0..raw {
-                                out[s * raw + f] = v[(s * raw + f) * rc + j];
-                            }
-                        }
-                    });
+                // The chunk's drones are one run of each (sample, value) row of the block.
+                data.par_chunks_mut(recorded)
+                    .zip(v.par_chunks(rc))
+                    .take(samples as usize * raw)
+                    .for_each(|(out, src)| out[off..off + rc].copy_from_slice(src));
             }
             buf.unmap();
         }
         engine.ctx.take_errors()?;
-        sink(super::record::RawBlock {
+        spare = sink(super::record::RawBlock {
             first,
             samples,
             data,
-        })
+        })?;
+        Ok(())
     };
     let mut first = 0u32;
     let mut k = 0usize;

@@ -710,22 +710,27 @@ pub fn run_to_dir(
                 drones.len(),
             );
             let writer = record::DatasetWriter::create(out, plan, drones, &meta)?;
-            // Two blocks in flight: one being written while the engine fills the next.
+            // Two blocks in flight: one being written while the engine fills the next; spent
+            // buffers go back to the engine.
             let (tx, rx) = std::sync::mpsc::sync_channel::<record::RawBlock>(1);
+            let (back_tx, back_rx) = std::sync::mpsc::channel::<Vec<f32>>();
             let handle = std::thread::Builder::new()
                 .name("quadbatch-writer".into())
                 .spawn(move || -> Result<(std::path::PathBuf, u64)> {
                     let mut w = writer;
                     for block in rx {
                         w.write(&block)?;
+                        let _ = back_tx.send(block.data);
                     }
                     w.finish()
                 })
                 .map_err(|e| Error::io(out, e))?;
-            let mut sink = |b: record::RawBlock| -> Result<()> {
+            let mut sink = |b: record::RawBlock| -> Result<Option<Vec<f32>>> {
                 // A closed channel means the writer failed; its error comes from join below.
-                tx.send(b)
-                    .map_err(|_| Error::invalid("record", "writer", "the dataset writer stopped"))
+                tx.send(b).map_err(|_| {
+                    Error::invalid("record", "writer", "the dataset writer stopped")
+                })?;
+                Ok(back_rx.try_recv().ok())
             };
             let sim = simulate(plan, range.clone(), engine, gpu, progress, Some(&mut sink));
             drop(tx);
@@ -734,11 +739,10 @@ pub fn run_to_dir(
             let written = handle
                 .join()
                 .map_err(|_| Error::invalid("record", "writer", "the dataset writer panicked"))?;
-            let outcomes = match (sim, written) {
+            match (sim, written) {
                 (Ok(o), Ok(w)) => (o, Some(w)),
                 (Err(e), _) | (Ok(_), Err(e)) => return Err(e),
-            };
-            outcomes
+            }
         }
     };
     let sim_seconds = t0.elapsed().as_secs_f64();

@@ -12,7 +12,7 @@ use super::{EngineKind, Plan};
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
 use crate::rng;
-use crate::scenario::{FieldGroup, Record, RecordFormat};
+use crate::scenario::{FieldGroup, Record, RecordCompression, RecordFormat};
 use arrow_array::{ArrayRef, Float32Array, Float64Array, UInt8Array, UInt32Array};
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowSchemaConverter;
@@ -66,6 +66,8 @@ pub struct RecordPlan {
     pub format: RecordFormat,
     /// Field groups, in column order, without repeats.
     pub fields: Vec<FieldGroup>,
+    /// Parquet compression.
+    pub compression: RecordCompression,
     /// Samples per drone: `ceil(steps / every)`.
     pub samples: u32,
 }
@@ -84,6 +86,7 @@ impl RecordPlan {
             fraction: r.fraction,
             format: r.format,
             fields,
+            compression: r.compression,
             samples: steps.div_ceil(r.every),
         })
     }
@@ -125,8 +128,10 @@ pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
     (per.max(1) as u32).min(r.samples.max(1))
 }
 
-/// Raw rows of samples `first..first + samples` of every recorded drone, laid out
-/// `[drone][sample][raw value]` (f32, the model state in its own layout).
+/// Raw values of samples `first..first + samples` of every recorded drone, laid out
+/// `[sample][raw value][drone]`: value `f` of recorded drone `j` in the block's sample `k` at
+/// `(k * raw_width + f) * drones + j` (f32, the model state in its own layout). Each value is a
+/// column slice per sample, as the kernel writes them and as Parquet stores them.
 #[derive(Clone, Debug, Default)]
 pub struct RawBlock {
     /// First sample.
@@ -135,6 +140,60 @@ pub struct RawBlock {
     pub samples: u32,
     /// Values.
     pub data: Vec<f32>,
+}
+
+/// A block buffer that lane groups fill in parallel, each group its own drones.
+pub(crate) struct BlockOut<'a> {
+    ptr: *mut f32,
+    len: usize,
+    drones: usize,
+    raw: usize,
+    first: u32,
+    _buf: core::marker::PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: the pointer comes from a `&mut [f32]` held for `'a`; `put` checks its bounds, and the
+// engine writes each (sample, value, drone) index from one thread only (a lane group owns its
+// drones), so no two threads touch the same element.
+unsafe impl Send for BlockOut<'_> {}
+unsafe impl Sync for BlockOut<'_> {}
+
+impl<'a> BlockOut<'a> {
+    /// A view of `data` holding samples from `first` of `drones` recorded drones.
+    pub(crate) fn new(data: &'a mut [f32], drones: usize, raw: usize, first: u32) -> Self {
+        BlockOut {
+            ptr: data.as_mut_ptr(),
+            len: data.len(),
+            drones,
+            raw,
+            first,
+            _buf: core::marker::PhantomData,
+        }
+    }
+
+    /// Writes value `f` of recorded drones `j..j + v.len()` at sample `k` (global index).
+    ///
+    /// # Safety
+    /// No other thread may write the same indices concurrently.
+    #[inline(always)]
+    pub(crate) unsafe fn put_run(&self, k: u32, f: usize, j: usize, v: &[f32]) {
+        let i = ((k - self.first) as usize * self.raw + f) * self.drones + j;
+        assert!(i + v.len() <= self.len, "block run in bounds");
+        // SAFETY: in bounds (checked above); exclusive per index by the caller's contract.
+        unsafe { core::ptr::copy_nonoverlapping(v.as_ptr(), self.ptr.add(i), v.len()) };
+    }
+
+    /// Writes value `f` of recorded drone `j` at sample `k` (global sample index).
+    ///
+    /// # Safety
+    /// No other thread may write the same `(k, f, j)` concurrently.
+    #[inline(always)]
+    pub(crate) unsafe fn put(&self, k: u32, f: usize, j: usize, v: f32) {
+        let i = ((k - self.first) as usize * self.raw + f) * self.drones + j;
+        assert!(i < self.len, "block index in bounds");
+        // SAFETY: in bounds (checked above); exclusive per index by the caller's contract.
+        unsafe { *self.ptr.add(i) = v };
+    }
 }
 
 /// One output column: name and unit.
@@ -446,21 +505,32 @@ impl DatasetWriter {
                 let schema = Arc::new(Schema::new(fields));
                 // Floats as byte-stream-split pages: zstd then finds the exponents' redundancy;
                 // dictionaries would be tried and dropped on every page of floats.
+                let compression = match r.compression {
+                    RecordCompression::Zstd => {
+                        Compression::ZSTD(ZstdLevel::try_new(1).expect("level 1"))
+                    }
+                    RecordCompression::Lz4 => Compression::LZ4_RAW,
+                    RecordCompression::None => Compression::UNCOMPRESSED,
+                };
                 let props = WriterProperties::builder()
-                    .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("level 1")))
+                    .set_compression(compression)
                     .set_dictionary_enabled(false)
                     .set_statistics_enabled(EnabledStatistics::Chunk)
                     .set_key_value_metadata(Some(vec![KeyValue::new(
                         "quadbatch".to_string(),
                         meta_text,
                     )]));
+                // Chunk statistics where readers filter (step, time, drone, status); on the
+                // float columns they cost ~20 % of the writer's time and serve little.
                 let props = cols
                     .iter()
                     .fold(props, |p, c| {
+                        let col = parquet::schema::types::ColumnPath::from(c.name.as_str());
                         p.set_column_encoding(
-                            c.name.as_str().into(),
+                            col.clone(),
                             parquet::basic::Encoding::BYTE_STREAM_SPLIT,
                         )
+                        .set_column_statistics_enabled(col, EnabledStatistics::None)
                     })
                     .build();
                 let props = Arc::new(props);
@@ -553,6 +623,13 @@ impl DatasetWriter {
                 _ => None,
             })
             .collect();
+        // Raw value index of each output column, when every group is a copy.
+        let sources: Option<Vec<usize>> = copies.as_ref().map(|c| {
+            c.iter()
+                .flat_map(|&(from, count)| from..from + count)
+                .collect()
+        });
+        let value = |k: usize, f: usize, j: usize| b.data[(k * raw + f) * n + j];
         (0..total.div_ceil(ROWS))
             .into_par_iter()
             .map(|p| {
@@ -560,33 +637,55 @@ impl DatasetWriter {
                 let len = ROWS.min(total - r0);
                 let mut values = vec![0f32; len * (nc + usize::from(row_major))];
                 let mut status = vec![0u8; len];
-                let mut row = [0f32; 64];
-                // Rows (k, j) of the piece, without a division per row.
-                let (mut k, mut j) = (r0 / n, r0 % n);
-                for t in 0..len {
-                    let r = &b.data[(j * s + k) * raw..(j * s + k + 1) * raw];
-                    status[t] = r[nd + RAW_STATUS] as u8;
-                    if let Some(copies) = &copies {
-                        let mut c = 0;
-                        for &(from, count) in copies {
-                            row[c..c + count].copy_from_slice(&r[from..from + count]);
-                            c += count;
-                        }
-                    } else {
-                        fill_row(self.model, &self.fields, r, &mut row[..nc]);
-                    }
-                    if row_major {
-                        let o = t * (nc + 1);
-                        values[o..o + nc].copy_from_slice(&row[..nc]);
-                        values[o + nc] = r[nd + RAW_STATUS];
-                    } else {
-                        for c in 0..nc {
-                            values[c * len + t] = row[c];
-                        }
-                    }
-                    j += 1;
-                    if j == n {
+                let (k0, j0) = (r0 / n, r0 % n);
+                // Rows (k, j) of the piece, in runs of one sample.
+                let runs = {
+                    let mut v = Vec::new();
+                    let (mut k, mut j, mut t) = (k0, j0, 0);
+                    while t < len {
+                        let m = (n - j).min(len - t);
+                        v.push((k, j, t, m));
+                        t += m;
                         (k, j) = (k + 1, 0);
+                    }
+                    v
+                };
+                for &(k, j, t, m) in &runs {
+                    let st = &b.data[(k * raw + nd + RAW_STATUS) * n + j..][..m];
+                    for (o, &v) in status[t..t + m].iter_mut().zip(st) {
+                        *o = v as u8;
+                    }
+                }
+                match (&sources, row_major) {
+                    (Some(src), false) => {
+                        for &(k, j, t, m) in &runs {
+                            for (c, &f) in src.iter().enumerate() {
+                                values[c * len + t..c * len + t + m]
+                                    .copy_from_slice(&b.data[(k * raw + f) * n + j..][..m]);
+                            }
+                        }
+                    }
+                    _ => {
+                        let mut rawrow = [0f32; 32];
+                        let mut row = [0f32; 64];
+                        for &(k, j, t, m) in &runs {
+                            for q in 0..m {
+                                for (f, v) in rawrow[..raw].iter_mut().enumerate() {
+                                    *v = value(k, f, j + q);
+                                }
+                                fill_row(self.model, &self.fields, &rawrow[..raw], &mut row[..nc]);
+                                let tt = t + q;
+                                if row_major {
+                                    let o = tt * (nc + 1);
+                                    values[o..o + nc].copy_from_slice(&row[..nc]);
+                                    values[o + nc] = rawrow[nd + RAW_STATUS];
+                                } else {
+                                    for c in 0..nc {
+                                        values[c * len + tt] = row[c];
+                                    }
+                                }
+                            }
+                        }
                     }
                 }
                 Piece {
@@ -687,7 +786,9 @@ impl DatasetWriter {
     }
 
     /// Finishes the file and renames it to its final name; returns its path and row count. A
-    /// writer that did not get every row keeps its temporary name and returns an error.
+    /// writer that did not get every row keeps its temporary name and returns an error. The
+    /// file is not synced: the rename protects against a killed run, and an fsync would tie
+    /// every run to the disk's speed (313 MB/s here against 4 GB/s into the page cache).
     pub fn finish(self) -> Result<(PathBuf, u64)> {
         let tmp = &self.tmp;
         let expected = self.drones.len() as u64 * self.samples as u64;
@@ -702,12 +803,10 @@ impl DatasetWriter {
             Kind::Parquet { writer, .. } => {
                 let mut inner = writer.into_inner().map_err(|e| parquet_io(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
-                inner.get_ref().sync_all().map_err(|e| Error::io(tmp, e))?;
             }
             Kind::Npz(z) => {
                 let mut inner = z.finish().map_err(|e| zip_err(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
-                inner.get_ref().sync_all().map_err(|e| Error::io(tmp, e))?;
             }
         }
         std::fs::rename(tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
@@ -715,5 +814,14 @@ impl DatasetWriter {
     }
 }
 
-/// The sink the engines hand their blocks to.
-pub type Sink<'a> = dyn FnMut(RawBlock) -> Result<()> + 'a;
+/// The sink the engines hand their blocks to; it may hand back a spent block's buffer for the
+/// next block, so that the engine does not fault in fresh pages for every block.
+pub type Sink<'a> = dyn FnMut(RawBlock) -> Result<Option<Vec<f32>>> + 'a;
+
+/// A buffer of `len` values for the next block: `spare` when the sink returned one (every value
+/// is overwritten by the engine).
+pub fn block_buffer(spare: Option<Vec<f32>>, len: usize) -> Vec<f32> {
+    let mut v = spare.unwrap_or_default();
+    v.resize(len, 0.0);
+    v
+}

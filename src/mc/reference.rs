@@ -458,7 +458,7 @@ pub fn run(
             requested: recorded.len() as u64,
             reason: format!(
                 "the reference engine holds the whole recording in memory ({} MiB > {} MiB); record with the cpu or gpu engine, fewer drones or a larger record.every",
-                recorded.len() * per_drone * 4 >> 20,
+                (recorded.len() * per_drone * 4) >> 20,
                 MAX_RECORDING_BYTES >> 20
             ),
         });
@@ -485,10 +485,21 @@ pub fn run(
             Ok(o)
         })
         .collect::<Result<_>>()?;
+    // Drone-major as simulated; the block is [sample][value][drone].
+    let n = recorded.len();
+    let mut block = vec![0f32; data.len()];
+    block
+        .par_chunks_mut(n.max(1))
+        .enumerate()
+        .for_each(|(kf, row)| {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = data[j * per_drone + kf];
+            }
+        });
     sink(super::record::RawBlock {
         first: 0,
         samples: r.samples,
-        data,
+        data: block,
     })?;
     Ok(out)
 }

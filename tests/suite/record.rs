@@ -13,7 +13,7 @@ use quadbatch::ModelKind;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::mc::record::{self, RawBlock};
 use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan};
-use quadbatch::scenario::{FieldGroup, Record, RecordFormat, Scenario};
+use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat, Scenario};
 use std::io::Read;
 use std::path::Path;
 
@@ -37,6 +37,7 @@ rotor_failure = { rotor = "random", time = { dist = "uniform", min = 0.2, max = 
         fraction,
         format,
         fields: FieldGroup::ALL.to_vec(),
+        compression: RecordCompression::Zstd,
     });
     s
 }
@@ -55,7 +56,7 @@ fn record_run(
     let mut blocks: Vec<RawBlock> = Vec::new();
     let mut sink = |b: RawBlock| {
         blocks.push(b);
-        Ok(())
+        Ok(None)
     };
     let out = mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, Some(&mut sink))
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
@@ -69,11 +70,13 @@ fn record_run(
         assert_eq!(b.first, next, "blocks arrive in sample order");
         let bs = b.samples as usize;
         assert_eq!(b.data.len(), drones * bs * raw, "block size");
+        // Blocks are [sample][value][drone]; `all` is [drone][sample][value].
         for j in 0..drones {
             for k in 0..bs {
-                let src = &b.data[(j * bs + k) * raw..(j * bs + k + 1) * raw];
-                let at = (j * samples + b.first as usize + k) * raw;
-                all[at..at + raw].copy_from_slice(src);
+                for f in 0..raw {
+                    all[(j * samples + b.first as usize + k) * raw + f] =
+                        b.data[(k * raw + f) * drones + j];
+                }
             }
         }
         next += b.samples;
@@ -124,10 +127,10 @@ fn check_samples_against_short_runs(
         for (j, &i) in ids.iter().enumerate() {
             let row = &rows[(j * samples + k as usize) * raw..(j * samples + k as usize + 1) * raw];
             let o = &end[i as usize];
-            for c in 0..nd {
+            for (c, (got, want)) in row[..nd].iter().zip(&o.state).enumerate() {
                 assert_eq!(
-                    row[c].to_bits(),
-                    (o.state[c] as f32).to_bits(),
+                    got.to_bits(),
+                    (*want as f32).to_bits(),
                     "{} model {model}: drone {i} sample {k} state[{c}]",
                     engine.name()
                 );
@@ -174,7 +177,7 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
     let mut blocks: Vec<RawBlock> = Vec::new();
     let mut sink = |b: RawBlock| {
         blocks.push(b);
-        Ok(())
+        Ok(None)
     };
     let chunked = mc::gpu::run_chunked(&ctx, &p, 0..70, Some(16), &|_| {}, Some(&mut sink))
         .expect("chunked run");
@@ -184,15 +187,16 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
     for b in &blocks {
         for j in 0..70 {
             for k in 0..b.samples as usize {
-                let got = &b.data[(j * b.samples as usize + k) * raw..][..raw];
-                let want = &rows[(j * samples + b.first as usize + k) * raw..][..raw];
-                assert!(
-                    got.iter()
-                        .zip(want)
-                        .all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "drone {j} sample {} in chunks of 16",
-                    b.first as usize + k
-                );
+                for f in 0..raw {
+                    let got = b.data[(k * raw + f) * 70 + j];
+                    let want = rows[(j * samples + b.first as usize + k) * raw + f];
+                    assert_eq!(
+                        got.to_bits(),
+                        want.to_bits(),
+                        "drone {j} sample {} value {f} in chunks of 16",
+                        b.first as usize + k
+                    );
+                }
             }
         }
     }
