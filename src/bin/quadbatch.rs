@@ -519,6 +519,18 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                     "rad/s"
                 }
             );
+            if let Some(r) = &plan.record {
+                println!(
+                    "  record: every {} steps ({} samples per drone), fraction {}, {} ({} drones of {}), groups {:?}",
+                    r.every,
+                    r.samples,
+                    r.fraction,
+                    r.format.name(),
+                    plan.recorded_in(0..plan.drones).len(),
+                    plan.drones,
+                    r.fields
+                );
+            }
             let d = plan.setup(0)?;
             println!("  drone 0 vehicle: {:?}", d.params);
             println!("  drone 0 initial state (model A layout): {:?}", d.initial);

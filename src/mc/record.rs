@@ -665,6 +665,20 @@ impl DatasetWriter {
                             }
                         }
                     }
+                    (Some(src), true) => {
+                        // A transpose: each value's run is read contiguously and spread over
+                        // the piece's rows, which stay in cache.
+                        let w = nc + 1;
+                        for &(k, j, t, m) in &runs {
+                            // The status is the last value of a row.
+                            for (c, &f) in src.iter().chain([nd + RAW_STATUS].iter()).enumerate() {
+                                let from = &b.data[(k * raw + f) * n + j..][..m];
+                                for (q, &v) in from.iter().enumerate() {
+                                    values[(t + q) * w + c] = v;
+                                }
+                            }
+                        }
+                    }
                     _ => {
                         let mut rawrow = [0f32; 32];
                         let mut row = [0f32; 64];
