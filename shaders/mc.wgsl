@@ -105,7 +105,7 @@ const REC_WIDTH: u32 = N_STATE + 12u;
 // commands, speeds and setpoint held over the step, and the status.
 fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, status: u32) {
     let j = faults[8u * u.stride + i];
-    if (j == REC_NONE) {
+    if (j == REC_NONE || u.rec_slot == REC_NONE) {
         return;
     }
     let rc = u.rec_count;

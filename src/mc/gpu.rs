@@ -510,6 +510,8 @@ struct Engine<'a> {
     ctx: &'a GpuContext,
     pipeline: wgpu::ComputePipeline,
     bgl: wgpu::BindGroupLayout,
+    /// Most drone-steps per dispatch.
+    dispatch_steps: u64,
 }
 
 /// Row of an unrecorded drone in the `faults` record column, and `rec_slot` of a dispatch that
@@ -615,7 +617,12 @@ impl<'a> Engine<'a> {
             return Err(Error::Gpu(format!("Monte Carlo pipeline: {e}")));
         }
         ctx.take_errors()?;
-        Ok(Engine { ctx, pipeline, bgl })
+        Ok(Engine {
+            ctx,
+            pipeline,
+            bgl,
+            dispatch_steps: DRONE_STEPS_PER_DISPATCH,
+        })
     }
 
     /// Uploads a chunk; `rec_index[i]` is drone `i`'s row in the recording, `rec_slots` the
@@ -753,13 +760,13 @@ impl<'a> Engine<'a> {
     }
 
     /// Steps per dispatch for a chunk of `n` drones.
-    fn block(plan: &Plan, n: usize) -> u32 {
-        (DRONE_STEPS_PER_DISPATCH / n.max(1) as u64).clamp(1, plan.steps.max(1) as u64) as u32
+    fn block(&self, plan: &Plan, n: usize) -> u32 {
+        (self.dispatch_steps / n.max(1) as u64).clamp(1, plan.steps.max(1) as u64) as u32
     }
 
     /// Runs chunk `c` from step 0 to the end, without recording.
     fn run_chunk(&self, plan: &Plan, c: &mut Chunk, progress: &dyn Fn(f64)) -> Result<()> {
-        let block = Self::block(plan, c.setups.len());
+        let block = self.block(plan, c.setups.len());
         let mut s = 0u32;
         let mut last = None;
         while s < plan.steps {
@@ -853,7 +860,24 @@ pub fn run_chunked(
     progress: &(dyn Fn(u64) + Sync),
     sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    let engine = Engine::new(ctx, plan, sink.is_some())?;
+    run_split(ctx, plan, range, max_chunk, None, progress, sink)
+}
+
+/// [`run_chunked`] with at most `dispatch_steps` drone-steps per dispatch (default 2^26), so
+/// that a sample's steps span several dispatches.
+pub fn run_split(
+    ctx: &GpuContext,
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    max_chunk: Option<usize>,
+    dispatch_steps: Option<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+    sink: Option<&mut super::record::Sink>,
+) -> Result<Vec<DroneOutcome>> {
+    let mut engine = Engine::new(ctx, plan, sink.is_some())?;
+    if let Some(d) = dispatch_steps {
+        engine.dispatch_steps = d.max(1);
+    }
     let mut cap = chunk_capacity(ctx, plan.model) as u64;
     if sink.is_some() {
         // A chunk's recording buffer holds at least one sample of all its drones.
@@ -999,7 +1023,7 @@ fn run_recorded(
         let mut rxs = Vec::with_capacity(chunks.len());
         let mut idx = None;
         for c in chunks.iter_mut() {
-            let block = Engine::block(plan, c.setups.len());
+            let block = engine.block(plan, c.setups.len());
             for slot in 0..samples {
                 let s0 = r.step_of(first + slot);
                 let s1 = if first + slot + 1 >= r.samples {

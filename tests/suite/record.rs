@@ -179,9 +179,22 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
         blocks.push(b);
         Ok(None)
     };
-    let chunked = mc::gpu::run_chunked(&ctx, &p, 0..70, Some(16), &|_| {}, Some(&mut sink))
-        .expect("chunked run");
-    assert_eq!(whole, chunked, "outcomes in chunks of 16");
+    // Chunks of 16 drones, 48 drone-steps per dispatch: 3 steps of a chunk per dispatch, so
+    // each 10-step sample spans 4 dispatches and only the first may write its row.
+    let chunked = mc::gpu::run_split(
+        &ctx,
+        &p,
+        0..70,
+        Some(16),
+        Some(48),
+        &|_| {},
+        Some(&mut sink),
+    )
+    .expect("chunked run");
+    assert_eq!(
+        whole, chunked,
+        "outcomes in chunks of 16, 3 steps per dispatch"
+    );
     let raw = record::raw_width(p.model);
     let samples = p.record.as_ref().expect("plan").samples as usize;
     for b in &blocks {
@@ -193,7 +206,7 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
                     assert_eq!(
                         got.to_bits(),
                         want.to_bits(),
-                        "drone {j} sample {} value {f} in chunks of 16",
+                        "drone {j} sample {} value {f} in chunks of 16, split dispatches",
                         b.first as usize + k
                     );
                 }
