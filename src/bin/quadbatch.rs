@@ -526,7 +526,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                     r.samples,
                     r.fraction,
                     r.format.name(),
-                    plan.recorded_in(0..plan.drones).len(),
+                    plan.recorded_count(0..plan.drones),
                     plan.drones,
                     r.fields
                 );

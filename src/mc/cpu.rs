@@ -618,7 +618,8 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                 // Every lane is frozen: the remaining samples repeat the frozen rows.
                 if let Some(out) = rec {
                     let mut k = s.div_ceil(every);
-                    while k * every < until {
+                    // In u64: one past the last sample may lie beyond u32 steps.
+                    while (k as u64) * (every as u64) < until as u64 {
                         self.record(out, k);
                         k += 1;
                     }

@@ -710,13 +710,13 @@ pub fn run_to_dir(
                 drones.len(),
             );
             let writer = record::DatasetWriter::create(out, plan, drones, &meta)?;
-            // Two blocks in flight: one being written while the engine fills the next; spent
-            // buffers go back to the engine.
+            // Up to three blocks alive: one being written, one waiting in the channel, one being
+            // filled; spent buffers go back to the engine.
             let (tx, rx) = std::sync::mpsc::sync_channel::<record::RawBlock>(1);
             let (back_tx, back_rx) = std::sync::mpsc::channel::<Vec<f32>>();
             let handle = std::thread::Builder::new()
                 .name("quadbatch-writer".into())
-                .spawn(move || -> Result<(std::path::PathBuf, u64)> {
+                .spawn(move || -> Result<record::Finished> {
                     let mut w = writer;
                     for block in rx {
                         w.write(&block)?;
@@ -725,22 +725,25 @@ pub fn run_to_dir(
                     w.finish()
                 })
                 .map_err(|e| Error::io(out, e))?;
+            let stopped = std::cell::Cell::new(false);
             let mut sink = |b: record::RawBlock| -> Result<Option<Vec<f32>>> {
                 // A closed channel means the writer failed; its error comes from join below.
                 tx.send(b).map_err(|_| {
+                    stopped.set(true);
                     Error::invalid("record", "writer", "the dataset writer stopped")
                 })?;
                 Ok(back_rx.try_recv().ok())
             };
             let sim = simulate(plan, range.clone(), engine, gpu, progress, Some(&mut sink));
             drop(tx);
-            // The writer renames its file only once it has every row, so a failed simulation
-            // leaves nothing under the final name.
             let written = handle
                 .join()
                 .map_err(|_| Error::invalid("record", "writer", "the dataset writer panicked"))?;
+            // The writer's own error (disk full, permissions) when it is why the run stopped;
+            // otherwise the engine's.
             match (sim, written) {
                 (Ok(o), Ok(w)) => (o, Some(w)),
+                (Err(_), Err(w)) if stopped.get() => return Err(w),
                 (Err(e), _) | (Ok(_), Err(e)) => return Err(e),
             }
         }
@@ -755,6 +758,8 @@ pub fn run_to_dir(
         &outcomes,
     )?;
     output::write_atomic(&out.join(output::SUMMARY), summary.to_json().as_bytes())?;
+    // Only a run whose every file is complete gets a dataset under the final name.
+    let dataset = dataset.map(|d| d.publish()).transpose()?;
     let info = serde_json::json!({
         "quadbatch_version": env!("CARGO_PKG_VERSION"),
         "engine": engine.name(),

@@ -59,15 +59,16 @@ pub fn prepare_dir(dir: &Path, overwrite: bool) -> Result<()> {
         for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
             let path = entry.map_err(|e| Error::io(dir, e))?.path();
             let name = path.file_name().unwrap_or_default().to_string_lossy();
-            let ours = [
+            let files = [
                 SUMMARY,
                 OUTCOMES,
                 RUN,
                 super::record::PARQUET,
                 super::record::NPZ,
-            ]
-            .contains(&name.as_ref())
-                || name.ends_with(".partial");
+            ];
+            let ours = files.iter().any(|f| {
+                name == *f || name.strip_suffix(".partial").is_some_and(|stem| stem == *f)
+            });
             if ours {
                 std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
             } else if name == "plots" && path.is_dir() {

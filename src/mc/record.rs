@@ -43,9 +43,9 @@ pub const fn raw_width(model: ModelKind) -> usize {
     model.state_dim() + RAW_EXTRA
 }
 
-/// Bytes of raw rows per block the engines hand over; a block holds at least one sample of
-/// every recorded drone.
-const BLOCK_BYTES: usize = 32 << 20;
+/// Bytes of raw values per block the engines hand over by default; a block holds at least one
+/// sample of every recorded drone.
+pub const BLOCK_BYTES: usize = 32 << 20;
 
 /// Stream of the counter RNG that picks the recorded drones.
 const STREAM_RECORD: u32 = 106;
@@ -68,6 +68,9 @@ pub struct RecordPlan {
     pub fields: Vec<FieldGroup>,
     /// Parquet compression.
     pub compression: RecordCompression,
+    /// Bytes of raw values per block ([`BLOCK_BYTES`]); smaller blocks, less memory, more
+    /// dispatches and row groups.
+    pub block_bytes: usize,
     /// Samples per drone: `ceil(steps / every)`.
     pub samples: u32,
 }
@@ -87,6 +90,7 @@ impl RecordPlan {
             format: r.format,
             fields,
             compression: r.compression,
+            block_bytes: BLOCK_BYTES,
             samples: steps.div_ceil(r.every),
         })
     }
@@ -108,6 +112,17 @@ impl Plan {
         }
     }
 
+    /// Number of recorded drones in `range`.
+    pub fn recorded_count(&self, range: core::ops::Range<u64>) -> u64 {
+        if self.record.is_none() {
+            return 0;
+        }
+        range
+            .into_par_iter()
+            .filter(|&i| self.is_recorded(i))
+            .count() as u64
+    }
+
     /// Recorded drones of `range`, in index order.
     pub fn recorded_in(&self, range: core::ops::Range<u64>) -> Vec<u64> {
         if self.record.is_none() {
@@ -124,7 +139,7 @@ impl Plan {
 pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
     let Some(r) = &plan.record else { return 0 };
     let row = raw_width(plan.model) * 4;
-    let per = BLOCK_BYTES / (row * drones.max(1));
+    let per = r.block_bytes / (row * drones.max(1));
     (per.max(1) as u32).min(r.samples.max(1))
 }
 
@@ -799,11 +814,12 @@ impl DatasetWriter {
         Ok(())
     }
 
-    /// Finishes the file and renames it to its final name; returns its path and row count. A
-    /// writer that did not get every row keeps its temporary name and returns an error. The
-    /// file is not synced: the rename protects against a killed run, and an fsync would tie
-    /// every run to the disk's speed (313 MB/s here against 4 GB/s into the page cache).
-    pub fn finish(self) -> Result<(PathBuf, u64)> {
+    /// Completes the file under its temporary name; [`Finished::publish`] gives it its final
+    /// name once the rest of the run has succeeded. A writer that did not get every row returns
+    /// an error. The file is not synced: the rename protects against a killed run, and an fsync
+    /// would tie every run to the disk's speed (313 MB/s here against 4 GB/s into the page
+    /// cache).
+    pub fn finish(self) -> Result<Finished> {
         let tmp = &self.tmp;
         let expected = self.drones.len() as u64 * self.samples as u64;
         if self.rows != expected {
@@ -823,7 +839,31 @@ impl DatasetWriter {
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
             }
         }
-        std::fs::rename(tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        Ok(Finished {
+            tmp: self.tmp,
+            path: self.path,
+            rows: self.rows,
+        })
+    }
+}
+
+/// A complete dataset still under its temporary name.
+#[derive(Debug)]
+pub struct Finished {
+    tmp: PathBuf,
+    path: PathBuf,
+    rows: u64,
+}
+
+impl Finished {
+    /// Rows written (drones x samples).
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Renames the file to its final name; returns that path and the row count.
+    pub fn publish(self) -> Result<(PathBuf, u64)> {
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
         Ok((self.path, self.rows))
     }
 }

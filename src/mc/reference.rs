@@ -453,12 +453,18 @@ pub fn run(
         .expect("sink only with a recording plan");
     let recorded = plan.recorded_in(range.clone());
     let per_drone = r.samples as usize * super::record::raw_width(plan.model);
-    if recorded.len() * per_drone * 4 > MAX_RECORDING_BYTES {
+    // The drone-major rows and the block they are transposed into.
+    let bytes = recorded
+        .len()
+        .checked_mul(per_drone)
+        .and_then(|v| v.checked_mul(8))
+        .unwrap_or(usize::MAX);
+    if bytes > MAX_RECORDING_BYTES {
         return Err(Error::BatchTooLarge {
             requested: recorded.len() as u64,
             reason: format!(
-                "the reference engine holds the whole recording in memory ({} MiB > {} MiB); record with the cpu or gpu engine, fewer drones or a larger record.every",
-                (recorded.len() * per_drone * 4) >> 20,
+                "the reference engine holds the whole recording in memory twice ({} MiB > {} MiB); record with the cpu or gpu engine, fewer drones or a larger record.every",
+                bytes >> 20,
                 MAX_RECORDING_BYTES >> 20
             ),
         });

@@ -46,6 +46,13 @@ fn plan(s: &Scenario, drones: u64) -> Plan {
     Plan::new(s, Some(drones), None).unwrap_or_else(|e| panic!("plan: {e}"))
 }
 
+/// `plan` with blocks of at most `bytes` of raw values, so that a run spans many blocks.
+fn plan_blocks(s: &Scenario, drones: u64, bytes: usize) -> Plan {
+    let mut p = plan(s, drones);
+    p.record.as_mut().expect("recording plan").block_bytes = bytes;
+    p
+}
+
 /// Outcomes and the recorded raw rows, assembled `[drone][sample][raw]`.
 fn record_run(
     p: &Plan,
@@ -54,9 +61,11 @@ fn record_run(
 ) -> (Vec<DroneOutcome>, Vec<f32>) {
     let _guard = (engine == EngineKind::Gpu).then(lock);
     let mut blocks: Vec<RawBlock> = Vec::new();
+    // Every block gets a recycled buffer full of NaN: a value the engine fails to write shows.
     let mut sink = |b: RawBlock| {
+        let spare = vec![f32::NAN; b.data.len()];
         blocks.push(b);
-        Ok(None)
+        Ok(Some(spare))
     };
     let out = mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, Some(&mut sink))
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
@@ -97,9 +106,11 @@ fn check_samples_against_short_runs(
     engine: EngineKind,
     ctx: Option<&GpuContext>,
 ) {
-    let every = 40;
+    // 1200 steps: 18 samples, the last 10 steps short; blocks of 4 samples (the last of 2).
+    let every = 70;
     let s = study(model, every, 0.6, RecordFormat::Parquet);
-    let p = plan(&s, 48);
+    let raw = record::raw_width(model);
+    let p = plan_blocks(&s, 48, 4 * 48 * raw * 4);
     let (outcomes, rows) = record_run(&p, engine, ctx);
     assert_eq!(
         outcomes,
@@ -114,9 +125,29 @@ fn check_samples_against_short_runs(
     assert!(failed > 0, "the study has events (got none of 48)");
     let ids = p.recorded_in(0..p.drones);
     let r = p.record.as_ref().expect("recording plan");
-    let raw = record::raw_width(model);
+    assert_eq!(r.samples, 18, "ceil(1200 / 70) samples");
     let nd = model.state_dim();
     let samples = r.samples as usize;
+    // Sample 0 is the initial state; the motors start at the first command, so the speed
+    // equals it.
+    for (j, &i) in ids.iter().enumerate() {
+        let row = &rows[j * samples * raw..(j * samples + 1) * raw];
+        let x0 = p.setup(i).expect("setup").initial_state(model);
+        for (c, (got, want)) in row[..nd].iter().zip(&x0).enumerate() {
+            assert_eq!(
+                got.to_bits(),
+                (*want as f32).to_bits(),
+                "drone {i} sample 0 state[{c}]"
+            );
+        }
+        for m in 0..4 {
+            assert_eq!(
+                row[nd + record::RAW_CMD + m].to_bits(),
+                row[nd + record::RAW_ACT + m].to_bits(),
+                "drone {i} sample 0: speed {m} = command"
+            );
+        }
+    }
     for k in [1u32, 7, 15, r.samples - 1] {
         let mut short = s.clone();
         short.sim.duration = (k * every) as f64 * s.sim.dt;
@@ -170,8 +201,16 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
         println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
         return;
     };
-    let s = study(ModelKind::Q, 10, 1.0, RecordFormat::Parquet);
-    let p = plan(&s, 70);
+    let s = study(ModelKind::Q, 10, 0.3, RecordFormat::Parquet);
+    let raw = record::raw_width(ModelKind::Q);
+    let p = plan_blocks(&s, 70, 5 * 70 * raw * 4);
+    let ids = p.recorded_in(0..70);
+    assert!(
+        (0..70u64)
+            .step_by(4)
+            .any(|c| !ids.iter().any(|&i| i / 4 == c / 4)),
+        "some chunk of 4 has no recorded drone"
+    );
     let (whole, rows) = record_run(&p, EngineKind::Gpu, Some(&ctx));
     let _g = lock();
     let mut blocks: Vec<RawBlock> = Vec::new();
@@ -179,34 +218,27 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
         blocks.push(b);
         Ok(None)
     };
-    // Chunks of 16 drones, 48 drone-steps per dispatch: 3 steps of a chunk per dispatch, so
+    // Chunks of 4 drones, 12 drone-steps per dispatch: 3 steps of a chunk per dispatch, so
     // each 10-step sample spans 4 dispatches and only the first may write its row.
-    let chunked = mc::gpu::run_split(
-        &ctx,
-        &p,
-        0..70,
-        Some(16),
-        Some(48),
-        &|_| {},
-        Some(&mut sink),
-    )
-    .expect("chunked run");
+    let chunked = mc::gpu::run_split(&ctx, &p, 0..70, Some(4), Some(12), &|_| {}, Some(&mut sink))
+        .expect("chunked run");
     assert_eq!(
         whole, chunked,
-        "outcomes in chunks of 16, 3 steps per dispatch"
+        "outcomes in chunks of 4, 3 steps per dispatch"
     );
-    let raw = record::raw_width(p.model);
     let samples = p.record.as_ref().expect("plan").samples as usize;
+    let n = ids.len();
+    assert!(blocks.len() > 1, "several blocks");
     for b in &blocks {
-        for j in 0..70 {
+        for j in 0..n {
             for k in 0..b.samples as usize {
                 for f in 0..raw {
-                    let got = b.data[(k * raw + f) * 70 + j];
+                    let got = b.data[(k * raw + f) * n + j];
                     let want = rows[(j * samples + b.first as usize + k) * raw + f];
                     assert_eq!(
                         got.to_bits(),
                         want.to_bits(),
-                        "drone {j} sample {} value {f} in chunks of 16, split dispatches",
+                        "drone {j} sample {} value {f} in chunks of 4, split dispatches",
                         b.first as usize + k
                     );
                 }
@@ -428,7 +460,13 @@ fn npy_header(bytes: &[u8]) -> (String, usize) {
 
 #[test]
 fn npz_has_the_documented_header_shape_and_values() {
-    let s = study(ModelKind::A, 30, 0.4, RecordFormat::Npy);
+    // Copy-only groups: the NPZ transpose and the Parquet column copies.
+    let mut s = study(ModelKind::A, 30, 0.4, RecordFormat::Npy);
+    s.record.as_mut().expect("record").fields = vec![
+        FieldGroup::State,
+        FieldGroup::MotorCommands,
+        FieldGroup::Setpoint,
+    ];
     let p = plan(&s, 60);
     let dir = TempDir::new("record-npz");
     mc::run_to_dir(&p, 0..60, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
@@ -511,6 +549,46 @@ fn npz_has_the_documented_header_shape_and_values() {
         }
     }
     assert_eq!(row, samples * ids.len(), "rows");
+}
+
+#[test]
+fn recorded_speeds_follow_the_motor_lag_of_their_step() {
+    // Every step recorded: each row's speed is the previous row's moved by the lag towards
+    // this row's command, in the twin's f32 arithmetic (the study has no stuck motor).
+    let s = study(ModelKind::Q, 1, 0.2, RecordFormat::Parquet);
+    let mut s = s;
+    s.sim.duration = 0.3;
+    let p = plan(&s, 32);
+    let (_, rows) = record_run(&p, EngineKind::Cpu, None);
+    let raw = record::raw_width(p.model);
+    let nd = p.model.state_dim();
+    let samples = p.record.as_ref().expect("plan").samples as usize;
+    let alpha = p.motor_alpha as f32;
+    let ids = p.recorded_in(0..32);
+    assert!(!ids.is_empty(), "some drone recorded");
+    let mut checked = 0;
+    for (j, &i) in ids.iter().enumerate() {
+        for k in 1..samples {
+            let prev = &rows[(j * samples + k - 1) * raw..][..raw];
+            let row = &rows[(j * samples + k) * raw..][..raw];
+            if row[nd + record::RAW_STATUS] != 0.0 {
+                break;
+            }
+            for m in 0..4 {
+                let (w0, cmd) = (
+                    prev[nd + record::RAW_ACT + m],
+                    row[nd + record::RAW_CMD + m],
+                );
+                assert_eq!(
+                    row[nd + record::RAW_ACT + m].to_bits(),
+                    (w0 + alpha * (cmd - w0)).to_bits(),
+                    "drone {i} step {k} motor {m}"
+                );
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked > 100, "rows checked: {checked}");
 }
 
 #[test]
