@@ -541,8 +541,9 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
         })
     }
 
-    /// Writes sample `k` of the recorded lanes into `out`.
-    fn record(&self, out: &super::record::BlockOut, k: u32) {
+    /// Writes sample `k` of the recorded lanes into `out`: twin of the reference's
+    /// `record_row`, for every lane.
+    fn record_row(&self, out: &super::record::BlockOut, k: u32) {
         let m = self.rec_lanes.len();
         if m == 0 {
             return;
@@ -620,7 +621,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     let mut k = s.div_ceil(every);
                     // In u64: one past the last sample may lie beyond u32 steps.
                     while (k as u64) * (every as u64) < until as u64 {
-                        self.record(out, k);
+                        self.record_row(out, k);
                         k += 1;
                     }
                 }
@@ -717,7 +718,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             if until_rec == 0 {
                 until_rec = every;
                 if let Some(out) = rec {
-                    self.record(out, s / every);
+                    self.record_row(out, s / every);
                 }
             }
             until_rec -= 1;
@@ -901,11 +902,7 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
     let mut spare = None;
     while first < r.samples {
         let samples = per_block.min(r.samples - first);
-        let until = if first + samples >= r.samples {
-            plan.steps
-        } else {
-            (first + samples) * r.every
-        };
+        let until = r.step_of(first + samples);
         let mut data = super::record::block_buffer(spare.take(), recorded * samples as usize * raw);
         {
             let out = super::record::BlockOut::new(&mut data, recorded, raw, first);

@@ -1025,12 +1025,7 @@ fn run_recorded(
         for c in chunks.iter_mut() {
             let block = engine.block(plan, c.setups.len());
             for slot in 0..samples {
-                let s0 = r.step_of(first + slot);
-                let s1 = if first + slot + 1 >= r.samples {
-                    plan.steps
-                } else {
-                    r.step_of(first + slot + 1)
-                };
+                let (s0, s1) = (r.step_of(first + slot), r.step_of(first + slot + 1));
                 let mut s = s0;
                 while s < s1 {
                     let e = s.saturating_add(block).min(s1);
@@ -1056,11 +1051,7 @@ fn run_recorded(
         if let Some(p) = pending.take() {
             drain(p, &chunks)?;
         }
-        let until = if first + samples >= r.samples {
-            plan.steps
-        } else {
-            r.step_of(first + samples)
-        };
+        let until = r.step_of(first + samples);
         progress((n as f64 * until as f64 / plan.steps.max(1) as f64) as u64);
         pending = Some((first, samples, k, rxs, idx));
         first += samples;

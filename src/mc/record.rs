@@ -73,6 +73,8 @@ pub struct RecordPlan {
     pub block_bytes: usize,
     /// Samples per drone: `ceil(steps / every)`.
     pub samples: u32,
+    /// Physics steps of the run.
+    pub steps: u32,
 }
 
 impl RecordPlan {
@@ -92,12 +94,18 @@ impl RecordPlan {
             compression: r.compression,
             block_bytes: BLOCK_BYTES,
             samples: steps.div_ceil(r.every),
+            steps,
         })
     }
 
-    /// Physics step of sample `k`.
+    /// Physics step of sample `k`; `samples` (one past the last) maps to the run's end, so
+    /// that sample `k` covers steps `step_of(k)..step_of(k + 1)`.
     pub fn step_of(&self, k: u32) -> u32 {
-        k * self.every
+        if k >= self.samples {
+            self.steps
+        } else {
+            k * self.every
+        }
     }
 }
 

@@ -2,6 +2,7 @@
 //! The steps are those of the module documentation of [`crate::mc`]; [`super::cpu`] and
 //! `shaders/mc.wgsl` are its f32 twins.
 
+use super::record::BlockOut;
 use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
 use crate::control::ControlVehicle;
 use crate::control::reference::{ControlState, mix, mix_x, pid_wrench};
@@ -228,9 +229,16 @@ pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
     }
 }
 
-/// Writes one raw row ([`super::record`]) into `out`.
-fn raw_row<const N: usize>(
-    out: &mut [f32],
+/// Writes drone `j`'s raw values of sample `k` ([`super::record`]) into `out`: twin of
+/// `LaneGroup::record_row` and `record_row` in mc.wgsl.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "one row's parts, as the kernel takes them"
+)]
+fn record_row<const N: usize>(
+    out: &BlockOut,
+    k: u32,
+    j: usize,
     x: &SVector<f64, N>,
     w_cmd: &Vector4<f64>,
     w_act: &Vector4<f64>,
@@ -238,27 +246,32 @@ fn raw_row<const N: usize>(
     status: McStatus,
 ) {
     use super::record::{RAW_ACT, RAW_CMD, RAW_SETPOINT, RAW_STATUS};
-    for (o, v) in out.iter_mut().zip(x.iter()) {
-        *o = *v as f32;
+    // SAFETY: recorded drone `j` is simulated by this call alone.
+    unsafe {
+        for (c, v) in x.iter().enumerate() {
+            out.put(k, c, j, *v as f32);
+        }
+        for r in 0..4 {
+            out.put(k, N + RAW_CMD + r, j, w_cmd[r] as f32);
+            out.put(k, N + RAW_ACT + r, j, w_act[r] as f32);
+        }
+        for c in 0..3 {
+            out.put(k, N + RAW_SETPOINT + c, j, p_ref[c] as f32);
+        }
+        out.put(k, N + RAW_STATUS, j, status as u32 as f32);
     }
-    for r in 0..4 {
-        out[N + RAW_CMD + r] = w_cmd[r] as f32;
-        out[N + RAW_ACT + r] = w_act[r] as f32;
-    }
-    for k in 0..3 {
-        out[N + RAW_SETPOINT + k] = p_ref[k] as f32;
-    }
-    out[N + RAW_STATUS] = status as u32 as f32;
 }
 
-/// Simulates one drone; with `rec`, writes its raw rows `[sample][raw]` of every sample.
+/// Simulates one drone; with `rec = (block, j)`, writes every sample as recorded drone `j`.
 fn drone<const N: usize, M: McModel<N>>(
     plan: &Plan,
     d: &DroneSetup,
-    mut rec: Option<&mut [f32]>,
+    rec: Option<(&BlockOut, usize)>,
 ) -> DroneOutcome {
-    let every = plan.record.as_ref().map_or(0, |r| r.every);
-    let raw = N + super::record::RAW_EXTRA;
+    let (every, samples) = plan
+        .record
+        .as_ref()
+        .map_or((0, 0), |r| (r.every, r.samples));
     let mut x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
     let mut ctrl = ControlState::default();
     let mut gust = Vector3::zeros();
@@ -333,18 +346,10 @@ fn drone<const N: usize, M: McModel<N>>(
                 w_act[r] += plan.motor_alpha * (w_cmd[r] - w_act[r]);
             }
         }
-        if let Some(out) = rec.as_deref_mut()
+        if let Some((out, j)) = rec
             && s.is_multiple_of(every)
         {
-            let k = (s / every) as usize;
-            raw_row(
-                &mut out[k * raw..(k + 1) * raw],
-                &x,
-                &w_cmd,
-                &w_act,
-                &p_ref,
-                status,
-            );
+            record_row(out, s / every, j, &x, &w_cmd, &w_act, &p_ref, status);
         }
         let env = Env {
             kt: Vector4::from(kt),
@@ -394,17 +399,10 @@ fn drone<const N: usize, M: McModel<N>>(
             break;
         }
     }
-    if let Some(out) = rec {
+    if let Some((out, j)) = rec {
         // After an event the drone keeps its state, commands and setpoint.
-        for k in event_step.div_ceil(every.max(1)) as usize..out.len() / raw {
-            raw_row(
-                &mut out[k * raw..(k + 1) * raw],
-                &x,
-                &w_cmd,
-                &w_act,
-                &p_ref,
-                status,
-            );
+        for k in event_step.div_ceil(every)..samples {
+            record_row(out, k, j, &x, &w_cmd, &w_act, &p_ref, status);
         }
     }
     DroneOutcome {
@@ -423,8 +421,8 @@ pub fn simulate_drone(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
     simulate_recorded(plan, d, None)
 }
 
-/// Simulates one drone, writing its raw rows `[sample][raw]` into `rec` when given.
-fn simulate_recorded(plan: &Plan, d: &DroneSetup, rec: Option<&mut [f32]>) -> DroneOutcome {
+/// Simulates one drone, recording it as drone `j` of `block` when given.
+fn simulate_recorded(plan: &Plan, d: &DroneSetup, rec: Option<(&BlockOut, usize)>) -> DroneOutcome {
     match plan.model {
         ModelKind::Q => drone::<13, McQ>(plan, d, rec),
         ModelKind::B => drone::<12, McB>(plan, d, rec),
@@ -432,99 +430,61 @@ fn simulate_recorded(plan: &Plan, d: &DroneSetup, rec: Option<&mut [f32]>) -> Dr
     }
 }
 
-/// Most bytes of raw rows the reference engine holds: it simulates each drone to the end, so
+/// Most bytes of raw values the reference engine holds: it simulates each drone to the end, so
 /// the whole recording sits in memory before it is handed over as one block.
 const MAX_RECORDING_BYTES: usize = 1 << 30;
 
-/// Simulates drones `range` (global indices), in parallel, in index order; recorded drones'
-/// rows go to `sink` as one block.
+/// Simulates drones `range` (global indices), in parallel, in index order; with `sink`, the
+/// recorded drones' rows go to it as one block of every sample.
 pub fn run(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
     sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    let Some(sink) = sink else {
-        return run_plain(plan, range, progress);
+    let recorded = if sink.is_some() {
+        plan.recorded_in(range.clone())
+    } else {
+        Vec::new()
     };
-    let r = plan
-        .record
-        .as_ref()
-        .expect("sink only with a recording plan");
-    let recorded = plan.recorded_in(range.clone());
-    let per_drone = r.samples as usize * super::record::raw_width(plan.model);
-    // The drone-major rows and the block they are transposed into.
-    let bytes = recorded
-        .len()
-        .checked_mul(per_drone)
-        .and_then(|v| v.checked_mul(8))
-        .unwrap_or(usize::MAX);
+    let (raw, samples) = (
+        super::record::raw_width(plan.model),
+        plan.record.as_ref().map_or(0, |r| r.samples),
+    );
+    let bytes = recorded.len().saturating_mul(samples as usize * raw * 4);
     if bytes > MAX_RECORDING_BYTES {
         return Err(Error::BatchTooLarge {
             requested: recorded.len() as u64,
             reason: format!(
-                "the reference engine holds the whole recording in memory twice ({} MiB > {} MiB); record with the cpu or gpu engine, fewer drones or a larger record.every",
+                "the reference engine holds the whole recording in memory ({} MiB > {} MiB); record with the cpu or gpu engine, fewer drones or a larger record.every",
                 bytes >> 20,
                 MAX_RECORDING_BYTES >> 20
             ),
         });
     }
-    let mut data = vec![0f32; recorded.len() * per_drone];
-    let mut slots: Vec<Option<&mut [f32]>> = (range.end - range.start)
-        .try_into()
-        .map(|n: usize| (0..n).map(|_| None).collect())
-        .unwrap_or_default();
-    for (&i, chunk) in recorded.iter().zip(data.chunks_mut(per_drone.max(1))) {
-        slots[(i - range.start) as usize] = Some(chunk);
+    let mut data = vec![0f32; bytes / 4];
+    let done = AtomicU64::new(0);
+    let out = {
+        let block = BlockOut::new(&mut data, recorded.len(), raw, 0);
+        range
+            .into_par_iter()
+            .map(|i| {
+                let rec = recorded.binary_search(&i).ok().map(|j| (&block, j));
+                let o = simulate_recorded(plan, &plan.setup(i)?, rec);
+                let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+                if n.is_multiple_of(256) {
+                    progress(n);
+                }
+                Ok(o)
+            })
+            .collect::<Result<Vec<_>>>()?
+    };
+    if let Some(sink) = sink {
+        sink(super::record::RawBlock {
+            first: 0,
+            samples,
+            data,
+        })?;
     }
-    let done = AtomicU64::new(0);
-    let out: Vec<DroneOutcome> = slots
-        .into_par_iter()
-        .enumerate()
-        .map(|(k, slot)| {
-            let i = range.start + k as u64;
-            let o = simulate_recorded(plan, &plan.setup(i)?, slot);
-            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if n.is_multiple_of(256) {
-                progress(n);
-            }
-            Ok(o)
-        })
-        .collect::<Result<_>>()?;
-    // Drone-major as simulated; the block is [sample][value][drone].
-    let n = recorded.len();
-    let mut block = vec![0f32; data.len()];
-    block
-        .par_chunks_mut(n.max(1))
-        .enumerate()
-        .for_each(|(kf, row)| {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = data[j * per_drone + kf];
-            }
-        });
-    sink(super::record::RawBlock {
-        first: 0,
-        samples: r.samples,
-        data: block,
-    })?;
     Ok(out)
-}
-
-fn run_plain(
-    plan: &Plan,
-    range: core::ops::Range<u64>,
-    progress: &(dyn Fn(u64) + Sync),
-) -> Result<Vec<DroneOutcome>> {
-    let done = AtomicU64::new(0);
-    range
-        .into_par_iter()
-        .map(|i| {
-            let o = simulate_drone(plan, &plan.setup(i)?);
-            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if n.is_multiple_of(256) {
-                progress(n);
-            }
-            Ok(o)
-        })
-        .collect()
 }

@@ -345,18 +345,24 @@ fn a_killed_recording_run_leaves_no_final_named_file() {
     ] {
         assert!(!out.join(name).exists(), "{name} exists after the kill");
     }
+    let hover = |extra: &[&str]| {
+        let mut args = vec![
+            "run",
+            "--drones",
+            "16",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--out",
+            out.to_str().expect("utf-8 path"),
+        ];
+        args.extend_from_slice(extra);
+        let scenario = scenario_path("hover_f450.toml");
+        args.insert(1, &scenario);
+        quadbatch(&args)
+    };
     // The folder is not empty (the partial file): refused without --overwrite ...
-    let o = quadbatch(&[
-        "run",
-        &scenario_path("hover_f450.toml"),
-        "--drones",
-        "16",
-        "--backend",
-        "cpu",
-        "--quiet",
-        "--out",
-        out.to_str().expect("utf-8 path"),
-    ]);
+    let o = hover(&[]);
     assert!(!o.status.success(), "refused without --overwrite");
     assert!(
         text(&o.stderr).contains("--overwrite"),
@@ -364,18 +370,7 @@ fn a_killed_recording_run_leaves_no_final_named_file() {
         text(&o.stderr)
     );
     // ... and cleaned up with it.
-    let o = quadbatch(&[
-        "run",
-        &scenario_path("hover_f450.toml"),
-        "--drones",
-        "16",
-        "--backend",
-        "cpu",
-        "--quiet",
-        "--overwrite",
-        "--out",
-        out.to_str().expect("utf-8 path"),
-    ]);
+    let o = hover(&["--overwrite"]);
     assert!(o.status.success(), "rerun: {}", text(&o.stderr));
     assert!(!partial.exists(), "the stale partial file is gone");
     assert!(out.join("summary.json").exists(), "a complete run's files");

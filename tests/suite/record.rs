@@ -269,12 +269,16 @@ fn read_parquet(path: &Path) -> (Vec<RecordBatch>, serde_json::Value) {
     )
 }
 
-fn f32_col<'a>(b: &'a RecordBatch, name: &str) -> &'a Float32Array {
+fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> &'a T {
     b.column_by_name(name)
         .unwrap_or_else(|| panic!("column {name}"))
         .as_any()
         .downcast_ref()
-        .unwrap_or_else(|| panic!("{name} is Float32"))
+        .unwrap_or_else(|| panic!("column {name} has another type"))
+}
+
+fn f32_col<'a>(b: &'a RecordBatch, name: &str) -> &'a Float32Array {
+    col(b, name)
 }
 
 #[test]
@@ -325,30 +329,10 @@ fn parquet_reads_back_equal_to_the_engine_rows() {
     let eps = f32::EPSILON;
     let mut row = 0usize;
     for b in &batches {
-        let step: &UInt32Array = b
-            .column_by_name("step")
-            .expect("step")
-            .as_any()
-            .downcast_ref()
-            .expect("u32");
-        let time: &Float64Array = b
-            .column_by_name("time_s")
-            .expect("time")
-            .as_any()
-            .downcast_ref()
-            .expect("f64");
-        let drone: &UInt32Array = b
-            .column_by_name("drone")
-            .expect("drone")
-            .as_any()
-            .downcast_ref()
-            .expect("u32");
-        let status: &UInt8Array = b
-            .column_by_name("status")
-            .expect("status")
-            .as_any()
-            .downcast_ref()
-            .expect("u8");
+        let step: &UInt32Array = col(b, "step");
+        let time: &Float64Array = col(b, "time_s");
+        let drone: &UInt32Array = col(b, "drone");
+        let status: &UInt8Array = col(b, "status");
         let state: Vec<&Float32Array> = p
             .model
             .state_names()
@@ -525,12 +509,7 @@ fn npz_has_the_documented_header_shape_and_values() {
     let width = cols.len() + 1;
     let mut row = 0usize;
     for b in &batches {
-        let status: &UInt8Array = b
-            .column_by_name("status")
-            .expect("status")
-            .as_any()
-            .downcast_ref()
-            .expect("u8");
+        let status: &UInt8Array = col(b, "status");
         for i in 0..b.num_rows() {
             for (c, col) in cols.iter().enumerate() {
                 assert_eq!(
