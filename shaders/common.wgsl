@@ -25,11 +25,6 @@ const STATUS_ACTIVE: u32 = 0u;
 const STATUS_NON_FINITE: u32 = 1u;
 const STATUS_PITCH_GUARD: u32 = 2u;
 
-// WGSL has no isnan/isinf, and compilers may assume finite floats: test the exponent bits.
-fn is_finite(v: f32) -> bool {
-    return (bitcast<u32>(v) & 0x7f800000u) != 0x7f800000u;
-}
-
 // Twin of `lane::sin_cos`: WGSL's sin/cos are only guaranteed to 2^-11 absolute, so every kernel
 // uses this Cody-Waite reduction and the same minimax polynomials as the CPU backend.
 fn sin_cos(x: f32) -> vec2<f32> {
@@ -38,13 +33,19 @@ fn sin_cos(x: f32) -> vec2<f32> {
     let z = r * r;
     let s = r + r * z * (SIN_C1 + z * (SIN_C2 + z * SIN_C3));
     let c = 1.0 - 0.5 * z + z * z * (COS_C1 + z * (COS_C2 + z * COS_C3));
-    let k = j - 4.0 * floor(j * 0.25);
-    let odd = (k - 2.0 * floor(k * 0.5)) == 1.0;
-    let sin_neg = k >= 2.0;
-    let cos_neg = (k == 1.0) || (k == 2.0);
+    // Quadrant j mod 4 from the low bits of j as an integer, signs by flipping the sign bit:
+    // (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s). Exact, like the twin's `Lane::quadrant`;
+    // integer ops instead of floor/compare chains (lavapipe model A RK4: +6 %).
+    let q = u32(i32(j));
+    let odd = (q & 1u) != 0u;
     let sin_abs = select(s, c, odd);
     let cos_abs = select(c, s, odd);
-    return vec2<f32>(select(sin_abs, -sin_abs, sin_neg), select(cos_abs, -cos_abs, cos_neg));
+    let sin_sign = (q & 2u) << 30u;
+    let cos_sign = ((q + 1u) & 2u) << 30u;
+    return vec2<f32>(
+        bitcast<f32>(bitcast<u32>(sin_abs) ^ sin_sign),
+        bitcast<f32>(bitcast<u32>(cos_abs) ^ cos_sign),
+    );
 }
 
 fn load3(col: u32, i: u32) -> vec3<f32> {

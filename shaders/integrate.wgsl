@@ -56,13 +56,18 @@ fn integrate(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
     return rk4_step(x, w, p, dt);
 }
 
+// WGSL has no isnan/isinf, and compilers may assume finite floats: test the bits. Finite iff
+// every |bits| is below the all-ones exponent: one unsigned max per component and a
+// single compare, instead of a compare and a conjunction per component (lavapipe model A RK4:
+// +3 %). Exact: the same answer as the twin's per-component `finite`.
 fn all_finite(x: State) -> bool {
-    return all_finite3(x.b0) && all_finite3(x.b1) && all_finite3(x.b2.xyz) && is_finite(x.b2.w)
-        && all_finite3(x.b3);
+    let m = max(max(max3(x.b0), max3(x.b1)), max(max3(x.b2.xyz), max3(x.b3)));
+    return max(m, bitcast<u32>(x.b2.w) & 0x7fffffffu) < 0x7f800000u;
 }
 
-fn all_finite3(v: vec3<f32>) -> bool {
-    return is_finite(v.x) && is_finite(v.y) && is_finite(v.z);
+fn max3(v: vec3<f32>) -> u32 {
+    let b = bitcast<vec3<u32>>(v) & vec3<u32>(0x7fffffffu);
+    return max(max(b.x, b.y), b.z);
 }
 
 // 2D dispatch: one dimension stops at 65535 workgroups.

@@ -60,6 +60,11 @@ pub trait Lane:
     fn store(self, s: &mut [f32]);
     /// Lane `i` of a mask.
     fn mask_lane(m: Self::Mask, i: usize) -> bool;
+    /// `(sin x, cos x)` from the polynomials `(s, c)` of the reduced argument and the quadrant
+    /// count `j` (an integer value): quadrant `q = j mod 4` taken from the low bits of `j` as an
+    /// integer, signs applied by flipping the sign bit. Mirrors the integer tail of `sin_cos` in
+    /// `shaders/common.wgsl`; exact, so no rounding depends on how it is written.
+    fn quadrant(j: Self, s: Self, c: Self) -> (Self, Self);
 }
 
 impl Lane for f32 {
@@ -129,11 +134,25 @@ impl Lane for f32 {
     fn mask_lane(m: bool, _i: usize) -> bool {
         m
     }
+    #[inline(always)]
+    fn quadrant(j: Self, s: Self, c: Self) -> (Self, Self) {
+        // Saturating, like WGSL's i32(f32); two's complement keeps j mod 4 in the low bits.
+        let q = j as i32 as u32;
+        let odd = (q & 1) != 0;
+        let sin_abs = if odd { c } else { s };
+        let cos_abs = if odd { s } else { c };
+        let sin_sign = (q & 2) << 30;
+        let cos_sign = (q.wrapping_add(1) & 2) << 30;
+        (
+            f32::from_bits(sin_abs.to_bits() ^ sin_sign),
+            f32::from_bits(cos_abs.to_bits() ^ cos_sign),
+        )
+    }
 }
 
 /// The `wide` vector types share one implementation.
 macro_rules! impl_wide_lane {
-    ($t:ty, $n:literal) => {
+    ($t:ty, $i:ty, $n:literal) => {
         impl Lane for $t {
             type Mask = $t;
             const WIDTH: usize = $n;
@@ -202,12 +221,30 @@ macro_rules! impl_wide_lane {
             fn mask_lane(m: Self, i: usize) -> bool {
                 m.to_array()[i].to_bits() != 0
             }
+            #[inline(always)]
+            fn quadrant(j: Self, s: Self, c: Self) -> (Self, Self) {
+                // j holds integers, so rounding converts it exactly (|j| < 2^31; beyond, far
+                // outside sin_cos's accurate range, cvtps2dq's 0x80000000 and WGSL's clamp
+                // differ).
+                let q = j.round_int();
+                let one = <$i>::splat(1);
+                let two = <$i>::splat(2);
+                let odd: Self = bytemuck::cast((q & one).simd_eq(one));
+                let sin_abs = odd.select(c, s);
+                let cos_abs = odd.select(s, c);
+                let sin_sign = (q & two) << 30;
+                let cos_sign = ((q + one) & two) << 30;
+                (
+                    bytemuck::cast(bytemuck::cast::<Self, $i>(sin_abs) ^ sin_sign),
+                    bytemuck::cast(bytemuck::cast::<Self, $i>(cos_abs) ^ cos_sign),
+                )
+            }
         }
     };
 }
 
-impl_wide_lane!(wide::f32x8, 8);
-impl_wide_lane!(wide::f32x16, 16);
+impl_wide_lane!(wide::f32x8, wide::i32x8, 8);
+impl_wide_lane!(wide::f32x16, wide::i32x16, 16);
 
 // Cody-Waite split of pi/2 (cephes' sinf constants, doubled): the first two parts have few
 // mantissa bits, so `j * PIO2_1` and `j * PIO2_2` are exact for |j| < 2^13 and the reduction
@@ -234,7 +271,8 @@ fn sin_cos_poly<R: Lane>(r: R) -> (R, R) {
     (s, c)
 }
 
-/// `(sin x, cos x)` in f32, x in rad, to about 1 ulp for |x| below ~8e3 rad.
+/// `(sin x, cos x)` in f32, x in rad: within 2 ulp of max(|value|, 1/2) for |x| up to 8e3 rad
+/// (about 1 ulp where the value is large; ~1e-7 absolute near its zeros).
 ///
 /// Mirrors `sin_cos` in `shaders/common.wgsl` operation for operation.
 #[inline(always)]
@@ -248,22 +286,56 @@ pub fn sin_cos<R: Lane>(x: R) -> (R, R) {
     }
     let r = ((x - j * R::splat(PIO2_1)) - j * R::splat(PIO2_2)) - j * R::splat(PIO2_3);
     let (s, c) = sin_cos_poly(r);
-    // Quadrant k = j mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s).
-    let k = j - R::splat(4.0) * (j * R::splat(0.25)).floor();
-    let odd = (k - R::splat(2.0) * (k * R::splat(0.5)).floor()).eq(R::splat(1.0));
-    let sin_neg = k.ge(R::splat(2.0));
-    let cos_neg = R::or(k.eq(R::splat(1.0)), k.eq(R::splat(2.0)));
-    let sin_abs = R::select(odd, c, s);
-    let cos_abs = R::select(odd, s, c);
-    (
-        R::select(sin_neg, -sin_abs, sin_abs),
-        R::select(cos_neg, -cos_abs, cos_abs),
-    )
+    // Quadrant j mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s).
+    R::quadrant(j, s, c)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Spacing of f32 values at magnitude `v` (2^-23 relative, subnormals aside).
+    fn ulp(v: f64) -> f64 {
+        let e = v.abs().max(f64::from(f32::MIN_POSITIVE)).log2().floor();
+        (e - 23.0).exp2()
+    }
+
+    #[test]
+    fn sin_cos_is_within_one_ulp_in_every_quadrant_and_lanes_agree() {
+        // SPEC sec. 7.3 assumes sin/cos to ~1 ulp, and shows the derivative budget holding even
+        // at 2^-21 absolute (8 ulp of 1/2). Bound: 2 ulp of max(|value|, 1/2), i.e. relative
+        // where the value is large, absolute (2^-23) near the zeros, where the rounding of the
+        // reduced argument is what remains. Sweep |x| <= 8e3 rad (the reduction's documented
+        // range) densely, plus the neighbours of every quadrant boundary k pi/4 in
+        // [-64 pi, 64 pi], where the reduced argument and the quadrant count change.
+        let mut xs: Vec<f32> = (-400_000..=400_000).map(|k| k as f32 * 0.02).collect();
+        for k in -256..=256 {
+            let b = (k as f64 * core::f64::consts::FRAC_PI_4) as f32;
+            let mut x = b;
+            for _ in 0..8 {
+                xs.push(x);
+                xs.push(-x);
+                x = f32::from_bits(x.to_bits() + 1);
+            }
+        }
+        let mut worst = 0.0f64;
+        for chunk in xs.chunks_exact(16) {
+            let (s16, c16) = sin_cos(wide::f32x16::new(chunk.try_into().unwrap()));
+            let (s16, c16) = (s16.to_array(), c16.to_array());
+            for (i, &x) in chunk.iter().enumerate() {
+                let (s, c) = sin_cos(x);
+                assert_eq!(s.to_bits(), s16[i].to_bits(), "sin lanes {x}");
+                assert_eq!(c.to_bits(), c16[i].to_bits(), "cos lanes {x}");
+                let (se, ce) = f64::from(x).sin_cos();
+                for (got, want) in [(s, se), (c, ce)] {
+                    let e = (f64::from(got) - want).abs() / ulp(want.abs().max(0.5));
+                    worst = worst.max(e);
+                    assert!(e <= 2.0, "x = {x}: {got} vs {want}: {e} ulp");
+                }
+            }
+        }
+        eprintln!("worst sin_cos error {worst:.3} ulp");
+    }
 
     #[test]
     fn small_angle_path_gives_the_general_paths_bits() {

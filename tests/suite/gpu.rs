@@ -211,3 +211,41 @@ fn oversized_batch_is_a_typed_error_before_allocation() {
         "1e6 drones fit in chunks"
     );
 }
+
+#[test]
+fn sin_cos_in_every_quadrant_matches_the_cpu_twin_bit_for_bit() {
+    let _g = lock();
+    let Some(mut gpu) = gpu_or_skip() else { return };
+    // Model A's derivative evaluates sin_cos of all three Euler angles. Angles spread over
+    // +-40 rad put every quadrant count, positive and negative, through the kernel's integer
+    // quadrant logic and the CPU twin's; no FMA on either side, so the bits must agree.
+    let p = ParamsA::f450();
+    let w = p.hover_speed();
+    let n = 4099;
+    let mut hover = [0.0; 12];
+    hover[2] = -10.0;
+    let mut b =
+        Batch::<f64>::uniform(ModelKind::A, n, &p.to_array(), &hover, &[w; 4]).expect("batch");
+    for i in 0..n {
+        let t = i as f64 / (n - 1) as f64;
+        let mut x = hover;
+        x[6] = -40.0 + 80.0 * t;
+        x[7] = 40.0 - 80.0 * ((t * 7.0) % 1.0);
+        x[8] = -40.0 + 80.0 * ((t * 13.0) % 1.0);
+        x[9..12].copy_from_slice(&[0.3, -0.2, 0.1]);
+        b.set_state(i, &x).expect("state");
+    }
+    let b32 = b.convert::<f32>().expect("f32");
+    let g = Backend::derivatives(&mut gpu, &b32).expect("gpu derivatives");
+    let c = Backend::derivatives(&mut CpuBackend::new(), &b32).expect("cpu derivatives");
+    assert_eq!(g.len(), c.len());
+    for (k, (a, e)) in g.iter().zip(&c).enumerate() {
+        assert_eq!(
+            a.to_bits(),
+            e.to_bits(),
+            "drone {}, component {}: gpu {a} cpu {e}",
+            k / 12,
+            k % 12
+        );
+    }
+}
