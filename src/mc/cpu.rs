@@ -417,6 +417,8 @@ struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
     rec_lanes: Vec<usize>,
     /// Recorded drones before this group's first (its rows' offset in a block).
     rec_base: usize,
+    /// Which of commands, speeds and setpoint the writer reads (`RecordPlan::reads_extras`).
+    rec_extras: [bool; 3],
     x: [Wide; N],
     p: M::P<Wide>,
     ctrl: ControlState<Wide>,
@@ -486,6 +488,10 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             live,
             rec_lanes,
             rec_base: 0,
+            rec_extras: plan
+                .record
+                .as_ref()
+                .map_or([false; 3], |r| r.reads_extras()),
             x,
             p: M::load(&pcols),
             ctrl: ControlState::<Wide>::default(),
@@ -564,7 +570,9 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     out.put_run(k, c, j0, x);
                 }
                 for (c, v) in extra.iter().enumerate() {
-                    out.put_run(k, N + c, j0, &lanes(*v));
+                    if self.rec_extras[super::record::extra_group(c)] {
+                        out.put_run(k, N + c, j0, &lanes(*v));
+                    }
                 }
                 out.put_run(k, N + super::record::RAW_STATUS, j0, &[0.0; W]);
             }
@@ -581,7 +589,9 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     out.put(k, c, j, x[l]);
                 }
                 for (c, &v) in extra.iter().enumerate() {
-                    out.put(k, N + c, j, v);
+                    if self.rec_extras[super::record::extra_group(c)] {
+                        out.put(k, N + c, j, v);
+                    }
                 }
                 out.put(
                     k,

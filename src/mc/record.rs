@@ -107,6 +107,19 @@ impl RecordPlan {
             k * self.every
         }
     }
+
+    /// Whether the writer reads the raw values `RAW_CMD..`, `RAW_ACT..` and `RAW_SETPOINT..`
+    /// (motor commands, speeds, setpoint) of a block; the state and the status it always
+    /// reads. An engine may leave the others unwritten: in a lean recording, fewer writes per
+    /// row is most of what recording costs the simulation.
+    pub fn reads_extras(&self) -> [bool; 3] {
+        [
+            FieldGroup::MotorCommands,
+            FieldGroup::MotorSpeeds,
+            FieldGroup::Setpoint,
+        ]
+        .map(|g| self.fields.contains(&g))
+    }
 }
 
 impl Plan {
@@ -143,6 +156,15 @@ impl Plan {
     }
 }
 
+/// Which of [`RecordPlan::reads_extras`] raw value `RAW_CMD + c` (`c` < 11) belongs to.
+pub(crate) fn extra_group(c: usize) -> usize {
+    match c {
+        RAW_CMD..RAW_ACT => 0,
+        RAW_ACT..RAW_SETPOINT => 1,
+        _ => 2,
+    }
+}
+
 /// Samples per block for `drones` recorded drones of `model`.
 pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
     let Some(r) = &plan.record else { return 0 };
@@ -154,7 +176,8 @@ pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
 /// Raw values of samples `first..first + samples` of every recorded drone, laid out
 /// `[sample][raw value][drone]`: value `f` of recorded drone `j` in the block's sample `k` at
 /// `(k * raw_width + f) * drones + j` (f32, the model state in its own layout). Each value is a
-/// column slice per sample, as the kernel writes them and as Parquet stores them.
+/// column slice per sample, as the kernel writes them and as Parquet stores them. Values the
+/// plan's fields do not read ([`RecordPlan::reads_extras`]) may hold anything.
 #[derive(Clone, Debug, Default)]
 pub struct RawBlock {
     /// First sample.
@@ -415,6 +438,9 @@ enum Kind {
     Npz(Box<zip::ZipWriter<BufWriter<File>>>),
 }
 
+/// Rows per conversion piece: a piece of NPY rows (at most 64 f32 each) stays in L2.
+const PIECE_ROWS: usize = 4096;
+
 /// Converted rows of one piece of a block.
 struct Piece {
     len: usize,
@@ -511,8 +537,12 @@ impl DatasetWriter {
         };
         let path = dir.join(name);
         let tmp = tmp_name(&path);
-        let file =
-            BufWriter::with_capacity(4 << 20, File::create(&tmp).map_err(|e| Error::io(&tmp, e))?);
+        // Gathers the small writes (headers, Parquet page headers); pages and NPY pieces are
+        // larger and pass straight through to the file.
+        let file = BufWriter::with_capacity(
+            64 << 10,
+            File::create(&tmp).map_err(|e| Error::io(&tmp, e))?,
+        );
         let meta_text = serde_json::to_string(meta).expect("json");
         let kind = match r.format {
             RecordFormat::Parquet => {
@@ -535,9 +565,23 @@ impl DatasetWriter {
                     RecordCompression::Lz4 => Compression::LZ4_RAW,
                     RecordCompression::None => Compression::UNCOMPRESSED,
                 };
+                // Index columns: step, drone and status as delta-packed integers (constant or
+                // counting runs pack to a few bits a row, cheaper to encode than a dictionary's
+                // hashing), time like the floats.
+                let index = |p: parquet::file::properties::WriterPropertiesBuilder, name: &str| {
+                    let col = parquet::schema::types::ColumnPath::from(name);
+                    let enc = match name {
+                        "time_s" => parquet::basic::Encoding::BYTE_STREAM_SPLIT,
+                        _ => parquet::basic::Encoding::DELTA_BINARY_PACKED,
+                    };
+                    p.set_column_encoding(col, enc)
+                };
                 let props = WriterProperties::builder()
                     .set_compression(compression)
-                    .set_dictionary_enabled(false)
+                    .set_dictionary_enabled(false);
+                let props = ["step", "time_s", "drone", "status"]
+                    .into_iter()
+                    .fold(props, index)
                     .set_statistics_enabled(EnabledStatistics::Chunk)
                     .set_key_value_metadata(Some(vec![KeyValue::new(
                         "quadbatch".to_string(),
@@ -624,19 +668,11 @@ impl DatasetWriter {
         })
     }
 
-    /// Converts block `b` in parallel, in pieces of rows in (sample, drone) order: each
-    /// piece column by column (Parquet) or row by row with the status last (NPY).
-    fn convert(&self, b: &RawBlock, row_major: bool) -> Vec<Piece> {
-        const ROWS: usize = 4096;
+    /// Raw value index of each output column when every requested group is a slice of the
+    /// raw row (copied, not derived through the NED view).
+    fn copy_sources(&self) -> Option<Vec<usize>> {
         let nd = self.model.state_dim();
-        let raw = raw_width(self.model);
-        let n = self.drones.len();
-        let s = b.samples as usize;
-        let nc = self.ncols;
-        let total = s * n;
-        // Groups that are slices of the raw row are copied; the others need the NED view.
-        let copies: Option<Vec<(usize, usize)>> = self
-            .fields
+        self.fields
             .iter()
             .map(|g| match g {
                 FieldGroup::State => Some((0, nd)),
@@ -645,93 +681,120 @@ impl DatasetWriter {
                 FieldGroup::Setpoint => Some((nd + RAW_SETPOINT, 3)),
                 _ => None,
             })
-            .collect();
-        // Raw value index of each output column, when every group is a copy.
-        let sources: Option<Vec<usize>> = copies.as_ref().map(|c| {
-            c.iter()
-                .flat_map(|&(from, count)| from..from + count)
-                .collect()
-        });
-        let value = |k: usize, f: usize, j: usize| b.data[(k * raw + f) * n + j];
-        (0..total.div_ceil(ROWS))
-            .into_par_iter()
-            .map(|p| {
-                let r0 = p * ROWS;
-                let len = ROWS.min(total - r0);
-                let mut values = vec![0f32; len * (nc + usize::from(row_major))];
-                let mut status = vec![0u8; len];
-                let (k0, j0) = (r0 / n, r0 % n);
-                // Rows (k, j) of the piece, in runs of one sample.
-                let runs = {
-                    let mut v = Vec::new();
-                    let (mut k, mut j, mut t) = (k0, j0, 0);
-                    while t < len {
-                        let m = (n - j).min(len - t);
-                        v.push((k, j, t, m));
-                        t += m;
-                        (k, j) = (k + 1, 0);
-                    }
-                    v
-                };
-                for &(k, j, t, m) in &runs {
-                    let st = &b.data[(k * raw + nd + RAW_STATUS) * n + j..][..m];
-                    for (o, &v) in status[t..t + m].iter_mut().zip(st) {
-                        *o = v as u8;
-                    }
-                }
-                match (&sources, row_major) {
-                    (Some(src), false) => {
-                        for &(k, j, t, m) in &runs {
-                            for (c, &f) in src.iter().enumerate() {
-                                values[c * len + t..c * len + t + m]
-                                    .copy_from_slice(&b.data[(k * raw + f) * n + j..][..m]);
-                            }
-                        }
-                    }
-                    (Some(src), true) => {
-                        // A transpose: each value's run is read contiguously and spread over
-                        // the piece's rows, which stay in cache.
-                        let w = nc + 1;
-                        for &(k, j, t, m) in &runs {
-                            // The status is the last value of a row.
-                            for (c, &f) in src.iter().chain([nd + RAW_STATUS].iter()).enumerate() {
-                                let from = &b.data[(k * raw + f) * n + j..][..m];
-                                for (q, &v) in from.iter().enumerate() {
-                                    values[(t + q) * w + c] = v;
-                                }
-                            }
-                        }
-                    }
-                    _ => {
-                        let mut rawrow = [0f32; 32];
-                        let mut row = [0f32; 64];
-                        for &(k, j, t, m) in &runs {
-                            for q in 0..m {
-                                for (f, v) in rawrow[..raw].iter_mut().enumerate() {
-                                    *v = value(k, f, j + q);
-                                }
-                                fill_row(self.model, &self.fields, &rawrow[..raw], &mut row[..nc]);
-                                let tt = t + q;
-                                if row_major {
-                                    let o = tt * (nc + 1);
-                                    values[o..o + nc].copy_from_slice(&row[..nc]);
-                                    values[o + nc] = rawrow[nd + RAW_STATUS];
-                                } else {
-                                    for c in 0..nc {
-                                        values[c * len + tt] = row[c];
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
-                Piece {
-                    len,
-                    values,
-                    status,
-                }
+            .collect::<Option<Vec<_>>>()
+            .map(|c| {
+                c.iter()
+                    .flat_map(|&(from, count)| from..from + count)
+                    .collect()
             })
+    }
+
+    /// Converts block `b` in parallel, in pieces of [`PIECE_ROWS`] rows in (sample, drone)
+    /// order: each piece column by column (Parquet) or row by row with the status last (NPY).
+    fn convert(&self, b: &RawBlock, row_major: bool) -> Vec<Piece> {
+        let sources = self.copy_sources();
+        let total = b.samples as usize * self.drones.len();
+        (0..total.div_ceil(PIECE_ROWS))
+            .into_par_iter()
+            .map(|p| self.piece(b, p, row_major, sources.as_deref(), Vec::new()))
             .collect()
+    }
+
+    /// Piece `p` of block `b` (see [`Self::convert`]), its values in `reuse`'s allocation.
+    fn piece(
+        &self,
+        b: &RawBlock,
+        p: usize,
+        row_major: bool,
+        sources: Option<&[usize]>,
+        reuse: Vec<f32>,
+    ) -> Piece {
+        let nd = self.model.state_dim();
+        let raw = raw_width(self.model);
+        let n = self.drones.len();
+        let nc = self.ncols;
+        let total = b.samples as usize * n;
+        let value = |k: usize, f: usize, j: usize| b.data[(k * raw + f) * n + j];
+        let r0 = p * PIECE_ROWS;
+        let len = PIECE_ROWS.min(total - r0);
+        // Every value of the piece is written below: a reused buffer needs no zeroing.
+        let mut values = reuse;
+        let need = len * (nc + usize::from(row_major));
+        values.truncate(need);
+        values.resize(need, 0.0);
+        let mut status = vec![0u8; len];
+        let (k0, j0) = (r0 / n, r0 % n);
+        // Rows (k, j) of the piece, in runs of one sample.
+        let runs = {
+            let mut v = Vec::new();
+            let (mut k, mut j, mut t) = (k0, j0, 0);
+            while t < len {
+                let m = (n - j).min(len - t);
+                v.push((k, j, t, m));
+                t += m;
+                (k, j) = (k + 1, 0);
+            }
+            v
+        };
+        if !row_major {
+            for &(k, j, t, m) in &runs {
+                let st = &b.data[(k * raw + nd + RAW_STATUS) * n + j..][..m];
+                for (o, &v) in status[t..t + m].iter_mut().zip(st) {
+                    *o = v as u8;
+                }
+            }
+        }
+        match (sources, row_major) {
+            (Some(src), false) => {
+                for &(k, j, t, m) in &runs {
+                    for (c, &f) in src.iter().enumerate() {
+                        values[c * len + t..c * len + t + m]
+                            .copy_from_slice(&b.data[(k * raw + f) * n + j..][..m]);
+                    }
+                }
+            }
+            (Some(src), true) => {
+                // A transpose: each value's run is read contiguously and spread over the
+                // piece's rows, which stay in cache.
+                let w = nc + 1;
+                for &(k, j, t, m) in &runs {
+                    // The status is the last value of a row.
+                    for (c, &f) in src.iter().chain([nd + RAW_STATUS].iter()).enumerate() {
+                        let from = &b.data[(k * raw + f) * n + j..][..m];
+                        for (q, &v) in from.iter().enumerate() {
+                            values[(t + q) * w + c] = v;
+                        }
+                    }
+                }
+            }
+            _ => {
+                let mut rawrow = [0f32; 32];
+                let mut row = [0f32; 64];
+                for &(k, j, t, m) in &runs {
+                    for q in 0..m {
+                        for (f, v) in rawrow[..raw].iter_mut().enumerate() {
+                            *v = value(k, f, j + q);
+                        }
+                        fill_row(self.model, &self.fields, &rawrow[..raw], &mut row[..nc]);
+                        let tt = t + q;
+                        if row_major {
+                            let o = tt * (nc + 1);
+                            values[o..o + nc].copy_from_slice(&row[..nc]);
+                            values[o + nc] = rawrow[nd + RAW_STATUS];
+                        } else {
+                            for c in 0..nc {
+                                values[c * len + tt] = row[c];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Piece {
+            len,
+            values,
+            status,
+        }
     }
 
     /// Converts and writes one block: one Parquet row group, its columns encoded in parallel,
@@ -749,7 +812,32 @@ impl DatasetWriter {
         }
         let nc = self.ncols;
         let total = s * n;
-        let pieces = self.convert(b, matches!(self.kind, Kind::Npz(_)));
+        if let (Kind::Npz(_), Some(src)) = (&self.kind, self.copy_sources()) {
+            // Copy-only fields: a transpose is cheaper than the memory traffic of converting
+            // the block in parallel first. Each piece is written while it is still in cache,
+            // through one buffer, straight past the BufWriter (pieces exceed its capacity).
+            let mut buf = Vec::new();
+            for p in 0..total.div_ceil(PIECE_ROWS) {
+                let piece = self.piece(b, p, true, Some(&src), buf);
+                let Kind::Npz(z) = &mut self.kind else {
+                    unreachable!("checked above")
+                };
+                z.write_all(bytemuck::cast_slice(&piece.values))
+                    .map_err(|e| Error::io(&self.tmp, e))?;
+                buf = piece.values;
+            }
+            self.rows += total as u64;
+            return Ok(());
+        }
+        // Copy-only fields become Parquet columns by slice copies straight from the block
+        // (one pass over the data); derived fields go through the converted pieces.
+        let sources = self.copy_sources();
+        let pieces = match (&self.kind, &sources) {
+            (Kind::Parquet { .. }, Some(_)) => Vec::new(),
+            _ => self.convert(b, matches!(self.kind, Kind::Npz(_))),
+        };
+        let nd = self.model.state_dim();
+        let block_run = |k: usize, f: usize| &b.data[(k * raw + f) * n..][..n];
         match &mut self.kind {
             Kind::Parquet {
                 writer,
@@ -757,36 +845,57 @@ impl DatasetWriter {
                 factory,
                 groups,
             } => {
-                let steps: Vec<u32> = (0..s)
-                    .flat_map(|k| std::iter::repeat_n((b.first + k as u32) * self.every, n))
-                    .collect();
-                let time: Vec<f64> = steps.iter().map(|&st| st as f64 * self.dt).collect();
-                // Plans hold at most 2^32 - 1 drones.
-                let drone: Vec<u32> = (0..s)
-                    .flat_map(|_| self.drones.iter().map(|&d| d as u32))
-                    .collect();
-                let status: Vec<u8> = pieces
-                    .iter()
-                    .flat_map(|p| p.status.iter().copied())
-                    .collect();
-                let mut arrays: Vec<ArrayRef> = vec![
-                    Arc::new(UInt32Array::from(steps)),
-                    Arc::new(Float64Array::from(time)),
-                    Arc::new(UInt32Array::from(drone)),
-                    Arc::new(UInt8Array::from(status)),
-                ];
-                arrays.extend(
-                    (0..nc)
-                        .into_par_iter()
-                        .map(|c| {
-                            let mut v = Vec::with_capacity(total);
-                            for p in &pieces {
-                                v.extend_from_slice(&p.values[c * p.len..(c + 1) * p.len]);
+                // Every column of the row group built in parallel: the four index columns,
+                // then the values.
+                let (every, dt, drones, first) = (self.every, self.dt, &self.drones, b.first);
+                let step_of = |k: usize| (first + k as u32) * every;
+                let arrays: Vec<ArrayRef> = (0..4 + nc)
+                    .into_par_iter()
+                    .map(|c| -> ArrayRef {
+                        match c {
+                            0 => {
+                                let mut v = Vec::with_capacity(total);
+                                (0..s).for_each(|k| v.resize(v.len() + n, step_of(k)));
+                                Arc::new(UInt32Array::from(v))
                             }
-                            Arc::new(Float32Array::from(v)) as ArrayRef
-                        })
-                        .collect::<Vec<_>>(),
-                );
+                            1 => {
+                                let mut v = Vec::with_capacity(total);
+                                (0..s).for_each(|k| v.resize(v.len() + n, step_of(k) as f64 * dt));
+                                Arc::new(Float64Array::from(v))
+                            }
+                            2 => {
+                                // Plans hold at most 2^32 - 1 drones.
+                                let mut v = Vec::with_capacity(total);
+                                (0..s).for_each(|_| v.extend(drones.iter().map(|&d| d as u32)));
+                                Arc::new(UInt32Array::from(v))
+                            }
+                            3 => {
+                                let mut v = Vec::with_capacity(total);
+                                match sources {
+                                    Some(_) => (0..s).for_each(|k| {
+                                        v.extend(
+                                            block_run(k, nd + RAW_STATUS).iter().map(|&x| x as u8),
+                                        )
+                                    }),
+                                    None => pieces.iter().for_each(|p| v.extend(&p.status)),
+                                }
+                                Arc::new(UInt8Array::from(v))
+                            }
+                            _ => {
+                                let c = c - 4;
+                                let mut v = Vec::with_capacity(total);
+                                match &sources {
+                                    Some(src) => (0..s)
+                                        .for_each(|k| v.extend_from_slice(block_run(k, src[c]))),
+                                    None => pieces.iter().for_each(|p| {
+                                        v.extend_from_slice(&p.values[c * p.len..(c + 1) * p.len])
+                                    }),
+                                }
+                                Arc::new(Float32Array::from(v))
+                            }
+                        }
+                    })
+                    .collect();
                 drop(pieces);
                 let tmp = &self.tmp;
                 let writers = factory

@@ -444,19 +444,28 @@ fn npy_header(bytes: &[u8]) -> (String, usize) {
 
 #[test]
 fn npz_has_the_documented_header_shape_and_values() {
-    // Copy-only groups: the NPZ transpose and the Parquet column copies.
-    let mut s = study(ModelKind::A, 30, 0.4, RecordFormat::Npy);
+    // Copy-only groups: the NPZ transpose and the Parquet column copies. 400 samples of ~24
+    // drones (model A: 24 raw values a row) in blocks of 600 kB (~6400 rows): two blocks, the
+    // first written as two pieces of rows (4096 each at most), piece and block ends inside a
+    // sample.
+    let mut s = study(ModelKind::A, 3, 0.4, RecordFormat::Npy);
     s.record.as_mut().expect("record").fields = vec![
         FieldGroup::State,
         FieldGroup::MotorCommands,
         FieldGroup::Setpoint,
     ];
-    let p = plan(&s, 60);
+    let p = plan_blocks(&s, 60, 600 << 10);
+    assert_eq!(p.record.as_ref().expect("plan").samples, 400, "samples");
+    let rows_per_block = (600 << 10) / (record::raw_width(ModelKind::A) * 4);
+    assert!(
+        (4096..400 * p.recorded_in(0..60).len()).contains(&rows_per_block),
+        "more than one piece per block, more than one block"
+    );
     let dir = TempDir::new("record-npz");
     mc::run_to_dir(&p, 0..60, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
     let mut sp = s.clone();
     sp.record.as_mut().expect("record").format = RecordFormat::Parquet;
-    let pp = plan(&sp, 60);
+    let pp = plan_blocks(&sp, 60, 600 << 10);
     let dir2 = TempDir::new("record-npz-parquet");
     mc::run_to_dir(
         &pp,
@@ -629,4 +638,41 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
         !dir.path().join(record::PARQUET).exists(),
         "no final-named file"
     );
+}
+
+#[test]
+fn a_lean_recording_writes_every_value_its_fields_read() {
+    // Without motor commands and speeds the CPU engine skips their raw values; everything the
+    // writer reads (state, setpoint, status) must still be written, over recycled NaN-filled
+    // buffers and many blocks, equal to the full recording's. Lanes that crash mid-run take
+    // the per-lane path, the others the lane-run path.
+    let full = study(ModelKind::Q, 20, 0.5, RecordFormat::Parquet);
+    let mut lean = full.clone();
+    lean.record.as_mut().expect("record").fields = vec![FieldGroup::State, FieldGroup::Setpoint];
+    let pf = plan_blocks(&full, 80, 16 << 10);
+    let pl = plan_blocks(&lean, 80, 16 << 10);
+    assert_eq!(
+        pl.record.as_ref().expect("plan").reads_extras(),
+        [false, false, true],
+        "lean reads only the setpoint of the extras"
+    );
+    let (of, rf) = record_run(&pf, EngineKind::Cpu, None);
+    let (ol, rl) = record_run(&pl, EngineKind::Cpu, None);
+    assert_eq!(of, ol, "recording fields change no outcome");
+    assert!(
+        of.iter().any(|o| o.status != McStatus::Success),
+        "some drones crash, exercising the per-lane rows"
+    );
+    let raw = record::raw_width(ModelKind::Q);
+    let nd = ModelKind::Q.state_dim();
+    let read: Vec<usize> = (0..nd)
+        .chain(nd + record::RAW_SETPOINT..nd + record::RAW_SETPOINT + 3)
+        .chain([nd + record::RAW_STATUS])
+        .collect();
+    assert_eq!(rf.len(), rl.len());
+    for (i, (a, b)) in rf.chunks(raw).zip(rl.chunks(raw)).enumerate() {
+        for &f in &read {
+            assert_eq!(a[f].to_bits(), b[f].to_bits(), "row {i}, raw value {f}");
+        }
+    }
 }
