@@ -36,6 +36,7 @@ fn sin_cos(x: f32) -> vec2<f32> {
     // Quadrant j mod 4 from the low bits of j as an integer, signs by flipping the sign bit:
     // (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s). Exact, like the twin's `Lane::quadrant`;
     // integer ops instead of floor/compare chains (lavapipe model A RK4: +6 %).
+    // i32() clamps out-of-range values (WGSL spec), as the twin does explicitly.
     let q = u32(i32(j));
     let odd = (q & 1u) != 0u;
     let sin_abs = select(s, c, odd);

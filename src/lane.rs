@@ -136,8 +136,9 @@ impl Lane for f32 {
     }
     #[inline(always)]
     fn quadrant(j: Self, s: Self, c: Self) -> (Self, Self) {
-        // Saturating, like WGSL's i32(f32); two's complement keeps j mod 4 in the low bits.
-        let q = j as i32 as u32;
+        // WGSL's i32(f32) clamps to [-2^31, I32_MAX_F32]; two's complement keeps j mod 4 in
+        // the low bits.
+        let q = j.min(I32_MAX_F32) as i32 as u32;
         let odd = (q & 1) != 0;
         let sin_abs = if odd { c } else { s };
         let cos_abs = if odd { s } else { c };
@@ -149,6 +150,10 @@ impl Lane for f32 {
         )
     }
 }
+
+/// The largest f32 below 2^31: where WGSL's `i32(f32)` clamps, and the quadrant logic of
+/// [`sin_cos`] with it, so that twin and kernel agree for any argument.
+const I32_MAX_F32: f32 = 2_147_483_520.0;
 
 /// The `wide` vector types share one implementation.
 macro_rules! impl_wide_lane {
@@ -223,10 +228,10 @@ macro_rules! impl_wide_lane {
             }
             #[inline(always)]
             fn quadrant(j: Self, s: Self, c: Self) -> (Self, Self) {
-                // j holds integers, so rounding converts it exactly (|j| < 2^31; beyond, far
-                // outside sin_cos's accurate range, cvtps2dq's 0x80000000 and WGSL's clamp
-                // differ).
-                let q = j.round_int();
+                // j holds integers, so rounding converts them exactly; clamped first like
+                // WGSL's i32(f32) (below -2^31 and for NaN, cvtps2dq's 0x80000000 is WGSL's
+                // lower clamp; its quadrant, like the upper clamp's, is 0).
+                let q = j.min(Self::splat(I32_MAX_F32)).round_int();
                 let one = <$i>::splat(1);
                 let two = <$i>::splat(2);
                 let odd: Self = bytemuck::cast((q & one).simd_eq(one));
@@ -301,7 +306,7 @@ mod tests {
     }
 
     #[test]
-    fn sin_cos_is_within_one_ulp_in_every_quadrant_and_lanes_agree() {
+    fn sin_cos_is_within_two_ulp_in_every_quadrant_and_lanes_agree() {
         // SPEC sec. 7.3 assumes sin/cos to ~1 ulp, and shows the derivative budget holding even
         // at 2^-21 absolute (8 ulp of 1/2). Bound: 2 ulp of max(|value|, 1/2), i.e. relative
         // where the value is large, absolute (2^-23) near the zeros, where the rounding of the

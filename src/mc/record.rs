@@ -689,18 +689,20 @@ impl DatasetWriter {
             })
     }
 
-    /// Converts block `b` in parallel, in pieces of [`PIECE_ROWS`] rows in (sample, drone)
-    /// order: each piece column by column (Parquet) or row by row with the status last (NPY).
-    fn convert(&self, b: &RawBlock, row_major: bool) -> Vec<Piece> {
+    /// Converts block `b` in parallel into Parquet pieces of [`PIECE_ROWS`] rows in (sample,
+    /// drone) order, each column by column.
+    fn convert(&self, b: &RawBlock) -> Vec<Piece> {
         let sources = self.copy_sources();
         let total = b.samples as usize * self.drones.len();
         (0..total.div_ceil(PIECE_ROWS))
             .into_par_iter()
-            .map(|p| self.piece(b, p, row_major, sources.as_deref(), Vec::new()))
+            .map(|p| self.piece(b, p, false, sources.as_deref(), Vec::new()))
             .collect()
     }
 
-    /// Piece `p` of block `b` (see [`Self::convert`]), its values in `reuse`'s allocation.
+    /// Piece `p` of block `b`: rows `p * PIECE_ROWS..` in (sample, drone) order, column by
+    /// column with the status apart (Parquet) or `row_major`, row by row with the status last
+    /// (NPY); its values in `reuse`'s allocation.
     fn piece(
         &self,
         b: &RawBlock,
@@ -722,7 +724,11 @@ impl DatasetWriter {
         let need = len * (nc + usize::from(row_major));
         values.truncate(need);
         values.resize(need, 0.0);
-        let mut status = vec![0u8; len];
+        let mut status = if row_major {
+            Vec::new()
+        } else {
+            vec![0u8; len]
+        };
         let (k0, j0) = (r0 / n, r0 % n);
         // Rows (k, j) of the piece, in runs of one sample.
         let runs = {
@@ -812,29 +818,50 @@ impl DatasetWriter {
         }
         let nc = self.ncols;
         let total = s * n;
-        if let (Kind::Npz(_), Some(src)) = (&self.kind, self.copy_sources()) {
-            // Copy-only fields: a transpose is cheaper than the memory traffic of converting
-            // the block in parallel first. Each piece is written while it is still in cache,
-            // through one buffer, straight past the BufWriter (pieces exceed its capacity).
-            let mut buf = Vec::new();
-            for p in 0..total.div_ceil(PIECE_ROWS) {
-                let piece = self.piece(b, p, true, Some(&src), buf);
+        if matches!(self.kind, Kind::Npz(_)) {
+            // Rows are written a few pieces at a time, each while it is still in cache, through
+            // recycled buffers, straight past the BufWriter (pieces exceed its capacity):
+            // converting the whole block first costs more memory traffic than the conversion.
+            // Copy-only fields are a transpose, cheap enough for the writer thread alone; the
+            // derived NED / FRD views (f64 trigonometry per row) take a piece per thread.
+            let sources = self.copy_sources();
+            let batch = match sources {
+                Some(_) => 1,
+                None => rayon::current_num_threads().max(1),
+            };
+            let count = total.div_ceil(PIECE_ROWS);
+            let mut spare: Vec<Vec<f32>> = Vec::new();
+            for first in (0..count).step_by(batch) {
+                let ids: Vec<(usize, Vec<f32>)> = (first..count.min(first + batch))
+                    .map(|p| (p, spare.pop().unwrap_or_default()))
+                    .collect();
+                let pieces: Vec<Piece> = if ids.len() == 1 {
+                    ids.into_iter()
+                        .map(|(p, buf)| self.piece(b, p, true, sources.as_deref(), buf))
+                        .collect()
+                } else {
+                    ids.into_par_iter()
+                        .map(|(p, buf)| self.piece(b, p, true, sources.as_deref(), buf))
+                        .collect()
+                };
                 let Kind::Npz(z) = &mut self.kind else {
                     unreachable!("checked above")
                 };
-                z.write_all(bytemuck::cast_slice(&piece.values))
-                    .map_err(|e| Error::io(&self.tmp, e))?;
-                buf = piece.values;
+                for piece in pieces {
+                    z.write_all(bytemuck::cast_slice(&piece.values))
+                        .map_err(|e| Error::io(&self.tmp, e))?;
+                    spare.push(piece.values);
+                }
             }
             self.rows += total as u64;
             return Ok(());
         }
-        // Copy-only fields become Parquet columns by slice copies straight from the block
-        // (one pass over the data); derived fields go through the converted pieces.
+        // Parquet. Copy-only fields become columns by slice copies straight from the block (one
+        // pass over the data); derived fields go through the converted pieces.
         let sources = self.copy_sources();
-        let pieces = match (&self.kind, &sources) {
-            (Kind::Parquet { .. }, Some(_)) => Vec::new(),
-            _ => self.convert(b, matches!(self.kind, Kind::Npz(_))),
+        let pieces = match sources {
+            Some(_) => Vec::new(),
+            None => self.convert(b),
         };
         let nd = self.model.state_dim();
         let block_run = |k: usize, f: usize| &b.data[(k * raw + f) * n..][..n];
@@ -920,12 +947,7 @@ impl DatasetWriter {
                 rg.close().map_err(|e| parquet_io(tmp, e))?;
                 *groups += 1;
             }
-            Kind::Npz(z) => {
-                for p in &pieces {
-                    z.write_all(bytemuck::cast_slice(&p.values))
-                        .map_err(|e| Error::io(&self.tmp, e))?;
-                }
-            }
+            Kind::Npz(_) => unreachable!("NPY rows are written above"),
         }
         self.rows += total as u64;
         Ok(())

@@ -235,6 +235,17 @@ fn sin_cos_in_every_quadrant_matches_the_cpu_twin_bit_for_bit() {
         x[9..12].copy_from_slice(&[0.3, -0.2, 0.1]);
         b.set_state(i, &x).expect("state");
     }
+    // Far outside sin_cos's accurate range, where the quadrant count leaves i32: the
+    // conversion's clamp must still agree.
+    for (i, a) in [4e9, -4e9, 3e10, -3e10, 1e20, -1e20, 3.4e38]
+        .into_iter()
+        .enumerate()
+    {
+        let mut x = hover;
+        x[6] = a;
+        x[8] = a;
+        b.set_state(i, &x).expect("state");
+    }
     let b32 = b.convert::<f32>().expect("f32");
     let g = Backend::derivatives(&mut gpu, &b32).expect("gpu derivatives");
     let c = Backend::derivatives(&mut CpuBackend::new(), &b32).expect("cpu derivatives");

@@ -444,16 +444,24 @@ fn npy_header(bytes: &[u8]) -> (String, usize) {
 
 #[test]
 fn npz_has_the_documented_header_shape_and_values() {
-    // Copy-only groups: the NPZ transpose and the Parquet column copies. 400 samples of ~24
-    // drones (model A: 24 raw values a row) in blocks of 600 kB (~6400 rows): two blocks, the
-    // first written as two pieces of rows (4096 each at most), piece and block ends inside a
-    // sample.
-    let mut s = study(ModelKind::A, 3, 0.4, RecordFormat::Npy);
-    s.record.as_mut().expect("record").fields = vec![
+    // Copy-only groups: the NPZ transpose (one piece at a time) and the Parquet column copies.
+    check_npz_against_parquet(vec![
         FieldGroup::State,
         FieldGroup::MotorCommands,
         FieldGroup::Setpoint,
-    ];
+    ]);
+    // Every group: the derived views, a piece per thread in the NPZ writer, column-major
+    // pieces for Parquet.
+    check_npz_against_parquet(FieldGroup::ALL.to_vec());
+}
+
+/// The NPZ file of a study recording `fields`: header, shape, indices, and values equal to
+/// the Parquet file of the same study. 400 samples of ~24 drones (model A: 24 raw values a
+/// row) in blocks of 600 kB (~6400 rows): two blocks, the first written as two pieces of rows
+/// (4096 each at most), piece and block ends inside a sample.
+fn check_npz_against_parquet(fields: Vec<FieldGroup>) {
+    let mut s = study(ModelKind::A, 3, 0.4, RecordFormat::Npy);
+    s.record.as_mut().expect("record").fields = fields.clone();
     let p = plan_blocks(&s, 60, 600 << 10);
     assert_eq!(p.record.as_ref().expect("plan").samples, 400, "samples");
     let rows_per_block = (600 << 10) / (record::raw_width(ModelKind::A) * 4);
@@ -516,6 +524,38 @@ fn npz_has_the_documented_header_shape_and_values() {
         .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
         .collect();
     let width = cols.len() + 1;
+    // Copy-only groups are the engine's raw values: which raw value each column copies,
+    // spelled out here independently of the writer's mapping.
+    let nd = ModelKind::A.state_dim();
+    let copied: Option<Vec<usize>> = fields
+        .iter()
+        .map(|g| match g {
+            FieldGroup::State => Some((0..nd).collect::<Vec<_>>()),
+            FieldGroup::MotorCommands => Some((0..4).map(|m| nd + record::RAW_CMD + m).collect()),
+            FieldGroup::MotorSpeeds => Some((0..4).map(|m| nd + record::RAW_ACT + m).collect()),
+            FieldGroup::Setpoint => Some((0..3).map(|m| nd + record::RAW_SETPOINT + m).collect()),
+            _ => None,
+        })
+        .collect::<Option<Vec<_>>>()
+        .map(|v| v.concat());
+    if let Some(src) = copied {
+        let (_, raw_rows) = record_run(&p, EngineKind::Cpu, None);
+        let raw = record::raw_width(ModelKind::A);
+        for k in 0..samples {
+            for j in 0..ids.len() {
+                let r = &raw_rows[(j * samples + k) * raw..][..raw];
+                let row = &values[(k * ids.len() + j) * width..][..width];
+                for (c, &f) in src.iter().enumerate() {
+                    assert_eq!(
+                        row[c].to_bits(),
+                        r[f].to_bits(),
+                        "sample {k} drone {j} column {c}"
+                    );
+                }
+                assert_eq!(row[cols.len()], r[nd + record::RAW_STATUS], "status");
+            }
+        }
+    }
     let mut row = 0usize;
     for b in &batches {
         let status: &UInt8Array = col(b, "status");
