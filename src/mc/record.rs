@@ -445,7 +445,6 @@ const PIECE_ROWS: usize = 4096;
 struct Piece {
     len: usize,
     values: Vec<f32>,
-    status: Vec<u8>,
 }
 
 fn parquet_io(path: &Path, e: parquet::errors::ParquetError) -> Error {
@@ -689,20 +688,20 @@ impl DatasetWriter {
             })
     }
 
-    /// Converts block `b` in parallel into Parquet pieces of [`PIECE_ROWS`] rows in (sample,
-    /// drone) order, each column by column.
+    /// Converts the derived fields of block `b` in parallel into Parquet pieces of
+    /// [`PIECE_ROWS`] rows in (sample, drone) order, each column by column.
     fn convert(&self, b: &RawBlock) -> Vec<Piece> {
-        let sources = self.copy_sources();
         let total = b.samples as usize * self.drones.len();
         (0..total.div_ceil(PIECE_ROWS))
             .into_par_iter()
-            .map(|p| self.piece(b, p, false, sources.as_deref(), Vec::new()))
+            .map(|p| self.piece(b, p, false, None, Vec::new()))
             .collect()
     }
 
     /// Piece `p` of block `b`: rows `p * PIECE_ROWS..` in (sample, drone) order, column by
-    /// column with the status apart (Parquet) or `row_major`, row by row with the status last
-    /// (NPY); its values in `reuse`'s allocation.
+    /// column (Parquet, derived fields only: copies go straight from the block) or
+    /// `row_major`, row by row with the status last (NPY); its values in `reuse`'s allocation.
+    /// `sources`: [`Self::copy_sources`], when every field is a copy.
     fn piece(
         &self,
         b: &RawBlock,
@@ -724,11 +723,6 @@ impl DatasetWriter {
         let need = len * (nc + usize::from(row_major));
         values.truncate(need);
         values.resize(need, 0.0);
-        let mut status = if row_major {
-            Vec::new()
-        } else {
-            vec![0u8; len]
-        };
         let (k0, j0) = (r0 / n, r0 % n);
         // Rows (k, j) of the piece, in runs of one sample.
         let runs = {
@@ -742,23 +736,8 @@ impl DatasetWriter {
             }
             v
         };
-        if !row_major {
-            for &(k, j, t, m) in &runs {
-                let st = &b.data[(k * raw + nd + RAW_STATUS) * n + j..][..m];
-                for (o, &v) in status[t..t + m].iter_mut().zip(st) {
-                    *o = v as u8;
-                }
-            }
-        }
         match (sources, row_major) {
-            (Some(src), false) => {
-                for &(k, j, t, m) in &runs {
-                    for (c, &f) in src.iter().enumerate() {
-                        values[c * len + t..c * len + t + m]
-                            .copy_from_slice(&b.data[(k * raw + f) * n + j..][..m]);
-                    }
-                }
-            }
+            (Some(_), false) => unreachable!("Parquet copies go straight from the block"),
             (Some(src), true) => {
                 // A transpose: each value's run is read contiguously and spread over the
                 // piece's rows, which stay in cache.
@@ -773,7 +752,7 @@ impl DatasetWriter {
                     }
                 }
             }
-            _ => {
+            (None, _) => {
                 let mut rawrow = [0f32; 32];
                 let mut row = [0f32; 64];
                 for &(k, j, t, m) in &runs {
@@ -796,11 +775,7 @@ impl DatasetWriter {
                 }
             }
         }
-        Piece {
-            len,
-            values,
-            status,
-        }
+        Piece { len, values }
     }
 
     /// Converts and writes one block: one Parquet row group, its columns encoded in parallel,
@@ -835,14 +810,12 @@ impl DatasetWriter {
                 let ids: Vec<(usize, Vec<f32>)> = (first..count.min(first + batch))
                     .map(|p| (p, spare.pop().unwrap_or_default()))
                     .collect();
+                let make = |(p, buf)| self.piece(b, p, true, sources.as_deref(), buf);
+                // A lone piece stays on the writer thread, off the simulation's pool.
                 let pieces: Vec<Piece> = if ids.len() == 1 {
-                    ids.into_iter()
-                        .map(|(p, buf)| self.piece(b, p, true, sources.as_deref(), buf))
-                        .collect()
+                    ids.into_iter().map(make).collect()
                 } else {
-                    ids.into_par_iter()
-                        .map(|(p, buf)| self.piece(b, p, true, sources.as_deref(), buf))
-                        .collect()
+                    ids.into_par_iter().map(make).collect()
                 };
                 let Kind::Npz(z) = &mut self.kind else {
                     unreachable!("checked above")
@@ -898,14 +871,9 @@ impl DatasetWriter {
                             }
                             3 => {
                                 let mut v = Vec::with_capacity(total);
-                                match sources {
-                                    Some(_) => (0..s).for_each(|k| {
-                                        v.extend(
-                                            block_run(k, nd + RAW_STATUS).iter().map(|&x| x as u8),
-                                        )
-                                    }),
-                                    None => pieces.iter().for_each(|p| v.extend(&p.status)),
-                                }
+                                (0..s).for_each(|k| {
+                                    v.extend(block_run(k, nd + RAW_STATUS).iter().map(|&x| x as u8))
+                                });
                                 Arc::new(UInt8Array::from(v))
                             }
                             _ => {

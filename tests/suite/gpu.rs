@@ -142,16 +142,27 @@ fn chunked_and_2d_dispatch_equal_single_dispatch_bit_for_bit() {
     }
 }
 
+/// `n` model-A f450s hovering 10 m up at the hover speed, and that hover state.
+fn f450_hover(n: usize) -> (Batch<f64>, [f64; 12]) {
+    let p = ParamsA::f450();
+    let mut hover = [0.0; 12];
+    hover[2] = -10.0;
+    let b = Batch::<f64>::uniform(
+        ModelKind::A,
+        n,
+        &p.to_array(),
+        &hover,
+        &[p.hover_speed(); 4],
+    )
+    .expect("batch");
+    (b, hover)
+}
+
 #[test]
 fn flags_and_freezing_match_cpu() {
     let _g = lock();
     let Some(mut gpu) = gpu_or_skip() else { return };
-    let p = ParamsA::f450();
-    let w = p.hover_speed();
-    let mut hover = [0.0; 12];
-    hover[2] = -10.0;
-    let mut b =
-        Batch::<f64>::uniform(ModelKind::A, 3, &p.to_array(), &hover, &[w; 4]).expect("batch");
+    let (mut b, hover) = f450_hover(3);
     // Drone 1 pitches up fast towards the singularity; drone 2 gets absurd motor speeds.
     let mut tilt = hover;
     tilt[7] = 1.4;
@@ -219,13 +230,8 @@ fn sin_cos_in_every_quadrant_matches_the_cpu_twin_bit_for_bit() {
     // Model A's derivative evaluates sin_cos of all three Euler angles. Angles spread over
     // +-40 rad put every quadrant count, positive and negative, through the kernel's integer
     // quadrant logic and the CPU twin's; no FMA on either side, so the bits must agree.
-    let p = ParamsA::f450();
-    let w = p.hover_speed();
     let n = 4099;
-    let mut hover = [0.0; 12];
-    hover[2] = -10.0;
-    let mut b =
-        Batch::<f64>::uniform(ModelKind::A, n, &p.to_array(), &hover, &[w; 4]).expect("batch");
+    let (mut b, hover) = f450_hover(n);
     for i in 0..n {
         let t = i as f64 / (n - 1) as f64;
         let mut x = hover;
