@@ -761,7 +761,7 @@ impl RecordFormat {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RecordCompression {
-    /// zstd level 1: about 1.5x smaller than raw floats.
+    /// zstd, level 1 unless `zstd_level` says otherwise.
     Zstd,
     /// LZ4 (raw): faster, larger.
     Lz4,
@@ -787,6 +787,10 @@ pub struct Record {
     /// Parquet page compression (default zstd).
     #[serde(default = "default_compression")]
     pub compression: RecordCompression,
+    /// zstd level, from zstd's fast levels (negative: faster, larger) to 22 (default 1); only
+    /// with `compression = "zstd"`.
+    #[serde(default)]
+    pub zstd_level: Option<i32>,
 }
 
 fn default_compression() -> RecordCompression {
@@ -814,6 +818,22 @@ impl Record {
         }
         if self.fields.is_empty() {
             return Err(bad("record.fields", "[]", "name at least one field group"));
+        }
+        if let Some(level) = self.zstd_level {
+            if self.compression != RecordCompression::Zstd {
+                return Err(bad(
+                    "record.zstd_level",
+                    level,
+                    "applies only to compression = \"zstd\"",
+                ));
+            }
+            if parquet::basic::ZstdLevel::try_new(level).is_err() {
+                return Err(bad(
+                    "record.zstd_level",
+                    level,
+                    "must be a zstd level: 1 to 22, or negative for zstd's fast levels",
+                ));
+            }
         }
         Ok(())
     }

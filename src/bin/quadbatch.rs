@@ -271,6 +271,7 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
                 format: RecordFormat::Parquet,
                 fields: FieldGroup::ALL.to_vec(),
                 compression: RecordCompression::Zstd,
+                zstd_level: None,
             },
             (None, None) => {
                 return Err(quadbatch::Error::InvalidParameter {

@@ -719,8 +719,7 @@ pub fn run_to_dir(
                 .spawn(move || -> Result<record::Finished> {
                     let mut w = writer;
                     for block in rx {
-                        w.write(&block)?;
-                        let _ = back_tx.send(block.data);
+                        let _ = back_tx.send(w.write(block)?);
                     }
                     w.finish()
                 })

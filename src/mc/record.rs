@@ -13,19 +13,24 @@ use crate::error::{Error, Result};
 use crate::model::ModelKind;
 use crate::rng;
 use crate::scenario::{FieldGroup, Record, RecordCompression, RecordFormat};
-use arrow_array::{ArrayRef, Float32Array, Float64Array, UInt8Array, UInt32Array};
 use arrow_schema::{DataType, Field, Schema};
+use bytes::Bytes;
 use parquet::arrow::ArrowSchemaConverter;
-use parquet::arrow::arrow_writer::{ArrowRowGroupWriterFactory, compute_leaves};
 use parquet::basic::{Compression, ZstdLevel};
+use parquet::column::writer::{ColumnCloseResult, ColumnWriter, get_column_writer};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
-use parquet::file::writer::SerializedFileWriter;
+use parquet::file::writer::{SerializedFileWriter, SerializedPageWriter, TrackedWrite};
 use rayon::prelude::*;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+/// zstd level of `trajectories.parquet` unless the scenario gives one: Arrow's default, and
+/// zstd's fastest level that still entropy-codes literals (here the floats' sign and exponent
+/// bytes, split apart by the byte-stream-split encoding); BENCHMARKS.md has the trade.
+pub const DEFAULT_ZSTD_LEVEL: i32 = 1;
 
 /// Raw values per row after the model state: commands (4), speeds (4), setpoint (3), status.
 pub const RAW_EXTRA: usize = 12;
@@ -68,6 +73,8 @@ pub struct RecordPlan {
     pub fields: Vec<FieldGroup>,
     /// Parquet compression.
     pub compression: RecordCompression,
+    /// zstd level (with [`RecordCompression::Zstd`]).
+    pub zstd_level: i32,
     /// Bytes of raw values per block ([`BLOCK_BYTES`]); smaller blocks, less memory, more
     /// dispatches and row groups.
     pub block_bytes: usize,
@@ -92,6 +99,7 @@ impl RecordPlan {
             format: r.format,
             fields,
             compression: r.compression,
+            zstd_level: r.zstd_level.unwrap_or(DEFAULT_ZSTD_LEVEL),
             block_bytes: BLOCK_BYTES,
             samples: steps.div_ceil(r.every),
             steps,
@@ -431,9 +439,9 @@ pub struct DatasetWriter {
 enum Kind {
     Parquet {
         writer: Box<SerializedFileWriter<BufWriter<File>>>,
-        schema: Arc<Schema>,
-        factory: ArrowRowGroupWriterFactory,
-        groups: usize,
+        props: Arc<WriterProperties>,
+        // The drone column of one sample (UInt32 as INT32 bits), written once per sample.
+        drone: Vec<i32>,
     },
     Npz(Box<zip::ZipWriter<BufWriter<File>>>),
 }
@@ -535,6 +543,16 @@ impl DatasetWriter {
             RecordFormat::Npy => NPZ,
         };
         let path = dir.join(name);
+        // Checked before the file exists: a bad level leaves nothing behind.
+        let compression = match r.compression {
+            RecordCompression::Zstd => {
+                Compression::ZSTD(ZstdLevel::try_new(r.zstd_level).map_err(|_| {
+                    Error::invalid("record.zstd_level", r.zstd_level, "not a zstd level")
+                })?)
+            }
+            RecordCompression::Lz4 => Compression::LZ4_RAW,
+            RecordCompression::None => Compression::UNCOMPRESSED,
+        };
         let tmp = tmp_name(&path);
         // Gathers the small writes (headers, Parquet page headers); pages and NPY pieces are
         // larger and pass straight through to the file.
@@ -557,13 +575,6 @@ impl DatasetWriter {
                 let schema = Arc::new(Schema::new(fields));
                 // Floats as byte-stream-split pages: zstd then finds the exponents' redundancy;
                 // dictionaries would be tried and dropped on every page of floats.
-                let compression = match r.compression {
-                    RecordCompression::Zstd => {
-                        Compression::ZSTD(ZstdLevel::try_new(1).expect("level 1"))
-                    }
-                    RecordCompression::Lz4 => Compression::LZ4_RAW,
-                    RecordCompression::None => Compression::UNCOMPRESSED,
-                };
                 // Index columns: step, drone and status as delta-packed integers (constant or
                 // counting runs pack to a few bits a row, cheaper to encode than a dictionary's
                 // hashing), time like the floats.
@@ -604,15 +615,15 @@ impl DatasetWriter {
                     .with_coerce_types(props.coerce_types())
                     .convert(&schema)
                     .map_err(|e| parquet_io(&tmp, e))?;
-                let writer = SerializedFileWriter::new(file, pschema.root_schema_ptr(), props)
-                    .map_err(|e| parquet_io(&tmp, e))?;
-                let factory = ArrowRowGroupWriterFactory::try_new(&writer, schema.clone())
-                    .map_err(|e| parquet_io(&tmp, e))?;
+                let writer =
+                    SerializedFileWriter::new(file, pschema.root_schema_ptr(), props.clone())
+                        .map_err(|e| parquet_io(&tmp, e))?;
+                // Plans hold at most 2^32 - 1 drones.
+                let drone = drones.iter().map(|&d| d as u32 as i32).collect();
                 Kind::Parquet {
                     writer: Box::new(writer),
-                    schema,
-                    factory,
-                    groups: 0,
+                    props,
+                    drone,
                 }
             }
             RecordFormat::Npy => {
@@ -779,8 +790,9 @@ impl DatasetWriter {
     }
 
     /// Converts and writes one block: one Parquet row group, its columns encoded in parallel,
-    /// or the next rows of the NPY array.
-    pub fn write(&mut self, b: &RawBlock) -> Result<()> {
+    /// or the next rows of the NPY array. Returns the block's buffer, for the engine to fill
+    /// with a later block.
+    pub fn write(&mut self, b: RawBlock) -> Result<Vec<f32>> {
         let raw = raw_width(self.model);
         let n = self.drones.len();
         let s = b.samples as usize;
@@ -791,7 +803,6 @@ impl DatasetWriter {
                 got: b.data.len(),
             });
         }
-        let nc = self.ncols;
         let total = s * n;
         if matches!(self.kind, Kind::Npz(_)) {
             // Rows are written a few pieces at a time, each while it is still in cache, through
@@ -810,7 +821,7 @@ impl DatasetWriter {
                 let ids: Vec<(usize, Vec<f32>)> = (first..count.min(first + batch))
                     .map(|p| (p, spare.pop().unwrap_or_default()))
                     .collect();
-                let make = |(p, buf)| self.piece(b, p, true, sources.as_deref(), buf);
+                let make = |(p, buf)| self.piece(&b, p, true, sources.as_deref(), buf);
                 // A lone piece stays on the writer thread, off the simulation's pool.
                 let pieces: Vec<Piece> = if ids.len() == 1 {
                     ids.into_iter().map(make).collect()
@@ -827,98 +838,97 @@ impl DatasetWriter {
                 }
             }
             self.rows += total as u64;
-            return Ok(());
+            return Ok(b.data);
         }
-        // Parquet. Copy-only fields become columns by slice copies straight from the block (one
-        // pass over the data); derived fields go through the converted pieces.
+        // Parquet. Copy-only fields become columns of arrays that share the block's buffer (no
+        // copy before the encoders); derived fields go through the converted pieces.
         let sources = self.copy_sources();
         let pieces = match sources {
             Some(_) => Vec::new(),
-            None => self.convert(b),
+            None => self.convert(&b),
         };
         let nd = self.model.state_dim();
-        let block_run = |k: usize, f: usize| &b.data[(k * raw + f) * n..][..n];
-        match &mut self.kind {
-            Kind::Parquet {
-                writer,
-                schema,
-                factory,
-                groups,
-            } => {
-                // Every column of the row group built in parallel: the four index columns,
-                // then the values.
-                let (every, dt, drones, first) = (self.every, self.dt, &self.drones, b.first);
-                let step_of = |k: usize| (first + k as u32) * every;
-                let arrays: Vec<ArrayRef> = (0..4 + nc)
-                    .into_par_iter()
-                    .map(|c| -> ArrayRef {
-                        match c {
-                            0 => {
-                                let mut v = Vec::with_capacity(total);
-                                (0..s).for_each(|k| v.resize(v.len() + n, step_of(k)));
-                                Arc::new(UInt32Array::from(v))
+        let (every, dt, first) = (self.every, self.dt, b.first);
+        let step_of = |k: usize| (first + k as u32) * every;
+        let Kind::Parquet {
+            writer,
+            props,
+            drone,
+        } = &mut self.kind
+        else {
+            unreachable!("NPY rows are written above")
+        };
+        let data = &b.data;
+        let run = |k: usize, f: usize| &data[(k * raw + f) * n..][..n];
+        let status: Vec<i32> = (0..s)
+            .flat_map(|k| run(k, nd + RAW_STATUS).iter())
+            .map(|&x| x as i32)
+            .collect();
+        // Every column chunk of the row group encoded in parallel into memory, straight from
+        // the block's runs of one sample (or the pieces' column slices): typed column writers
+        // take the slices as they are, where Arrow arrays would first gather every value
+        // through an index vector.
+        let descr = writer.schema_descr();
+        let tmp = &self.tmp;
+        let chunks = (0..4 + self.ncols)
+            .into_par_iter()
+            .map(|c| -> parquet::errors::Result<(Bytes, ColumnCloseResult)> {
+                // Room for the chunk uncompressed: growing by doubling would copy it again.
+                let width = if c == 1 { 8 } else { 4 };
+                let mut sink = TrackedWrite::new(Vec::with_capacity(total * width + (64 << 10)));
+                let close = {
+                    let pages = Box::new(SerializedPageWriter::new(&mut sink));
+                    let mut w = get_column_writer(descr.column(c), props.clone(), pages);
+                    match (c, &mut w) {
+                        (0, ColumnWriter::Int32ColumnWriter(w)) => {
+                            // UInt32 as its INT32 bit pattern, as Parquet stores it.
+                            for k in 0..s {
+                                w.write_batch(&vec![step_of(k) as i32; n], None, None)?;
                             }
-                            1 => {
-                                let mut v = Vec::with_capacity(total);
-                                (0..s).for_each(|k| v.resize(v.len() + n, step_of(k) as f64 * dt));
-                                Arc::new(Float64Array::from(v))
+                        }
+                        (1, ColumnWriter::DoubleColumnWriter(w)) => {
+                            for k in 0..s {
+                                w.write_batch(&vec![step_of(k) as f64 * dt; n], None, None)?;
                             }
-                            2 => {
-                                // Plans hold at most 2^32 - 1 drones.
-                                let mut v = Vec::with_capacity(total);
-                                (0..s).for_each(|_| v.extend(drones.iter().map(|&d| d as u32)));
-                                Arc::new(UInt32Array::from(v))
+                        }
+                        (2, ColumnWriter::Int32ColumnWriter(w)) => {
+                            for _ in 0..s {
+                                w.write_batch(drone, None, None)?;
                             }
-                            3 => {
-                                let mut v = Vec::with_capacity(total);
-                                (0..s).for_each(|k| {
-                                    v.extend(block_run(k, nd + RAW_STATUS).iter().map(|&x| x as u8))
-                                });
-                                Arc::new(UInt8Array::from(v))
-                            }
-                            _ => {
-                                let c = c - 4;
-                                let mut v = Vec::with_capacity(total);
-                                match &sources {
-                                    Some(src) => (0..s)
-                                        .for_each(|k| v.extend_from_slice(block_run(k, src[c]))),
-                                    None => pieces.iter().for_each(|p| {
-                                        v.extend_from_slice(&p.values[c * p.len..(c + 1) * p.len])
-                                    }),
+                        }
+                        (3, ColumnWriter::Int32ColumnWriter(w)) => {
+                            w.write_batch(&status, None, None)?;
+                        }
+                        (_, ColumnWriter::FloatColumnWriter(w)) => match &sources {
+                            Some(src) => {
+                                for k in 0..s {
+                                    w.write_batch(run(k, src[c - 4]), None, None)?;
                                 }
-                                Arc::new(Float32Array::from(v))
                             }
-                        }
-                    })
-                    .collect();
-                drop(pieces);
-                let tmp = &self.tmp;
-                let writers = factory
-                    .create_column_writers(*groups)
-                    .map_err(|e| parquet_io(tmp, e))?;
-                let chunks = writers
-                    .into_par_iter()
-                    .zip(arrays.par_iter().zip(schema.fields().par_iter()))
-                    .map(|(mut w, (a, f))| {
-                        for leaf in compute_leaves(f, a)? {
-                            w.write(&leaf)?;
-                        }
-                        w.close()
-                    })
-                    .collect::<std::result::Result<Vec<_>, _>>()
-                    .map_err(|e| parquet_io(tmp, e))?;
-                let mut rg = writer.next_row_group().map_err(|e| parquet_io(tmp, e))?;
-                for c in chunks {
-                    c.append_to_row_group(&mut rg)
-                        .map_err(|e| parquet_io(tmp, e))?;
-                }
-                rg.close().map_err(|e| parquet_io(tmp, e))?;
-                *groups += 1;
-            }
-            Kind::Npz(_) => unreachable!("NPY rows are written above"),
+                            None => {
+                                for p in &pieces {
+                                    let v = &p.values[(c - 4) * p.len..(c - 3) * p.len];
+                                    w.write_batch(v, None, None)?;
+                                }
+                            }
+                        },
+                        _ => unreachable!("the schema built in create"),
+                    }
+                    w.close()?
+                };
+                Ok((Bytes::from(sink.into_inner()?), close))
+            })
+            .collect::<parquet::errors::Result<Vec<_>>>()
+            .map_err(|e| parquet_io(tmp, e))?;
+        drop(pieces);
+        let mut rg = writer.next_row_group().map_err(|e| parquet_io(tmp, e))?;
+        for (bytes, close) in chunks {
+            rg.append_column(&bytes, close)
+                .map_err(|e| parquet_io(tmp, e))?;
         }
+        rg.close().map_err(|e| parquet_io(tmp, e))?;
         self.rows += total as u64;
-        Ok(())
+        Ok(b.data)
     }
 
     /// Completes the file under its temporary name; [`Finished::publish`] gives it its final

@@ -38,6 +38,7 @@ rotor_failure = { rotor = "random", time = { dist = "uniform", min = 0.2, max = 
         format,
         fields: FieldGroup::ALL.to_vec(),
         compression: RecordCompression::Zstd,
+        zstd_level: None,
     });
     s
 }
@@ -269,6 +270,53 @@ fn read_parquet(path: &Path) -> (Vec<RecordBatch>, serde_json::Value) {
     )
 }
 
+/// The codec of every column chunk of the Parquet file at `path`.
+fn parquet_codecs(path: &Path) -> Vec<parquet::basic::Compression> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let r = SerializedFileReader::new(f).expect("parquet file");
+    r.metadata()
+        .row_groups()
+        .iter()
+        .flat_map(|g| g.columns().iter().map(|c| c.compression()))
+        .collect()
+}
+
+#[test]
+fn the_zstd_level_reaches_the_encoder_and_changes_no_value() {
+    // A fast level skips the entropy coding of literals (a larger file), a high one searches
+    // harder (a smaller one); the rows read back the same at every level.
+    let s = study(ModelKind::Q, 5, 0.5, RecordFormat::Parquet);
+    let mut files = Vec::new();
+    for level in [-5, 1, 19] {
+        let mut s = s.clone();
+        s.record.as_mut().expect("record").zstd_level = Some(level);
+        let p = plan(&s, 64);
+        let dir = TempDir::new("record-zstd-level");
+        let report = mc::run_to_dir(&p, 0..64, EngineKind::Cpu, None, dir.path(), false, &|_| {})
+            .expect("run");
+        let (path, _) = report.dataset.expect("a dataset");
+        let bytes = std::fs::metadata(&path).expect("file").len();
+        let (batches, _) = read_parquet(&path);
+        files.push((level, bytes, batches, dir));
+    }
+    for w in files.windows(2) {
+        assert!(
+            w[0].1 > w[1].1,
+            "level {} ({} B) larger than level {} ({} B)",
+            w[0].0,
+            w[0].1,
+            w[1].0,
+            w[1].1
+        );
+        assert_eq!(
+            w[0].2, w[1].2,
+            "levels {} and {}: same rows",
+            w[0].0, w[1].0
+        );
+    }
+}
+
 fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> &'a T {
     b.column_by_name(name)
         .unwrap_or_else(|| panic!("column {name}"))
@@ -444,22 +492,27 @@ fn npy_header(bytes: &[u8]) -> (String, usize) {
 
 #[test]
 fn npz_has_the_documented_header_shape_and_values() {
-    // Copy-only groups: the NPZ transpose (one piece at a time) and the Parquet column copies.
-    check_npz_against_parquet(vec![
-        FieldGroup::State,
-        FieldGroup::MotorCommands,
-        FieldGroup::Setpoint,
-    ]);
+    // Copy-only groups: the NPZ transpose (one piece at a time) and the Parquet column runs,
+    // at one of zstd's fast levels (no entropy coding of literals).
+    check_npz_against_parquet(
+        vec![
+            FieldGroup::State,
+            FieldGroup::MotorCommands,
+            FieldGroup::Setpoint,
+        ],
+        Some(-5),
+    );
     // Every group: the derived views, a piece per thread in the NPZ writer, column-major
-    // pieces for Parquet.
-    check_npz_against_parquet(FieldGroup::ALL.to_vec());
+    // pieces for Parquet, at the default level.
+    check_npz_against_parquet(FieldGroup::ALL.to_vec(), None);
 }
 
 /// The NPZ file of a study recording `fields`: header, shape, indices, and values equal to
 /// the Parquet file of the same study. 400 samples of ~24 drones (model A: 24 raw values a
 /// row) in blocks of 600 kB (~6400 rows): two blocks, the first written as two pieces of rows
-/// (4096 each at most), piece and block ends inside a sample.
-fn check_npz_against_parquet(fields: Vec<FieldGroup>) {
+/// (4096 each at most), piece and block ends inside a sample. The Parquet file is written at
+/// `zstd_level`.
+fn check_npz_against_parquet(fields: Vec<FieldGroup>, zstd_level: Option<i32>) {
     let mut s = study(ModelKind::A, 3, 0.4, RecordFormat::Npy);
     s.record.as_mut().expect("record").fields = fields.clone();
     let p = plan_blocks(&s, 60, 600 << 10);
@@ -473,6 +526,7 @@ fn check_npz_against_parquet(fields: Vec<FieldGroup>) {
     mc::run_to_dir(&p, 0..60, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
     let mut sp = s.clone();
     sp.record.as_mut().expect("record").format = RecordFormat::Parquet;
+    sp.record.as_mut().expect("record").zstd_level = zstd_level;
     let pp = plan_blocks(&sp, 60, 600 << 10);
     let dir2 = TempDir::new("record-npz-parquet");
     mc::run_to_dir(
@@ -518,7 +572,14 @@ fn check_npz_against_parquet(fields: Vec<FieldGroup>) {
         .collect();
     assert_eq!(got, ids, "drone indices");
     // Same values as the Parquet file of the same run, row for row.
-    let (batches, _) = read_parquet(&dir2.path().join(record::PARQUET));
+    let pq_path = dir2.path().join(record::PARQUET);
+    let (batches, _) = read_parquet(&pq_path);
+    assert!(
+        parquet_codecs(&pq_path)
+            .iter()
+            .all(|c| matches!(c, parquet::basic::Compression::ZSTD(_))),
+        "zstd pages"
+    );
     let values: Vec<f32> = data[at..]
         .chunks(4)
         .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
@@ -657,7 +718,7 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
             samples: per,
             data: vec![0.5; 64 * per as usize * raw],
         };
-        if let Err(e) = w.write(&b) {
+        if let Err(e) = w.write(b) {
             err = Some(e);
             break;
         }

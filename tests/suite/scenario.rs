@@ -105,6 +105,11 @@ fn bad_values_name_their_field() {
             "[disturbances]\ngusts = { intensity = 1.0, time_constant = 0.0 }",
             "disturbances.gusts.time_constant",
         ),
+        ("[record]\nevery = 10\nzstd_level = 23", "record.zstd_level"),
+        (
+            "[record]\nevery = 10\ncompression = \"lz4\"\nzstd_level = 3",
+            "record.zstd_level",
+        ),
     ];
     for (extra, field) in cases {
         let e = error_of(extra);
