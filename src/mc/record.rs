@@ -318,6 +318,17 @@ pub fn columns(plan: &Plan) -> Vec<Column> {
     out
 }
 
+/// The output columns of one row of `plan`'s recording (after the four index columns),
+/// computed from its raw values group by group through the controller's NED view: the
+/// definition that the writers' copies, sign flips and pieces equal bit for bit.
+pub fn row_values(plan: &Plan, raw: &[f32]) -> Vec<f32> {
+    let mut out = vec![0.0; columns(plan).len()];
+    if let Some(r) = &plan.record {
+        fill_row(plan.model, &r.fields, raw, &mut out);
+    }
+    out
+}
+
 /// Fills `out` (one value per column) from a raw row.
 fn fill_row(model: ModelKind, fields: &[FieldGroup], raw: &[f32], out: &mut [f32]) {
     let nd = model.state_dim();
@@ -448,6 +459,15 @@ enum Kind {
 
 /// Rows per conversion piece: a piece of NPY rows (at most 64 f32 each) stays in L2.
 const PIECE_ROWS: usize = 4096;
+
+/// Where an output column comes from: raw value `f` of the row, its negation (exact in f32),
+/// or column `i` of the values computed row by row ([`fill_row`] over the derived groups).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Src {
+    Raw(usize),
+    Neg(usize),
+    Derived(usize),
+}
 
 /// Converted rows of one piece of a block.
 struct Piece {
@@ -678,47 +698,69 @@ impl DatasetWriter {
         })
     }
 
-    /// Raw value index of each output column when every requested group is a slice of the
-    /// raw row (copied, not derived through the NED view).
-    fn copy_sources(&self) -> Option<Vec<usize>> {
+    /// Where each output column comes from, and the groups computed row by row (in column
+    /// order). Position, velocity and body rates are the state's own values for models A and Q
+    /// (and sign flips of them for model B's Z-up position and velocity): the controller's
+    /// NED view takes them as they are, so copying them gives the same bits as computing the
+    /// view, for a fraction of the work.
+    fn sources(&self) -> (Vec<Src>, Vec<FieldGroup>) {
         let nd = self.model.state_dim();
-        self.fields
-            .iter()
-            .map(|g| match g {
-                FieldGroup::State => Some((0, nd)),
-                FieldGroup::MotorCommands => Some((nd + RAW_CMD, 4)),
-                FieldGroup::MotorSpeeds => Some((nd + RAW_ACT, 4)),
-                FieldGroup::Setpoint => Some((nd + RAW_SETPOINT, 3)),
-                _ => None,
-            })
-            .collect::<Option<Vec<_>>>()
-            .map(|c| {
-                c.iter()
-                    .flat_map(|&(from, count)| from..from + count)
-                    .collect()
-            })
+        let b = self.model == ModelKind::B;
+        let mut src = Vec::new();
+        let mut derived = Vec::new();
+        let mut nder = 0;
+        let raw = |from: usize, count: usize| (from..from + count).map(Src::Raw).collect();
+        for &g in &self.fields {
+            let cols: Vec<Src> = match g {
+                FieldGroup::State => raw(0, nd),
+                FieldGroup::MotorCommands => raw(nd + RAW_CMD, 4),
+                FieldGroup::MotorSpeeds => raw(nd + RAW_ACT, 4),
+                FieldGroup::Setpoint => raw(nd + RAW_SETPOINT, 3),
+                FieldGroup::Position if b => vec![Src::Raw(0), Src::Neg(1), Src::Neg(2)],
+                FieldGroup::Velocity if b => vec![Src::Raw(6), Src::Neg(7), Src::Neg(8)],
+                FieldGroup::Position => raw(0, 3),
+                FieldGroup::Velocity => raw(3, 3),
+                FieldGroup::BodyRates if !b => raw(nd - 3, 3),
+                FieldGroup::BodyRates => vec![Src::Derived(0); 3],
+                FieldGroup::Quaternion => vec![Src::Derived(0); 4],
+                FieldGroup::Euler | FieldGroup::Tilt => {
+                    vec![Src::Derived(0); if g == FieldGroup::Tilt { 1 } else { 3 }]
+                }
+            };
+            if matches!(cols[0], Src::Derived(_)) {
+                derived.push(g);
+                for _ in &cols {
+                    src.push(Src::Derived(nder));
+                    nder += 1;
+                }
+            } else {
+                src.extend(cols);
+            }
+        }
+        (src, derived)
     }
 
-    /// Converts the derived fields of block `b` in parallel into Parquet pieces of
-    /// [`PIECE_ROWS`] rows in (sample, drone) order, each column by column.
-    fn convert(&self, b: &RawBlock) -> Vec<Piece> {
+    /// Computes the derived columns of block `b` in parallel, as pieces of [`PIECE_ROWS`]
+    /// rows in (sample, drone) order, column by column.
+    fn convert(&self, b: &RawBlock, src: &[Src], derived: &[FieldGroup]) -> Vec<Piece> {
         let total = b.samples as usize * self.drones.len();
         (0..total.div_ceil(PIECE_ROWS))
             .into_par_iter()
-            .map(|p| self.piece(b, p, false, None, Vec::new()))
+            .map(|p| self.piece(b, p, false, src, derived, Vec::new()))
             .collect()
     }
 
-    /// Piece `p` of block `b`: rows `p * PIECE_ROWS..` in (sample, drone) order, column by
-    /// column (Parquet, derived fields only: copies go straight from the block) or
-    /// `row_major`, row by row with the status last (NPY); its values in `reuse`'s allocation.
-    /// `sources`: [`Self::copy_sources`], when every field is a copy.
+    /// Piece `p` of block `b`: rows `p * PIECE_ROWS..` in (sample, drone) order, either the
+    /// derived columns only, column by column (Parquet: the others go straight from the
+    /// block), or `row_major`, every column row by row with the status last (NPY); its values
+    /// in `reuse`'s allocation. `src` and `derived`: [`Self::sources`].
     fn piece(
         &self,
         b: &RawBlock,
         p: usize,
         row_major: bool,
-        sources: Option<&[usize]>,
+        src: &[Src],
+        derived: &[FieldGroup],
         reuse: Vec<f32>,
     ) -> Piece {
         let nd = self.model.state_dim();
@@ -726,14 +768,17 @@ impl DatasetWriter {
         let n = self.drones.len();
         let nc = self.ncols;
         let total = b.samples as usize * n;
-        let value = |k: usize, f: usize, j: usize| b.data[(k * raw + f) * n + j];
         let r0 = p * PIECE_ROWS;
         let len = PIECE_ROWS.min(total - r0);
+        // Output column of each derived value.
+        let der_at: Vec<usize> = (0..src.len())
+            .filter(|&c| matches!(src[c], Src::Derived(_)))
+            .collect();
         // Every value of the piece is written below: a reused buffer needs no zeroing.
         let mut values = reuse;
-        let need = len * (nc + usize::from(row_major));
-        values.truncate(need);
-        values.resize(need, 0.0);
+        let width = if row_major { nc + 1 } else { der_at.len() };
+        values.truncate(len * width);
+        values.resize(len * width, 0.0);
         let (k0, j0) = (r0 / n, r0 % n);
         // Rows (k, j) of the piece, in runs of one sample.
         let runs = {
@@ -747,40 +792,40 @@ impl DatasetWriter {
             }
             v
         };
-        match (sources, row_major) {
-            (Some(_), false) => unreachable!("Parquet copies go straight from the block"),
-            (Some(src), true) => {
-                // A transpose: each value's run is read contiguously and spread over the
-                // piece's rows, which stay in cache.
-                let w = nc + 1;
-                for &(k, j, t, m) in &runs {
-                    // The status is the last value of a row.
-                    for (c, &f) in src.iter().chain([nd + RAW_STATUS].iter()).enumerate() {
-                        let from = &b.data[(k * raw + f) * n + j..][..m];
-                        for (q, &v) in from.iter().enumerate() {
-                            values[(t + q) * w + c] = v;
-                        }
+        if row_major {
+            // The copies are a transpose: each value's run is read contiguously and spread
+            // over the piece's rows, which stay in cache. The status is the last value.
+            let status = Src::Raw(nd + RAW_STATUS);
+            for &(k, j, t, m) in &runs {
+                for (c, s) in src.iter().chain([&status]).enumerate() {
+                    let (f, sign) = match *s {
+                        Src::Raw(f) => (f, 1.0),
+                        Src::Neg(f) => (f, -1.0),
+                        Src::Derived(_) => continue,
+                    };
+                    let from = &b.data[(k * raw + f) * n + j..][..m];
+                    for (q, &v) in from.iter().enumerate() {
+                        values[(t + q) * width + c] = sign * v;
                     }
                 }
             }
-            (None, _) => {
-                let mut rawrow = [0f32; 32];
-                let mut row = [0f32; 64];
-                for &(k, j, t, m) in &runs {
-                    for q in 0..m {
-                        for (f, v) in rawrow[..raw].iter_mut().enumerate() {
-                            *v = value(k, f, j + q);
-                        }
-                        fill_row(self.model, &self.fields, &rawrow[..raw], &mut row[..nc]);
-                        let tt = t + q;
+        }
+        if !der_at.is_empty() {
+            let mut rawrow = [0f32; 32];
+            let mut row = [0f32; 64];
+            let nder = der_at.len();
+            for &(k, j, t, m) in &runs {
+                for q in 0..m {
+                    for (f, v) in rawrow[..raw].iter_mut().enumerate() {
+                        *v = b.data[(k * raw + f) * n + j + q];
+                    }
+                    fill_row(self.model, derived, &rawrow[..raw], &mut row[..nder]);
+                    let tt = t + q;
+                    for (i, &c) in der_at.iter().enumerate() {
                         if row_major {
-                            let o = tt * (nc + 1);
-                            values[o..o + nc].copy_from_slice(&row[..nc]);
-                            values[o + nc] = rawrow[nd + RAW_STATUS];
+                            values[tt * width + c] = row[i];
                         } else {
-                            for c in 0..nc {
-                                values[c * len + tt] = row[c];
-                            }
+                            values[i * len + tt] = row[i];
                         }
                     }
                 }
@@ -808,12 +853,12 @@ impl DatasetWriter {
             // Rows are written a few pieces at a time, each while it is still in cache, through
             // recycled buffers, straight past the BufWriter (pieces exceed its capacity):
             // converting the whole block first costs more memory traffic than the conversion.
-            // Copy-only fields are a transpose, cheap enough for the writer thread alone; the
-            // derived NED / FRD views (f64 trigonometry per row) take a piece per thread.
-            let sources = self.copy_sources();
-            let batch = match sources {
-                Some(_) => 1,
-                None => rayon::current_num_threads().max(1),
+            // Copies are a transpose, cheap enough for the writer thread alone; the derived
+            // NED / FRD views (f64 trigonometry per row) take a piece per thread.
+            let (src, derived) = self.sources();
+            let batch = match derived.is_empty() {
+                true => 1,
+                false => rayon::current_num_threads().max(1),
             };
             let count = total.div_ceil(PIECE_ROWS);
             let mut spare: Vec<Vec<f32>> = Vec::new();
@@ -821,7 +866,7 @@ impl DatasetWriter {
                 let ids: Vec<(usize, Vec<f32>)> = (first..count.min(first + batch))
                     .map(|p| (p, spare.pop().unwrap_or_default()))
                     .collect();
-                let make = |(p, buf)| self.piece(&b, p, true, sources.as_deref(), buf);
+                let make = |(p, buf)| self.piece(&b, p, true, &src, &derived, buf);
                 // A lone piece stays on the writer thread, off the simulation's pool.
                 let pieces: Vec<Piece> = if ids.len() == 1 {
                     ids.into_iter().map(make).collect()
@@ -840,12 +885,12 @@ impl DatasetWriter {
             self.rows += total as u64;
             return Ok(b.data);
         }
-        // Parquet. Copy-only fields become columns of arrays that share the block's buffer (no
-        // copy before the encoders); derived fields go through the converted pieces.
-        let sources = self.copy_sources();
-        let pieces = match sources {
-            Some(_) => Vec::new(),
-            None => self.convert(&b),
+        // Parquet. Copies go straight from the block into the column writers; the derived
+        // columns through pieces computed in parallel.
+        let (src, derived) = self.sources();
+        let pieces = match derived.is_empty() {
+            true => Vec::new(),
+            false => self.convert(&b, &src, &derived),
         };
         let nd = self.model.state_dim();
         let (every, dt, first) = (self.every, self.dt, b.first);
@@ -899,15 +944,22 @@ impl DatasetWriter {
                         (3, ColumnWriter::Int32ColumnWriter(w)) => {
                             w.write_batch(&status, None, None)?;
                         }
-                        (_, ColumnWriter::FloatColumnWriter(w)) => match &sources {
-                            Some(src) => {
+                        (_, ColumnWriter::FloatColumnWriter(w)) => match src[c - 4] {
+                            Src::Raw(f) => {
                                 for k in 0..s {
-                                    w.write_batch(run(k, src[c - 4]), None, None)?;
+                                    w.write_batch(run(k, f), None, None)?;
                                 }
                             }
-                            None => {
+                            Src::Neg(f) => {
+                                let mut v = vec![0f32; n];
+                                for k in 0..s {
+                                    v.iter_mut().zip(run(k, f)).for_each(|(o, &x)| *o = -x);
+                                    w.write_batch(&v, None, None)?;
+                                }
+                            }
+                            Src::Derived(i) => {
                                 for p in &pieces {
-                                    let v = &p.values[(c - 4) * p.len..(c - 3) * p.len];
+                                    let v = &p.values[i * p.len..(i + 1) * p.len];
                                     w.write_batch(v, None, None)?;
                                 }
                             }

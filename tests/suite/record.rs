@@ -495,6 +495,7 @@ fn npz_has_the_documented_header_shape_and_values() {
     // Copy-only groups: the NPZ transpose (one piece at a time) and the Parquet column runs,
     // at one of zstd's fast levels (no entropy coding of literals).
     check_npz_against_parquet(
+        ModelKind::A,
         vec![
             FieldGroup::State,
             FieldGroup::MotorCommands,
@@ -502,22 +503,25 @@ fn npz_has_the_documented_header_shape_and_values() {
         ],
         Some(-5),
     );
-    // Every group: the derived views, a piece per thread in the NPZ writer, column-major
-    // pieces for Parquet, at the default level.
-    check_npz_against_parquet(FieldGroup::ALL.to_vec(), None);
+    // Every group, on every model: copies of the state (model B: sign flips of it) where the
+    // NED view takes the state as it is, the rest of the views computed row by row, a piece
+    // per thread in the NPZ writer, column-major pieces for Parquet, at the default level.
+    for model in [ModelKind::A, ModelKind::B, ModelKind::Q] {
+        check_npz_against_parquet(model, FieldGroup::ALL.to_vec(), None);
+    }
 }
 
-/// The NPZ file of a study recording `fields`: header, shape, indices, and values equal to
-/// the Parquet file of the same study. 400 samples of ~24 drones (model A: 24 raw values a
-/// row) in blocks of 600 kB (~6400 rows): two blocks, the first written as two pieces of rows
-/// (4096 each at most), piece and block ends inside a sample. The Parquet file is written at
-/// `zstd_level`.
-fn check_npz_against_parquet(fields: Vec<FieldGroup>, zstd_level: Option<i32>) {
-    let mut s = study(ModelKind::A, 3, 0.4, RecordFormat::Npy);
+/// The NPZ file of a study of `model` recording `fields`: header, shape, indices, values equal
+/// to [`record::row_values`] of the engine's raw rows and to the Parquet file of the same
+/// study. 400 samples of ~24 drones (24 or 25 raw values a row) in blocks of 600 kB (~6400
+/// rows): two blocks, the first written as two pieces of rows (4096 each at most), piece and
+/// block ends inside a sample. The Parquet file is written at `zstd_level`.
+fn check_npz_against_parquet(model: ModelKind, fields: Vec<FieldGroup>, zstd_level: Option<i32>) {
+    let mut s = study(model, 3, 0.4, RecordFormat::Npy);
     s.record.as_mut().expect("record").fields = fields.clone();
     let p = plan_blocks(&s, 60, 600 << 10);
     assert_eq!(p.record.as_ref().expect("plan").samples, 400, "samples");
-    let rows_per_block = (600 << 10) / (record::raw_width(ModelKind::A) * 4);
+    let rows_per_block = (600 << 10) / (record::raw_width(model) * 4);
     assert!(
         (4096..400 * p.recorded_in(0..60).len()).contains(&rows_per_block),
         "more than one piece per block, more than one block"
@@ -585,9 +589,26 @@ fn check_npz_against_parquet(fields: Vec<FieldGroup>, zstd_level: Option<i32>) {
         .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
         .collect();
     let width = cols.len() + 1;
+    // Every row is the row-by-row definition of its raw values.
+    let (_, raw_rows) = record_run(&p, EngineKind::Cpu, None);
+    let raw = record::raw_width(model);
+    for k in 0..samples {
+        for j in 0..ids.len() {
+            let want = record::row_values(&p, &raw_rows[(j * samples + k) * raw..][..raw]);
+            let row = &values[(k * ids.len() + j) * width..][..width];
+            for (c, col) in cols.iter().enumerate() {
+                assert_eq!(
+                    row[c].to_bits(),
+                    want[c].to_bits(),
+                    "{model:?} sample {k} drone {j} {}",
+                    col.name
+                );
+            }
+        }
+    }
     // Copy-only groups are the engine's raw values: which raw value each column copies,
     // spelled out here independently of the writer's mapping.
-    let nd = ModelKind::A.state_dim();
+    let nd = model.state_dim();
     let copied: Option<Vec<usize>> = fields
         .iter()
         .map(|g| match g {
@@ -600,8 +621,6 @@ fn check_npz_against_parquet(fields: Vec<FieldGroup>, zstd_level: Option<i32>) {
         .collect::<Option<Vec<_>>>()
         .map(|v| v.concat());
     if let Some(src) = copied {
-        let (_, raw_rows) = record_run(&p, EngineKind::Cpu, None);
-        let raw = record::raw_width(ModelKind::A);
         for k in 0..samples {
             for j in 0..ids.len() {
                 let r = &raw_rows[(j * samples + k) * raw..][..raw];
