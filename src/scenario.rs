@@ -827,7 +827,8 @@ impl Record {
                     "applies only to compression = \"zstd\"",
                 ));
             }
-            if parquet::basic::ZstdLevel::try_new(level).is_err() {
+            // 0 would silently mean zstd's own default (3): ask for a level by its number.
+            if level == 0 || parquet::basic::ZstdLevel::try_new(level).is_err() {
                 return Err(bad(
                     "record.zstd_level",
                     level,

@@ -321,7 +321,17 @@ pub fn columns(plan: &Plan) -> Vec<Column> {
 /// The output columns of one row of `plan`'s recording (after the four index columns),
 /// computed from its raw values group by group through the controller's NED view: the
 /// definition that the writers' copies, sign flips and pieces equal bit for bit.
+///
+/// # Panics
+/// If `raw` holds fewer than [`raw_width`] values.
 pub fn row_values(plan: &Plan, raw: &[f32]) -> Vec<f32> {
+    assert!(
+        raw.len() >= raw_width(plan.model),
+        "a raw row of model {} has {} values, got {}",
+        plan.model.name(),
+        raw_width(plan.model),
+        raw.len()
+    );
     let mut out = vec![0.0; columns(plan).len()];
     if let Some(r) = &plan.record {
         fill_row(plan.model, &r.fields, raw, &mut out);

@@ -106,6 +106,7 @@ fn bad_values_name_their_field() {
             "disturbances.gusts.time_constant",
         ),
         ("[record]\nevery = 10\nzstd_level = 23", "record.zstd_level"),
+        ("[record]\nevery = 10\nzstd_level = 0", "record.zstd_level"),
         (
             "[record]\nevery = 10\ncompression = \"lz4\"\nzstd_level = 3",
             "record.zstd_level",
