@@ -509,6 +509,17 @@ fn npz_has_the_documented_header_shape_and_values() {
     for model in [ModelKind::A, ModelKind::B, ModelKind::Q] {
         check_npz_against_parquet(model, FieldGroup::ALL.to_vec(), None);
     }
+    // Copies and sign flips only (model B's Z-up position and velocity), nothing per row: the
+    // NPZ transpose and the Parquet columns negate on the way.
+    check_npz_against_parquet(
+        ModelKind::B,
+        vec![
+            FieldGroup::Position,
+            FieldGroup::Velocity,
+            FieldGroup::MotorSpeeds,
+        ],
+        None,
+    );
 }
 
 /// The NPZ file of a study of `model` recording `fields`: header, shape, indices, values equal
