@@ -453,7 +453,8 @@ pub struct DatasetWriter {
     dt: f64,
     every: u32,
     samples: u32,
-    kind: Kind,
+    // `None` once `finish` has taken it.
+    kind: Option<Kind>,
     rows: u64,
 }
 
@@ -703,7 +704,7 @@ impl DatasetWriter {
             dt: plan.dt,
             every: r.every,
             samples: r.samples,
-            kind,
+            kind: Some(kind),
             rows: 0,
         })
     }
@@ -859,7 +860,7 @@ impl DatasetWriter {
             });
         }
         let total = s * n;
-        if matches!(self.kind, Kind::Npz(_)) {
+        if matches!(self.kind, Some(Kind::Npz(_))) {
             // Rows are written a few pieces at a time, each while it is still in cache, through
             // recycled buffers, straight past the BufWriter (pieces exceed its capacity):
             // converting the whole block first costs more memory traffic than the conversion.
@@ -883,7 +884,7 @@ impl DatasetWriter {
                 } else {
                     ids.into_par_iter().map(make).collect()
                 };
-                let Kind::Npz(z) = &mut self.kind else {
+                let Some(Kind::Npz(z)) = &mut self.kind else {
                     unreachable!("checked above")
                 };
                 for piece in pieces {
@@ -905,13 +906,13 @@ impl DatasetWriter {
         let nd = self.model.state_dim();
         let (every, dt, first) = (self.every, self.dt, b.first);
         let step_of = |k: usize| (first + k as u32) * every;
-        let Kind::Parquet {
+        let Some(Kind::Parquet {
             writer,
             props,
             drone,
-        } = &mut self.kind
+        }) = &mut self.kind
         else {
-            unreachable!("NPY rows are written above")
+            unreachable!("NPY rows are written above; finish consumes the writer")
         };
         let data = &b.data;
         let run = |k: usize, f: usize| &data[(k * raw + f) * n..][..n];
@@ -997,9 +998,9 @@ impl DatasetWriter {
     /// name once the rest of the run has succeeded. A writer that did not get every row returns
     /// an error. The file is not synced: the rename protects against a killed run, and an fsync
     /// would tie every run to the disk's speed (313 MB/s here against 4 GB/s into the page
-    /// cache).
-    pub fn finish(self) -> Result<Finished> {
-        let tmp = &self.tmp;
+    /// cache). On an error the temporary file is removed (as it is when the writer is dropped
+    /// unfinished); only a killed run leaves one behind.
+    pub fn finish(mut self) -> Result<Finished> {
         let expected = self.drones.len() as u64 * self.samples as u64;
         if self.rows != expected {
             return Err(Error::LengthMismatch {
@@ -1008,21 +1009,34 @@ impl DatasetWriter {
                 got: self.rows as usize,
             });
         }
-        match self.kind {
-            Kind::Parquet { writer, .. } => {
+        let tmp = &self.tmp;
+        match self.kind.take() {
+            Some(Kind::Parquet { writer, .. }) => {
                 let mut inner = writer.into_inner().map_err(|e| parquet_io(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
             }
-            Kind::Npz(z) => {
+            Some(Kind::Npz(z)) => {
                 let mut inner = z.finish().map_err(|e| zip_err(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
             }
+            None => unreachable!("finish consumes the writer"),
         }
         Ok(Finished {
-            tmp: self.tmp,
-            path: self.path,
+            tmp: std::mem::take(&mut self.tmp),
+            path: std::mem::take(&mut self.path),
             rows: self.rows,
         })
+    }
+}
+
+/// An unfinished dataset (an error in the engine or the writer) leaves no temporary file.
+impl Drop for DatasetWriter {
+    fn drop(&mut self) {
+        // The file handle goes first (Windows cannot remove an open file).
+        drop(self.kind.take());
+        if !self.tmp.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
     }
 }
 
@@ -1041,9 +1055,20 @@ impl Finished {
     }
 
     /// Renames the file to its final name; returns that path and the row count.
-    pub fn publish(self) -> Result<(PathBuf, u64)> {
+    pub fn publish(mut self) -> Result<(PathBuf, u64)> {
         std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        Ok((self.path, self.rows))
+        self.tmp = PathBuf::new();
+        Ok((std::mem::take(&mut self.path), self.rows))
+    }
+}
+
+/// A complete dataset that is never published (the rest of the run failed) leaves no
+/// temporary file either.
+impl Drop for Finished {
+    fn drop(&mut self) {
+        if !self.tmp.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
     }
 }
 

@@ -755,9 +755,16 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
         first += per;
     }
     let err = match err {
-        Some(e) => e,
+        Some(e) => {
+            drop(w);
+            e
+        }
         None => w.finish().expect_err("writing to a full disk fails"),
     };
+    assert!(
+        std::fs::symlink_metadata(&tmp).is_err(),
+        "the failed writer removed its temporary file"
+    );
     match &err {
         quadbatch::Error::Io { path, source } => {
             assert_eq!(path, &tmp, "names the file: {err}");
