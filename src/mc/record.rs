@@ -585,6 +585,9 @@ impl DatasetWriter {
             RecordCompression::None => Compression::UNCOMPRESSED,
         };
         let tmp = tmp_name(&path);
+        // Declared before the file so that it goes after it: an error below (a full disk while
+        // the NPZ index arrays are written) leaves no temporary file either.
+        let mut guard = TmpGuard(Some(tmp.clone()));
         // Gathers the small writes (headers, Parquet page headers); pages and NPY pieces are
         // larger and pass straight through to the file.
         let file = BufWriter::with_capacity(
@@ -694,6 +697,7 @@ impl DatasetWriter {
                 Kind::Npz(Box::new(z))
             }
         };
+        guard.0 = None;
         Ok(DatasetWriter {
             path,
             tmp,
@@ -1026,6 +1030,17 @@ impl DatasetWriter {
             path: std::mem::take(&mut self.path),
             rows: self.rows,
         })
+    }
+}
+
+/// Removes a temporary file when dropped, unless disarmed (`.0 = None`).
+struct TmpGuard(Option<PathBuf>);
+
+impl Drop for TmpGuard {
+    fn drop(&mut self) {
+        if let Some(p) = &self.0 {
+            let _ = std::fs::remove_file(p);
+        }
     }
 }
 

@@ -776,6 +776,27 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
         !dir.path().join(record::PARQUET).exists(),
         "no final-named file"
     );
+    // NPZ of 10 000 drones: its 80 kB drone index array overflows the 64 KiB buffer while
+    // the writer is still being created.
+    let s = study(ModelKind::Q, 1, 1.0, RecordFormat::Npy);
+    let p = plan(&s, 10_000);
+    let tmp = dir.path().join(format!("{}.partial", record::NPZ));
+    std::os::unix::fs::symlink("/dev/full", &tmp).expect("symlink to /dev/full");
+    let err = record::DatasetWriter::create(dir.path(), &p, p.recorded_in(0..10_000), &meta)
+        .err()
+        .expect("creating on a full disk fails");
+    assert!(
+        matches!(&err, quadbatch::Error::Io { path, .. } if path == &tmp),
+        "an Io error naming the file: {err}"
+    );
+    assert!(
+        std::fs::symlink_metadata(&tmp).is_err(),
+        "the failed creation removed its temporary file"
+    );
+    assert!(
+        !dir.path().join(record::NPZ).exists(),
+        "no final-named file"
+    );
 }
 
 #[test]
