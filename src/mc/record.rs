@@ -445,16 +445,19 @@ fn tmp_name(path: &Path) -> PathBuf {
 /// A dataset writer: receives blocks in sample order, converts them and writes them.
 pub struct DatasetWriter {
     path: PathBuf,
-    tmp: PathBuf,
     model: ModelKind,
-    fields: Vec<FieldGroup>,
+    // Where each output column comes from, and the groups computed row by row ([`sources`]).
+    src: Vec<Src>,
+    derived: Vec<FieldGroup>,
     ncols: usize,
     drones: Vec<u64>,
     dt: f64,
     every: u32,
     samples: u32,
-    // `None` once `finish` has taken it.
-    kind: Option<Kind>,
+    // Fields drop in order: the file is closed before `tmp` removes it (Windows cannot remove
+    // an open file) when the writer is dropped unfinished.
+    kind: Kind,
+    tmp: TmpFile,
     rows: u64,
 }
 
@@ -559,6 +562,47 @@ fn npy_strings(items: &[&str], scalar: bool) -> Vec<u8> {
     out
 }
 
+/// Where each output column comes from, and the groups computed row by row (in column
+/// order). Position, velocity and body rates are the state's own values for models A and Q
+/// (and sign flips of them for model B's Z-up position and velocity): the controller's
+/// NED view takes them as they are, so copying them gives the same bits as computing the
+/// view, for a fraction of the work.
+fn sources(model: ModelKind, fields: &[FieldGroup]) -> (Vec<Src>, Vec<FieldGroup>) {
+    let nd = model.state_dim();
+    let b = model == ModelKind::B;
+    let mut src = Vec::new();
+    let mut derived = Vec::new();
+    let mut nder = 0;
+    let raw = |from: usize, count: usize| (from..from + count).map(Src::Raw).collect();
+    for &g in fields {
+        let cols: Vec<Src> = match g {
+            FieldGroup::State => raw(0, nd),
+            FieldGroup::MotorCommands => raw(nd + RAW_CMD, 4),
+            FieldGroup::MotorSpeeds => raw(nd + RAW_ACT, 4),
+            FieldGroup::Setpoint => raw(nd + RAW_SETPOINT, 3),
+            FieldGroup::Position if b => vec![Src::Raw(0), Src::Neg(1), Src::Neg(2)],
+            FieldGroup::Velocity if b => vec![Src::Raw(6), Src::Neg(7), Src::Neg(8)],
+            FieldGroup::Position => raw(0, 3),
+            FieldGroup::Velocity => raw(3, 3),
+            FieldGroup::BodyRates if !b => raw(nd - 3, 3),
+            // Numbered below, in column order.
+            FieldGroup::BodyRates | FieldGroup::Euler => vec![Src::Derived(0); 3],
+            FieldGroup::Quaternion => vec![Src::Derived(0); 4],
+            FieldGroup::Tilt => vec![Src::Derived(0)],
+        };
+        if matches!(cols[0], Src::Derived(_)) {
+            derived.push(g);
+            for _ in &cols {
+                src.push(Src::Derived(nder));
+                nder += 1;
+            }
+        } else {
+            src.extend(cols);
+        }
+    }
+    (src, derived)
+}
+
 impl DatasetWriter {
     /// Creates the writer of `plan`'s recording of `drones` (global indices) in `dir`.
     pub fn create(
@@ -584,16 +628,14 @@ impl DatasetWriter {
             RecordCompression::Lz4 => Compression::LZ4_RAW,
             RecordCompression::None => Compression::UNCOMPRESSED,
         };
-        let tmp = tmp_name(&path);
         // Declared before the file so that it goes after it: an error below (a full disk while
         // the NPZ index arrays are written) leaves no temporary file either.
-        let mut guard = TmpGuard(Some(tmp.clone()));
+        let guard = TmpFile(Some(tmp_name(&path)));
+        let tmp = guard.path();
         // Gathers the small writes (headers, Parquet page headers); pages and NPY pieces are
         // larger and pass straight through to the file.
-        let file = BufWriter::with_capacity(
-            64 << 10,
-            File::create(&tmp).map_err(|e| Error::io(&tmp, e))?,
-        );
+        let file =
+            BufWriter::with_capacity(64 << 10, File::create(tmp).map_err(|e| Error::io(tmp, e))?);
         let meta_text = serde_json::to_string(meta).expect("json");
         let kind = match r.format {
             RecordFormat::Parquet => {
@@ -648,10 +690,10 @@ impl DatasetWriter {
                 let pschema = ArrowSchemaConverter::new()
                     .with_coerce_types(props.coerce_types())
                     .convert(&schema)
-                    .map_err(|e| parquet_io(&tmp, e))?;
+                    .map_err(|e| parquet_io(tmp, e))?;
                 let writer =
                     SerializedFileWriter::new(file, pschema.root_schema_ptr(), props.clone())
-                        .map_err(|e| parquet_io(&tmp, e))?;
+                        .map_err(|e| parquet_io(tmp, e))?;
                 // Plans hold at most 2^32 - 1 drones.
                 let drone = drones.iter().map(|&d| d as u32 as i32).collect();
                 Kind::Parquet {
@@ -667,8 +709,8 @@ impl DatasetWriter {
                     .large_file(true);
                 let s = r.samples as usize;
                 let mut entry = |name: &str, bytes: &[u8]| -> Result<()> {
-                    z.start_file(name, opts).map_err(|e| zip_err(&tmp, e))?;
-                    z.write_all(bytes).map_err(|e| Error::io(&tmp, e))
+                    z.start_file(name, opts).map_err(|e| zip_err(tmp, e))?;
+                    z.write_all(bytes).map_err(|e| Error::io(tmp, e))
                 };
                 let mut b = npy_header("<u4", &[s]);
                 (0..r.samples).for_each(|k| b.extend_from_slice(&r.step_of(k).to_le_bytes()));
@@ -691,93 +733,45 @@ impl DatasetWriter {
                 entry("units.npy", &npy_strings(&units, false))?;
                 entry("metadata.npy", &npy_strings(&[&meta_text], true))?;
                 z.start_file("data.npy", opts)
-                    .map_err(|e| zip_err(&tmp, e))?;
+                    .map_err(|e| zip_err(tmp, e))?;
                 z.write_all(&npy_header("<f4", &[s, drones.len(), cols.len() + 1]))
-                    .map_err(|e| Error::io(&tmp, e))?;
+                    .map_err(|e| Error::io(tmp, e))?;
                 Kind::Npz(Box::new(z))
             }
         };
-        guard.0 = None;
+        let (src, derived) = sources(plan.model, &r.fields);
         Ok(DatasetWriter {
             path,
-            tmp,
             model: plan.model,
-            fields: r.fields.clone(),
+            src,
+            derived,
             ncols: cols.len(),
             drones,
             dt: plan.dt,
             every: r.every,
             samples: r.samples,
-            kind: Some(kind),
+            kind,
+            tmp: guard,
             rows: 0,
         })
     }
 
-    /// Where each output column comes from, and the groups computed row by row (in column
-    /// order). Position, velocity and body rates are the state's own values for models A and Q
-    /// (and sign flips of them for model B's Z-up position and velocity): the controller's
-    /// NED view takes them as they are, so copying them gives the same bits as computing the
-    /// view, for a fraction of the work.
-    fn sources(&self) -> (Vec<Src>, Vec<FieldGroup>) {
-        let nd = self.model.state_dim();
-        let b = self.model == ModelKind::B;
-        let mut src = Vec::new();
-        let mut derived = Vec::new();
-        let mut nder = 0;
-        let raw = |from: usize, count: usize| (from..from + count).map(Src::Raw).collect();
-        for &g in &self.fields {
-            let cols: Vec<Src> = match g {
-                FieldGroup::State => raw(0, nd),
-                FieldGroup::MotorCommands => raw(nd + RAW_CMD, 4),
-                FieldGroup::MotorSpeeds => raw(nd + RAW_ACT, 4),
-                FieldGroup::Setpoint => raw(nd + RAW_SETPOINT, 3),
-                FieldGroup::Position if b => vec![Src::Raw(0), Src::Neg(1), Src::Neg(2)],
-                FieldGroup::Velocity if b => vec![Src::Raw(6), Src::Neg(7), Src::Neg(8)],
-                FieldGroup::Position => raw(0, 3),
-                FieldGroup::Velocity => raw(3, 3),
-                FieldGroup::BodyRates if !b => raw(nd - 3, 3),
-                FieldGroup::BodyRates => vec![Src::Derived(0); 3],
-                FieldGroup::Quaternion => vec![Src::Derived(0); 4],
-                FieldGroup::Euler | FieldGroup::Tilt => {
-                    vec![Src::Derived(0); if g == FieldGroup::Tilt { 1 } else { 3 }]
-                }
-            };
-            if matches!(cols[0], Src::Derived(_)) {
-                derived.push(g);
-                for _ in &cols {
-                    src.push(Src::Derived(nder));
-                    nder += 1;
-                }
-            } else {
-                src.extend(cols);
-            }
-        }
-        (src, derived)
-    }
-
     /// Computes the derived columns of block `b` in parallel, as pieces of [`PIECE_ROWS`]
     /// rows in (sample, drone) order, column by column.
-    fn convert(&self, b: &RawBlock, src: &[Src], derived: &[FieldGroup]) -> Vec<Piece> {
+    fn convert(&self, b: &RawBlock) -> Vec<Piece> {
         let total = b.samples as usize * self.drones.len();
         (0..total.div_ceil(PIECE_ROWS))
             .into_par_iter()
-            .map(|p| self.piece(b, p, false, src, derived, Vec::new()))
+            .map(|p| self.piece(b, p, false, Vec::new()))
             .collect()
     }
 
     /// Piece `p` of block `b`: rows `p * PIECE_ROWS..` in (sample, drone) order, either the
     /// derived columns only, column by column (Parquet: the others go straight from the
     /// block), or `row_major`, every column row by row with the status last (NPY); its values
-    /// in `reuse`'s allocation. `src` and `derived`: [`Self::sources`].
-    fn piece(
-        &self,
-        b: &RawBlock,
-        p: usize,
-        row_major: bool,
-        src: &[Src],
-        derived: &[FieldGroup],
-        reuse: Vec<f32>,
-    ) -> Piece {
+    /// in `reuse`'s allocation.
+    fn piece(&self, b: &RawBlock, p: usize, row_major: bool, reuse: Vec<f32>) -> Piece {
+        let (src, derived) = (&self.src, &self.derived);
         let nd = self.model.state_dim();
         let raw = raw_width(self.model);
         let n = self.drones.len();
@@ -864,14 +858,13 @@ impl DatasetWriter {
             });
         }
         let total = s * n;
-        if matches!(self.kind, Some(Kind::Npz(_))) {
+        if matches!(self.kind, Kind::Npz(_)) {
             // Rows are written a few pieces at a time, each while it is still in cache, through
             // recycled buffers, straight past the BufWriter (pieces exceed its capacity):
             // converting the whole block first costs more memory traffic than the conversion.
             // Copies are a transpose, cheap enough for the writer thread alone; the derived
             // NED / FRD views (f64 trigonometry per row) take a piece per thread.
-            let (src, derived) = self.sources();
-            let batch = match derived.is_empty() {
+            let batch = match self.derived.is_empty() {
                 true => 1,
                 false => rayon::current_num_threads().max(1),
             };
@@ -881,19 +874,19 @@ impl DatasetWriter {
                 let ids: Vec<(usize, Vec<f32>)> = (first..count.min(first + batch))
                     .map(|p| (p, spare.pop().unwrap_or_default()))
                     .collect();
-                let make = |(p, buf)| self.piece(&b, p, true, &src, &derived, buf);
+                let make = |(p, buf)| self.piece(&b, p, true, buf);
                 // A lone piece stays on the writer thread, off the simulation's pool.
                 let pieces: Vec<Piece> = if ids.len() == 1 {
                     ids.into_iter().map(make).collect()
                 } else {
                     ids.into_par_iter().map(make).collect()
                 };
-                let Some(Kind::Npz(z)) = &mut self.kind else {
+                let Kind::Npz(z) = &mut self.kind else {
                     unreachable!("checked above")
                 };
                 for piece in pieces {
                     z.write_all(bytemuck::cast_slice(&piece.values))
-                        .map_err(|e| Error::io(&self.tmp, e))?;
+                        .map_err(|e| Error::io(self.tmp.path(), e))?;
                     spare.push(piece.values);
                 }
             }
@@ -902,22 +895,22 @@ impl DatasetWriter {
         }
         // Parquet. Copies go straight from the block into the column writers; the derived
         // columns through pieces computed in parallel.
-        let (src, derived) = self.sources();
-        let pieces = match derived.is_empty() {
+        let pieces = match self.derived.is_empty() {
             true => Vec::new(),
-            false => self.convert(&b, &src, &derived),
+            false => self.convert(&b),
         };
         let nd = self.model.state_dim();
         let (every, dt, first) = (self.every, self.dt, b.first);
         let step_of = |k: usize| (first + k as u32) * every;
-        let Some(Kind::Parquet {
+        let Kind::Parquet {
             writer,
             props,
             drone,
-        }) = &mut self.kind
+        } = &mut self.kind
         else {
-            unreachable!("NPY rows are written above; finish consumes the writer")
+            unreachable!("NPY rows are written above")
         };
+        let src = &self.src;
         let data = &b.data;
         let run = |k: usize, f: usize| &data[(k * raw + f) * n..][..n];
         let status: Vec<i32> = (0..s)
@@ -929,7 +922,7 @@ impl DatasetWriter {
         // take the slices as they are, where Arrow arrays would first gather every value
         // through an index vector.
         let descr = writer.schema_descr();
-        let tmp = &self.tmp;
+        let tmp = self.tmp.path();
         let chunks = (0..4 + self.ncols)
             .into_par_iter()
             .map(|c| -> parquet::errors::Result<(Bytes, ColumnCloseResult)> {
@@ -1004,7 +997,7 @@ impl DatasetWriter {
     /// would tie every run to the disk's speed (313 MB/s here against 4 GB/s into the page
     /// cache). On an error the temporary file is removed (as it is when the writer is dropped
     /// unfinished); only a killed run leaves one behind.
-    pub fn finish(mut self) -> Result<Finished> {
+    pub fn finish(self) -> Result<Finished> {
         let expected = self.drones.len() as u64 * self.samples as u64;
         if self.rows != expected {
             return Err(Error::LengthMismatch {
@@ -1013,30 +1006,42 @@ impl DatasetWriter {
                 got: self.rows as usize,
             });
         }
-        let tmp = &self.tmp;
-        match self.kind.take() {
-            Some(Kind::Parquet { writer, .. }) => {
+        let tmp = self.tmp.path();
+        match self.kind {
+            Kind::Parquet { writer, .. } => {
                 let mut inner = writer.into_inner().map_err(|e| parquet_io(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
             }
-            Some(Kind::Npz(z)) => {
+            Kind::Npz(z) => {
                 let mut inner = z.finish().map_err(|e| zip_err(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
             }
-            None => unreachable!("finish consumes the writer"),
         }
         Ok(Finished {
-            tmp: std::mem::take(&mut self.tmp),
-            path: std::mem::take(&mut self.path),
+            tmp: self.tmp,
+            path: self.path,
             rows: self.rows,
         })
     }
 }
 
-/// Removes a temporary file when dropped, unless disarmed (`.0 = None`).
-struct TmpGuard(Option<PathBuf>);
+/// A temporary file, removed when dropped unless [`Self::keep`] has taken it: an unfinished
+/// or unpublished dataset (an error in the engine, the writer or the rest of the run) leaves no
+/// temporary file; only a killed run does.
+#[derive(Debug)]
+struct TmpFile(Option<PathBuf>);
 
-impl Drop for TmpGuard {
+impl TmpFile {
+    fn path(&self) -> &Path {
+        self.0.as_deref().expect("a temporary file until kept")
+    }
+
+    fn keep(mut self) {
+        self.0 = None;
+    }
+}
+
+impl Drop for TmpFile {
     fn drop(&mut self) {
         if let Some(p) = &self.0 {
             let _ = std::fs::remove_file(p);
@@ -1044,21 +1049,10 @@ impl Drop for TmpGuard {
     }
 }
 
-/// An unfinished dataset (an error in the engine or the writer) leaves no temporary file.
-impl Drop for DatasetWriter {
-    fn drop(&mut self) {
-        // The file handle goes first (Windows cannot remove an open file).
-        drop(self.kind.take());
-        if !self.tmp.as_os_str().is_empty() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
-}
-
 /// A complete dataset still under its temporary name.
 #[derive(Debug)]
 pub struct Finished {
-    tmp: PathBuf,
+    tmp: TmpFile,
     path: PathBuf,
     rows: u64,
 }
@@ -1070,20 +1064,10 @@ impl Finished {
     }
 
     /// Renames the file to its final name; returns that path and the row count.
-    pub fn publish(mut self) -> Result<(PathBuf, u64)> {
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        self.tmp = PathBuf::new();
-        Ok((std::mem::take(&mut self.path), self.rows))
-    }
-}
-
-/// A complete dataset that is never published (the rest of the run failed) leaves no
-/// temporary file either.
-impl Drop for Finished {
-    fn drop(&mut self) {
-        if !self.tmp.as_os_str().is_empty() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+    pub fn publish(self) -> Result<(PathBuf, u64)> {
+        std::fs::rename(self.tmp.path(), &self.path).map_err(|e| Error::io(&self.path, e))?;
+        self.tmp.keep();
+        Ok((self.path, self.rows))
     }
 }
 
