@@ -467,8 +467,41 @@ enum Kind {
         props: Arc<WriterProperties>,
         // The drone column of one sample (UInt32 as INT32 bits), written once per sample.
         drone: Vec<i32>,
+        // The encoded column chunks' buffers, one per column, kept from one row group to the
+        // next: fresh buffers of this size would be faulted in page by page every block.
+        chunks: Vec<Vec<u8>>,
     },
     Npz(Box<zip::ZipWriter<BufWriter<File>>>),
+}
+
+/// An encoded column chunk in memory, lent to the row group's `append_column` so that its
+/// buffer stays ours for the next row group (`Bytes` would take it).
+struct Chunk<'a>(&'a [u8]);
+
+impl parquet::file::reader::Length for Chunk<'_> {
+    fn len(&self) -> u64 {
+        self.0.len() as u64
+    }
+}
+
+impl<'a> parquet::file::reader::ChunkReader for Chunk<'a> {
+    type T = &'a [u8];
+
+    fn get_read(&self, start: u64) -> parquet::errors::Result<&'a [u8]> {
+        self.0
+            .get(start as usize..)
+            .ok_or_else(|| parquet::errors::ParquetError::EOF(format!("chunk offset {start}")))
+    }
+
+    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
+        let at = start as usize;
+        self.0
+            .get(at..at.saturating_add(length))
+            .map(Bytes::copy_from_slice)
+            .ok_or_else(|| {
+                parquet::errors::ParquetError::EOF(format!("chunk range {start}+{length}"))
+            })
+    }
 }
 
 /// Rows per conversion piece: a piece of NPY rows (at most 64 f32 each) stays in L2.
@@ -700,6 +733,7 @@ impl DatasetWriter {
                     writer: Box::new(writer),
                     props,
                     drone,
+                    chunks: vec![Vec::new(); 4 + cols.len()],
                 }
             }
             RecordFormat::Npy => {
@@ -906,6 +940,7 @@ impl DatasetWriter {
             writer,
             props,
             drone,
+            chunks,
         } = &mut self.kind
         else {
             unreachable!("NPY rows are written above")
@@ -923,68 +958,77 @@ impl DatasetWriter {
         // through an index vector.
         let descr = writer.schema_descr();
         let tmp = self.tmp.path();
-        let chunks = (0..4 + self.ncols)
+        // A writer that stopped on an error may have lost them: any missing start empty.
+        let mut bufs = std::mem::take(chunks);
+        bufs.resize_with(4 + self.ncols, Vec::new);
+        let encoded = bufs
             .into_par_iter()
-            .map(|c| -> parquet::errors::Result<(Bytes, ColumnCloseResult)> {
-                // Room for the chunk uncompressed: growing by doubling would copy it again.
-                let width = if c == 1 { 8 } else { 4 };
-                let mut sink = TrackedWrite::new(Vec::with_capacity(total * width + (64 << 10)));
-                let close = {
-                    let pages = Box::new(SerializedPageWriter::new(&mut sink));
-                    let mut w = get_column_writer(descr.column(c), props.clone(), pages);
-                    match (c, &mut w) {
-                        (0, ColumnWriter::Int32ColumnWriter(w)) => {
-                            // UInt32 as its INT32 bit pattern, as Parquet stores it.
-                            for k in 0..s {
-                                w.write_batch(&vec![step_of(k) as i32; n], None, None)?;
-                            }
-                        }
-                        (1, ColumnWriter::DoubleColumnWriter(w)) => {
-                            for k in 0..s {
-                                w.write_batch(&vec![step_of(k) as f64 * dt; n], None, None)?;
-                            }
-                        }
-                        (2, ColumnWriter::Int32ColumnWriter(w)) => {
-                            for _ in 0..s {
-                                w.write_batch(drone, None, None)?;
-                            }
-                        }
-                        (3, ColumnWriter::Int32ColumnWriter(w)) => {
-                            w.write_batch(&status, None, None)?;
-                        }
-                        (_, ColumnWriter::FloatColumnWriter(w)) => match src[c - 4] {
-                            Src::Raw(f) => {
+            .enumerate()
+            .map(
+                |(c, mut buf)| -> parquet::errors::Result<(Vec<u8>, ColumnCloseResult)> {
+                    // Room for the chunk uncompressed: growing by doubling would copy it again.
+                    let width = if c == 1 { 8 } else { 4 };
+                    buf.clear();
+                    buf.reserve(total * width + (64 << 10));
+                    let mut sink = TrackedWrite::new(buf);
+                    let close = {
+                        let pages = Box::new(SerializedPageWriter::new(&mut sink));
+                        let mut w = get_column_writer(descr.column(c), props.clone(), pages);
+                        match (c, &mut w) {
+                            (0, ColumnWriter::Int32ColumnWriter(w)) => {
+                                // UInt32 as its INT32 bit pattern, as Parquet stores it.
                                 for k in 0..s {
-                                    w.write_batch(run(k, f), None, None)?;
+                                    w.write_batch(&vec![step_of(k) as i32; n], None, None)?;
                                 }
                             }
-                            Src::Neg(f) => {
-                                let mut v = vec![0f32; n];
+                            (1, ColumnWriter::DoubleColumnWriter(w)) => {
                                 for k in 0..s {
-                                    v.iter_mut().zip(run(k, f)).for_each(|(o, &x)| *o = -x);
-                                    w.write_batch(&v, None, None)?;
+                                    w.write_batch(&vec![step_of(k) as f64 * dt; n], None, None)?;
                                 }
                             }
-                            Src::Derived(i) => {
-                                for p in &pieces {
-                                    let v = &p.values[i * p.len..(i + 1) * p.len];
-                                    w.write_batch(v, None, None)?;
+                            (2, ColumnWriter::Int32ColumnWriter(w)) => {
+                                for _ in 0..s {
+                                    w.write_batch(drone, None, None)?;
                                 }
                             }
-                        },
-                        _ => unreachable!("the schema built in create"),
-                    }
-                    w.close()?
-                };
-                Ok((Bytes::from(sink.into_inner()?), close))
-            })
+                            (3, ColumnWriter::Int32ColumnWriter(w)) => {
+                                w.write_batch(&status, None, None)?;
+                            }
+                            (_, ColumnWriter::FloatColumnWriter(w)) => match src[c - 4] {
+                                Src::Raw(f) => {
+                                    for k in 0..s {
+                                        w.write_batch(run(k, f), None, None)?;
+                                    }
+                                }
+                                Src::Neg(f) => {
+                                    let mut v = vec![0f32; n];
+                                    for k in 0..s {
+                                        v.iter_mut().zip(run(k, f)).for_each(|(o, &x)| *o = -x);
+                                        w.write_batch(&v, None, None)?;
+                                    }
+                                }
+                                Src::Derived(i) => {
+                                    for p in &pieces {
+                                        let v = &p.values[i * p.len..(i + 1) * p.len];
+                                        w.write_batch(v, None, None)?;
+                                    }
+                                }
+                            },
+                            _ => unreachable!("the schema built in create"),
+                        }
+                        w.close()?
+                    };
+                    Ok((sink.into_inner()?, close))
+                },
+            )
             .collect::<parquet::errors::Result<Vec<_>>>()
             .map_err(|e| parquet_io(tmp, e))?;
         drop(pieces);
         let mut rg = writer.next_row_group().map_err(|e| parquet_io(tmp, e))?;
-        for (bytes, close) in chunks {
-            rg.append_column(&bytes, close)
+        for (buf, close) in encoded {
+            rg.append_column(&Chunk(&buf), close)
                 .map_err(|e| parquet_io(tmp, e))?;
+            chunks.push(buf);
         }
         rg.close().map_err(|e| parquet_io(tmp, e))?;
         self.rows += total as u64;
