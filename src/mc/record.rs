@@ -23,9 +23,10 @@ use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::file::writer::{SerializedFileWriter, SerializedPageWriter, TrackedWrite};
 use rayon::prelude::*;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// zstd level of `trajectories.parquet` unless the scenario gives one: Arrow's default, and
 /// zstd's fastest level that still entropy-codes literals (here the floats' sign and exponent
@@ -471,7 +472,93 @@ enum Kind {
         // next: fresh buffers of this size would be faulted in page by page every block.
         chunks: Vec<Vec<u8>>,
     },
-    Npz(Box<zip::ZipWriter<BufWriter<File>>>),
+    Npz(Box<Npz>),
+}
+
+/// The NPZ archive being written. Dropped unfinished (an error in the engine or the writer), it
+/// abandons its file before the zip writer's own drop completes the archive: that would write a
+/// central directory into a file about to be removed, and on a full disk print its failure to
+/// stderr.
+struct Npz {
+    zip: Option<zip::ZipWriter<NpzFile>>,
+    gone: Arc<AtomicBool>,
+}
+
+impl Npz {
+    fn new(file: BufWriter<File>) -> Self {
+        let gone = Arc::new(AtomicBool::new(false));
+        let file = NpzFile {
+            file,
+            gone: gone.clone(),
+            pos: 0,
+            end: 0,
+        };
+        Npz {
+            zip: Some(zip::ZipWriter::new(file)),
+            gone,
+        }
+    }
+
+    fn zip(&mut self) -> &mut zip::ZipWriter<NpzFile> {
+        self.zip.as_mut().expect("an archive until finished")
+    }
+
+    /// Completes the archive and flushes it to the file.
+    fn finish(&mut self, tmp: &Path) -> Result<()> {
+        let zip = self.zip.take().expect("an archive until finished");
+        let mut inner = zip.finish().map_err(|e| zip_err(tmp, e))?;
+        inner.flush().map_err(|e| Error::io(tmp, e))
+    }
+}
+
+impl Drop for Npz {
+    fn drop(&mut self) {
+        self.gone.store(true, Ordering::Relaxed);
+    }
+}
+
+/// The NPZ archive's file. Once abandoned it takes the zip writer's writes and seeks without
+/// touching the file, following the position they would have left.
+struct NpzFile {
+    file: BufWriter<File>,
+    gone: Arc<AtomicBool>,
+    pos: u64,
+    end: u64,
+}
+
+impl Write for NpzFile {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = match self.gone.load(Ordering::Relaxed) {
+            true => b.len(),
+            false => self.file.write(b)?,
+        };
+        self.pos += n as u64;
+        self.end = self.end.max(self.pos);
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self.gone.load(Ordering::Relaxed) {
+            true => Ok(()),
+            false => self.file.flush(),
+        }
+    }
+}
+
+impl Seek for NpzFile {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.pos = match self.gone.load(Ordering::Relaxed) {
+            false => self.file.seek(to)?,
+            true => match to {
+                SeekFrom::Start(p) => Some(p),
+                SeekFrom::Current(d) => self.pos.checked_add_signed(d),
+                SeekFrom::End(d) => self.end.checked_add_signed(d),
+            }
+            .ok_or(std::io::ErrorKind::InvalidInput)?,
+        };
+        self.end = self.end.max(self.pos);
+        Ok(self.pos)
+    }
 }
 
 /// An encoded column chunk in memory, lent to the row group's `append_column` so that its
@@ -737,7 +824,9 @@ impl DatasetWriter {
                 }
             }
             RecordFormat::Npy => {
-                let mut z = zip::ZipWriter::new(file);
+                // Wrapped first: a failure below drops it abandoned.
+                let mut npz = Box::new(Npz::new(file));
+                let z = npz.zip();
                 let opts = zip::write::SimpleFileOptions::default()
                     .compression_method(zip::CompressionMethod::Stored)
                     .large_file(true);
@@ -770,7 +859,7 @@ impl DatasetWriter {
                     .map_err(|e| zip_err(tmp, e))?;
                 z.write_all(&npy_header("<f4", &[s, drones.len(), cols.len() + 1]))
                     .map_err(|e| Error::io(tmp, e))?;
-                Kind::Npz(Box::new(z))
+                Kind::Npz(npz)
             }
         };
         let (src, derived) = sources(plan.model, &r.fields);
@@ -919,7 +1008,8 @@ impl DatasetWriter {
                     unreachable!("checked above")
                 };
                 for piece in pieces {
-                    z.write_all(bytemuck::cast_slice(&piece.values))
+                    z.zip()
+                        .write_all(bytemuck::cast_slice(&piece.values))
                         .map_err(|e| Error::io(self.tmp.path(), e))?;
                     spare.push(piece.values);
                 }
@@ -1056,10 +1146,7 @@ impl DatasetWriter {
                 let mut inner = writer.into_inner().map_err(|e| parquet_io(tmp, e))?;
                 inner.flush().map_err(|e| Error::io(tmp, e))?;
             }
-            Kind::Npz(z) => {
-                let mut inner = z.finish().map_err(|e| zip_err(tmp, e))?;
-                inner.flush().map_err(|e| Error::io(tmp, e))?;
-            }
+            Kind::Npz(mut z) => z.finish(tmp)?,
         }
         Ok(Finished {
             tmp: self.tmp,
@@ -1125,4 +1212,44 @@ pub fn block_buffer(spare: Option<Vec<f32>>, len: usize) -> Vec<f32> {
     let mut v = spare.unwrap_or_default();
     v.resize(len, 0.0);
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An archive on a full disk: starting or writing its data array fails.
+    fn full_archive() -> Npz {
+        let file = File::options()
+            .write(true)
+            .open("/dev/full")
+            .expect("/dev/full");
+        let mut npz = Npz::new(BufWriter::with_capacity(4096, file));
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored)
+            .large_file(true);
+        let started = npz.zip().start_file("data.npy", opts);
+        let written = started
+            .map_err(std::io::Error::other)
+            .and_then(|()| npz.zip().write_all(&[0u8; 1 << 16]));
+        assert!(written.is_err(), "the disk is full");
+        npz
+    }
+
+    #[test]
+    fn an_abandoned_archive_completes_without_touching_its_file() {
+        // What the zip writer's drop does: completing an archive on a full disk fails (and the
+        // drop prints the failure), unless the archive was abandoned first.
+        let mut kept = full_archive();
+        let zip = kept.zip.take().expect("archive");
+        assert!(
+            zip.finish().is_err(),
+            "completing it writes to the full disk"
+        );
+        let mut gone = full_archive();
+        gone.gone.store(true, Ordering::Relaxed);
+        let zip = gone.zip.take().expect("archive");
+        zip.finish()
+            .expect("an abandoned archive completes without writing");
+    }
 }
