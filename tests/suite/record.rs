@@ -835,3 +835,57 @@ fn a_lean_recording_writes_every_value_its_fields_read() {
         }
     }
 }
+
+#[test]
+fn drone_indices_past_2_pow_31_read_back_unsigned_with_unsigned_statistics() {
+    // Parquet stores UInt32 as INT32 bit patterns: indices from 2^31 on are negative there, and
+    // only the schema's unsigned logical type makes readers (and the chunk statistics) see them
+    // right. A plan of 2^32 - 1 drones, five of them recorded, the largest index among them.
+    let s = study(ModelKind::Q, 100, 1.0, RecordFormat::Parquet);
+    let p = plan(&s, u32::MAX as u64);
+    let ids: Vec<u64> = vec![0, 1, (1 << 31) - 1, 1 << 31, u32::MAX as u64 - 1];
+    let dir = TempDir::new("record-large-index");
+    let meta = serde_json::json!({});
+    let mut w = record::DatasetWriter::create(dir.path(), &p, ids.clone(), &meta).expect("create");
+    let raw = record::raw_width(p.model);
+    let samples = p.record.as_ref().expect("plan").samples;
+    assert!(samples > 1, "several samples: {samples}");
+    w.write(RawBlock {
+        first: 0,
+        samples,
+        data: vec![0.5; ids.len() * samples as usize * raw],
+    })
+    .expect("write");
+    let (path, rows) = w.finish().expect("finish").publish().expect("publish");
+    assert_eq!(rows, ids.len() as u64 * samples as u64, "rows");
+    let (batches, _) = read_parquet(&path);
+    let drones: Vec<u32> = batches
+        .iter()
+        .flat_map(|b| {
+            let c = b.column_by_name("drone").expect("drone column");
+            let c = c.as_any().downcast_ref::<UInt32Array>().expect("UInt32");
+            c.values().to_vec()
+        })
+        .collect();
+    let want: Vec<u32> = (0..samples)
+        .flat_map(|_| ids.iter().map(|&d| d as u32))
+        .collect();
+    assert_eq!(drones, want, "drone indices in (sample, drone) order");
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::file::statistics::Statistics;
+    let f = std::fs::File::open(&path).expect("file");
+    let r = SerializedFileReader::new(f).expect("parquet file");
+    let col = r.metadata().row_group(0).column(2);
+    assert_eq!(col.column_descr().name(), "drone", "column 2");
+    match col.statistics() {
+        Some(Statistics::Int32(st)) => {
+            let (min, max) = (st.min_opt().expect("min"), st.max_opt().expect("max"));
+            assert_eq!(
+                (*min as u32, *max as u32),
+                (0, u32::MAX - 1),
+                "unsigned min and max (a signed comparison gives 2^31 and 2^31 - 1)"
+            );
+        }
+        other => panic!("INT32 statistics on the drone column, got {other:?}"),
+    }
+}
