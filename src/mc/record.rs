@@ -591,6 +591,9 @@ impl<'a> parquet::file::reader::ChunkReader for Chunk<'a> {
     }
 }
 
+/// Rows of an NPY piece transposed at a time: 16 rows of at most 64 values (4 KiB) stay in L1.
+const TILE_ROWS: usize = 16;
+
 /// Rows per conversion piece: a piece of NPY rows (at most 64 f32 each) stays in L2.
 const PIECE_ROWS: usize = 4096;
 
@@ -926,19 +929,32 @@ impl DatasetWriter {
         };
         if row_major {
             // The copies are a transpose: each value's run is read contiguously and spread
-            // over the piece's rows, which stay in cache. The status is the last value.
+            // over a tile of rows in L1 (stores spread over the whole piece would each go to
+            // L2), copied out whole; the derived values' slots get theirs below. The status
+            // is the last value.
             let status = Src::Raw(nd + RAW_STATUS);
+            let copies: Vec<(usize, usize, f32)> = src
+                .iter()
+                .chain([&status])
+                .enumerate()
+                .filter_map(|(c, s)| match *s {
+                    Src::Raw(f) => Some((c, f, 1.0)),
+                    Src::Neg(f) => Some((c, f, -1.0)),
+                    Src::Derived(_) => None,
+                })
+                .collect();
+            let mut tile = [0f32; TILE_ROWS * 64];
             for &(k, j, t, m) in &runs {
-                for (c, s) in src.iter().chain([&status]).enumerate() {
-                    let (f, sign) = match *s {
-                        Src::Raw(f) => (f, 1.0),
-                        Src::Neg(f) => (f, -1.0),
-                        Src::Derived(_) => continue,
-                    };
-                    let from = &b.data[(k * raw + f) * n + j..][..m];
-                    for (q, &v) in from.iter().enumerate() {
-                        values[(t + q) * width + c] = sign * v;
+                for q0 in (0..m).step_by(TILE_ROWS) {
+                    let tm = TILE_ROWS.min(m - q0);
+                    let tile = &mut tile[..tm * width];
+                    for &(c, f, sign) in &copies {
+                        let from = &b.data[(k * raw + f) * n + j + q0..][..tm];
+                        for (row, &v) in tile.chunks_exact_mut(width).zip(from) {
+                            row[c] = sign * v;
+                        }
                     }
+                    values[(t + q0) * width..][..tm * width].copy_from_slice(tile);
                 }
             }
         }
