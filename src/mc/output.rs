@@ -197,10 +197,25 @@ fn batch(
     RecordBatch::try_new(schema.clone(), cols)
 }
 
-fn writer_props() -> WriterProperties {
-    WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::default()))
-        .set_max_row_group_row_count(Some(ROW_GROUP))
+fn writer_props(schema: &Schema) -> WriterProperties {
+    // Dictionaries only for the status names: a randomised parameter's dictionary would hold
+    // every value of the row group (all distinct) besides the indices into it, built by hashing
+    // each value, where byte-stream-split pages let zstd find the exponents' redundancy (a
+    // constant column compresses to nearly nothing either way).
+    let floats = schema
+        .fields()
+        .iter()
+        .filter(|f| f.data_type() == &DataType::Float64)
+        .map(|f| parquet::schema::types::ColumnPath::from(f.name().as_str()));
+    floats
+        .fold(
+            WriterProperties::builder()
+                .set_compression(Compression::ZSTD(ZstdLevel::default()))
+                .set_max_row_group_row_count(Some(ROW_GROUP))
+                .set_dictionary_enabled(false)
+                .set_column_dictionary_enabled("status".into(), true),
+            |p, col| p.set_column_encoding(col, parquet::basic::Encoding::BYTE_STREAM_SPLIT),
+        )
         .build()
 }
 
@@ -219,7 +234,7 @@ pub fn write_outcomes_and_summarize(
     let tmp = tmp_name(&path);
     let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let schema = schema(plan);
-    let mut w = ArrowWriter::try_new(file, schema.clone(), Some(writer_props()))
+    let mut w = ArrowWriter::try_new(file, schema.clone(), Some(writer_props(&schema)))
         .map_err(|e| parquet_err(&tmp, e))?;
     let mut acc = Accumulators::new(plan, &[], &[]);
     for chunk in outcomes.chunks(ROW_GROUP) {
@@ -306,7 +321,7 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool) -> Result<Summary> {
             if writer.is_none() {
                 let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
                 writer = Some(
-                    ArrowWriter::try_new(file, b.schema(), Some(writer_props()))
+                    ArrowWriter::try_new(file, b.schema(), Some(writer_props(&b.schema())))
                         .map_err(|e| parquet_err(&tmp, e))?,
                 );
             }
