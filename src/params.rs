@@ -161,10 +161,10 @@ impl ParamsA {
         finite_nonneg(prefix, "c_T", self.c_t)?;
         finite_nonneg(prefix, "c_Q", self.c_q)?;
         for (i, d) in self.d_v.iter().enumerate() {
-            finite_nonneg(prefix, &format!("D_v[{i}]"), *d)?;
+            finite_nonneg(prefix, format_args!("D_v[{i}]"), *d)?;
         }
         for (i, d) in self.d_omega.iter().enumerate() {
-            finite_nonneg(prefix, &format!("D_omega[{i}]"), *d)?;
+            finite_nonneg(prefix, format_args!("D_omega[{i}]"), *d)?;
         }
         Ok(())
     }
@@ -266,7 +266,7 @@ impl ParamsB {
     }
 }
 
-fn field(prefix: &str, name: &str) -> String {
+fn field(prefix: &str, name: impl std::fmt::Display) -> String {
     if prefix.is_empty() {
         name.to_string()
     } else {
@@ -274,7 +274,7 @@ fn field(prefix: &str, name: &str) -> String {
     }
 }
 
-fn positive(prefix: &str, name: &str, v: f64) -> Result<()> {
+fn positive(prefix: &str, name: impl std::fmt::Display, v: f64) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
@@ -286,7 +286,8 @@ fn positive(prefix: &str, name: &str, v: f64) -> Result<()> {
     }
 }
 
-fn finite_nonneg(prefix: &str, name: &str, v: f64) -> Result<()> {
+// The name is formatted only on an error: every drone's parameters pass through here.
+fn finite_nonneg(prefix: &str, name: impl std::fmt::Display, v: f64) -> Result<()> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
     } else {
