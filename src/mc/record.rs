@@ -26,7 +26,7 @@ use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicU8, Ordering};
 
 /// zstd level of `trajectories.parquet` unless the scenario gives one: Arrow's default, and
 /// zstd's fastest level that still entropy-codes literals (here the floats' sign and exponent
@@ -475,27 +475,33 @@ enum Kind {
     Npz(Box<Npz>),
 }
 
-/// The NPZ archive being written. Dropped unfinished (an error in the engine or the writer), it
-/// abandons its file before the zip writer's own drop completes the archive: that would write a
-/// central directory into a file about to be removed, and on a full disk print its failure to
-/// stderr.
+/// The NPZ archive being written. Dropped unfinished (an error in the engine or the writer), or
+/// failing to complete, it abandons its file before the zip writer's own drop completes the
+/// archive: that would write a central directory into a file about to be removed, and on a
+/// full disk print its failure to stderr.
 struct Npz {
     zip: Option<zip::ZipWriter<NpzFile>>,
-    gone: Arc<AtomicBool>,
+    state: Arc<AtomicU8>,
 }
+
+/// [`NpzFile`] states: writing through, completing the archive (the first error abandons the
+/// file), abandoned.
+const LIVE: u8 = 0;
+const FINISHING: u8 = 1;
+const GONE: u8 = 2;
 
 impl Npz {
     fn new(file: BufWriter<File>) -> Self {
-        let gone = Arc::new(AtomicBool::new(false));
+        let state = Arc::new(AtomicU8::new(LIVE));
         let file = NpzFile {
             file,
-            gone: gone.clone(),
+            state: state.clone(),
             pos: 0,
             end: 0,
         };
         Npz {
             zip: Some(zip::ZipWriter::new(file)),
-            gone,
+            state,
         }
     }
 
@@ -503,8 +509,10 @@ impl Npz {
         self.zip.as_mut().expect("an archive until finished")
     }
 
-    /// Completes the archive and flushes it to the file.
+    /// Completes the archive and flushes it to the file. On an error the zip writer, dropped
+    /// inside `finish`, would try again: the file is abandoned by then.
     fn finish(&mut self, tmp: &Path) -> Result<()> {
+        self.state.store(FINISHING, Ordering::Relaxed);
         let zip = self.zip.take().expect("an archive until finished");
         let mut inner = zip.finish().map_err(|e| zip_err(tmp, e))?;
         inner.flush().map_err(|e| Error::io(tmp, e))
@@ -513,7 +521,7 @@ impl Npz {
 
 impl Drop for Npz {
     fn drop(&mut self) {
-        self.gone.store(true, Ordering::Relaxed);
+        self.state.store(GONE, Ordering::Relaxed);
     }
 }
 
@@ -521,16 +529,38 @@ impl Drop for Npz {
 /// touching the file, following the position they would have left.
 struct NpzFile {
     file: BufWriter<File>,
-    gone: Arc<AtomicBool>,
+    state: Arc<AtomicU8>,
+    // The zip writer's position, and the length it has written.
     pos: u64,
     end: u64,
 }
 
+impl NpzFile {
+    fn gone(&self) -> bool {
+        self.state.load(Ordering::Relaxed) == GONE
+    }
+
+    /// Passes `r` on; an error while the archive is being completed abandons the file.
+    fn check<T>(&self, r: std::io::Result<T>) -> std::io::Result<T> {
+        if let Err(e) = &r
+            && e.kind() != std::io::ErrorKind::Interrupted
+        {
+            let _ =
+                self.state
+                    .compare_exchange(FINISHING, GONE, Ordering::Relaxed, Ordering::Relaxed);
+        }
+        r
+    }
+}
+
 impl Write for NpzFile {
     fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
-        let n = match self.gone.load(Ordering::Relaxed) {
+        let n = match self.gone() {
             true => b.len(),
-            false => self.file.write(b)?,
+            false => {
+                let r = self.file.write(b);
+                self.check(r)?
+            }
         };
         self.pos += n as u64;
         self.end = self.end.max(self.pos);
@@ -538,17 +568,23 @@ impl Write for NpzFile {
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
-        match self.gone.load(Ordering::Relaxed) {
+        match self.gone() {
             true => Ok(()),
-            false => self.file.flush(),
+            false => {
+                let r = self.file.flush();
+                self.check(r)
+            }
         }
     }
 }
 
 impl Seek for NpzFile {
     fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
-        self.pos = match self.gone.load(Ordering::Relaxed) {
-            false => self.file.seek(to)?,
+        self.pos = match self.gone() {
+            false => {
+                let r = self.file.seek(to);
+                self.check(r)?
+            }
             true => match to {
                 SeekFrom::Start(p) => Some(p),
                 SeekFrom::Current(d) => self.pos.checked_add_signed(d),
@@ -556,7 +592,11 @@ impl Seek for NpzFile {
             }
             .ok_or(std::io::ErrorKind::InvalidInput)?,
         };
-        self.end = self.end.max(self.pos);
+        Ok(self.pos)
+    }
+
+    // Exact in both states, and without the flush a seek of the BufWriter costs.
+    fn stream_position(&mut self) -> std::io::Result<u64> {
         Ok(self.pos)
     }
 }
@@ -591,10 +631,15 @@ impl<'a> parquet::file::reader::ChunkReader for Chunk<'a> {
     }
 }
 
-/// Rows of an NPY piece transposed at a time: 16 rows of at most 64 values (4 KiB) stay in L1.
+/// Most values of a row: 42 for model Q with every field group and the status (field groups
+/// are deduplicated by the plan).
+const MAX_ROW: usize = 64;
+
+/// Rows of an NPY piece transposed at a time: 16 rows of at most [`MAX_ROW`] values (4 KiB)
+/// stay in L1.
 const TILE_ROWS: usize = 16;
 
-/// Rows per conversion piece: a piece of NPY rows (at most 64 f32 each) stays in L2.
+/// Rows per conversion piece: a piece of NPY rows (at most [`MAX_ROW`] f32 each) stays in L2.
 const PIECE_ROWS: usize = 4096;
 
 /// Where an output column comes from: raw value `f` of the row, its negation (exact in f32),
@@ -912,6 +957,7 @@ impl DatasetWriter {
         // Every value of the piece is written below: a reused buffer needs no zeroing.
         let mut values = reuse;
         let width = if row_major { nc + 1 } else { der_at.len() };
+        assert!(nc < MAX_ROW, "{nc} columns: a row fits the tile");
         values.truncate(len * width);
         values.resize(len * width, 0.0);
         let (k0, j0) = (r0 / n, r0 % n);
@@ -943,7 +989,7 @@ impl DatasetWriter {
                     Src::Derived(_) => None,
                 })
                 .collect();
-            let mut tile = [0f32; TILE_ROWS * 64];
+            let mut tile = [0f32; TILE_ROWS * MAX_ROW];
             for &(k, j, t, m) in &runs {
                 for q0 in (0..m).step_by(TILE_ROWS) {
                     let tm = TILE_ROWS.min(m - q0);
@@ -960,7 +1006,7 @@ impl DatasetWriter {
         }
         if !der_at.is_empty() {
             let mut rawrow = [0f32; 32];
-            let mut row = [0f32; 64];
+            let mut row = [0f32; MAX_ROW];
             let nder = der_at.len();
             for &(k, j, t, m) in &runs {
                 for q in 0..m {
@@ -1234,38 +1280,54 @@ pub fn block_buffer(spare: Option<Vec<f32>>, len: usize) -> Vec<f32> {
 mod tests {
     use super::*;
 
-    /// An archive on a full disk: starting or writing its data array fails.
-    fn full_archive() -> Npz {
-        let file = File::options()
-            .write(true)
-            .open("/dev/full")
-            .expect("/dev/full");
-        let mut npz = Npz::new(BufWriter::with_capacity(4096, file));
-        let opts = zip::write::SimpleFileOptions::default()
+    fn opts() -> zip::write::SimpleFileOptions {
+        zip::write::SimpleFileOptions::default()
             .compression_method(zip::CompressionMethod::Stored)
-            .large_file(true);
-        let started = npz.zip().start_file("data.npy", opts);
+            .large_file(true)
+    }
+
+    #[test]
+    fn a_failed_completion_abandons_the_archive() {
+        // On a full disk: starting or writing the data array fails, and so does completing the
+        // archive; by then the file is abandoned, so the zip writer's drop (inside its
+        // `finish`) does not try again on the file and print its failure.
+        let path = Path::new("/dev/full");
+        let file = File::options().write(true).open(path).expect("/dev/full");
+        let mut npz = Npz::new(BufWriter::with_capacity(4096, file));
+        let started = npz.zip().start_file("data.npy", opts());
         let written = started
             .map_err(std::io::Error::other)
             .and_then(|()| npz.zip().write_all(&[0u8; 1 << 16]));
         assert!(written.is_err(), "the disk is full");
-        npz
+        let err = npz
+            .finish(path)
+            .expect_err("completing on a full disk fails");
+        assert!(
+            matches!(&err, Error::Io { path: p, .. } if p == path),
+            "an Io error naming the file: {err}"
+        );
+        assert_eq!(
+            npz.state.load(Ordering::Relaxed),
+            GONE,
+            "abandoned by the failure"
+        );
     }
 
     #[test]
-    fn an_abandoned_archive_completes_without_touching_its_file() {
-        // What the zip writer's drop does: completing an archive on a full disk fails (and the
-        // drop prints the failure), unless the archive was abandoned first.
-        let mut kept = full_archive();
-        let zip = kept.zip.take().expect("archive");
+    fn an_archive_dropped_unfinished_writes_no_directory() {
+        let path = std::env::temp_dir().join(format!("quadbatch-npz-drop-{}", std::process::id()));
+        let file = File::create(&path).expect("temporary file");
+        let mut npz = Npz::new(BufWriter::new(file));
+        npz.zip().start_file("data.npy", opts()).expect("start");
+        npz.zip().write_all(&[7u8; 1000]).expect("write");
+        drop(npz);
+        let bytes = std::fs::read(&path).expect("read back");
+        std::fs::remove_file(&path).expect("remove");
+        let has = |sig: &[u8]| bytes.windows(sig.len()).any(|w| w == sig);
+        assert!(has(b"PK\x03\x04"), "the entry's local header was written");
         assert!(
-            zip.finish().is_err(),
-            "completing it writes to the full disk"
+            !has(b"PK\x01\x02") && !has(b"PK\x05\x06"),
+            "no central directory after an unfinished archive's drop"
         );
-        let mut gone = full_archive();
-        gone.gone.store(true, Ordering::Relaxed);
-        let zip = gone.zip.take().expect("archive");
-        zip.finish()
-            .expect("an abandoned archive completes without writing");
     }
 }

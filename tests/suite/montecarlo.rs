@@ -398,10 +398,41 @@ fn four_merged_shards_equal_the_whole_run() {
     let b = concat(&read_parquet(&merged.join(output::OUTCOMES)));
     assert_eq!(a.num_rows(), n as usize, "one row per drone");
     assert_eq!(a, b, "merged outcome rows equal the unsharded ones");
+    check_outcome_encodings(&merged.join(output::OUTCOMES));
     // A gap between shards is refused.
     let err = output::merge(&tmp.path().join("gap"), &dirs[..2], false)
         .expect_err("shards 2 and 0 leave a gap");
     assert!(err.to_string().contains("contiguous"), "{err}");
+}
+
+/// The status names dictionary-encoded, every float column byte-stream split without a
+/// dictionary (a dictionary of all-distinct draws is larger than the draws).
+fn check_outcome_encodings(path: &Path) {
+    use parquet::basic::{Encoding, Type};
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let r = SerializedFileReader::new(f).expect("parquet file");
+    let mut floats = 0;
+    for g in r.metadata().row_groups() {
+        for c in g.columns() {
+            let name = c.column_descr().name();
+            let encodings: Vec<Encoding> = c.encodings().collect();
+            if name == "status" {
+                assert!(
+                    c.dictionary_page_offset().is_some(),
+                    "status names in a dictionary: {encodings:?}"
+                );
+            } else if c.column_type() == Type::DOUBLE {
+                floats += 1;
+                assert!(
+                    c.dictionary_page_offset().is_none()
+                        && encodings.contains(&Encoding::BYTE_STREAM_SPLIT),
+                    "{name}: byte-stream split, no dictionary: {encodings:?}"
+                );
+            }
+        }
+    }
+    assert!(floats > 40, "float columns checked: {floats}");
 }
 
 #[test]
@@ -414,6 +445,7 @@ fn outcomes_parquet_holds_one_row_per_drone_as_simulated() {
     run_dir(&p, 0..50, EngineKind::Cpu, tmp.path());
     let b = concat(&read_parquet(&tmp.path().join(output::OUTCOMES)));
     assert_eq!(b.num_rows(), 50, "rows");
+    check_outcome_encodings(&tmp.path().join(output::OUTCOMES));
     let col = |name: &str| {
         b.column_by_name(name)
             .unwrap_or_else(|| panic!("column {name}"))
