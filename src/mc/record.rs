@@ -830,9 +830,14 @@ impl DatasetWriter {
                     };
                     p.set_column_encoding(col, enc)
                 };
+                // Pages bounded by their size alone (1 MiB), not also by parquet's default of
+                // 20 000 rows: that limit serves page indexes, which these columns do not get
+                // (statistics per chunk at most), and zstd compresses a byte-stream-split page
+                // better the longer its planes are.
                 let props = WriterProperties::builder()
                     .set_compression(compression)
-                    .set_dictionary_enabled(false);
+                    .set_dictionary_enabled(false)
+                    .set_data_page_row_count_limit(usize::MAX);
                 let props = ["step", "time_s", "drone", "status"]
                     .into_iter()
                     .fold(props, index)

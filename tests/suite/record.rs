@@ -889,3 +889,35 @@ fn drone_indices_past_2_pow_31_read_back_unsigned_with_unsigned_statistics() {
         other => panic!("INT32 statistics on the drone column, got {other:?}"),
     }
 }
+
+#[test]
+fn parquet_pages_are_bounded_by_size_not_by_row_count() {
+    // 30 drones x 1200 samples in one row group: 36 000 rows, 144 kB a float column, one page
+    // under the 1 MiB size bound (parquet's default row limit of 20 000 would make two).
+    let s = study(ModelKind::Q, 1, 1.0, RecordFormat::Parquet);
+    let p = plan_blocks(&s, 30, 8 << 20);
+    let rows = 30 * p.record.as_ref().expect("plan").samples as usize;
+    assert!(
+        rows > 20_000,
+        "more rows than the default page row limit: {rows}"
+    );
+    let dir = TempDir::new("record-pages");
+    let report =
+        mc::run_to_dir(&p, 0..30, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
+    let (path, _) = report.dataset.expect("a dataset");
+    use parquet::column::page::Page;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let f = std::fs::File::open(&path).expect("file");
+    let r = SerializedFileReader::new(f).expect("parquet file");
+    assert_eq!(r.metadata().num_row_groups(), 1, "one block");
+    let g = r.get_row_group(0).expect("row group");
+    for c in 0..g.num_columns() {
+        let pages = g
+            .get_column_page_reader(c)
+            .expect("pages")
+            .map(|p| p.expect("page"))
+            .filter(|p| matches!(p, Page::DataPage { .. } | Page::DataPageV2 { .. }))
+            .count();
+        assert_eq!(pages, 1, "column {c}: one data page for {rows} rows");
+    }
+}
