@@ -469,7 +469,8 @@ enum Kind {
         // The drone column of one sample (UInt32 as INT32 bits), written once per sample.
         drone: Vec<i32>,
         // The encoded column chunks' buffers, one per column, kept from one row group to the
-        // next: fresh buffers of this size would be faulted in page by page every block.
+        // next: fresh buffers of this size would be faulted in page by page every block. Empty
+        // until the first block.
         chunks: Vec<Vec<u8>>,
     },
     Npz(Box<Npz>),
@@ -773,6 +774,10 @@ fn sources(model: ModelKind, fields: &[FieldGroup]) -> (Vec<Src>, Vec<FieldGroup
 
 impl DatasetWriter {
     /// Creates the writer of `plan`'s recording of `drones` (global indices) in `dir`.
+    ///
+    /// # Panics
+    /// If a row has 64 columns or more, which a plan from [`RecordPlan::new`] (field groups
+    /// deduplicated, 42 at most) never has.
     pub fn create(
         dir: &Path,
         plan: &Plan,
@@ -781,6 +786,8 @@ impl DatasetWriter {
     ) -> Result<Self> {
         let r = plan.record.as_ref().expect("recording plan");
         let cols = columns(plan);
+        // The conversion's row buffers hold a row and its status.
+        assert!(cols.len() < MAX_ROW, "{} columns: a row fits", cols.len());
         let name = match r.format {
             RecordFormat::Parquet => PARQUET,
             RecordFormat::Npy => NPZ,
@@ -873,7 +880,7 @@ impl DatasetWriter {
                     writer: Box::new(writer),
                     props,
                     drone,
-                    chunks: vec![Vec::new(); 4 + cols.len()],
+                    chunks: Vec::new(),
                 }
             }
             RecordFormat::Npy => {
@@ -962,7 +969,6 @@ impl DatasetWriter {
         // Every value of the piece is written below: a reused buffer needs no zeroing.
         let mut values = reuse;
         let width = if row_major { nc + 1 } else { der_at.len() };
-        assert!(nc < MAX_ROW, "{nc} columns: a row fits the tile");
         values.truncate(len * width);
         values.resize(len * width, 0.0);
         let (k0, j0) = (r0 / n, r0 % n);
@@ -1115,7 +1121,7 @@ impl DatasetWriter {
         // through an index vector.
         let descr = writer.schema_descr();
         let tmp = self.tmp.path();
-        // A writer that stopped on an error may have lost them: any missing start empty.
+        // None yet at the first block (or lost by an earlier error): those start empty.
         let mut bufs = std::mem::take(chunks);
         bufs.resize_with(4 + self.ncols, Vec::new);
         let encoded = bufs
