@@ -112,7 +112,28 @@ pub fn measure(
     dt: f64,
     runs: usize,
 ) -> Result<BenchRecord> {
-    let runs = runs.max(1);
+    // A median of no run, or of no work, would be a figure nobody measured.
+    if runs == 0 {
+        return Err(crate::Error::invalid(
+            "--runs",
+            0,
+            "must be >= 1 (timed runs per size)",
+        ));
+    }
+    if n == 0 {
+        return Err(crate::Error::invalid(
+            "--sizes",
+            0,
+            "every batch size must be >= 1",
+        ));
+    }
+    if steps == 0 {
+        return Err(crate::Error::invalid(
+            "--steps",
+            0,
+            "must be >= 1 (steps per timed run)",
+        ));
+    }
     let cfg = StepConfig::new(integrator, dt);
     let mut b = batch(model, n)?;
     let work = n as f64 * steps as f64;

@@ -398,6 +398,21 @@ pub fn run_random(
     seed: u64,
     gpu: Option<&mut GpuBackend>,
 ) -> Result<Vec<Comparison>> {
+    // Nothing compared would print PASS for a check that checked nothing.
+    if n == 0 {
+        return Err(crate::Error::invalid(
+            "--random",
+            0,
+            "must be >= 1 (drones to compare)",
+        ));
+    }
+    if steps == 0 {
+        return Err(crate::Error::invalid(
+            "--steps",
+            0,
+            "must be >= 1 (steps to compare)",
+        ));
+    }
     let cfg = StepConfig::new(integrator, dt);
     cfg.validate()?;
     // Every backend starts from the same f32-rounded values.

@@ -8,7 +8,7 @@
 //! [`write_atomic`]: an interrupted run never leaves a half-written figure.
 
 use crate::error::{Error, Result};
-use crate::mc::output::{SUMMARY, write_atomic};
+use crate::mc::output::{PLOTS_MANIFEST, SUMMARY, write_atomic};
 use crate::mc::record::PARQUET as TRAJECTORIES;
 use crate::mc::stats::{BINS_PER_DECADE, HIST_MIN, wilson_95};
 use arrow_array::cast::AsArray;
@@ -26,7 +26,8 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 /// Sub-folder of the study that receives the figures.
-const PLOTS: &str = "plots";
+/// The figures' folder inside a study folder.
+pub const PLOTS: &str = "plots";
 /// Drones whose trajectories are drawn: more lines than this are unreadable.
 const MAX_DRONES: usize = 20;
 /// Points kept per drone and line; a longer record is thinned by halving (see [`Track::push`]).
@@ -62,6 +63,8 @@ const STATUS_NAMES: [&str; 5] = ["flying", "diverged", "ground", "tilt", "positi
 /// [`Error::Json`] when `summary.json` or a Parquet file does not parse, and
 /// [`Error::InvalidParameter`] when a column or key has the wrong type.
 pub fn plot_dir(dir: &Path) -> Result<Vec<PathBuf>> {
+    // Not while a run or merge publishes into the folder: its files would be half old, half new.
+    let _lock = crate::mc::output::lock_for_reading(dir)?;
     register_font()?;
     let summary_path = dir.join(SUMMARY);
     let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
@@ -108,6 +111,23 @@ pub fn plot_dir(dir: &Path) -> Result<Vec<PathBuf>> {
     for (name, fig) in &figures {
         written.extend(save(&out, name, &title, fig)?);
     }
+    // What we wrote, so that a later study in this folder removes these figures (stale then)
+    // and nothing else the user keeps in plots/. Earlier lists are kept: a figure of another
+    // parameter drawn before is just as stale.
+    let manifest = out.join(PLOTS_MANIFEST);
+    let mut names: std::collections::BTreeSet<String> = std::fs::read_to_string(&manifest)
+        .unwrap_or_default()
+        .lines()
+        .map(|l| l.trim().to_string())
+        .filter(|l| !l.is_empty())
+        .collect();
+    names.extend(
+        written
+            .iter()
+            .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned())),
+    );
+    let list: String = names.into_iter().map(|n| n + "\n").collect();
+    write_atomic(&manifest, list.as_bytes())?;
     Ok(written)
 }
 

@@ -30,3 +30,98 @@ pub trait Backend {
     /// `xdot` of every drone, SoA (`c * len + i`), widened to f64.
     fn derivatives(&mut self, batch: &Batch<Self::Scalar>) -> Result<Vec<f64>>;
 }
+
+/// The engine a command asks for (`--backend`, `sim.backend`, `QUADBATCH_BACKEND`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EngineChoice {
+    /// A hardware GPU adapter if there is one (or the adapter named), else the CPU engine.
+    Auto,
+    /// The WGSL kernels on a wgpu adapter (a software one too).
+    Gpu,
+    /// The f32 SIMD CPU twin.
+    Cpu,
+    /// The f64 nalgebra reference.
+    Reference,
+}
+
+impl EngineChoice {
+    /// Parses `auto`, `gpu`, `cpu` or `reference` (the scenario's `sim.backend`).
+    pub fn parse(field: &str, s: &str) -> Result<Self> {
+        Ok(match s {
+            "auto" => EngineChoice::Auto,
+            "gpu" => EngineChoice::Gpu,
+            "cpu" => EngineChoice::Cpu,
+            "reference" => EngineChoice::Reference,
+            _ => {
+                return Err(crate::Error::invalid(
+                    field,
+                    s,
+                    "expected auto, gpu, cpu or reference",
+                ));
+            }
+        })
+    }
+}
+
+/// What an [`EngineChoice`] resolved to on this machine.
+#[derive(Debug)]
+pub struct EngineSelection {
+    /// The engine that runs.
+    pub engine: crate::mc::EngineKind,
+    /// Its GPU context, for the GPU engine.
+    pub gpu: Option<std::sync::Arc<gpu::GpuContext>>,
+    /// One line saying what was picked and, for `auto`, why.
+    pub description: String,
+}
+
+/// The one rule every command uses to pick its engine. `Auto` takes a hardware adapter (any
+/// adapter when `adapter` names one) and otherwise the CPU engine: on the same cores the f32
+/// SIMD twin is faster than a software Vulkan driver (llvmpipe) running the kernels.
+pub fn select_engine(choice: EngineChoice, adapter: Option<&str>) -> Result<EngineSelection> {
+    use crate::mc::EngineKind;
+    use std::sync::Arc;
+    let cpu = || CpuBackend::new().describe();
+    Ok(match choice {
+        EngineChoice::Reference => EngineSelection {
+            engine: EngineKind::Reference,
+            gpu: None,
+            description: ReferenceBackend::new().describe(),
+        },
+        EngineChoice::Cpu => EngineSelection {
+            engine: EngineKind::Cpu,
+            gpu: None,
+            description: cpu(),
+        },
+        EngineChoice::Gpu => {
+            let g = gpu::GpuContext::new(adapter)?;
+            EngineSelection {
+                engine: EngineKind::Gpu,
+                description: g.describe(),
+                gpu: Some(Arc::new(g)),
+            }
+        }
+        EngineChoice::Auto => match gpu::GpuContext::new(adapter) {
+            Ok(g) if g.info.device_type != wgpu::DeviceType::Cpu || adapter.is_some() => {
+                EngineSelection {
+                    engine: EngineKind::Gpu,
+                    description: format!("auto picked {}", g.describe()),
+                    gpu: Some(Arc::new(g)),
+                }
+            }
+            Ok(g) => EngineSelection {
+                engine: EngineKind::Cpu,
+                gpu: None,
+                description: format!(
+                    "auto picked {} (the only adapter, {}, is a software one; --backend gpu uses it)",
+                    cpu(),
+                    g.info.name
+                ),
+            },
+            Err(e) => EngineSelection {
+                engine: EngineKind::Cpu,
+                gpu: None,
+                description: format!("auto picked {} (no GPU: {e})", cpu()),
+            },
+        },
+    })
+}

@@ -6,9 +6,44 @@ use quadbatch::{
     Backend, Batch, CpuBackend, GpuBackend, Integrator, ModelKind, ParamsA, ReferenceBackend,
     StepConfig,
 };
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+/// Set once stdout is gone (a closed pipe: `quadbatch run ... | head -2`): the rest of the
+/// output is dropped and the command goes on to finish its files, as if the reader had read it.
+static STDOUT_GONE: AtomicBool = AtomicBool::new(false);
+
+/// Writes to stdout; a failed write (a closed pipe) ends the output, never the command.
+fn say(args: std::fmt::Arguments<'_>) {
+    if STDOUT_GONE.load(Ordering::Relaxed) {
+        return;
+    }
+    let mut o = std::io::stdout().lock();
+    if o.write_fmt(args).and_then(|()| o.flush()).is_err() {
+        STDOUT_GONE.store(true, Ordering::Relaxed);
+    }
+}
+
+/// `print!` that survives a closed stdout.
+macro_rules! out {
+    ($($t:tt)*) => { say(format_args!($($t)*)) };
+}
+
+/// `println!` that survives a closed stdout.
+macro_rules! outln {
+    () => { say(format_args!("\n")) };
+    ($($t:tt)*) => { say(format_args!("{}\n", format_args!($($t)*))) };
+}
+
+/// `eprintln!` that survives a closed stderr.
+macro_rules! errln {
+    ($($t:tt)*) => {{
+        let _ = writeln!(std::io::stderr().lock(), $($t)*);
+    }};
+}
 
 #[derive(Parser)]
 #[command(
@@ -35,6 +70,31 @@ enum BackendArg {
     All,
 }
 
+/// The engine of `run` and `simulate`: one engine, picked by the library's one rule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum EngineArg {
+    /// A hardware GPU adapter if there is one (or the adapter named), else the CPU engine.
+    Auto,
+    /// WGSL kernels on a wgpu adapter (a software one too).
+    Gpu,
+    /// f32 SIMD CPU engine.
+    Cpu,
+    /// f64 nalgebra reference.
+    Reference,
+}
+
+impl From<EngineArg> for quadbatch::backend::EngineChoice {
+    fn from(a: EngineArg) -> Self {
+        use quadbatch::backend::EngineChoice as C;
+        match a {
+            EngineArg::Auto => C::Auto,
+            EngineArg::Gpu => C::Gpu,
+            EngineArg::Cpu => C::Cpu,
+            EngineArg::Reference => C::Reference,
+        }
+    }
+}
+
 #[derive(clap::Args)]
 struct SimulateArgs {
     /// Number of drones.
@@ -58,9 +118,9 @@ struct SimulateArgs {
     /// Seed of the initial attitude spread.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Backend.
-    #[arg(long, value_enum, default_value_t = BackendArg::Auto, env = "QUADBATCH_BACKEND")]
-    backend: BackendArg,
+    /// Engine: auto = a hardware GPU if there is one, else the CPU.
+    #[arg(long, value_enum, default_value_t = EngineArg::Auto, env = "QUADBATCH_BACKEND")]
+    backend: EngineArg,
     /// Adapter name (substring, case-insensitive) for the GPU backend.
     #[arg(long, env = "QUADBATCH_ADAPTER")]
     adapter: Option<String>,
@@ -79,9 +139,9 @@ struct RunArgs {
     /// Seed (overrides sim.seed).
     #[arg(long)]
     seed: Option<u64>,
-    /// Backend (overrides sim.backend): auto = a hardware GPU if there is one, else the CPU.
+    /// Engine (overrides sim.backend): auto = a hardware GPU if there is one, else the CPU.
     #[arg(long, value_enum, env = "QUADBATCH_BACKEND")]
-    backend: Option<BackendArg>,
+    backend: Option<EngineArg>,
     /// Adapter name (substring, case-insensitive) for the GPU backend.
     #[arg(long, env = "QUADBATCH_ADAPTER")]
     adapter: Option<String>,
@@ -129,6 +189,10 @@ enum Command {
         /// Replace the results in an existing output folder.
         #[arg(long)]
         overwrite: bool,
+        /// Merge shards that leave part of the study out (summary.json then lists the missing
+        /// drone ranges); without it such a merge fails naming them.
+        #[arg(long)]
+        partial: bool,
     },
     /// Draw the figures of a study folder (PNG and SVG into DIR/plots).
     Plot {
@@ -214,50 +278,6 @@ enum Command {
     },
 }
 
-/// The Monte Carlo engine `backend` names, with its GPU context. `auto` takes a hardware
-/// adapter and falls back to the CPU engine, which is faster than a software rasteriser
-/// (llvmpipe) on the same cores.
-fn pick_engine(
-    backend: BackendArg,
-    adapter: Option<&str>,
-) -> quadbatch::Result<(
-    quadbatch::mc::EngineKind,
-    Option<quadbatch::backend::gpu::GpuContext>,
-    String,
-)> {
-    use quadbatch::backend::gpu::GpuContext;
-    use quadbatch::mc::EngineKind;
-    Ok(match backend {
-        BackendArg::Reference => (EngineKind::Reference, None, "f64 reference".into()),
-        BackendArg::Cpu => (EngineKind::Cpu, None, CpuBackend::new().describe()),
-        BackendArg::Gpu => {
-            let g = GpuContext::new(adapter)?;
-            let d = g.describe();
-            (EngineKind::Gpu, Some(g), d)
-        }
-        BackendArg::Auto | BackendArg::All => match GpuContext::new(adapter) {
-            Ok(g) if g.info.device_type != wgpu::DeviceType::Cpu || adapter.is_some() => {
-                let d = format!("auto picked {}", g.describe());
-                (EngineKind::Gpu, Some(g), d)
-            }
-            Ok(g) => (
-                EngineKind::Cpu,
-                None,
-                format!(
-                    "auto picked {} (the only adapter, {}, is a software one)",
-                    CpuBackend::new().describe(),
-                    g.info.name
-                ),
-            ),
-            Err(e) => (
-                EngineKind::Cpu,
-                None,
-                format!("auto picked {} (no GPU: {e})", CpuBackend::new().describe()),
-            ),
-        },
-    })
-}
-
 fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
     use quadbatch::mc;
     use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat};
@@ -297,26 +317,22 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
         scenario.record = Some(r);
     }
     let plan = mc::Plan::new(&scenario, a.drones, a.seed)?;
-    let backend = match a.backend {
-        Some(b) => b,
-        None => match scenario.sim.backend.as_str() {
-            "gpu" => BackendArg::Gpu,
-            "cpu" => BackendArg::Cpu,
-            "reference" => BackendArg::Reference,
-            _ => BackendArg::Auto,
-        },
+    let choice = match a.backend {
+        Some(b) => b.into(),
+        None => quadbatch::backend::EngineChoice::parse("sim.backend", &scenario.sim.backend)?,
     };
-    let range = match &a.shard {
+    let (range, shard) = match &a.shard {
         Some(s) => {
             let (k, m) = mc::parse_shard(s)?;
-            mc::shard_range(plan.drones, k, m)?
+            (mc::shard_range(plan.drones, k, m)?, Some([k, m]))
         }
-        None => 0..plan.drones,
+        None => (0..plan.drones, None),
     };
-    let (engine, ctx, described) = pick_engine(backend, a.adapter.as_deref())?;
+    let picked = quadbatch::backend::select_engine(choice, a.adapter.as_deref())?;
+    let (engine, ctx) = (picked.engine, picked.gpu.as_deref());
     if !a.quiet {
-        println!("backend: {described}");
-        println!(
+        outln!("backend: {}", picked.description);
+        outln!(
             "{}: drones {}..{} of {}, {} steps of {} s ({} s), model {}, {}",
             a.scenario.display(),
             range.start,
@@ -329,54 +345,42 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
             plan.integrator
         );
     }
-    // A bar on stderr counting nominal drone-steps (simulated time, rate, ETA); indicatif
-    // hides it when stderr is no terminal.
+    // A bar on stderr counting drones done (a recording run, whose drones advance together,
+    // counts drones times the fraction of the run done); indicatif hides it when stderr is no
+    // terminal.
     let n = range.end - range.start;
-    let duration = plan.steps as f64 * plan.dt;
     let bar = if a.quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        let b = indicatif::ProgressBar::new(n * plan.steps as u64);
+        let b = indicatif::ProgressBar::new(n);
         b.set_style(
             indicatif::ProgressStyle::with_template(
-                "{bar:32} {percent:>3}% | simulated {sim} | {rate} drone-steps/s | ETA {eta}",
+                "{bar:32} {percent:>3}% | {pos} of {len} drones | {per_sec} | ETA {eta}",
             )
-            .expect("valid template")
-            .with_key(
-                "sim",
-                move |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
-                    let _ = write!(
-                        w,
-                        "{:.2} of {duration:.2} s",
-                        s.fraction() as f64 * duration
-                    );
-                },
-            )
-            .with_key(
-                "rate",
-                |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
-                    let _ = write!(w, "{:.2e}", s.per_sec());
-                },
-            ),
+            .expect("valid template"),
         );
         b
     };
-    let steps = plan.steps as u64;
-    let report = mc::run_to_dir(
+    let extra = serde_json::json!({
+        "shard": shard,
+        "command_line": std::env::args().collect::<Vec<_>>(),
+    });
+    let report = mc::run_to_dir_with(
         &plan,
         range.clone(),
         engine,
-        ctx.as_ref(),
+        ctx,
         &a.out,
         a.overwrite,
-        &|done| bar.set_position(done * steps),
+        &|done| bar.set_position(done),
+        &extra,
     );
     bar.finish_and_clear();
     let report = report?;
     if !a.quiet {
-        print!("{}", mc::output::format_table(&report.summary));
+        out!("{}", mc::output::format_table(&report.summary));
         let n = (range.end - range.start) as f64;
-        println!(
+        outln!(
             "simulated in {:.2} s: {:.3e} drone-steps/s ({} drone-steps; {:.3e} nominal N x steps / s)",
             report.sim_seconds,
             report.drone_steps as f64 / report.sim_seconds,
@@ -384,14 +388,14 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
             n * plan.steps as f64 / report.sim_seconds
         );
         if let Some((path, rows)) = &report.dataset {
-            println!("recorded {rows} rows into {}", path.display());
+            outln!("recorded {rows} rows into {}", path.display());
         }
-        println!("wrote {}", a.out.display());
+        outln!("wrote {}", a.out.display());
     }
     if a.plots {
         let files = quadbatch::plot::plot_dir(&a.out)?;
         if !a.quiet {
-            println!(
+            outln!(
                 "drew {} figures into {}",
                 files.len(),
                 a.out.join("plots").display()
@@ -403,11 +407,19 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Ctrl-C, SIGTERM (Slurm's scancel, a pod's deletion) or SIGHUP: the runs in progress remove
+    // their staging folders (no .partial file stays, earlier results stay untouched), then exit
+    // as a shell reports an interrupted command.
+    let _ = ctrlc::set_handler(|| {
+        quadbatch::mc::output::remove_staging_folders();
+        errln!("quadbatch: interrupted; the output folder keeps its earlier results");
+        std::process::exit(130);
+    });
     match run(cli) {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::FAILURE,
         Err(e) => {
-            eprintln!("error: {e}");
+            errln!("error: {e}");
             ExitCode::from(2)
         }
     }
@@ -429,16 +441,35 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
         } => {
             use quadbatch::bench::{Target, measure};
             let mut records = Vec::new();
-            let want_gpu = !matches!(backend, BackendArg::Cpu | BackendArg::Reference);
-            let mut gpu = match backend {
-                BackendArg::Gpu => Some(GpuBackend::new(adapter.as_deref())?),
-                _ if want_gpu => GpuBackend::new(adapter.as_deref())
-                    .map_err(|e| println!("gpu: skipped ({e})"))
-                    .ok(),
-                _ => None,
+            let (mut gpu, want_cpu) = match backend {
+                BackendArg::Reference => {
+                    return Err(quadbatch::Error::InvalidParameter {
+                        field: "--backend".into(),
+                        value: "reference".into(),
+                        reason: "bench measures the f32 engines: gpu, cpu, auto or all".into(),
+                    });
+                }
+                BackendArg::Gpu => (Some(GpuBackend::new(adapter.as_deref())?), false),
+                BackendArg::Cpu => (None, true),
+                // The one rule of every command: a hardware adapter, else the CPU.
+                BackendArg::Auto => {
+                    let s = quadbatch::backend::select_engine(
+                        quadbatch::backend::EngineChoice::Auto,
+                        adapter.as_deref(),
+                    )?;
+                    outln!("backend: {}", s.description);
+                    let g = s.gpu.map(GpuBackend::with_context);
+                    let cpu = g.is_none();
+                    (g, cpu)
+                }
+                // Every engine there is, a software adapter too.
+                BackendArg::All => (
+                    GpuBackend::new(adapter.as_deref())
+                        .map_err(|e| outln!("gpu: skipped ({e})"))
+                        .ok(),
+                    true,
+                ),
             };
-            let want_cpu = !matches!(backend, BackendArg::Gpu)
-                && (backend != BackendArg::Auto || gpu.is_none());
             let mut cpu = CpuBackend::new();
             for &n in &sizes {
                 if let Some(g) = gpu.as_mut() {
@@ -467,11 +498,11 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             quadbatch::bench::print_records(&records);
             if let Some(p) = json {
                 quadbatch::bench::write_json(&p, &records)?;
-                println!("wrote {}", p.display());
+                outln!("wrote {}", p.display());
             }
             if let Some(p) = plot {
                 quadbatch::bench::plot_svg(&p, &records)?;
-                println!("wrote {}", p.display());
+                outln!("wrote {}", p.display());
             }
             Ok(true)
         }
@@ -479,7 +510,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
         Command::Plot { dir } => {
             let files = quadbatch::plot::plot_dir(&dir)?;
             for f in &files {
-                println!("wrote {}", f.display());
+                outln!("wrote {}", f.display());
             }
             Ok(true)
         }
@@ -487,18 +518,27 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             out,
             dirs,
             overwrite,
+            partial,
         } => {
-            let s = quadbatch::mc::output::merge(&out, &dirs, overwrite)?;
-            print!("{}", quadbatch::mc::output::format_table(&s));
-            println!("wrote {}", out.display());
+            let s = quadbatch::mc::output::merge(&out, &dirs, overwrite, partial)?;
+            if let Some(m) = &s.missing_drone_ranges {
+                let ranges: Vec<String> = m.iter().map(|[a, b]| format!("{a}..{b}")).collect();
+                outln!(
+                    "partial merge: drones {} of 0..{} are missing",
+                    ranges.join(", "),
+                    s.study.drones_total
+                );
+            }
+            out!("{}", quadbatch::mc::output::format_table(&s));
+            outln!("wrote {}", out.display());
             Ok(true)
         }
         Command::Check { scenario } => {
             let s = quadbatch::scenario::Scenario::load(&scenario)?;
             // What `run` would refuse (table sizes, impulse rate per tick, tilt limits) too.
             let plan = quadbatch::mc::Plan::new(&s, None, None)?;
-            println!("{}: ok", scenario.display());
-            println!(
+            outln!("{}: ok", scenario.display());
+            outln!(
                 "  sim: model {}, {}, dt {} s, {} s, control {} Hz, {} drones, seed {}",
                 s.sim.model,
                 s.sim.integrator,
@@ -508,7 +548,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 s.sim.drones,
                 s.sim.seed
             );
-            println!(
+            outln!(
                 "  {} physics steps, controller every {} steps, actuators [{}, {}] ({})",
                 plan.steps,
                 plan.per,
@@ -521,7 +561,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 }
             );
             if let Some(r) = &plan.record {
-                println!(
+                outln!(
                     "  record: every {} steps ({} samples per drone), fraction {}, {} ({} drones of {}), groups {:?}",
                     r.every,
                     r.samples,
@@ -533,25 +573,28 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 );
             }
             let d = plan.setup(0)?;
-            println!("  drone 0 vehicle: {:?}", d.params);
-            println!("  drone 0 initial state (model A layout): {:?}", d.initial);
+            outln!("  drone 0 vehicle: {:?}", d.params);
+            outln!("  drone 0 initial state (model A layout): {:?}", d.initial);
             Ok(true)
         }
         Command::Info => {
             let adapters = quadbatch::backend::gpu::list_adapters()?;
             if adapters.is_empty() {
-                println!("no wgpu adapter found: the cpu backend will be used");
+                outln!("no wgpu adapter found: the cpu backend will be used");
             }
             for (k, a) in adapters.iter().enumerate() {
                 let i = &a.info;
-                println!("adapter {k}: {}", i.name);
-                println!(
+                outln!("adapter {k}: {}", i.name);
+                outln!(
                     "  backend {:?}, type {:?}, vendor {:#06x}, device {:#06x}",
-                    i.backend, i.device_type, i.vendor, i.device
+                    i.backend,
+                    i.device_type,
+                    i.vendor,
+                    i.device
                 );
-                println!("  driver {} ({})", i.driver, i.driver_info);
+                outln!("  driver {} ({})", i.driver, i.driver_info);
                 let l = &a.limits;
-                println!(
+                outln!(
                     "  limits: max_storage_buffer_binding_size {} B, max_buffer_size {} B, max_compute_workgroups_per_dimension {}, max_compute_invocations_per_workgroup {}, max_storage_buffers_per_shader_stage {}",
                     l.max_storage_buffer_binding_size,
                     l.max_buffer_size,
@@ -559,9 +602,9 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                     l.max_compute_invocations_per_workgroup,
                     l.max_storage_buffers_per_shader_stage
                 );
-                println!("  features: {:?}", a.features);
+                outln!("  features: {:?}", a.features);
             }
-            println!("cpu backend: {}", CpuBackend::new().describe());
+            outln!("cpu backend: {}", CpuBackend::new().describe());
             Ok(true)
         }
         Command::Validate {
@@ -578,18 +621,19 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             let mut gpu = match backend {
                 BackendArg::Cpu | BackendArg::Reference => None,
                 BackendArg::Gpu => Some(GpuBackend::new(adapter.as_deref())?),
-                BackendArg::Auto | BackendArg::All => match GpuBackend::new(adapter.as_deref()) {
+                BackendArg::Auto => auto_gpu(adapter.as_deref())?,
+                BackendArg::All => match GpuBackend::new(adapter.as_deref()) {
                     Ok(g) => Some(g),
                     Err(e) => {
-                        println!("gpu: skipped ({e})");
+                        outln!("gpu: skipped ({e})");
                         None
                     }
                 },
             };
             if let Some(g) = &gpu {
-                println!("gpu: {}", g.describe());
+                outln!("gpu: {}", g.describe());
             }
-            println!(
+            outln!(
                 "{n} random drones, model {model}, {integrator}, {steps} steps of {dt} s, seed {seed}"
             );
             let t0 = Instant::now();
@@ -603,7 +647,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 gpu.as_mut(),
             )?;
             let ok = quadbatch::crosscheck::print_comparisons(model, &cmp);
-            println!(
+            outln!(
                 "{:.1} s: {}",
                 t0.elapsed().as_secs_f64(),
                 if ok { "PASS" } else { "FAIL" }
@@ -631,33 +675,26 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             match backend {
                 BackendArg::Gpu => {
                     let gpu = GpuBackend::new(adapter.as_deref())?;
-                    println!("gpu: {}", gpu.describe());
+                    outln!("gpu: {}", gpu.describe());
                     evs.push(Box::new(gpu));
                 }
-                BackendArg::Auto => match GpuBackend::new(adapter.as_deref()) {
-                    Ok(gpu) => {
-                        println!("backend: auto picked {}", gpu.describe());
-                        evs.push(Box::new(gpu));
-                    }
-                    Err(e) => {
-                        let cpu = CpuBackend::new();
-                        println!("backend: auto picked {} (no GPU: {e})", cpu.describe());
-                        evs.push(Box::new(cpu));
-                    }
+                BackendArg::Auto => match auto_gpu(adapter.as_deref())? {
+                    Some(gpu) => evs.push(Box::new(gpu)),
+                    None => evs.push(Box::new(CpuBackend::new())),
                 },
                 BackendArg::All => match GpuBackend::new(adapter.as_deref()) {
                     Ok(gpu) => {
-                        println!("gpu: {}", gpu.describe());
+                        outln!("gpu: {}", gpu.describe());
                         evs.push(Box::new(gpu));
                     }
-                    Err(e) => println!("gpu: skipped ({e})"),
+                    Err(e) => outln!("gpu: skipped ({e})"),
                 },
                 _ => {}
             }
             let reports = validate::validate_dir(&golden, &mut evs)?;
             let ok = validate::print_reports(&reports);
             let failed = reports.iter().filter(|r| r.failures > 0).count();
-            println!(
+            outln!(
                 "{} groups, {} failed: {}",
                 reports.len(),
                 failed,
@@ -667,6 +704,14 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
         }
         Command::Simulate(args) => simulate(&args),
     }
+}
+
+/// The GPU backend when the library's rule for `auto` picks the GPU engine (a hardware adapter,
+/// or the one named), printing what it picked and why.
+fn auto_gpu(adapter: Option<&str>) -> quadbatch::Result<Option<GpuBackend>> {
+    let s = quadbatch::backend::select_engine(quadbatch::backend::EngineChoice::Auto, adapter)?;
+    outln!("backend: {}", s.description);
+    Ok(s.gpu.map(GpuBackend::with_context))
 }
 
 fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
@@ -680,6 +725,21 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
         ..
     } = args;
     let adapter = args.adapter.as_deref();
+    // An empty batch would print the extremes of nothing (min inf, max -inf).
+    if drones == 0 {
+        return Err(quadbatch::Error::InvalidParameter {
+            field: "--drones".into(),
+            value: "0".into(),
+            reason: "must be >= 1".into(),
+        });
+    }
+    if steps == 0 {
+        return Err(quadbatch::Error::InvalidParameter {
+            field: "--steps".into(),
+            value: "0".into(),
+            reason: "must be >= 1".into(),
+        });
+    }
     let pa = ParamsA::preset(&args.preset)?;
     let (params, u): (Vec<f64>, [f64; 4]) = match model {
         ModelKind::A | ModelKind::Q => (pa.to_array().to_vec(), [pa.hover_speed(); 4]),
@@ -712,48 +772,39 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
         batch.set_state(i, &x)?;
     }
     let cfg = StepConfig::new(integrator, dt);
-    let mut gpu_error = None;
-    let gpu = match backend {
-        BackendArg::Gpu => Some(GpuBackend::new(adapter)?),
-        BackendArg::Auto | BackendArg::All => GpuBackend::new(adapter)
-            .map_err(|e| gpu_error = Some(e))
-            .ok(),
-        _ => None,
-    };
+    let picked = quadbatch::backend::select_engine(backend.into(), adapter)?;
+    outln!("backend: {}", picked.description);
     // Timed: the backend's step only (for the GPU, upload and readback included); precision
     // conversions stay outside.
-    let (desc, secs, out) = if backend == BackendArg::Reference {
-        let mut b = ReferenceBackend::new();
-        println!("backend: {}", b.describe());
-        let t0 = Instant::now();
-        b.step(&mut batch, &cfg, steps)?;
-        (b.describe(), t0.elapsed().as_secs_f64(), batch)
-    } else {
-        let mut b32 = batch.convert::<f32>()?;
-        let (desc, secs) = match gpu {
-            Some(mut g) => {
-                let auto = if backend == BackendArg::Gpu {
-                    ""
-                } else {
-                    "auto picked "
-                };
-                println!("backend: {auto}{}", g.describe());
-                let t0 = Instant::now();
-                g.step(&mut b32, &cfg, steps)?;
-                (g.describe(), t0.elapsed().as_secs_f64())
-            }
-            None => {
-                let mut c = CpuBackend::new();
-                match &gpu_error {
-                    Some(e) => println!("backend: auto picked {} (no GPU: {e})", c.describe()),
-                    None => println!("backend: {}", c.describe()),
-                }
-                let t0 = Instant::now();
-                c.step(&mut b32, &cfg, steps)?;
-                (c.describe(), t0.elapsed().as_secs_f64())
-            }
-        };
-        (desc, secs, b32.convert::<f64>()?)
+    let (desc, secs, out) = match picked.engine {
+        quadbatch::mc::EngineKind::Reference => {
+            let mut b = ReferenceBackend::new();
+            let t0 = Instant::now();
+            b.step(&mut batch, &cfg, steps)?;
+            (b.describe(), t0.elapsed().as_secs_f64(), batch)
+        }
+        quadbatch::mc::EngineKind::Gpu => {
+            let mut g = GpuBackend::with_context(picked.gpu.expect("the gpu engine has a context"));
+            let mut b32 = batch.convert::<f32>()?;
+            let t0 = Instant::now();
+            g.step(&mut b32, &cfg, steps)?;
+            (
+                g.describe(),
+                t0.elapsed().as_secs_f64(),
+                b32.convert::<f64>()?,
+            )
+        }
+        quadbatch::mc::EngineKind::Cpu => {
+            let mut c = CpuBackend::new();
+            let mut b32 = batch.convert::<f32>()?;
+            let t0 = Instant::now();
+            c.step(&mut b32, &cfg, steps)?;
+            (
+                c.describe(),
+                t0.elapsed().as_secs_f64(),
+                b32.convert::<f64>()?,
+            )
+        }
     };
     let z_idx = 2;
     let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -762,15 +813,15 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
         zmin = zmin.min(z);
         zmax = zmax.max(z);
     }
-    println!(
+    outln!(
         "{drones} drones x {steps} steps (model {model}, {integrator}, dt {dt} s) on {desc}: {:.3} s, {:.3e} drone-steps/s",
         secs,
         drones as f64 * steps as f64 / secs
     );
-    println!("final altitude coordinate z: min {zmin:.4} m, max {zmax:.4} m");
+    outln!("final altitude coordinate z: min {zmin:.4} m, max {zmax:.4} m");
     for (code, n) in out.status_counts() {
         let name = quadbatch::Status::from_code(code).map_or("unknown", |s| s.name());
-        println!("status {name}: {n}");
+        outln!("status {name}: {n}");
     }
     Ok(true)
 }

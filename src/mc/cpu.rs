@@ -964,6 +964,17 @@ pub fn run(
     }
 }
 
+/// Host memory [B] per drone of the lane groups a recording run keeps alive all at once: the
+/// group's lanes (a share of the group) and the drone's draws.
+pub(crate) fn lane_bytes_per_drone(plan: &Plan) -> u64 {
+    let group = match plan.model {
+        ModelKind::Q => std::mem::size_of::<LaneGroup<'_, 13, McQ>>(),
+        ModelKind::B => std::mem::size_of::<LaneGroup<'_, 12, McB>>(),
+        ModelKind::A => std::mem::size_of::<LaneGroup<'_, 12, McA>>(),
+    };
+    (group as u64).div_ceil(W as u64) + std::mem::size_of::<DroneSetup>() as u64 + 8
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

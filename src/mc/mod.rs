@@ -682,8 +682,69 @@ pub struct RunReport {
     pub dataset: Option<(std::path::PathBuf, u64)>,
 }
 
+/// Host memory [B] the engines need per simulated drone beyond the study's fixed costs: each
+/// drone's outcome (held until `outcomes.parquet` is written, once more while the engine's
+/// parts are joined) with its final state, the index order, and the engine's own state of it
+/// (the CPU engine keeps every lane group alive through a recording).
+pub fn host_bytes_per_drone(plan: &Plan, engine: EngineKind) -> u64 {
+    let outcome = std::mem::size_of::<DroneOutcome>() as u64;
+    // The final state's heap block, rounded up to the allocator's 16 B with its header.
+    let state = (plan.model.state_dim() as u64 * 8 + 8).next_multiple_of(16) + 16;
+    let order = 2 * std::mem::size_of::<u64>() as u64 + 4;
+    let engine_state = match engine {
+        EngineKind::Cpu if plan.record.is_some() => cpu::lane_bytes_per_drone(plan),
+        _ => 0,
+    };
+    2 * outcome + state + order + engine_state
+}
+
+/// Memory available to this process [B] (`MemAvailable` of `/proc/meminfo`, bounded by a cgroup
+/// limit where one is set), or `None` where it cannot be read.
+pub fn available_memory() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let avail = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())?
+        .saturating_mul(1024);
+    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    Some(cgroup.map_or(avail, |c| c.min(avail)))
+}
+
+/// Refuses a run of drones `range` whose host memory ([`host_bytes_per_drone`]) exceeds what
+/// the machine has available, before anything runs, with the figures and how to split it.
+pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKind) -> Result<()> {
+    let n = range.end - range.start;
+    let per = host_bytes_per_drone(plan, engine);
+    let need = n.saturating_mul(per);
+    let Some(avail) = available_memory() else {
+        return Ok(());
+    };
+    if need > avail {
+        let shards = need.div_ceil(avail.max(1)).saturating_mul(2);
+        return Err(Error::BatchTooLarge {
+            requested: n,
+            reason: format!(
+                "the {} engine needs about {:.1} GiB of host memory ({per} B per drone), {:.1} GiB available; split the study with --shard k/M (M >= {shards}) and merge the shards",
+                engine.name(),
+                need as f64 / (1u64 << 30) as f64,
+                avail as f64 / (1u64 << 30) as f64,
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Simulates drones `range` of `plan` on `engine` and writes `summary.json`,
-/// `outcomes.parquet` and `run.json` into `out` (prepared with `overwrite`).
+/// `outcomes.parquet` and `run.json` (and the dataset, if the plan records one) into `out`.
+///
+/// The folder is locked for the whole run ([`output::StudyDir`]): another run into it fails at
+/// once naming this one. Writability and memory are checked before anything runs. Every file is
+/// written into a staging folder and published only when all are complete, replacing the
+/// folder's earlier results (`overwrite`) only then; an error or an interruption leaves those
+/// as they were and no temporary file.
 pub fn run_to_dir(
     plan: &Plan,
     range: core::ops::Range<u64>,
@@ -693,7 +754,39 @@ pub fn run_to_dir(
     overwrite: bool,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<RunReport> {
-    output::prepare_dir(out, overwrite)?;
+    run_to_dir_with(
+        plan,
+        range,
+        engine,
+        gpu,
+        out,
+        overwrite,
+        progress,
+        &serde_json::Value::Null,
+    )
+}
+
+/// [`run_to_dir`] with `extra` (an object, or null) merged into `run.json`: the shard `[k, M]`,
+/// the command line, anything the caller wants kept with the run's conditions.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "run_to_dir's arguments and one more"
+)]
+pub fn run_to_dir_with(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: EngineKind,
+    gpu: Option<&crate::backend::gpu::GpuContext>,
+    out: &std::path::Path,
+    overwrite: bool,
+    progress: &(dyn Fn(u64) + Sync),
+    extra: &serde_json::Value,
+) -> Result<RunReport> {
+    // A plan the machine cannot hold fails before any folder is created or taken.
+    check_memory(plan, &range, engine)?;
+    let target = output::StudyDir::open(out, overwrite, "run")?;
+    let stage = target.staging().to_path_buf();
+    let stage = stage.as_path();
     let t0 = std::time::Instant::now();
     let (outcomes, dataset) = match &plan.record {
         None => (
@@ -709,7 +802,7 @@ pub fn run_to_dir(
                 &range,
                 drones.len(),
             );
-            let writer = record::DatasetWriter::create(out, plan, drones, &meta)?;
+            let writer = record::DatasetWriter::create(stage, plan, drones, &meta)?;
             // Up to three blocks alive: one being written, one waiting in the channel, one being
             // filled; spent buffers go back to the engine.
             let (tx, rx) = std::sync::mpsc::sync_channel::<record::RawBlock>(1);
@@ -750,16 +843,15 @@ pub fn run_to_dir(
     let sim_seconds = t0.elapsed().as_secs_f64();
     let drone_steps = outcomes.iter().map(|o| o.event_step as u64).sum();
     let summary = output::write_outcomes_and_summarize(
-        out,
+        stage,
         plan,
         engine,
         [range.start, range.end],
         &outcomes,
     )?;
-    output::write_atomic(&out.join(output::SUMMARY), summary.to_json().as_bytes())?;
-    // Only a run whose every file is complete gets a dataset under the final name.
+    // The dataset under its final name inside the staging folder; it moves out with the rest.
     let dataset = dataset.map(|d| d.publish()).transpose()?;
-    let info = serde_json::json!({
+    let mut info = serde_json::json!({
         "quadbatch_version": env!("CARGO_PKG_VERSION"),
         "engine": engine.name(),
         "adapter": gpu.map(|g| g.describe()),
@@ -781,14 +873,19 @@ pub fn run_to_dir(
             "rows": rows,
         })),
     });
+    if let (Some(info), Some(extra)) = (info.as_object_mut(), extra.as_object()) {
+        info.extend(extra.clone());
+    }
     output::write_atomic(
-        &out.join(output::RUN),
+        &stage.join(output::RUN),
         (serde_json::to_string_pretty(&info).expect("json") + "\n").as_bytes(),
     )?;
+    output::write_atomic(&stage.join(output::SUMMARY), summary.to_json().as_bytes())?;
+    target.publish()?;
     Ok(RunReport {
         summary,
         sim_seconds,
         drone_steps,
-        dataset,
+        dataset: dataset.map(|(p, rows)| (out.join(p.file_name().unwrap_or_default()), rows)),
     })
 }

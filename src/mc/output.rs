@@ -6,7 +6,7 @@
 use super::stats::{Accumulators, Study, Summary, fnv1a};
 use super::{DroneOutcome, DroneSetup, EngineKind, McStatus, Plan};
 use crate::error::{Error, Result};
-use arrow_array::builder::{Float64Builder, StringBuilder, UInt8Builder};
+use arrow_array::builder::{Float64Builder, StringBuilder, UInt8Builder, UInt32Builder};
 use arrow_array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
@@ -42,42 +42,286 @@ pub fn study(plan: &Plan, engine: EngineKind) -> Study {
     }
 }
 
-/// Prepares `dir` for a run: creates it, or refuses a folder that already holds files unless
-/// `overwrite`.
-pub fn prepare_dir(dir: &Path, overwrite: bool) -> Result<()> {
-    if dir.exists() {
-        let mut entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-        if entries.next().is_some() && !overwrite {
+/// The advisory lock file of an output folder. A run or merge holds it exclusively from start
+/// to end (its text names the holder); readers of a folder take it shared. The OS releases it
+/// when the process ends, so a killed run never blocks the next one.
+pub const LOCK: &str = ".quadbatch.lock";
+/// The folder inside an output folder where a run writes its files until all are complete.
+pub const STAGING: &str = ".quadbatch-staging";
+/// The list of figures `quadbatch plot` wrote into `plots/`, so that a new study removes
+/// those and nothing else of the user's.
+pub const PLOTS_MANIFEST: &str = ".quadbatch-plots";
+
+/// Every file name a study can publish, `summary.json` last: it is the completion marker, so a
+/// folder without it holds no study (readers and `merge` refuse it).
+pub const RESULT_FILES: [&str; 5] = [
+    OUTCOMES,
+    super::record::PARQUET,
+    super::record::NPZ,
+    RUN,
+    SUMMARY,
+];
+
+/// Staging folders of this process, removed by [`remove_staging_folders`] when the process is
+/// interrupted (Ctrl-C, SIGTERM): the signal handler cannot unwind the threads that own them.
+static LIVE_STAGING: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// Removes the staging folders of the runs in progress in this process, for a signal handler
+/// that is about to end the process: an interrupted run leaves no `.partial` file behind and
+/// the published results of the folder untouched. Files still being written by other threads
+/// are unlinked with their folder.
+pub fn remove_staging_folders() {
+    let dirs = match LIVE_STAGING.lock() {
+        Ok(d) => d.clone(),
+        Err(p) => p.into_inner().clone(),
+    };
+    for d in dirs {
+        // A writer thread may create a file while the folder is being removed: retry a little.
+        for _ in 0..8 {
+            if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
+                break;
+            }
+        }
+    }
+}
+
+/// Who holds a lock, as written into the lock file.
+fn holder_text(command: &str) -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "unknown host".into());
+    format!(
+        "quadbatch {command} (pid {} on {host}, started {})\n",
+        std::process::id(),
+        humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+    )
+}
+
+/// The holder named in lock file `path`, for an error message.
+fn holder_of(path: &Path) -> String {
+    match std::fs::read_to_string(path) {
+        Ok(t) if !t.trim().is_empty() => t.trim().chars().take(200).collect(),
+        _ => "another quadbatch process".into(),
+    }
+}
+
+/// Opens (creating it) and locks the lock file of `dir`: exclusively for a writer, shared for a
+/// reader; never waits.
+fn lock_dir(dir: &Path, exclusive: bool, command: &str) -> Result<File> {
+    use std::io::Write;
+    let path = dir.join(LOCK);
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| Error::io(&path, e))?;
+    let locked = if exclusive {
+        f.try_lock()
+    } else {
+        f.try_lock_shared()
+    };
+    match locked {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            return Err(Error::invalid(
+                if exclusive { "--out" } else { "DIR" },
+                dir.display(),
+                format!("in use by {}", holder_of(&path)),
+            ));
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(Error::io(&path, e)),
+    }
+    if exclusive {
+        f.set_len(0).map_err(|e| Error::io(&path, e))?;
+        f.write_all(holder_text(command).as_bytes())
+            .map_err(|e| Error::io(&path, e))?;
+    }
+    Ok(f)
+}
+
+/// Takes a shared lock on study folder `dir` for as long as the returned file lives: it fails
+/// at once, naming the holder, while a run or merge writes into that folder.
+pub fn lock_for_reading(dir: &Path) -> Result<File> {
+    if !dir.is_dir() {
+        return Err(Error::invalid("DIR", dir.display(), "not a folder"));
+    }
+    // A folder written before locks existed, or on a read-only file system, has no lock file
+    // and cannot get one: nothing can be writing into it through quadbatch then.
+    if !dir.join(LOCK).exists() && std::fs::metadata(dir).is_ok_and(|m| m.permissions().readonly())
+    {
+        return File::open(dir).map_err(|e| Error::io(dir, e));
+    }
+    lock_dir(dir, false, "read")
+}
+
+/// True for the files and folders quadbatch itself keeps in an output folder besides results.
+fn is_bookkeeping(name: &str) -> bool {
+    name == LOCK || name == STAGING
+}
+
+/// True for a file name a study publishes, or its temporary name.
+fn is_result(name: &str) -> bool {
+    RESULT_FILES
+        .iter()
+        .any(|f| name == *f || name.strip_suffix(".partial").is_some_and(|stem| stem == *f))
+}
+
+/// An output folder held for one run or merge: locked exclusively from [`StudyDir::open`] on,
+/// with a staging folder that receives every file; [`StudyDir::publish`] moves them in when all
+/// are complete. Dropped unpublished (an error, a panic), it removes the staging folder and
+/// leaves the folder's earlier results as they were.
+#[derive(Debug)]
+pub struct StudyDir {
+    dir: PathBuf,
+    staging: PathBuf,
+    overwrite: bool,
+    published: bool,
+    _lock: File,
+}
+
+impl StudyDir {
+    /// Creates `dir` if needed and locks it for `command` (`run`, `merge`). Refuses a folder that
+    /// holds anything but quadbatch's own bookkeeping unless `overwrite`, a folder another
+    /// process holds (naming it), and a folder it cannot write into (before anything runs).
+    pub fn open(dir: &Path, overwrite: bool, command: &str) -> Result<Self> {
+        if dir.exists() && !dir.is_dir() {
+            return Err(Error::invalid(
+                "--out",
+                dir.display(),
+                "exists and is not a folder",
+            ));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let lock = lock_dir(dir, true, command)?;
+        let non_empty = std::fs::read_dir(dir)
+            .map_err(|e| Error::io(dir, e))?
+            .filter_map(|e| e.ok())
+            .any(|e| !is_bookkeeping(&e.file_name().to_string_lossy()));
+        if non_empty && !overwrite {
             return Err(Error::invalid(
                 "--out",
                 dir.display(),
                 "folder exists and is not empty; pass --overwrite to replace its results",
             ));
         }
-        // Results of an earlier run would otherwise sit beside the new ones as if they were
-        // part of them; other files are the user's and stay.
-        for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
-            let path = entry.map_err(|e| Error::io(dir, e))?.path();
-            let name = path.file_name().unwrap_or_default().to_string_lossy();
-            let files = [
-                SUMMARY,
-                OUTCOMES,
-                RUN,
-                super::record::PARQUET,
-                super::record::NPZ,
-            ];
-            let ours = files.iter().any(|f| {
-                name == *f || name.strip_suffix(".partial").is_some_and(|stem| stem == *f)
-            });
-            if ours {
-                std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
-            } else if name == "plots" && path.is_dir() {
-                std::fs::remove_dir_all(&path).map_err(|e| Error::io(&path, e))?;
+        // Left by a killed run: ours, and nobody else's now that we hold the lock.
+        let staging = dir.join(STAGING);
+        if staging.exists() {
+            std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+        }
+        std::fs::create_dir(&staging).map_err(|e| Error::io(&staging, e))?;
+        if let Ok(mut live) = LIVE_STAGING.lock() {
+            live.push(staging.clone());
+        }
+        Ok(StudyDir {
+            dir: dir.to_path_buf(),
+            staging,
+            overwrite,
+            published: false,
+            _lock: lock,
+        })
+    }
+
+    /// The output folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Where the run writes its files.
+    pub fn staging(&self) -> &Path {
+        &self.staging
+    }
+
+    /// Replaces the folder's results by the staged files, all of them complete: the old
+    /// `summary.json` goes first (from then on the folder holds no study), then every other
+    /// earlier result and the figures `quadbatch plot` listed, then the new files move in,
+    /// `summary.json` last. Files that are not quadbatch's stay.
+    pub fn publish(mut self) -> Result<()> {
+        let staged: Vec<String> = std::fs::read_dir(&self.staging)
+            .map_err(|e| Error::io(&self.staging, e))?
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        if let Some(f) = staged.iter().find(|f| !RESULT_FILES.contains(&f.as_str())) {
+            return Err(Error::invalid(
+                "--out",
+                self.staging.display(),
+                format!("unexpected file {f} among the staged results"),
+            ));
+        }
+        if !staged.iter().any(|f| f == SUMMARY) {
+            return Err(Error::invalid(
+                "--out",
+                self.staging.display(),
+                "no summary.json staged: the study is incomplete",
+            ));
+        }
+        if self.overwrite {
+            let summary = self.dir.join(SUMMARY);
+            remove_if_present(&summary)?;
+            for entry in std::fs::read_dir(&self.dir).map_err(|e| Error::io(&self.dir, e))? {
+                let path = entry.map_err(|e| Error::io(&self.dir, e))?.path();
+                let name = path.file_name().unwrap_or_default().to_string_lossy();
+                if is_result(&name) && path.is_file() {
+                    remove_if_present(&path)?;
+                }
+            }
+            remove_listed_plots(&self.dir.join(crate::plot::PLOTS))?;
+        }
+        for name in RESULT_FILES {
+            if staged.iter().any(|f| f == name) {
+                let (from, to) = (self.staging.join(name), self.dir.join(name));
+                std::fs::rename(&from, &to).map_err(|e| Error::io(&to, e))?;
             }
         }
-    } else {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        self.published = true;
+        self.remove_staging();
+        Ok(())
     }
+
+    fn remove_staging(&self) {
+        let _ = std::fs::remove_dir_all(&self.staging);
+        if let Ok(mut live) = LIVE_STAGING.lock() {
+            live.retain(|d| d != &self.staging);
+        }
+    }
+}
+
+impl Drop for StudyDir {
+    fn drop(&mut self) {
+        if !self.published {
+            self.remove_staging();
+        }
+    }
+}
+
+fn remove_if_present(path: &Path) -> Result<()> {
+    match std::fs::remove_file(path) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+/// Removes the figures listed in `plots/.quadbatch-plots` (what `quadbatch plot` wrote), the
+/// list, and the folder if nothing else is left in it: the user's own files there stay.
+fn remove_listed_plots(plots: &Path) -> Result<()> {
+    let manifest = plots.join(PLOTS_MANIFEST);
+    let Ok(text) = std::fs::read_to_string(&manifest) else {
+        return Ok(());
+    };
+    for name in text.lines().map(str::trim).filter(|n| !n.is_empty()) {
+        // Only plain names inside plots/: a list edited to point elsewhere removes nothing.
+        if Path::new(name).components().count() == 1 && !name.starts_with('.') {
+            remove_if_present(&plots.join(name))?;
+        }
+    }
+    remove_if_present(&manifest)?;
+    let _ = std::fs::remove_dir(plots); // only succeeds when empty
     Ok(())
 }
 
@@ -109,6 +353,7 @@ fn schema(plan: &Plan) -> Arc<Schema> {
         Field::new("index", DataType::UInt64, false),
         Field::new("status", DataType::Utf8, false),
         fo("event_time_s"),
+        Field::new("event_step", DataType::UInt32, true),
         f("rms_position_error_m"),
         f("max_position_error_m"),
         f("max_tilt_rad"),
@@ -125,6 +370,7 @@ fn schema(plan: &Plan) -> Arc<Schema> {
     for n in ["rotor_failure", "loss_of_effectiveness", "stuck_motor"] {
         fields.push(Field::new(format!("{n}_rotor"), DataType::UInt8, true));
         fields.push(fo(&format!("{n}_time_s")));
+        fields.push(Field::new(format!("{n}_step"), DataType::UInt32, true));
     }
     fields.push(fo("loss_of_effectiveness_fraction"));
     for n in crate::model::a::STATE_NAMES {
@@ -158,6 +404,11 @@ fn batch(
         ev.append_option((x.status != McStatus::Success).then_some(x.event_step as f64 * plan.dt));
     }
     cols.push(Arc::new(ev.finish()));
+    let mut es = UInt32Builder::new();
+    for x in o {
+        es.append_option((x.status != McStatus::Success).then_some(x.event_step));
+    }
+    cols.push(Arc::new(es.finish()));
     cols.push(col(&|i| o[i].rms_error()));
     cols.push(col(&|i| o[i].max_error));
     cols.push(col(&|i| o[i].max_tilt()));
@@ -175,13 +426,16 @@ fn batch(
     for f in faults {
         let mut rotor = UInt8Builder::new();
         let mut time = Float64Builder::new();
+        let mut step = UInt32Builder::new();
         for d in s {
             let fd = f(d);
             rotor.append_option(fd.occurs().then_some(fd.rotor as u8 + 1));
             time.append_option(fd.occurs().then_some(fd.step as f64 * plan.dt));
+            step.append_option(fd.occurs().then_some(fd.step));
         }
         cols.push(Arc::new(rotor.finish()));
         cols.push(Arc::new(time.finish()));
+        cols.push(Arc::new(step.finish()));
     }
     let mut frac = Float64Builder::new();
     for d in s {
@@ -243,9 +497,14 @@ pub fn write_outcomes_and_summarize(
         let b = batch(plan, &schema, chunk, &setups).map_err(|e| parquet_err(&tmp, e))?;
         w.write(&b).map_err(|e| parquet_err(&tmp, e))?;
     }
+    let summary = Summary::new(study(plan, engine), range, acc);
+    w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+        SUMMARY_HASH_KEY.into(),
+        fnv1a(&summary.to_json()),
+    ));
     w.close().map_err(|e| parquet_err(&tmp, e))?;
     std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
-    Ok(Summary::new(study(plan, engine), range, acc))
+    Ok(summary)
 }
 
 /// The draws of the drones of `outcomes`, in parallel.
@@ -263,9 +522,109 @@ pub fn read_summary(path: &Path) -> Result<Summary> {
     })
 }
 
+/// Key of `outcomes.parquet`'s metadata holding the FNV-1a hash of the `summary.json` written
+/// with it: `merge` checks each shard's pair against it (a file copied from another shard or run
+/// is refused).
+pub const SUMMARY_HASH_KEY: &str = "quadbatch.summary_fnv1a";
+
+/// Index ranges `[start, end)` of `0..total` that `covered` (sorted by start, not overlapping)
+/// leaves out.
+fn gaps(covered: &[[u64; 2]], total: u64) -> Vec<[u64; 2]> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    for r in covered {
+        if r[0] > at {
+            out.push([at, r[0]]);
+        }
+        at = at.max(r[1]);
+    }
+    if at < total {
+        out.push([at, total]);
+    }
+    out
+}
+
+/// `a..b, c..d` for a message.
+fn ranges_text(r: &[[u64; 2]]) -> String {
+    r.iter()
+        .map(|[a, b]| format!("{a}..{b}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The canonical form of `p`, also for a path that does not exist yet (its deepest existing
+/// ancestor canonicalised, the rest appended).
+fn canonical(p: &Path) -> PathBuf {
+    let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    let mut rest = Vec::new();
+    let mut cur = abs.as_path();
+    loop {
+        if let Ok(c) = cur.canonicalize() {
+            return rest.iter().rev().fold(c, |acc: PathBuf, n| acc.join(n));
+        }
+        match (cur.parent(), cur.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                cur = parent;
+            }
+            _ => return abs,
+        }
+    }
+}
+
+/// One shard folder read for a merge, held under a shared lock.
+struct Shard {
+    dir: PathBuf,
+    summary: Summary,
+    _lock: File,
+}
+
+/// Reads shard folder `d`: its lock (shared), `summary.json` (the completion marker) and the
+/// check that its `outcomes.parquet` was written with that summary.
+fn read_shard(d: &Path) -> Result<Shard> {
+    let lock = lock_for_reading(d)?;
+    let path = d.join(SUMMARY);
+    if !path.is_file() {
+        return Err(Error::invalid(
+            "DIR",
+            d.display(),
+            "holds no summary.json: not a complete study (a run still going, failed or killed)",
+        ));
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let summary: Summary = serde_json::from_str(&text).map_err(|e| Error::Json {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    let src = d.join(OUTCOMES);
+    let f = File::open(&src).map_err(|e| Error::io(&src, e))?;
+    let meta = parquet::file::reader::FileReader::metadata(
+        &parquet::file::reader::SerializedFileReader::new(f).map_err(|e| parquet_err(&src, e))?,
+    )
+    .file_metadata()
+    .key_value_metadata()
+    .and_then(|kv| kv.iter().find(|k| k.key == SUMMARY_HASH_KEY))
+    .and_then(|k| k.value.clone());
+    if meta.as_deref() != Some(fnv1a(&text).as_str()) {
+        return Err(Error::invalid(
+            "DIR",
+            src.display(),
+            "was not written with this folder's summary.json (copied from another shard or run?)",
+        ));
+    }
+    Ok(Shard {
+        dir: d.to_path_buf(),
+        summary,
+        _lock: lock,
+    })
+}
+
 /// Merges shard folders `dirs` into `out`: the accumulators add up, the outcome rows are
-/// concatenated in drone order. The shards must be of one study and cover a contiguous range.
-pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool) -> Result<Summary> {
+/// concatenated in drone order. The shards must be of one study, must not overlap, and must
+/// cover every drone of it (`0..drones_total`) unless `partial`, which the summary then
+/// records (`missing_drone_ranges`). `out` may not be, or lie inside, any of the shards; it is
+/// written like a run's folder: locked, staged, published when complete.
+pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool, partial: bool) -> Result<Summary> {
     if dirs.is_empty() {
         return Err(Error::invalid(
             "DIR",
@@ -273,51 +632,114 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool) -> Result<Summary> {
             "give at least one shard folder",
         ));
     }
-    let mut shards = dirs
-        .iter()
-        .map(|d| Ok((read_summary(&d.join(SUMMARY))?, d.clone())))
-        .collect::<Result<Vec<_>>>()?;
-    shards.sort_by_key(|(s, _)| s.drone_range[0]);
-    let study = shards[0].0.study.clone();
-    let mut acc = shards[0].0.accumulators.clone();
-    let mut end = shards[0].0.drone_range[1];
-    for (s, d) in &shards[1..] {
-        if s.study != study {
+    let out_c = canonical(out);
+    for d in dirs {
+        if out_c.starts_with(canonical(d)) {
             return Err(Error::invalid(
-                "DIR",
-                d.display(),
-                "shard of a different study (scenario, seed, drones or engine differ)",
-            ));
-        }
-        if s.drone_range[0] != end {
-            return Err(Error::invalid(
-                "DIR",
-                d.display(),
+                "OUT",
+                out.display(),
                 format!(
-                    "shards must cover contiguous drones: expected a shard starting at {end}, found {}",
-                    s.drone_range[0]
+                    "is, or lies inside, the shard folder {}: merge into a folder of its own",
+                    d.display()
                 ),
             ));
         }
-        end = s.drone_range[1];
-        acc.merge(&s.accumulators)?;
     }
-    let range = [shards[0].0.drone_range[0], end];
-    prepare_dir(out, overwrite)?;
-    // Outcome rows: copied batch by batch, in drone order.
-    let path = out.join(OUTCOMES);
+    let mut shards = dirs
+        .iter()
+        .map(|d| read_shard(d))
+        .collect::<Result<Vec<_>>>()?;
+    shards.sort_by_key(|s| s.summary.drone_range);
+    let study = shards[0].summary.study.clone();
+    let mut acc = shards[0].summary.accumulators.clone();
+    for (prev, s) in shards.iter().zip(&shards[1..]) {
+        if s.summary.study != study {
+            return Err(Error::invalid(
+                "DIR",
+                s.dir.display(),
+                format!(
+                    "shard of a different study than {} (scenario, seed, drones or engine differ)",
+                    shards[0].dir.display()
+                ),
+            ));
+        }
+        let (a, b) = (prev.summary.drone_range, s.summary.drone_range);
+        if b[0] < a[1] {
+            return Err(Error::invalid(
+                "DIR",
+                s.dir.display(),
+                format!(
+                    "drones {}..{} overlap {}..{} of {}: each drone must come from one shard",
+                    b[0],
+                    b[1],
+                    a[0],
+                    a[1],
+                    prev.dir.display()
+                ),
+            ));
+        }
+        acc.merge(&s.summary.accumulators)?;
+    }
+    let covered: Vec<[u64; 2]> = shards.iter().map(|s| s.summary.drone_range).collect();
+    let missing = gaps(&covered, study.drones_total);
+    if !missing.is_empty() && !partial {
+        return Err(Error::invalid(
+            "DIR",
+            format!("{} folder(s)", shards.len()),
+            format!(
+                "the shards leave out drones {} of 0..{}; run the missing shards, or pass --partial to merge part of the study",
+                ranges_text(&missing),
+                study.drones_total
+            ),
+        ));
+    }
+    let range = [covered[0][0], covered[covered.len() - 1][1]];
+    let target = StudyDir::open(out, overwrite, "merge")?;
+    let staging = target.staging().to_path_buf();
+    let mut summary = Summary::new(study, range, acc);
+    summary.missing_drone_ranges = (!missing.is_empty()).then_some(missing);
+    let summary_text = summary.to_json();
+    // Outcome rows: copied batch by batch, in drone order, each shard's indices checked to be
+    // exactly its range.
+    let path = staging.join(OUTCOMES);
     let tmp = tmp_name(&path);
     let mut writer: Option<ArrowWriter<File>> = None;
-    for (_, d) in &shards {
-        let src = d.join(OUTCOMES);
+    for s in &shards {
+        let src = s.dir.join(OUTCOMES);
         let f = File::open(&src).map_err(|e| Error::io(&src, e))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(f)
             .map_err(|e| parquet_err(&src, e))?
             .with_batch_size(ROW_GROUP)
             .build()
             .map_err(|e| parquet_err(&src, e))?;
+        let [start, end] = s.summary.drone_range;
+        let mut next = start;
         for b in reader {
             let b = b.map_err(|e| parquet_err(&src, e))?;
+            let index = b
+                .column_by_name("index")
+                .and_then(|c| c.as_any().downcast_ref::<UInt64Array>())
+                .ok_or_else(|| parquet_err(&src, "no UInt64 column `index`"))?;
+            for &i in index.values() {
+                if i != next || i >= end {
+                    return Err(Error::invalid(
+                        "DIR",
+                        src.display(),
+                        format!(
+                            "row for drone {i} where drone {next} was due: the file does not hold drones {start}..{end} of its summary.json in order"
+                        ),
+                    ));
+                }
+                next += 1;
+            }
+            // The shard's own file metadata (its summary hash) stays behind.
+            let schema = Arc::new(
+                b.schema()
+                    .as_ref()
+                    .clone()
+                    .with_metadata(std::collections::HashMap::new()),
+            );
+            let b = b.with_schema(schema).map_err(|e| parquet_err(&src, e))?;
             if writer.is_none() {
                 let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
                 writer = Some(
@@ -328,24 +750,37 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool) -> Result<Summary> {
             let w = writer.as_mut().expect("created above");
             w.write(&b).map_err(|e| parquet_err(&tmp, e))?;
         }
+        if next != end {
+            return Err(Error::invalid(
+                "DIR",
+                src.display(),
+                format!(
+                    "holds drones {start}..{next}, its summary.json {start}..{end}: the file is incomplete"
+                ),
+            ));
+        }
     }
-    if let Some(w) = writer {
-        w.close().map_err(|e| parquet_err(&tmp, e))?;
-        std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
-    }
-    let summary = Summary::new(study, range, acc);
-    write_atomic(&out.join(SUMMARY), summary.to_json().as_bytes())?;
+    let mut w = writer.ok_or_else(|| parquet_err(&tmp, "no rows in any shard"))?;
+    w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+        SUMMARY_HASH_KEY.into(),
+        fnv1a(&summary_text),
+    ));
+    w.close().map_err(|e| parquet_err(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
     let run = serde_json::json!({
         "command": "merge",
-        "shards": shards.iter().map(|(s, d)| serde_json::json!({
-            "dir": d.display().to_string(),
-            "drone_range": s.drone_range,
+        "partial": summary.missing_drone_ranges.is_some(),
+        "shards": shards.iter().map(|s| serde_json::json!({
+            "dir": s.dir.display().to_string(),
+            "drone_range": s.summary.drone_range,
         })).collect::<Vec<_>>(),
     });
     write_atomic(
-        &out.join(RUN),
+        &staging.join(RUN),
         (serde_json::to_string_pretty(&run).expect("json") + "\n").as_bytes(),
     )?;
+    write_atomic(&staging.join(SUMMARY), summary_text.as_bytes())?;
+    target.publish()?;
     Ok(summary)
 }
 

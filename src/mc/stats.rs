@@ -511,6 +511,10 @@ pub struct Summary {
     pub study: Study,
     /// First and one-past-last drone index covered.
     pub drone_range: [u64; 2],
+    /// Drone index ranges `[start, end)` of the study this summary leaves out: only a merge
+    /// with `--partial` writes it (absent from every complete study).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub missing_drone_ranges: Option<Vec<[u64; 2]>>,
     /// Drones covered.
     pub drones: u64,
     /// Status -> drones.
@@ -533,6 +537,7 @@ impl Summary {
         Summary {
             study,
             drone_range: range,
+            missing_drone_ranges: None,
             drones: acc.drones,
             status_counts: acc.status_counts.clone(),
             success_probability: SuccessProbability {

@@ -4,7 +4,7 @@
 use crate::common::golden_dir;
 use std::process::{Command, Output};
 
-fn quadbatch(args: &[&str]) -> Output {
+pub(crate) fn quadbatch(args: &[&str]) -> Output {
     let exe = env!("CARGO_BIN_EXE_quadbatch");
     Command::new(exe)
         .args(args)
@@ -12,7 +12,7 @@ fn quadbatch(args: &[&str]) -> Output {
         .unwrap_or_else(|e| panic!("cannot run {exe}: {e}"))
 }
 
-fn text(b: &[u8]) -> String {
+pub(crate) fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
@@ -130,7 +130,7 @@ fn simulate_runs_on_cpu() {
     );
 }
 
-fn scenario_path(name: &str) -> String {
+pub(crate) fn scenario_path(name: &str) -> String {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("scenarios")
         .join(name)
@@ -323,7 +323,9 @@ fn a_killed_recording_run_leaves_no_final_named_file() {
         ])
         .spawn()
         .expect("start quadbatch");
-    let partial = out.join("trajectories.parquet.partial");
+    let partial = out
+        .join(quadbatch::mc::output::STAGING)
+        .join("trajectories.parquet.partial");
     let t0 = std::time::Instant::now();
     // The writer opens its file before the first block; give it until the run is well
     // underway, however slow the machine.
@@ -361,17 +363,14 @@ fn a_killed_recording_run_leaves_no_final_named_file() {
         args.insert(1, &scenario);
         quadbatch(&args)
     };
-    // The folder is not empty (the partial file): refused without --overwrite ...
+    // The killed run's lock went with it, and it left no results, only its staging folder:
+    // the next run needs no --overwrite, and removes that folder.
     let o = hover(&[]);
-    assert!(!o.status.success(), "refused without --overwrite");
-    assert!(
-        text(&o.stderr).contains("--overwrite"),
-        "says how: {}",
-        text(&o.stderr)
-    );
-    // ... and cleaned up with it.
-    let o = hover(&["--overwrite"]);
     assert!(o.status.success(), "rerun: {}", text(&o.stderr));
     assert!(!partial.exists(), "the stale partial file is gone");
+    assert!(
+        !out.join(quadbatch::mc::output::STAGING).exists(),
+        "the stale staging folder is gone"
+    );
     assert!(out.join("summary.json").exists(), "a complete run's files");
 }

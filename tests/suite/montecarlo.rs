@@ -382,7 +382,7 @@ fn four_merged_shards_equal_the_whole_run() {
         dirs.push(d);
     }
     let merged = tmp.path().join("merged");
-    output::merge(&merged, &dirs, false).expect("merge");
+    output::merge(&merged, &dirs, false, false).expect("merge");
     let (w, m) = (
         std::fs::read_to_string(&whole).expect("whole"),
         std::fs::read_to_string(merged.join(output::SUMMARY)).expect("merged"),
@@ -399,10 +399,31 @@ fn four_merged_shards_equal_the_whole_run() {
     assert_eq!(a.num_rows(), n as usize, "one row per drone");
     assert_eq!(a, b, "merged outcome rows equal the unsharded ones");
     check_outcome_encodings(&merged.join(output::OUTCOMES));
-    // A gap between shards is refused.
-    let err = output::merge(&tmp.path().join("gap"), &dirs[..2], false)
+    // Shards 2 and 0 leave out shards 1 and 3: refused, naming both ranges ...
+    let missing: Vec<[u64; 2]> = [1, 3]
+        .map(|k| {
+            let r = mc::shard_range(n, k, 4).expect("shard");
+            [r.start, r.end]
+        })
+        .to_vec();
+    let err = output::merge(&tmp.path().join("gap"), &dirs[..2], false, false)
         .expect_err("shards 2 and 0 leave a gap");
-    assert!(err.to_string().contains("contiguous"), "{err}");
+    for [a, b] in &missing {
+        assert!(err.to_string().contains(&format!("{a}..{b}")), "{err}");
+    }
+    assert!(
+        !tmp.path().join("gap").join(output::SUMMARY).exists(),
+        "no summary of part of the study"
+    );
+    // ... and merged with --partial, which the summary says.
+    let part = output::merge(&tmp.path().join("gap"), &dirs[..2], false, true).expect("partial");
+    assert_eq!(part.missing_drone_ranges.as_deref(), Some(&missing[..]));
+    let text = std::fs::read_to_string(tmp.path().join("gap").join(output::SUMMARY)).expect("read");
+    assert!(text.contains("missing_drone_ranges"), "{text}");
+    assert!(
+        !w.contains("missing_drone_ranges"),
+        "a complete study's summary lists nothing missing"
+    );
 }
 
 /// The status names dictionary-encoded, every float column byte-stream split without a
