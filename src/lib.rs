@@ -35,6 +35,7 @@ pub mod params;
 pub mod plot;
 pub mod rng;
 pub mod scenario;
+pub mod threads;
 pub mod validate;
 
 pub use backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};

@@ -403,6 +403,12 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before anything runs on rayon: its threads follow the scheduler's allocation
+    // (SLURM_CPUS_PER_TASK) unless RAYON_NUM_THREADS says otherwise.
+    if let Err(e) = quadbatch::threads::init_from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     match run(cli) {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::FAILURE,
