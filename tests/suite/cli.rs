@@ -178,7 +178,8 @@ fn run_writes_its_files_refuses_to_overwrite_and_merge_reproduces_it() {
         text(&again.stderr)
     );
 
-    // Two shards through the Slurm script (as array tasks 0 and 1 of 2), then merge.
+    // Two shards through the Slurm script, with the variables Slurm sets for tasks 0 and 1 of
+    // `--array=0-1` (tests/suite/slurm.rs submits it to a real Slurm), then merge.
     let script =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/slurm/montecarlo.sbatch");
     for k in ["0", "1"] {
@@ -187,6 +188,9 @@ fn run_writes_its_files_refuses_to_overwrite_and_merge_reproduces_it() {
             .env("SLURM_ARRAY_TASK_ID", k)
             .env("SLURM_ARRAY_TASK_COUNT", "2")
             .env("SLURM_ARRAY_TASK_MIN", "0")
+            .env("SLURM_ARRAY_TASK_MAX", "1")
+            .env("SLURM_ARRAY_TASK_STEP", "1")
+            .env("SHARDS", "2")
             .env("SCENARIO", &hover)
             .env("OUT", dir("study"))
             .env("DRONES", "40")
