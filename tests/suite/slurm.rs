@@ -589,3 +589,104 @@ fn threads_follow_slurm_cpus_per_task_and_rayon_num_threads_wins() {
         "{err}"
     );
 }
+
+// ---------------------------------------------------------------------------------------------
+// The Kubernetes manifest's two shell commands, run by hand.
+
+/// The `args: - |` block of the container `name` in the manifest, unindented.
+fn container_script(manifest: &str, name: &str) -> String {
+    let from = manifest
+        .find(&format!("- name: {name}\n"))
+        .unwrap_or_else(|| panic!("no container `{name}`"));
+    let rest = &manifest[from..];
+    let at = rest.find("args:\n").expect("the container has args") + "args:\n".len();
+    let mut lines = rest[at..].lines();
+    let head = lines.next().expect("an args item");
+    assert_eq!(head.trim(), "- |", "args is one literal block");
+    let indent = head.len() - head.trim_start().len() + 2;
+    lines
+        .take_while(|l| l.trim().is_empty() || l.len() - l.trim_start().len() >= indent)
+        .map(|l| l.get(indent..).unwrap_or(""))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn kubernetes_shard_and_merge_commands_reproduce_the_unsharded_run() {
+    let manifest =
+        std::fs::read_to_string(repo("deploy/k8s/montecarlo-job.yaml")).expect("read the manifest");
+    for want in [
+        "- name: BACKEND\n              value: cpu\n",
+        "- name: DRONES\n",
+        "- name: SEED\n",
+        "imagePullPolicy: IfNotPresent",
+    ] {
+        assert!(manifest.contains(want), "manifest lacks `{want}`");
+    }
+    assert!(!manifest.contains(":latest"), "a fixed image tag");
+    let (shard, merge) = (
+        container_script(&manifest, "shard"),
+        container_script(&manifest, "merge"),
+    );
+
+    let tmp = TempDir::new("k8s");
+    // `quadbatch` on PATH, as in the image.
+    let bin = tmp.path().join("bin");
+    std::fs::create_dir_all(&bin).expect("mkdir");
+    std::os::unix::fs::symlink(QUADBATCH, bin.join("quadbatch")).expect("symlink");
+    let path = format!(
+        "{}:{}",
+        bin.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let out = tmp.path().join("study");
+    let scenario = s(&repo("scenarios/robustness_f450.toml")).to_string();
+    let sh = |script: &str, env: &[(&str, &str)]| {
+        let mut c = Command::new("sh");
+        c.args(["-c", script]).env("PATH", &path);
+        for v in STUDY_VARS {
+            c.env_remove(v);
+        }
+        let o = c.envs(env.iter().copied()).output().expect("run sh");
+        assert!(o.status.success(), "{script}\n{}", text(&o.stderr));
+    };
+    // A stale shard of an earlier study with more shards: the merge must not take it.
+    std::fs::create_dir_all(out.join("shard-2")).expect("mkdir");
+    for k in ["0", "1"] {
+        sh(
+            &shard,
+            &[
+                ("JOB_COMPLETION_INDEX", k),
+                ("SHARDS", "2"),
+                ("SCENARIO", &scenario),
+                ("OUT", s(&out)),
+                ("DRONES", "30"),
+                ("SEED", "11"),
+                ("BACKEND", "cpu"),
+            ],
+        );
+    }
+    sh(&merge, &[("SHARDS", "2"), ("OUT", s(&out))]);
+
+    let whole = tmp.path().join("whole");
+    let o = Command::new(QUADBATCH)
+        .args([
+            "run",
+            &scenario,
+            "--drones",
+            "30",
+            "--seed",
+            "11",
+            "--backend",
+            "cpu",
+        ])
+        .args(["--quiet", "--out", s(&whole)])
+        .output()
+        .expect("run quadbatch");
+    assert!(o.status.success(), "unsharded run: {}", text(&o.stderr));
+    let read = |d: &Path| std::fs::read(d.join("summary.json")).expect("summary.json");
+    assert!(
+        read(&out.join("merged")) == read(&whole),
+        "merged summary.json differs from the unsharded run's"
+    );
+}
