@@ -22,8 +22,8 @@
 #
 # 2 CPUs per task run on any node; raise it for bigger nodes on the command line
 # (submit.sh --cpus-per-task=16): quadbatch runs one thread per CPU of the allocation
-# (SLURM_CPUS_PER_TASK; RAYON_NUM_THREADS overrides it). A request larger than every node of the
-# partition is not refused by sbatch: the tasks stay pending forever.
+# (SLURM_CPUS_PER_TASK; RAYON_NUM_THREADS overrides it). sbatch accepts a request larger than
+# every node of the partition and leaves the tasks pending forever; submit.sh refuses it.
 #SBATCH --job-name=quadbatch-mc
 #SBATCH --ntasks=1
 #SBATCH --cpus-per-task=2

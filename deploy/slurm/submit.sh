@@ -12,7 +12,8 @@
 # 0-(SHARDS-1)); indices must lie in 0..SHARDS-1 and steps (0-15:2) are refused. Other options
 # go to the array's sbatch (--cpus-per-task=16, --gres=gpu:1, --partition=...); for both jobs use
 # sbatch's own variables (SBATCH_PARTITION, SBATCH_ACCOUNT). Logs: OUT/logs/.
-# Prints the two job ids; exits 2 with a one-line message on a bad setting.
+# Prints the two job ids; exits 2 with a one-line message on a bad setting, or when the
+# controller says no node can run the tasks as requested (sbatch --test-only).
 set -euo pipefail
 
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
@@ -88,6 +89,13 @@ for item in "${items[@]}"; do
     [ "$hi" -le "$last" ] || fail "--array=$array: index $hi is past the last shard (SHARDS=$SHARDS takes 0-$last)"
 done
 
+task_args=(--export=ALL --array="$array" --output="$OUT/logs/%x-%A_%a.log" "${extra[@]}"
+           "$here/montecarlo.sbatch")
+# sbatch accepts a request that no node of the partition can meet (more CPUs than any node has)
+# and leaves it pending forever; --test-only asks the controller first, with the same options.
+if ! probe=$(sbatch --test-only "${task_args[@]}" 2>&1); then
+    fail "no node can run these tasks: sbatch --test-only says '$(printf '%s' "$probe" | tr '\n' ' ' | sed 's/ *$//')' (lower --cpus-per-task or choose another partition)"
+fi
 mkdir -p "$OUT/logs"
 if [ ! -f "$record" ]; then
     printf 'SHARDS=%s\nSCENARIO=%s\nDRONES=%s\nSEED=%s\nBACKEND=%s\n' \
@@ -95,8 +103,7 @@ if [ ! -f "$record" ]; then
 fi
 export SHARDS SCENARIO OUT DRONES="${DRONES:-}" SEED="${SEED:-}" BACKEND QUADBATCH
 
-jid=$(sbatch --parsable --export=ALL --array="$array" --output="$OUT/logs/%x-%A_%a.log" \
-    "${extra[@]}" "$here/montecarlo.sbatch")
+jid=$(sbatch --parsable "${task_args[@]}")
 jid=${jid%%;*}
 mid=$(sbatch --parsable --export=ALL --dependency="afterany:$jid" --output="$OUT/logs/%x-%j.log" \
     "$here/merge.sbatch")

@@ -78,11 +78,30 @@ fn unsharded(scenario: &str, drones: &str, out: &Path) {
 // ---------------------------------------------------------------------------------------------
 // On a real Slurm.
 
+/// Whether `scontrol ping` says a controller is up, within 15 s: with Slurm installed but no
+/// controller (or no configuration) scontrol retries its connection and DNS lookups for a
+/// minute, far longer than an answering controller (milliseconds) ever takes.
 fn slurm_answers() -> bool {
-    Command::new("scontrol")
+    let Ok(mut child) = Command::new("scontrol")
         .arg("ping")
-        .output()
-        .is_ok_and(|o| o.status.success() && text(&o.stdout).contains("is UP"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+    else {
+        return false;
+    };
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(15) {
+        if let Ok(Some(_)) = child.try_wait() {
+            return child
+                .wait_with_output()
+                .is_ok_and(|o| o.status.success() && text(&o.stdout).contains("is UP"));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    false
 }
 
 /// True (after printing one line) when no Slurm answers; panics instead under
@@ -241,19 +260,42 @@ fn slurm_study_merges_to_the_unsharded_run_after_retrying_a_cancelled_shard() {
     let logs = out.join("logs");
     let shards_s = shards.to_string();
     let mut jobs = Jobs(Vec::new());
+    let study = [
+        ("SHARDS", shards_s.as_str()),
+        ("OUT", s(&out)),
+        ("SCENARIO", &scenario),
+        ("DRONES", drones),
+        ("QUADBATCH", QUADBATCH),
+    ];
+    // More CPUs per task than any node has (the largest node's count, plus one): sbatch itself
+    // would accept it and leave the tasks pending forever; submit.sh refuses it at once.
+    let most = slurm(&["sinfo", "-h", "-o", "%c"])
+        .lines()
+        .filter_map(|l| l.trim().trim_end_matches('+').parse::<u64>().ok())
+        .max()
+        .expect("sinfo lists the nodes' CPUs");
+    let o = run(bash(
+        &repo("deploy/slurm/submit.sh"),
+        &study,
+        &[&format!("--cpus-per-task={}", most + 1)],
+    ));
+    // Were it submitted, its jobs are cancelled on the way out.
+    jobs.0.extend(
+        text(&o.stdout)
+            .lines()
+            .filter_map(|l| l.split_whitespace().nth(2))
+            .map(|id| id.trim_end_matches(':').to_string()),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("no node can run these tasks"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert!(!out.join("study.env").exists(), "nothing recorded");
     // The documented first submission, plus: 1 CPU per task (so the thread count below is the
     // allocation's, not the machine's) and --hold, so that shard 1 is cancelled before it can run.
-    let (array, merge) = submit(
-        &[
-            ("SHARDS", &shards_s),
-            ("OUT", s(&out)),
-            ("SCENARIO", &scenario),
-            ("DRONES", drones),
-            ("QUADBATCH", QUADBATCH),
-        ],
-        &["--hold", "--cpus-per-task=1"],
-        &mut jobs,
-    );
+    let (array, merge) = submit(&study, &["--hold", "--cpus-per-task=1"], &mut jobs);
     slurm(&["scancel", &format!("{array}_1")]);
     slurm(&["scontrol", "release", &array]);
     let recs = wait_ended(&array, &logs);
@@ -318,12 +360,17 @@ fn slurm_study_merges_to_the_unsharded_run_after_retrying_a_cancelled_shard() {
 // Without Slurm: the scripts' checks, against a stand-in sbatch.
 
 /// A folder holding an `sbatch` that logs its arguments and the study settings it was given
-/// to `sbatch.log` and answers job ids 101, 102, ... as `sbatch --parsable` does.
+/// to `sbatch.log` and answers job ids 101, 102, ... as `sbatch --parsable` does. A
+/// `--test-only` call is logged to `test-only.log` and fails, as Slurm's does, when it asks
+/// for 99 CPUs per task.
 fn fake_sbatch(dir: &Path) -> PathBuf {
     let bin = dir.join("bin");
     std::fs::create_dir_all(&bin).expect("mkdir");
     let script = format!(
         "#!/bin/sh\n\
+         case \"$*\" in *--test-only*) echo \"$*\" >> {d}/test-only.log\n\
+           case \"$*\" in *--cpus-per-task=99*) echo 'allocation failure: Requested node configuration is not available' >&2; exit 1;; esac\n\
+           echo 'sbatch: Job 1 to start at now' >&2; exit 0;; esac\n\
          n=$(($(cat {d}/n 2>/dev/null || echo 100) + 1)); echo $n > {d}/n\n\
          echo \"$* | SHARDS=$SHARDS SCENARIO=$SCENARIO DRONES=$DRONES SEED=$SEED BACKEND=$BACKEND QUADBATCH=$QUADBATCH OUT=$OUT\" >> {d}/sbatch.log\n\
          echo $n\n",
@@ -394,6 +441,10 @@ fn submit_checks_the_array_against_the_shard_count_and_keeps_the_study() {
         ),
         "QUADBATCH=no-such-quadbatch: not found",
     );
+    refused(
+        &submit(&with(&[("SHARDS", "4")]), &["--cpus-per-task=99"]),
+        "no node can run these tasks: sbatch --test-only says 'allocation failure: Requested node configuration is not available'",
+    );
     assert_eq!(calls(), "", "nothing submitted");
 
     // The study: the array 0..3 with logs under OUT/logs, then the merge after it, whatever
@@ -436,6 +487,13 @@ fn submit_checks_the_array_against_the_shard_count_and_keeps_the_study() {
     assert!(
         out.join("logs").is_dir(),
         "OUT/logs exists before the jobs start"
+    );
+    // The controller was asked first, with the array's own options.
+    let probes = std::fs::read_to_string(tmp.path().join("test-only.log")).unwrap_or_default();
+    let probe = probes.lines().last().unwrap_or_default();
+    assert!(
+        probe.contains("--array=0-3 ") && probe.contains("--cpus-per-task=8"),
+        "--test-only with the array's options: {probes}"
     );
 
     // A retry of one shard: SHARDS must be the study's, the rest comes from OUT/study.env.
