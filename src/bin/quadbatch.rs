@@ -407,6 +407,12 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before anything runs on rayon: its threads follow the scheduler's allocation
+    // (SLURM_CPUS_PER_TASK) unless RAYON_NUM_THREADS says otherwise.
+    if let Err(e) = quadbatch::threads::init_from_env() {
+        errln!("error: {e}");
+        return ExitCode::from(2);
+    }
     // Ctrl-C, SIGTERM (Slurm's scancel, a pod's deletion) or SIGHUP: the runs in progress remove
     // their staging folders (no .partial file stays, earlier results stay untouched), then exit
     // as a shell reports an interrupted command.

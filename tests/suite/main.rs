@@ -18,4 +18,5 @@ mod montecarlo;
 mod plot;
 mod record;
 mod scenario;
+mod slurm;
 mod study_dir;
