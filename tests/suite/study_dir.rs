@@ -491,3 +491,62 @@ fn an_interrupted_run_leaves_the_earlier_results_and_no_partial_file() {
         );
     }
 }
+
+#[test]
+fn a_full_disk_fails_the_rerun_and_keeps_the_earlier_results() {
+    // A small tmpfs of our own, in a mount namespace of our own (unshare -rm: no privileges
+    // needed where user namespaces are allowed, and none outside the namespace touched).
+    let probe = Command::new("unshare")
+        .args(["-rm", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt"])
+        .output();
+    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
+        println!("skipped: cannot mount a small tmpfs in a mount namespace (unshare -rm)");
+        return;
+    }
+    let tmp = TempDir::new("full");
+    let disk = tmp.path().join("disk");
+    let seen = tmp.path().join("seen");
+    std::fs::create_dir_all(&disk).expect("mount point");
+    std::fs::create_dir_all(&seen).expect("seen");
+    // Run 1 fits; run 2 records far more than the 4 MiB and fails. Inside the namespace, the
+    // folder's listing and summary after each run are copied out for the checks below.
+    let script = r#"
+        set -u
+        mount -t tmpfs -o size=4m tmpfs "$DISK" || exit 97
+        "$QB" run "$HOVER" --drones 8 --backend cpu --quiet --out "$DISK/s"; echo $? > "$SEEN/rc1"
+        cp "$DISK/s/summary.json" "$SEEN/summary1.json"
+        "$QB" run "$ROBUST" --drones 200 --backend cpu --quiet --record-every 1 --overwrite \
+            --out "$DISK/s" 2> "$SEEN/stderr2"; echo $? > "$SEEN/rc2"
+        ls -A "$DISK/s" > "$SEEN/listing2"
+        cp "$DISK/s/summary.json" "$SEEN/summary2.json"
+    "#;
+    let o = Command::new("unshare")
+        .args(["-rm", "sh", "-c", script])
+        .env("DISK", &disk)
+        .env("SEEN", &seen)
+        .env("QB", env!("CARGO_BIN_EXE_quadbatch"))
+        .env("HOVER", scenario_path("hover_f450.toml"))
+        .env("ROBUST", scenario_path("robustness_f450.toml"))
+        .output()
+        .expect("unshare");
+    assert!(o.status.success(), "script: {}", text(&o.stderr));
+    let r = |f: &str| read(&seen.join(f));
+    assert_eq!(r("rc1").trim(), "0", "the first run fits");
+    assert_eq!(r("rc2").trim(), "2", "the rerun fails: {}", r("stderr2"));
+    assert!(
+        r("stderr2").contains("No space left"),
+        "says why: {}",
+        r("stderr2")
+    );
+    assert_eq!(
+        r("summary2.json"),
+        r("summary1.json"),
+        "the earlier results are kept"
+    );
+    let listing: Vec<String> = r("listing2").lines().map(str::to_string).collect();
+    assert_eq!(
+        listing,
+        [output::LOCK, output::OUTCOMES, output::RUN, output::SUMMARY],
+        "no staging folder, no .partial file, no half-published file"
+    );
+}
