@@ -80,8 +80,22 @@ impl Error {
     ) -> Self {
         Error::InvalidParameter {
             field: field.into(),
-            value: value.to_string(),
+            value: clip(&value.to_string()),
             reason: reason.into(),
+        }
+    }
+
+    /// A scenario error whose `reason` comes from a parser: every quoted value in it is cut
+    /// with [`clip`], since serde and toml quote the offending input whole.
+    pub(crate) fn scenario(
+        file: impl Into<String>,
+        field: impl Into<String>,
+        reason: &str,
+    ) -> Self {
+        Error::Scenario {
+            file: file.into(),
+            field: field.into(),
+            reason: clip_quoted(reason),
         }
     }
 
@@ -92,3 +106,61 @@ impl Error {
         }
     }
 }
+
+/// Longest quoted value an error shows whole [characters]: a field name or a typical number
+/// or word fits, a pasted file does not.
+pub const MAX_VALUE_CHARS: usize = 64;
+
+/// `text` on one line (control characters escaped, so an error stays one line) and cut to
+/// [`MAX_VALUE_CHARS`] characters with an ellipsis and the original length, e.g.
+/// `xxxx... (10485760 chars)`.
+pub fn clip(text: &str) -> String {
+    let n = text.chars().count();
+    let mut out = String::new();
+    for c in text.chars().take(MAX_VALUE_CHARS) {
+        if c.is_control() {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    if n > MAX_VALUE_CHARS {
+        out.push_str(&format!("... ({n} chars)"));
+    }
+    out
+}
+
+/// `message` with every segment quoted in backticks or double quotes cut by [`clip`], and
+/// each line cut to a readable length: parser messages quote the input (an unknown variant, a
+/// source line) whole.
+pub fn clip_quoted(message: &str) -> String {
+    // Quoted segments alternate with plain text; an unpaired quote leaves the tail plain.
+    let mut out = String::new();
+    let mut rest = message;
+    while let Some(open) = rest.find(['`', '"']) {
+        let q = rest[open..].chars().next().unwrap_or('`');
+        let body = &rest[open + 1..];
+        let Some(close) = body.find(q) else { break };
+        out.push_str(&rest[..=open]);
+        out.push_str(&clip(&body[..close]));
+        out.push(q);
+        rest = &body[close + 1..];
+    }
+    out.push_str(rest);
+    // A source line echoed by the TOML parser has no quotes around it.
+    out.lines()
+        .map(|l| {
+            let n = l.chars().count();
+            if n > LINE_CHARS {
+                let head: String = l.chars().take(LINE_CHARS).collect();
+                format!("{head}... ({n} chars)")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// Longest line of a parser message kept whole [characters].
+const LINE_CHARS: usize = 4 * MAX_VALUE_CHARS;

@@ -7,6 +7,7 @@
 //! counter-based RNG ([`crate::rng`]) keyed by (seed, drone index, stream, counter), so drone
 //! `i` gets the same vehicle and initial state whatever N, chunking, backend or shard.
 
+use crate::batch::validate_params;
 use crate::error::{Error, Result};
 use crate::integrator::Integrator;
 use crate::model::ModelKind;
@@ -303,6 +304,74 @@ impl Dist {
     }
 }
 
+/// Fixed-length arrays of the schema (`wind`, `D_v`, `initial.*`, setpoints, schedule `u`):
+/// exactly `N` entries. serde's own `[T; N]` stops reading after `N` entries, and the TOML
+/// deserializer does not check for more, so a longer array would be cut silently.
+mod exact {
+    use serde::Deserialize;
+    use serde::de::{self, Deserializer, IgnoredAny, SeqAccess, Visitor};
+    use std::marker::PhantomData;
+
+    /// `[T; N]` that refuses any other length, naming both lengths (never the entries).
+    pub(super) struct Exact<T, const N: usize>(pub(super) [T; N]);
+
+    impl<'de, T: Deserialize<'de>, const N: usize> Deserialize<'de> for Exact<T, N> {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            struct V<T, const N: usize>(PhantomData<T>);
+            impl<'de, T: Deserialize<'de>, const N: usize> Visitor<'de> for V<T, N> {
+                type Value = Exact<T, N>;
+                fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                    write!(f, "an array of {N} entries")
+                }
+                fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+                    let mut items = Vec::with_capacity(N);
+                    while items.len() < N {
+                        match seq.next_element::<T>()? {
+                            Some(x) => items.push(x),
+                            None => return Err(de::Error::invalid_length(items.len(), &self)),
+                        }
+                    }
+                    // Count the surplus without building it: the length is all the error needs.
+                    let mut got = N;
+                    while seq.next_element::<IgnoredAny>()?.is_some() {
+                        got += 1;
+                    }
+                    if got != N {
+                        return Err(de::Error::invalid_length(got, &self));
+                    }
+                    match items.try_into() {
+                        Ok(a) => Ok(Exact(a)),
+                        Err(_) => Err(de::Error::invalid_length(N, &self)),
+                    }
+                }
+            }
+            d.deserialize_seq(V(PhantomData))
+        }
+    }
+
+    /// A required (or defaulted) `[T; N]`.
+    pub(super) fn array<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
+        d: D,
+    ) -> Result<[T; N], D::Error> {
+        Exact::deserialize(d).map(|e| e.0)
+    }
+
+    /// An optional `[T; N]`.
+    pub(super) fn option<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
+        d: D,
+    ) -> Result<Option<[T; N]>, D::Error> {
+        Option::<Exact<T, N>>::deserialize(d).map(|o| o.map(|e| e.0))
+    }
+
+    /// An optional list of `[T; N]`.
+    pub(super) fn option_vec<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
+        d: D,
+    ) -> Result<Option<Vec<[T; N]>>, D::Error> {
+        Option::<Vec<Exact<T, N>>>::deserialize(d)
+            .map(|o| o.map(|v| v.into_iter().map(|e| e.0).collect()))
+    }
+}
+
 /// `[sim]`: what to integrate and for how long.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -376,10 +445,10 @@ pub struct Vehicle {
     #[serde(rename = "c_Q")]
     pub c_q: Option<Dist>,
     /// Linear drag, diagonal [N s/m], three entries.
-    #[serde(rename = "D_v")]
+    #[serde(rename = "D_v", default, deserialize_with = "exact::option")]
     pub d_v: Option<[Dist; 3]>,
     /// Angular drag, diagonal [N m s/rad], three entries.
-    #[serde(rename = "D_omega")]
+    #[serde(rename = "D_omega", default, deserialize_with = "exact::option")]
     pub d_omega: Option<[Dist; 3]>,
     /// Manufacturing spread of each rotor's c_T: relative half-width, uniform (default 0).
     #[serde(default, rename = "rotor_c_T_spread")]
@@ -394,16 +463,16 @@ pub struct Vehicle {
 #[serde(deny_unknown_fields)]
 pub struct Initial {
     /// Position [m], x y z (z down: altitude is -z).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::array")]
     pub position: [Dist; 3],
     /// Velocity [m/s].
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::array")]
     pub velocity: [Dist; 3],
     /// Roll, pitch, yaw [rad].
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::array")]
     pub attitude: [Dist; 3],
     /// Body rates p q r [rad/s].
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::array")]
     pub rates: [Dist; 3],
 }
 
@@ -453,25 +522,37 @@ pub struct Task {
     #[serde(rename = "type")]
     pub kind: TaskKind,
     /// Hover: target position [m] (NED).
+    #[serde(default, deserialize_with = "exact::option")]
     pub position: Option<[f64; 3]>,
-    /// Target yaw [rad], |yaw| <= 2 pi (default 0).
+    /// Target yaw [rad], |yaw| <= 2 pi (default 0); every task type takes it.
     #[serde(default)]
     pub yaw: f64,
     /// Waypoints: the points [m].
+    #[serde(default, deserialize_with = "exact::option_vec")]
     pub points: Option<Vec<[f64; 3]>>,
-    /// Waypoints: acceptance radius [m] (default 0.2).
-    #[serde(default = "default_radius")]
-    pub radius: f64,
+    /// Waypoints: acceptance radius [m]; `None` (the key absent) means
+    /// [`DEFAULT_WAYPOINT_RADIUS`], see [`Task::radius_or_default`]. Kept optional so that a
+    /// radius given to another task type is refused, not ignored.
+    #[serde(default)]
+    pub radius: Option<f64>,
     /// Step: first setpoint [m].
+    #[serde(default, deserialize_with = "exact::option")]
     pub from: Option<[f64; 3]>,
     /// Step: second setpoint [m].
+    #[serde(default, deserialize_with = "exact::option")]
     pub to: Option<[f64; 3]>,
     /// Step: switch time [s].
     pub at: Option<f64>,
 }
 
-fn default_radius() -> f64 {
-    0.2
+/// Acceptance radius of a waypoint when `radius` is not given [m].
+pub const DEFAULT_WAYPOINT_RADIUS: f64 = 0.2;
+
+impl Task {
+    /// The acceptance radius [m]: `radius`, or [`DEFAULT_WAYPOINT_RADIUS`] without it.
+    pub fn radius_or_default(&self) -> f64 {
+        self.radius.unwrap_or(DEFAULT_WAYPOINT_RADIUS)
+    }
 }
 
 /// One segment of an open-loop motor schedule: `u` from time `t` [s] on.
@@ -481,6 +562,7 @@ pub struct ScheduleEntry {
     /// Start [s].
     pub t: f64,
     /// Motor speeds [rad/s] (A, Q) or thrusts [N] (B).
+    #[serde(deserialize_with = "exact::array")]
     pub u: [f64; 4],
 }
 
@@ -633,7 +715,7 @@ pub struct Impulses {
 #[serde(deny_unknown_fields)]
 pub struct Disturbances {
     /// Constant wind [m/s] (inertial frame); drag then acts on the airspeed.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::array")]
     pub wind: [f64; 3],
     /// Gusts on top of the wind.
     pub gusts: Option<Gusts>,
@@ -853,15 +935,11 @@ impl Scenario {
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
         let de = toml::Deserializer::parse(text).map_err(|e| Error::Json {
             path: origin.into(),
-            reason: e.to_string(),
+            reason: toml_error(&e, text),
         })?;
         let s: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
             let field = e.path().to_string();
-            Error::Scenario {
-                file: origin.to_string(),
-                field,
-                reason: e.into_inner().message().to_string(),
-            }
+            Error::scenario(origin, field, e.into_inner().message())
         })?;
         let mut s = s;
         s.source = text.to_string();
@@ -918,22 +996,38 @@ impl Scenario {
     pub fn validate(&self) -> Result<()> {
         let s = &self.sim;
         positive("sim.dt", s.dt)?;
-        positive("sim.duration", s.duration)?;
-        positive("sim.control_rate", s.control_rate)?;
+        positive_f64("sim.duration", s.duration)?;
+        positive_f64("sim.control_rate", s.control_rate)?;
         if s.drones == 0 {
             return Err(bad("sim.drones", 0, "must be >= 1"));
         }
         let per = 1.0 / (s.dt * s.control_rate);
         let steps = s.duration / s.dt;
-        if !per.is_finite()
-            || (per - per.round()).abs() > 1e-9 * per
-            || per.round() < 1.0
-            || per > steps.max(1.0)
-        {
+        if per.is_finite() && per < 1.0 - 1e-9 {
+            return Err(bad(
+                "sim.control_rate",
+                s.control_rate,
+                &format!("must not exceed the physics rate 1/dt = {} Hz", 1.0 / s.dt),
+            ));
+        }
+        if !per.is_finite() || (per - per.round()).abs() > 1e-9 * per {
             return Err(bad(
                 "sim.control_rate",
                 s.control_rate,
                 &format!("1/dt = {} Hz must be a whole multiple of it", 1.0 / s.dt),
+            ));
+        }
+        // The rates fit; what is wrong is a run without a whole control period.
+        if per > steps.max(1.0) {
+            return Err(bad(
+                "sim.duration",
+                s.duration,
+                &format!(
+                    "must last at least one control period ({} s = {} physics steps at {} Hz)",
+                    per.round() * s.dt,
+                    per.round(),
+                    s.control_rate
+                ),
             ));
         }
         if s.duration / s.dt > u32::MAX as f64 {
@@ -1018,7 +1112,12 @@ impl Scenario {
                 }
             }
         }
-        self.nominal()?.validate("vehicle (nominal)")?;
+        let nominal = self.nominal()?;
+        nominal.validate("vehicle (nominal)")?;
+        // Fixed values are every drone's draw: refuse what the f32 engines cannot hold now,
+        // not at the first drone (ranges of drawn values are checked above and in
+        // `sample_vehicle`).
+        params_in_f32(self.sim.model, &nominal, "vehicle (nominal, in f32)")?;
 
         let i = &self.initial;
         for (name, arr) in [
@@ -1028,11 +1127,13 @@ impl Scenario {
             ("rates", &i.rates),
         ] {
             for (k, d) in arr.iter().enumerate() {
-                d.validate(&format!("initial.{name}[{k}]"), false)?;
+                let field = format!("initial.{name}[{k}]");
+                d.validate(&field, false)?;
+                check_f32_range(&field, d, 0.0)?;
             }
         }
         let a = &self.actuators;
-        nonneg("actuators.motor_time_constant", a.motor_time_constant)?;
+        nonneg_f64("actuators.motor_time_constant", a.motor_time_constant)?;
         nonneg("actuators.min", a.min)?;
         if let Some(max) = a.max {
             positive("actuators.max", max)?;
@@ -1108,17 +1209,17 @@ impl Scenario {
         }
         if let Some(g) = &d.gusts {
             nonneg("disturbances.gusts.intensity", g.intensity)?;
-            positive("disturbances.gusts.time_constant", g.time_constant)?;
+            positive_f64("disturbances.gusts.time_constant", g.time_constant)?;
         }
         if let Some(i) = &d.impulses {
-            nonneg("disturbances.impulses.rate", i.rate)?;
-            positive("disturbances.impulses.duration", i.duration)?;
+            nonneg_f64("disturbances.impulses.rate", i.rate)?;
+            positive_f64("disturbances.impulses.duration", i.duration)?;
             check_range("disturbances.impulses.force", &i.force, f64::NAN, false)?;
             check_range("disturbances.impulses.torque", &i.torque, f64::NAN, false)?;
         }
         let o = &self.outcome;
         finite("outcome.ground_altitude", o.ground_altitude)?;
-        positive("outcome.max_tilt", o.max_tilt)?;
+        positive_f64("outcome.max_tilt", o.max_tilt)?;
         positive("outcome.max_position_error", o.max_position_error)?;
         if let Some(r) = &self.record {
             r.validate()?;
@@ -1167,6 +1268,14 @@ impl Scenario {
             d.sample(nominal, rng::uniform(seed, i, stream::VEHICLE, k))
         })?;
         p.validate(&format!("vehicle of drone {i}"))?;
+        // The library's own check of what the f32 engines receive (as `Batch::set_params`
+        // does): every parameter of the model rounded to f32, then validated, so that a draw
+        // that vanishes or overflows in f32 is refused rather than run.
+        params_in_f32(
+            self.sim.model,
+            &p,
+            &format!("vehicle of drone {i} (in f32)"),
+        )?;
         Ok(p)
     }
 
@@ -1198,6 +1307,18 @@ impl Scenario {
     }
 }
 
+/// The library's own check of what the f32 engines receive (as `Batch::set_params` does): the
+/// parameters `model` takes (model B: `a`, `b`, `k_Q = c_Q / c_T` derived from them) rounded
+/// to f32, then validated, so that a value that vanishes or overflows in f32 is refused rather
+/// than run. `prefix` names the vehicle in the error.
+fn params_in_f32(model: ModelKind, p: &ParamsA, prefix: &str) -> Result<()> {
+    let rounded = |v: &[f64]| v.iter().map(|&x| x as f32 as f64).collect::<Vec<_>>();
+    match model {
+        ModelKind::B => validate_params(model, &rounded(&p.to_b().to_array()), prefix),
+        ModelKind::A | ModelKind::Q => validate_params(model, &rounded(&p.to_array()), prefix),
+    }
+}
+
 /// `d` validates and its whole range is >= 0 (> 0 when `strictly`).
 fn check_range(field: &str, d: &Dist, nominal: f64, strictly: bool) -> Result<()> {
     d.validate(field, !nominal.is_nan())?;
@@ -1211,7 +1332,16 @@ fn check_range(field: &str, d: &Dist, nominal: f64, strictly: bool) -> Result<()
             &format!("every draw must be finite and {want}"),
         ));
     }
-    Ok(())
+    check_f32_range(field, d, nominal)
+}
+
+/// Both ends of the range of `d` pass [`in_f32`]. Draws lie between the ends and rounding to
+/// f32 is monotonic, so no draw overflows; a draw that vanishes is caught where it is drawn
+/// ([`Scenario::sample_vehicle`]).
+fn check_f32_range(field: &str, d: &Dist, nominal: f64) -> Result<()> {
+    let (lo, hi) = d.range(nominal);
+    in_f32(field, lo)?;
+    in_f32(field, hi)
 }
 
 impl Scenario {
@@ -1289,7 +1419,7 @@ impl Scenario {
                     ));
                 }
                 for (k, e) in schedule.iter().enumerate() {
-                    nonneg(&format!("controller.schedule[{k}].t"), e.t)?;
+                    nonneg_f64(&format!("controller.schedule[{k}].t"), e.t)?;
                     if k > 0 && e.t <= schedule[k - 1].t {
                         return Err(bad(
                             &format!("controller.schedule[{k}].t"),
@@ -1308,33 +1438,51 @@ impl Scenario {
 }
 
 fn validate_task(t: &Task) -> Result<()> {
+    let kind = match t.kind {
+        TaskKind::Hover => "hover",
+        TaskKind::Waypoints => "waypoints",
+        TaskKind::Step => "step",
+    };
+    // The keys each type takes; `yaw` is every type's heading setpoint.
+    let takes: &[&str] = match t.kind {
+        TaskKind::Hover => &["position", "yaw"],
+        TaskKind::Waypoints => &["points", "radius", "yaw"],
+        TaskKind::Step => &["from", "to", "at", "yaw"],
+    };
+    let given = [
+        ("position", t.position.is_some()),
+        ("points", t.points.is_some()),
+        ("radius", t.radius.is_some()),
+        ("from", t.from.is_some()),
+        ("to", t.to.is_some()),
+        ("at", t.at.is_some()),
+    ];
+    for (key, present) in given {
+        if present && !takes.contains(&key) {
+            return Err(bad(
+                &format!("controller.task.{key}"),
+                "given",
+                &format!(
+                    "not a key of type = \"{kind}\" (it takes {})",
+                    takes.join(", ")
+                ),
+            ));
+        }
+    }
+    for (key, present) in given {
+        if !present && takes.contains(&key) && key != "radius" {
+            return Err(bad(
+                &format!("controller.task.{key}"),
+                "missing",
+                &format!("required for type = \"{kind}\""),
+            ));
+        }
+    }
     let vec3 = |name: &str, v: &[f64; 3]| -> Result<()> {
         for (k, x) in v.iter().enumerate() {
             finite(&format!("controller.task.{name}[{k}]"), *x)?;
         }
         Ok(())
-    };
-    let need = |key: &str, present: bool| -> Result<()> {
-        if present {
-            Ok(())
-        } else {
-            Err(bad(
-                &format!("controller.task.{key}"),
-                "missing",
-                &format!("required for type = \"{:?}\"", t.kind).to_lowercase(),
-            ))
-        }
-    };
-    let unused = |key: &str, present: bool| -> Result<()> {
-        if present {
-            Err(bad(
-                &format!("controller.task.{key}"),
-                "given",
-                "not used by this task type",
-            ))
-        } else {
-            Ok(())
-        }
     };
     finite("controller.task.yaw", t.yaw)?;
     if t.yaw.abs() > std::f64::consts::TAU {
@@ -1344,57 +1492,104 @@ fn validate_task(t: &Task) -> Result<()> {
             "must lie within [-2 pi, 2 pi] rad",
         ));
     }
-    positive("controller.task.radius", t.radius)?;
-    match t.kind {
-        TaskKind::Hover => {
-            need("position", t.position.is_some())?;
-            unused("points", t.points.is_some())?;
-            unused("from", t.from.is_some())?;
-            unused("to", t.to.is_some())?;
-            unused("at", t.at.is_some())?;
-            vec3("position", t.position.as_ref().expect("checked above"))
+    if let Some(r) = t.radius {
+        positive("controller.task.radius", r)?;
+    }
+    if let Some(p) = &t.position {
+        vec3("position", p)?;
+    }
+    if let Some(points) = &t.points {
+        if points.is_empty() {
+            return Err(bad(
+                "controller.task.points",
+                "[]",
+                "needs at least one point",
+            ));
         }
-        TaskKind::Waypoints => {
-            need("points", t.points.is_some())?;
-            unused("position", t.position.is_some())?;
-            unused("from", t.from.is_some())?;
-            unused("to", t.to.is_some())?;
-            unused("at", t.at.is_some())?;
-            let points = t.points.as_ref().expect("checked above");
-            if points.is_empty() {
-                return Err(bad(
-                    "controller.task.points",
-                    "[]",
-                    "needs at least one point",
-                ));
-            }
-            for (k, p) in points.iter().enumerate() {
-                vec3(&format!("points[{k}]"), p)?;
-            }
-            Ok(())
+        for (k, p) in points.iter().enumerate() {
+            vec3(&format!("points[{k}]"), p)?;
         }
-        TaskKind::Step => {
-            need("from", t.from.is_some())?;
-            need("to", t.to.is_some())?;
-            need("at", t.at.is_some())?;
-            unused("position", t.position.is_some())?;
-            unused("points", t.points.is_some())?;
-            vec3("from", t.from.as_ref().expect("checked above"))?;
-            vec3("to", t.to.as_ref().expect("checked above"))?;
-            nonneg("controller.task.at", t.at.expect("checked above"))
+    }
+    if let Some(p) = &t.from {
+        vec3("from", p)?;
+    }
+    if let Some(p) = &t.to {
+        vec3("to", p)?;
+    }
+    if let Some(at) = t.at {
+        nonneg_f64("controller.task.at", at)?;
+    }
+    Ok(())
+}
+
+/// A TOML syntax error on one line, `line L, column C: message`, its quoted text cut: the
+/// parser's own rendering echoes the source line whole.
+fn toml_error(e: &toml::de::Error, text: &str) -> String {
+    let msg = crate::error::clip_quoted(e.message().trim());
+    match e.span() {
+        Some(span) => {
+            let before = text.get(..span.start).unwrap_or(text);
+            let line = before.matches('\n').count() + 1;
+            let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+            format!("line {line}, column {column}: {msg}")
         }
+        None => msg,
     }
 }
 
+/// Smallest magnitude a nonzero f32 holds (the least subnormal, 2^-149).
+const F32_TINY: f64 = 1.401298464324817e-45;
+
+/// `v` survives the rounding to f32 of the cpu and gpu engines: no overflow to infinity, and
+/// a nonzero value does not become 0 (a mass of 1e39 kg or an inertia of 1e-46 kg m^2 would
+/// otherwise run as infinite or zero). Checked for every value the engines take in f32.
+fn in_f32(field: &str, v: f64) -> Result<()> {
+    let r = v as f32;
+    if !r.is_finite() {
+        Err(bad(
+            field,
+            v,
+            &format!(
+                "overflows f32, the precision of the cpu and gpu engines (|value| <= {:e})",
+                f32::MAX
+            ),
+        ))
+    } else if v != 0.0 && r == 0.0 {
+        Err(bad(
+            field,
+            v,
+            &format!(
+                "vanishes in f32, the precision of the cpu and gpu engines (|value| >= {F32_TINY:e} or 0)"
+            ),
+        ))
+    } else {
+        Ok(())
+    }
+}
+
+/// Finite, and representable in f32 ([`in_f32`]).
 fn finite(field: &str, v: f64) -> Result<()> {
     if v.is_finite() {
-        Ok(())
+        in_f32(field, v)
     } else {
         Err(bad(field, v, "must be finite"))
     }
 }
 
+/// Finite and > 0, and representable in f32 ([`in_f32`]).
 fn positive(field: &str, v: f64) -> Result<()> {
+    positive_f64(field, v)?;
+    in_f32(field, v)
+}
+
+/// Finite and >= 0, and representable in f32 ([`in_f32`]).
+fn nonneg(field: &str, v: f64) -> Result<()> {
+    nonneg_f64(field, v)?;
+    in_f32(field, v)
+}
+
+/// Finite and > 0, for values used only in f64 on the host (times, rates turned into steps).
+fn positive_f64(field: &str, v: f64) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
@@ -1402,7 +1597,8 @@ fn positive(field: &str, v: f64) -> Result<()> {
     }
 }
 
-fn nonneg(field: &str, v: f64) -> Result<()> {
+/// Finite and >= 0, for values used only in f64 on the host.
+fn nonneg_f64(field: &str, v: f64) -> Result<()> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
     } else {

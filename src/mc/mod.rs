@@ -403,7 +403,7 @@ impl Plan {
                         task: t.kind,
                         points,
                         switch_step,
-                        radius: t.radius,
+                        radius: t.radius_or_default(),
                         yaw: t.yaw,
                     }
                 }

@@ -254,3 +254,310 @@ fn distributions_have_their_moments() {
         );
     }
 }
+
+/// A PID hover block with `task` as its task table.
+fn pid_task(task: &str) -> String {
+    format!("[controller]\nkind = \"pid\"\ntask = {{ {task} }}")
+}
+
+#[test]
+fn fixed_length_arrays_refuse_every_other_length() {
+    let dists = |n: usize| vec!["0.0"; n].join(", ");
+    let long = "0.0, ".repeat(1_000_000) + "0.0";
+    // (scenario text with the array written as `{}`, field path, entries the field takes)
+    let cases: [(&str, &str, usize); 10] = [
+        ("[disturbances]\nwind = [{}]", "disturbances.wind", 3),
+        ("[vehicle]\npreset = \"f450\"\nD_v = [{}]", "vehicle.D_v", 3),
+        (
+            "[vehicle]\npreset = \"f450\"\nD_omega = [{}]",
+            "vehicle.D_omega",
+            3,
+        ),
+        ("[initial]\nposition = [{}]", "initial.position", 3),
+        ("[initial]\nvelocity = [{}]", "initial.velocity", 3),
+        ("[initial]\nattitude = [{}]", "initial.attitude", 3),
+        ("[initial]\nrates = [{}]", "initial.rates", 3),
+        (
+            "[controller]\nkind = \"pid\"\ntask = { type = \"hover\", position = [{}] }",
+            "controller.task.position",
+            3,
+        ),
+        (
+            "[controller]\nkind = \"pid\"\ntask = { type = \"waypoints\", points = [[1.0, 0.0, -1.0], [{}]] }",
+            "controller.task.points[1]",
+            3,
+        ),
+        (
+            "[controller]\nkind = \"open_loop\"\nschedule = [{ t = 0.0, u = [{}] }]",
+            "controller.schedule[0].u",
+            4,
+        ),
+    ];
+    for (c, (template, field, n)) in cases.into_iter().enumerate() {
+        // A million entries once (the case of the issue), short surpluses everywhere.
+        let lengths = if c == 0 {
+            vec![n - 1, n + 1, 1_000_001]
+        } else {
+            vec![n - 1, n + 1]
+        };
+        for got in lengths {
+            let entries = if got == 1_000_001 {
+                long.clone()
+            } else {
+                dists(got)
+            };
+            let extra = template.replace("{}", &entries);
+            // [vehicle] appears twice when the case sets its own: keep MINIMAL's otherwise.
+            let text = if template.starts_with("[vehicle]") {
+                MINIMAL.replace("[vehicle]\npreset = \"f450\"", "") + &extra
+            } else {
+                format!("{MINIMAL}\n{extra}")
+            };
+            let e = match Scenario::from_toml(&text, "test.toml") {
+                Ok(_) => panic!("{field} with {got} entries must be refused"),
+                Err(e) => e.to_string(),
+            };
+            assert!(e.contains(field), "{got} entries: names {field}: {e}");
+            assert!(
+                e.contains(&format!("invalid length {got}")) && e.contains(&format!("{n} entries")),
+                "{field}: both lengths: {e}"
+            );
+            assert!(e.len() < 300, "{field}: one short line, {} chars", e.len());
+        }
+        let ok = template.replace("{}", &dists(n));
+        let text = if template.starts_with("[vehicle]") {
+            MINIMAL.replace("[vehicle]\npreset = \"f450\"", "") + &ok
+        } else {
+            format!("{MINIMAL}\n{ok}")
+        };
+        Scenario::from_toml(&text, "t").unwrap_or_else(|e| panic!("{n} entries of {field}: {e}"));
+    }
+}
+
+#[test]
+fn values_that_overflow_or_vanish_in_f32_are_refused() {
+    // Each is finite and valid in f64; the f32 engines would see infinity or zero.
+    let cases = [
+        ("m = 1e39", "vehicle.m", "overflows f32"),
+        ("Ixx = 1e-46", "vehicle.Ixx", "vanishes in f32"),
+        ("c_T = 1e-50", "vehicle.c_T", "vanishes in f32"),
+        (
+            "m = { dist = \"uniform\", min = 0.4, max = 1e39 }",
+            "vehicle.m",
+            "overflows f32",
+        ),
+        (
+            "Izz = { dist = \"lognormal\", median = 1e-46, sigma = 0.1 }",
+            "vehicle.Izz",
+            "vanishes in f32",
+        ),
+        ("D_v = [0.1, 1e40, 0.1]", "vehicle.D_v[1]", "overflows f32"),
+        ("g = 1e39", "vehicle.g", "overflows f32"),
+    ];
+    for (line, field, why) in cases {
+        let text = MINIMAL.replace("preset = \"f450\"", &format!("preset = \"f450\"\n{line}"));
+        let e = Scenario::from_toml(&text, "t")
+            .err()
+            .unwrap_or_else(|| panic!("`{line}` must be refused"))
+            .to_string();
+        assert!(e.contains(field) && e.contains(why), "`{line}`: {e}");
+    }
+    let hover = "type = \"hover\", position = [0.0, 0.0, -1.0]";
+    let cases = [
+        ("[disturbances]\nwind = [1e39, 0.0, 0.0]".to_string(), "disturbances.wind[0]"),
+        ("[initial]\nposition = [0.0, 0.0, -1e39]".into(), "initial.position[2]"),
+        (
+            "[initial]\nrates = [{ dist = \"uniform\", min = -1e39, max = 0.0 }, 0.0, 0.0]".into(),
+            "initial.rates[0]",
+        ),
+        (pid_task("type = \"hover\", position = [0.0, 0.0, -1e39]"), "controller.task.position[2]"),
+        (
+            format!("{}\ngains = {{ rate_p = 1e39 }}", pid_task(hover)),
+            "controller.gains.rate_p",
+        ),
+        ("[actuators]\nmin = 1e-50".into(), "actuators.min"),
+        (
+            "[controller]\nkind = \"open_loop\"\nschedule = [{ t = 0.0, u = [1e39, 0.0, 0.0, 0.0] }]".into(),
+            "controller.schedule[0].u[0]",
+        ),
+        ("[outcome]\nmax_position_error = 1e39".into(), "outcome.max_position_error"),
+        (
+            "[disturbances]\nimpulses = { rate = 1.0, force = 1e39, torque = 0.0, duration = 0.01 }".into(),
+            "disturbances.impulses.force",
+        ),
+        ("[sim]\ndt = 1e-50".into(), "sim.dt"),
+    ];
+    for (extra, field) in cases {
+        let text = if extra.starts_with("[sim]") {
+            MINIMAL.replace("[sim]", &extra)
+        } else {
+            format!("{MINIMAL}\n{extra}")
+        };
+        let e = Scenario::from_toml(&text, "t")
+            .err()
+            .unwrap_or_else(|| panic!("`{extra}` must be refused"))
+            .to_string();
+        assert!(e.contains(field) && e.contains("f32"), "`{extra}`: {e}");
+    }
+    // Times and rates stay f64 on the host (turned into steps): a far fault time is valid.
+    let far = format!("{MINIMAL}\n[faults]\nrotor_failure = {{ rotor = 1, time = 1e39 }}");
+    Scenario::from_toml(&far, "t").expect("a fault time beyond f32 is a step count, not an f32");
+}
+
+#[test]
+fn model_b_parameters_that_overflow_in_f32_are_refused() {
+    // Model B takes k_Q = c_Q / c_T, which can overflow f32 although c_Q and c_T do not.
+    let b = |vehicle: &str| {
+        MINIMAL
+            .replace("drones = 10", "drones = 10\nmodel = \"b\"")
+            .replace(
+                "preset = \"f450\"",
+                &format!("preset = \"f450\"\n{vehicle}"),
+            )
+    };
+    // Fixed values: every drone gets them, refused at validation.
+    let e = Scenario::from_toml(&b("c_T = 1e-30\nc_Q = 1e10"), "t")
+        .expect_err("k_Q = 1e40 overflows f32")
+        .to_string();
+    assert!(e.contains("k_Q") && e.contains("f32"), "{e}");
+    // Drawn values: refused for the drones whose draw overflows, naming the drone.
+    let text = b("c_T = { dist = \"lognormal\", median = 1e-6, sigma = 10.0 }\nc_Q = 1e20");
+    let s = Scenario::from_toml(&text, "t").expect("the nominal k_Q = 1e26 fits f32");
+    let refused: Vec<String> = (0..4096u64)
+        .filter_map(|i| s.sample_vehicle(0, i).err().map(|e| e.to_string()))
+        .collect();
+    // P(c_T < c_Q / f32::MAX) = Phi(ln(1e20 / 3.4e38 / 1e-6) / 10) = Phi(-2.9) = 0.002.
+    assert!(!refused.is_empty(), "some of 4096 draws overflow k_Q");
+    assert!(
+        refused
+            .iter()
+            .all(|e| e.contains("k_Q") && e.contains("in f32")),
+        "{refused:?}"
+    );
+    // Model A takes c_T and c_Q themselves: the same vehicle is valid there.
+    let a = text.replace("model = \"b\"", "model = \"a\"");
+    let s = Scenario::from_toml(&a, "t").expect("model a");
+    for i in 0..4096u64 {
+        s.sample_vehicle(0, i).expect("every model A draw fits f32");
+    }
+}
+
+#[test]
+fn keys_of_another_task_type_are_errors() {
+    let cases = [
+        (
+            "type = \"hover\", position = [0.0, 0.0, -1.0], radius = 0.5",
+            "radius",
+            "hover",
+        ),
+        (
+            "type = \"hover\", position = [0.0, 0.0, -1.0], at = 1.0",
+            "at",
+            "hover",
+        ),
+        (
+            "type = \"hover\", position = [0.0, 0.0, -1.0], points = [[0.0, 0.0, -1.0]]",
+            "points",
+            "hover",
+        ),
+        (
+            "type = \"waypoints\", points = [[0.0, 0.0, -1.0]], position = [0.0, 0.0, -1.0]",
+            "position",
+            "waypoints",
+        ),
+        (
+            "type = \"waypoints\", points = [[0.0, 0.0, -1.0]], to = [0.0, 0.0, -1.0]",
+            "to",
+            "waypoints",
+        ),
+        (
+            "type = \"step\", from = [0.0, 0.0, -1.0], to = [1.0, 0.0, -1.0], at = 1.0, radius = 0.3",
+            "radius",
+            "step",
+        ),
+        (
+            "type = \"step\", from = [0.0, 0.0, -1.0], to = [1.0, 0.0, -1.0], at = 1.0, points = [[0.0, 0.0, -1.0]]",
+            "points",
+            "step",
+        ),
+    ];
+    for (task, key, kind) in cases {
+        let e = error_of(&pid_task(task));
+        assert!(
+            e.contains(&format!("controller.task.{key}")) && e.contains(&format!("\"{kind}\"")),
+            "`{task}`: names the key and the task type: {e}"
+        );
+    }
+    // Each type's own keys, yaw included, are accepted; the radius keeps its default.
+    for task in [
+        "type = \"hover\", position = [0.0, 0.0, -1.0], yaw = 0.5",
+        "type = \"waypoints\", points = [[0.0, 0.0, -1.0]], radius = 0.5, yaw = 0.5",
+        "type = \"step\", from = [0.0, 0.0, -1.0], to = [1.0, 0.0, -1.0], at = 1.0, yaw = 0.5",
+    ] {
+        let text = format!("{MINIMAL}\n{}", pid_task(task));
+        Scenario::from_toml(&text, "t").unwrap_or_else(|e| panic!("`{task}`: {e}"));
+    }
+    let text = format!(
+        "{MINIMAL}\n{}",
+        pid_task("type = \"waypoints\", points = [[0.0, 0.0, -1.0]]")
+    );
+    let s = Scenario::from_toml(&text, "t").expect("waypoints");
+    let task = s.controller.and_then(|c| c.task).expect("a task");
+    assert_eq!(
+        task.radius_or_default(),
+        quadbatch::scenario::DEFAULT_WAYPOINT_RADIUS,
+        "documented default radius"
+    );
+}
+
+#[test]
+fn a_study_shorter_than_one_control_period_says_so() {
+    // 100 Hz control at 1 kHz: 10 steps per period; 5 ms is 5 steps. The rates are fine.
+    let text = MINIMAL.replace("duration = 1.0", "duration = 0.005\ncontrol_rate = 100.0");
+    let e = Scenario::from_toml(&text, "t")
+        .expect_err("shorter than a period")
+        .to_string();
+    assert!(
+        e.contains("sim.duration") && e.contains("control period"),
+        "{e}"
+    );
+    assert!(!e.contains("multiple"), "the rates are multiples: {e}");
+    // A control rate above the physics rate is named as such.
+    let text = MINIMAL.replace("drones = 10", "drones = 10\ncontrol_rate = 2000.0");
+    let e = Scenario::from_toml(&text, "t")
+        .expect_err("2 kHz control at 1 kHz")
+        .to_string();
+    assert!(
+        e.contains("sim.control_rate") && e.contains("must not exceed"),
+        "{e}"
+    );
+}
+
+#[test]
+fn long_values_are_cut_in_errors() {
+    let huge = "x".repeat(10 << 20);
+    let quoted = [
+        MINIMAL.replace("drones = 10", &format!("drones = 10\nbackend = \"{huge}\"")),
+        MINIMAL.replace("drones = 10", &format!("drones = 10\nmodel = \"{huge}\"")),
+        MINIMAL.replace("preset = \"f450\"", &format!("preset = \"{huge}\"")),
+    ];
+    let syntax = MINIMAL.replace("duration = 1.0", &format!("duration = {huge}"));
+    for (k, text) in quoted.iter().chain([&syntax]).enumerate() {
+        let e = match Scenario::from_toml(text, "t") {
+            Ok(_) => panic!("case {k}: a 10 MB value must be refused"),
+            Err(e) => e.to_string(),
+        };
+        assert!(
+            e.len() < 400,
+            "case {k}: cut to a readable length: {} chars",
+            e.len()
+        );
+        assert!(!e.contains('\n'), "case {k}: one line: {e}");
+        if k < quoted.len() {
+            assert!(
+                e.contains("...") && e.contains(&format!("({} chars)", huge.len())),
+                "case {k}: ellipsis and the original length: {e}"
+            );
+        }
+    }
+}
