@@ -1,5 +1,5 @@
-//! Readers for the golden test vectors of the independent f64 oracle (`../shared/oracle`,
-//! schema in its README). Files are read at run time; no number from them lives in the code.
+//! Readers for the golden test vectors of the independent f64 oracle (copied as they are into
+//! `tests/data/golden`, schema in the README there). Files are read at run time; no number from them lives in the code.
 
 use crate::error::{Error, Result};
 use crate::integrator::Integrator;

@@ -641,7 +641,9 @@ fn check_analytic(
     Ok(())
 }
 
-/// Default location of the oracle's golden files relative to a checkout.
+/// The repository's copy of the oracle's golden files, `tests/data/golden` of the checkout
+/// this crate was built from (the path is fixed at compile time, so a binary moved elsewhere
+/// still points at its checkout; `quadbatch validate` without `--golden` reads it).
 pub fn default_golden_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/oracle/golden")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden")
 }

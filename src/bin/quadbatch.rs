@@ -140,8 +140,9 @@ enum Command {
     /// Check every oracle-schema JSON file in a folder (`--golden`), or N random drones
     /// element-wise on GPU, CPU and the f64 reference (`--random`).
     Validate {
-        /// Folder of golden files (`../shared/oracle/golden`).
-        #[arg(long, required_unless_present = "random", conflicts_with = "random")]
+        /// Folder of golden files; without it (and without --random), the repository's copy
+        /// `tests/data/golden` of the checkout the binary was built from.
+        #[arg(long, conflicts_with = "random")]
         golden: Option<PathBuf>,
         /// Number of random drones.
         #[arg(long)]
@@ -402,6 +403,11 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
 }
 
 fn main() -> ExitCode {
+    if let Some((key, value)) = quadbatch::backend::gpu::headless_vulkan_env() {
+        // SAFETY: first statement of main, before any thread exists, so no other thread can
+        // read or write the environment concurrently.
+        unsafe { std::env::set_var(key, value) };
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(true) => ExitCode::SUCCESS,
@@ -610,17 +616,27 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             );
             Ok(ok)
         }
-        Command::Validate { golden: None, .. } => Err(quadbatch::Error::InvalidParameter {
-            field: "--golden / --random".into(),
-            value: "none".into(),
-            reason: "give a folder of golden files or a number of random drones".into(),
-        }),
         Command::Validate {
-            golden: Some(golden),
+            golden,
             backend,
             adapter,
             ..
         } => {
+            let golden = match golden {
+                Some(g) => g,
+                None => {
+                    let dir = validate::default_golden_dir();
+                    if !dir.is_dir() {
+                        return Err(quadbatch::Error::InvalidParameter {
+                            field: "--golden".into(),
+                            value: dir.display().to_string(),
+                            reason: "not given, and the repository's copy is missing: give --golden DIR or --random N".into(),
+                        });
+                    }
+                    println!("golden: {}", dir.display());
+                    dir
+                }
+            };
             let mut evs: Vec<Box<dyn Evaluator>> = Vec::new();
             if matches!(backend, BackendArg::Reference | BackendArg::All) {
                 evs.push(Box::new(ReferenceBackend::new()));

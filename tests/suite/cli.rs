@@ -243,8 +243,8 @@ fn the_datasets_doc_snippet_reads_both_formats() {
             std::env::var("QUADBATCH_REQUIRE_PYTHON").as_deref() != Ok("1"),
             "QUADBATCH_REQUIRE_PYTHON=1 but python3 with numpy, pandas, polars and pyarrow is missing"
         );
-        println!(
-            "skipped: python3 with numpy, pandas, polars, pyarrow not found (set QUADBATCH_REQUIRE_PYTHON=1 to fail instead)"
+        crate::common::skip(
+            "python3 with numpy, pandas, polars, pyarrow not found (set QUADBATCH_REQUIRE_PYTHON=1 to fail instead)",
         );
         return;
     }

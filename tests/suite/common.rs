@@ -8,13 +8,18 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
-/// The oracle's golden folder; panics with the path when it is missing.
+/// The repository's copy of the oracle's golden files (`tests/data/golden`); panics with the
+/// path when it is missing.
 pub(crate) fn golden_dir() -> PathBuf {
     let dir = quadbatch::validate::default_golden_dir();
+    assert_eq!(
+        dir,
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden"),
+        "the tests read the golden files of this checkout"
+    );
     assert!(
         dir.is_dir(),
-        "golden folder {} is missing: the oracle's files must sit at ../shared/oracle/golden \
-         beside the crate",
+        "golden folder {} is missing: the oracle's files are part of the repository",
         dir.display()
     );
     dir
@@ -157,3 +162,17 @@ pub(crate) fn lock() -> std::sync::MutexGuard<'static, ()> {
     static L: Mutex<()> = Mutex::new(());
     L.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// Reports a skipped test (or part of one) on one line of stderr, `skipped <test>: why`.
+/// Written to the stderr handle itself, not with `println!`/`eprintln!`, which the test
+/// harness captures and drops for a passing test: a skip must show in `cargo test` output.
+pub(crate) fn skip(why: &str) {
+    use std::io::Write;
+    let thread = std::thread::current();
+    let test = thread.name().unwrap_or("test");
+    // Nothing to do if stderr is gone; the test itself has passed.
+    let _ = writeln!(std::io::stderr(), "skipped {test}: {why}");
+}
+
+/// The one-line reason of every GPU test skipped without an adapter.
+pub(crate) const NO_ADAPTER: &str = "no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)";

@@ -267,3 +267,54 @@ fn malformed_golden_file_is_a_json_error_not_a_panic() {
     );
     assert!(err.to_string().contains("xdot"), "names the field: {err}");
 }
+
+#[test]
+fn long_values_are_cut_to_one_readable_line() {
+    let huge = "y".repeat(1 << 20);
+    let e = ParamsA::preset(&huge)
+        .expect_err("no such preset")
+        .to_string();
+    assert!(
+        e.len() < quadbatch::error::MAX_VALUE_CHARS + 200,
+        "cut: {} chars",
+        e.len()
+    );
+    assert!(
+        e.contains(&format!("... ({} chars)", huge.len())),
+        "ellipsis and length: {e}"
+    );
+    // A value with line breaks stays on one line.
+    let e = ParamsA::preset("a\nb")
+        .expect_err("no such preset")
+        .to_string();
+    assert!(!e.contains('\n') && e.contains("a\\nb"), "escaped: {e}");
+    // Short values are shown whole, without an ellipsis.
+    let short = "z".repeat(quadbatch::error::MAX_VALUE_CHARS);
+    assert_eq!(quadbatch::error::clip(&short), short, "at the limit: whole");
+    // Quoted segments of a parser message are cut one by one; the rest stays.
+    let msg = format!("unknown variant `{huge}`, expected `a` or `b`");
+    let cut = quadbatch::error::clip_quoted(&msg);
+    assert!(
+        cut.starts_with("unknown variant `yyy") && cut.ends_with("`, expected `a` or `b`"),
+        "{cut}"
+    );
+}
+
+#[test]
+fn commands_that_open_vulkan_print_nothing_about_wayland() {
+    // Mesa's device-selection layer asks libwayland for a display, which prints this line
+    // when XDG_RUNTIME_DIR is unset (a headless machine, CI, a batch job).
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_quadbatch"))
+        .arg("info")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("NODEVICE_SELECT")
+        .output()
+        .expect("run quadbatch info");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "info failed: {stderr}");
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "stderr: {stderr}");
+    if !stdout.contains("backend Vulkan") {
+        crate::common::skip("no Vulkan adapter: the layer that printed the line never loads");
+    }
+}

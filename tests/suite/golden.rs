@@ -240,3 +240,27 @@ fn corrupted_trajectory_fails_exactly_that_case_on_cpu() {
         .expect("the corrupted copy still has a case schema");
     assert_only_case_fails(&results, &id);
 }
+
+#[test]
+fn validate_without_golden_checks_the_repository_copy() {
+    let dir = crate::common::golden_dir();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_quadbatch"))
+        .args(["validate", "--backend", "cpu"])
+        .output()
+        .expect("run quadbatch validate");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "validate failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains(&format!("golden: {}", dir.display())),
+        "reads tests/data/golden: {stdout}"
+    );
+    let last = stdout.lines().last().unwrap_or_default();
+    assert!(
+        last.ends_with("PASS") && !last.starts_with("0 groups"),
+        "{last}"
+    );
+}

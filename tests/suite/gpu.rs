@@ -15,7 +15,7 @@ fn gpu_or_skip() -> Option<GpuBackend> {
     match context() {
         Some(c) => Some(GpuBackend::with_context(c)),
         None => {
-            println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+            crate::common::skip(crate::common::NO_ADAPTER);
             None
         }
     }

@@ -1,7 +1,7 @@
 //! Integration test suite of the quadbatch core, one binary so that wgpu links once.
 //!
-//! Golden files are read at run time from `../shared/oracle/golden` (relative to the crate
-//! root, [`quadbatch::validate::default_golden_dir`]); no number from them is copied here.
+//! Golden files are read at run time from the repository's copy in `tests/data/golden`
+//! ([`quadbatch::validate::default_golden_dir`]); no number from them is copied here.
 //! Every tolerance is a SPEC 7.4 constant from `quadbatch::validate` or is derived in a comment
 //! next to the assertion.
 

@@ -29,7 +29,7 @@ fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
     let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
     match context() {
         Some(c) => v.push((EngineKind::Gpu, Some(c))),
-        None => println!("gpu engine skipped: no wgpu adapter"),
+        None => crate::common::skip("gpu engine left out: no wgpu adapter"),
     }
     v
 }
@@ -241,7 +241,7 @@ max_position_error = 0.5
 #[test]
 fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
     let Some(ctx) = context() else {
-        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        crate::common::skip(crate::common::NO_ADAPTER);
         return;
     };
     let p = plan(&benign(), 512);
@@ -298,7 +298,7 @@ fn cpu_grouping_does_not_change_any_bit() {
 #[test]
 fn gpu_chunking_does_not_change_any_bit() {
     let Some(ctx) = context() else {
-        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        crate::common::skip(crate::common::NO_ADAPTER);
         return;
     };
     let mut s = chaotic();
@@ -509,7 +509,7 @@ fn run_refuses_a_used_folder_and_bad_plans_name_the_field() {
 #[test]
 fn kernel_rng_gives_the_cpu_bits() {
     let Some(ctx) = context() else {
-        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        crate::common::skip(crate::common::NO_ADAPTER);
         return;
     };
     use wgpu::util::DeviceExt;

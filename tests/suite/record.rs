@@ -188,7 +188,7 @@ fn recorded_samples_are_the_states_of_shorter_runs_on_cpu_and_reference() {
 #[test]
 fn recorded_samples_are_the_states_of_shorter_runs_on_gpu() {
     let Some(ctx) = context() else {
-        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        crate::common::skip(crate::common::NO_ADAPTER);
         return;
     };
     for model in [ModelKind::Q, ModelKind::A, ModelKind::B] {
@@ -199,7 +199,7 @@ fn recorded_samples_are_the_states_of_shorter_runs_on_gpu() {
 #[test]
 fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
     let Some(ctx) = context() else {
-        println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
+        crate::common::skip(crate::common::NO_ADAPTER);
         return;
     };
     let s = study(ModelKind::Q, 10, 0.3, RecordFormat::Parquet);

@@ -14,6 +14,38 @@ pub struct AdapterReport {
     pub features: wgpu::Features,
 }
 
+/// The environment variable, and its value, that keeps Mesa's device-selection layer out of a
+/// headless process, or `None` where it should stay.
+///
+/// Every process that enumerated Vulkan adapters printed `error: XDG_RUNTIME_DIR is invalid or
+/// not set in the environment.` twice, `--quiet` or not. Neither wgpu's instance flags nor its
+/// surface extensions cause it: the Vulkan loader loads Mesa's *implicit* layer
+/// `VK_LAYER_MESA_device_select` into every instance, and in `vkEnumeratePhysicalDevices`
+/// (called twice, for the count and the list) that layer calls libwayland's
+/// `wl_display_connect` to find the GPU driving the display; libwayland prints the line when
+/// `XDG_RUNTIME_DIR` is not an absolute path. No instance or backend option of wgpu turns an
+/// implicit layer off; the layer's own manifest names its off switch, `NODEVICE_SELECT=1`.
+///
+/// Without a valid `XDG_RUNTIME_DIR` there is no Wayland display to find, so the layer has
+/// nothing to choose by, and this crate ranks adapters itself. It is left in when the user
+/// steers it (`MESA_VK_DEVICE_SELECT`, `DRI_PRIME`) or has set `NODEVICE_SELECT` either way.
+/// The variable must be set before the first instance, while the process has one thread
+/// (`std::env::set_var`); the `quadbatch` binary does so first thing in `main`.
+pub fn headless_vulkan_env() -> Option<(&'static str, &'static str)> {
+    let set = |k: &str| std::env::var_os(k).is_some();
+    let runtime_dir_valid =
+        std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_absolute());
+    if runtime_dir_valid
+        || ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
+            .into_iter()
+            .any(set)
+    {
+        None
+    } else {
+        Some(("NODEVICE_SELECT", "1"))
+    }
+}
+
 fn instance() -> Result<wgpu::Instance> {
     if wgpu::Instance::enabled_backend_features().is_empty() {
         return Err(Error::BackendUnavailable(

@@ -10,7 +10,7 @@ mod context;
 pub mod layout;
 pub mod shaders;
 
-pub use context::{AdapterReport, GpuContext, list_adapters};
+pub use context::{AdapterReport, GpuContext, headless_vulkan_env, list_adapters};
 pub use layout::{BINDINGS, GpuStepUniforms};
 pub use shaders::{WORKGROUP_SIZE, shader_source};
 
