@@ -36,6 +36,7 @@ pub mod plot;
 pub mod rng;
 pub mod scenario;
 pub mod validate;
+pub mod view;
 
 pub use backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
 pub use batch::{Batch, Status, StepConfig};

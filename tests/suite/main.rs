@@ -18,3 +18,4 @@ mod montecarlo;
 mod plot;
 mod record;
 mod scenario;
+mod view;
