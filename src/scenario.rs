@@ -1548,7 +1548,7 @@ fn in_f32(field: &str, v: f64) -> Result<()> {
     if !r.is_finite() {
         Err(bad(
             field,
-            v,
+            format!("{v:e}"),
             &format!(
                 "overflows f32, the precision of the cpu and gpu engines (|value| <= {:e})",
                 f32::MAX
@@ -1557,7 +1557,7 @@ fn in_f32(field: &str, v: f64) -> Result<()> {
     } else if v != 0.0 && r == 0.0 {
         Err(bad(
             field,
-            v,
+            format!("{v:e}"),
             &format!(
                 "vanishes in f32, the precision of the cpu and gpu engines (|value| >= {F32_TINY:e} or 0)"
             ),
