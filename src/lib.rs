@@ -37,6 +37,7 @@ pub mod rng;
 pub mod scenario;
 pub mod threads;
 pub mod validate;
+pub mod view;
 
 pub use backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
 pub use batch::{Batch, Status, StepConfig};

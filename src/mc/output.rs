@@ -127,11 +127,7 @@ fn lock_dir(dir: &Path, exclusive: bool, command: &str) -> Result<File> {
     match locked {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
-            return Err(Error::invalid(
-                if exclusive { "--out" } else { "DIR" },
-                dir.display(),
-                format!("in use by {}", holder_of(&path)),
-            ));
+            return Err(Error::study(dir, format!("in use by {}", holder_of(&path))));
         }
         Err(std::fs::TryLockError::Error(e)) => return Err(Error::io(&path, e)),
     }
@@ -147,7 +143,7 @@ fn lock_dir(dir: &Path, exclusive: bool, command: &str) -> Result<File> {
 /// at once, naming the holder, while a run or merge writes into that folder.
 pub fn lock_for_reading(dir: &Path) -> Result<File> {
     if !dir.is_dir() {
-        return Err(Error::invalid("DIR", dir.display(), "not a folder"));
+        return Err(Error::study(dir, "not a folder"));
     }
     // A folder written before locks existed, or on a read-only file system, has no lock file
     // and cannot get one: nothing can be writing into it through quadbatch then.
@@ -189,11 +185,7 @@ impl StudyDir {
     /// process holds (naming it), and a folder it cannot write into (before anything runs).
     pub fn open(dir: &Path, overwrite: bool, command: &str) -> Result<Self> {
         if dir.exists() && !dir.is_dir() {
-            return Err(Error::invalid(
-                "--out",
-                dir.display(),
-                "exists and is not a folder",
-            ));
+            return Err(Error::study(dir, "exists and is not a folder"));
         }
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let lock = lock_dir(dir, true, command)?;
@@ -202,9 +194,8 @@ impl StudyDir {
             .filter_map(|e| e.ok())
             .any(|e| !is_bookkeeping(&e.file_name().to_string_lossy()));
         if non_empty && !overwrite {
-            return Err(Error::invalid(
-                "--out",
-                dir.display(),
+            return Err(Error::study(
+                dir,
                 "folder exists and is not empty; pass --overwrite to replace its results",
             ));
         }
@@ -247,16 +238,14 @@ impl StudyDir {
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .collect();
         if let Some(f) = staged.iter().find(|f| !RESULT_FILES.contains(&f.as_str())) {
-            return Err(Error::invalid(
-                "--out",
-                self.staging.display(),
+            return Err(Error::study(
+                &self.staging,
                 format!("unexpected file {f} among the staged results"),
             ));
         }
         if !staged.iter().any(|f| f == SUMMARY) {
-            return Err(Error::invalid(
-                "--out",
-                self.staging.display(),
+            return Err(Error::study(
+                &self.staging,
                 "no summary.json staged: the study is incomplete",
             ));
         }
@@ -585,9 +574,8 @@ fn read_shard(d: &Path) -> Result<Shard> {
     let lock = lock_for_reading(d)?;
     let path = d.join(SUMMARY);
     if !path.is_file() {
-        return Err(Error::invalid(
-            "DIR",
-            d.display(),
+        return Err(Error::study(
+            d,
             "holds no summary.json: not a complete study (a run still going, failed or killed)",
         ));
     }
@@ -606,9 +594,8 @@ fn read_shard(d: &Path) -> Result<Shard> {
     .and_then(|kv| kv.iter().find(|k| k.key == SUMMARY_HASH_KEY))
     .and_then(|k| k.value.clone());
     if meta.as_deref() != Some(fnv1a(&text).as_str()) {
-        return Err(Error::invalid(
-            "DIR",
-            src.display(),
+        return Err(Error::study(
+            src,
             "was not written with this folder's summary.json (copied from another shard or run?)",
         ));
     }
@@ -635,9 +622,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool, partial: bool) -> Re
     let out_c = canonical(out);
     for d in dirs {
         if out_c.starts_with(canonical(d)) {
-            return Err(Error::invalid(
-                "OUT",
-                out.display(),
+            return Err(Error::study(
+                out,
                 format!(
                     "is, or lies inside, the shard folder {}: merge into a folder of its own",
                     d.display()
@@ -654,9 +640,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool, partial: bool) -> Re
     let mut acc = shards[0].summary.accumulators.clone();
     for (prev, s) in shards.iter().zip(&shards[1..]) {
         if s.summary.study != study {
-            return Err(Error::invalid(
-                "DIR",
-                s.dir.display(),
+            return Err(Error::study(
+                &s.dir,
                 format!(
                     "shard of a different study than {} (scenario, seed, drones or engine differ)",
                     shards[0].dir.display()
@@ -665,9 +650,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool, partial: bool) -> Re
         }
         let (a, b) = (prev.summary.drone_range, s.summary.drone_range);
         if b[0] < a[1] {
-            return Err(Error::invalid(
-                "DIR",
-                s.dir.display(),
+            return Err(Error::study(
+                &s.dir,
                 format!(
                     "drones {}..{} overlap {}..{} of {}: each drone must come from one shard",
                     b[0],
@@ -722,9 +706,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool, partial: bool) -> Re
                 .ok_or_else(|| parquet_err(&src, "no UInt64 column `index`"))?;
             for &i in index.values() {
                 if i != next || i >= end {
-                    return Err(Error::invalid(
-                        "DIR",
-                        src.display(),
+                    return Err(Error::study(
+                        src,
                         format!(
                             "row for drone {i} where drone {next} was due: the file does not hold drones {start}..{end} of its summary.json in order"
                         ),
@@ -751,9 +734,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf], overwrite: bool, partial: bool) -> Re
             w.write(&b).map_err(|e| parquet_err(&tmp, e))?;
         }
         if next != end {
-            return Err(Error::invalid(
-                "DIR",
-                src.display(),
+            return Err(Error::study(
+                src,
                 format!(
                     "holds drones {start}..{next}, its summary.json {start}..{end}: the file is incomplete"
                 ),
