@@ -306,10 +306,10 @@ fn the_datasets_doc_snippet_reads_both_formats() {
     assert!(out.contains("largest tilt"), "npz part ran: {out}");
 }
 
-#[test]
-fn a_killed_recording_run_leaves_no_final_named_file() {
-    let dir = crate::common::TempDir::new("killed");
-    let out = dir.path().join("study");
+/// Starts a long recording study into `out` (100 000 drones, every step, `extra` flags added)
+/// and returns it once its dataset's temporary file holds data: the run is well underway,
+/// however slow the machine.
+pub(crate) fn start_long_recording(out: &std::path::Path, extra: &[&str]) -> std::process::Child {
     let exe = env!("CARGO_BIN_EXE_quadbatch");
     let mut child = Command::new(exe)
         .args([
@@ -325,22 +325,33 @@ fn a_killed_recording_run_leaves_no_final_named_file() {
             "--out",
             out.to_str().expect("utf-8 path"),
         ])
+        .args(extra)
+        .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("start quadbatch");
     let partial = out
         .join(quadbatch::mc::output::STAGING)
         .join("trajectories.parquet.partial");
     let t0 = std::time::Instant::now();
-    // The writer opens its file before the first block; give it until the run is well
-    // underway, however slow the machine.
     while !(partial.exists() && std::fs::metadata(&partial).is_ok_and(|m| m.len() > 0)) {
         assert!(
             child.try_wait().expect("poll child").is_none(),
-            "the run ended before it could be killed"
+            "the run ended before it could be stopped"
         );
         assert!(t0.elapsed().as_secs() < 300, "no partial file after 300 s");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
+    child
+}
+
+#[test]
+fn a_killed_recording_run_leaves_no_final_named_file() {
+    let dir = crate::common::TempDir::new("killed");
+    let out = dir.path().join("study");
+    let partial = out
+        .join(quadbatch::mc::output::STAGING)
+        .join("trajectories.parquet.partial");
+    let mut child = start_long_recording(&out, &[]);
     child.kill().expect("kill");
     child.wait().expect("reap");
     for name in [

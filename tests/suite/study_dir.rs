@@ -447,36 +447,7 @@ fn an_interrupted_run_leaves_the_earlier_results_and_no_partial_file() {
     assert!(o.status.success(), "first run: {}", text(&o.stderr));
     let before = read(&out.join(output::SUMMARY));
     for sig in ["-INT", "-TERM"] {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_quadbatch"))
-            .args([
-                "run",
-                &scenario_path("robustness_f450.toml"),
-                "--drones",
-                "100000",
-                "--backend",
-                "cpu",
-                "--record-every",
-                "1",
-                "--quiet",
-                "--overwrite",
-                "--out",
-                out.to_str().expect("utf-8"),
-            ])
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start");
-        let partial = out
-            .join(output::STAGING)
-            .join("trajectories.parquet.partial");
-        let t0 = std::time::Instant::now();
-        while !(partial.exists() && std::fs::metadata(&partial).is_ok_and(|m| m.len() > 0)) {
-            assert!(
-                child.try_wait().expect("poll").is_none(),
-                "the run ended before it could be interrupted"
-            );
-            assert!(t0.elapsed().as_secs() < 300, "no partial file after 300 s");
-            std::thread::sleep(std::time::Duration::from_millis(20));
-        }
+        let child = crate::cli::start_long_recording(&out, &["--overwrite"]);
         signal(child.id(), sig);
         let o = child.wait_with_output().expect("wait");
         assert_eq!(o.status.code(), Some(130), "{sig}: {}", text(&o.stderr));
