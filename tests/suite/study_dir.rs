@@ -362,26 +362,30 @@ fn commands_that_cannot_measure_anything_are_refused() {
 
 #[test]
 fn an_unwritable_out_fails_before_anything_runs() {
-    // /proc takes no new folders, for root too.
-    let o = quadbatch(&[
-        "run",
-        &scenario_path("hover_f450.toml"),
-        "--backend",
-        "cpu",
-        "--out",
-        "/proc/quadbatch-study",
-    ]);
-    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
-    assert!(
-        text(&o.stderr).contains("/proc/quadbatch-study"),
-        "names the folder: {}",
-        text(&o.stderr)
-    );
-    assert!(
-        !text(&o.stdout).contains("simulated in"),
-        "nothing simulated: {}",
-        text(&o.stdout)
-    );
+    // /proc takes no new folders or files, for root too: a folder that cannot be created, and
+    // an existing one that cannot be written into.
+    for out in ["/proc/quadbatch-study", "/proc/self"] {
+        let o = quadbatch(&[
+            "run",
+            &scenario_path("hover_f450.toml"),
+            "--backend",
+            "cpu",
+            "--overwrite",
+            "--out",
+            out,
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{out}: {}", text(&o.stderr));
+        assert!(
+            text(&o.stderr).contains(out),
+            "names the folder: {}",
+            text(&o.stderr)
+        );
+        assert!(
+            !text(&o.stdout).contains("simulated in"),
+            "nothing simulated: {}",
+            text(&o.stdout)
+        );
+    }
 }
 
 #[test]
