@@ -77,6 +77,9 @@ override HAS_IMPULSE: bool = false;
 override OPEN_LOOP: bool = false;
 // Recording dispatches cover one sample's `every` steps and write its row at the first.
 override RECORD: bool = false;
+// Recording writes the environment of the step too (wind plus gust, impulse, rotor factors):
+// only when the dataset has those field groups (`RecordPlan::reads_extras`).
+override RECORD_ENV: bool = false;
 
 const TASK_HOVER: u32 = 0u;
 const TASK_WAYPOINTS: u32 = 1u;
@@ -99,11 +102,18 @@ const TASK_OPEN_LOOP: u32 = 3u;
 @group(0) @binding(5) var<storage, read_write> rec: array<f32>;
 
 const REC_NONE: u32 = 0xffffffffu;
-const REC_WIDTH: u32 = N_STATE + 12u;
+// RAW_EXTRA and the RAW_* offsets of src/mc/record.rs.
+const REC_WIDTH: u32 = N_STATE + 29u;
+const RAW_WIND: u32 = 12u;
+const RAW_FORCE: u32 = 15u;
+const RAW_TORQUE: u32 = 18u;
+const RAW_KT: u32 = 21u;
+const RAW_KQ: u32 = 25u;
 
 // The raw row of drone `i`: its state as stored (the dispatch has not stepped it yet), the
-// commands, speeds and setpoint held over the step, and the status.
-fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, status: u32) {
+// commands, speeds and setpoint held over the step, the status, and the environment `e` of the
+// step (with RECORD_ENV).
+fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, e: McEnv, status: u32) {
     let j = faults[8u * u.stride + i];
     if (j == REC_NONE || u.rec_slot == REC_NONE) {
         return;
@@ -121,6 +131,33 @@ fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, stat
         rec[(base + N_STATE + 8u + k) * rc + j] = p_ref[k];
     }
     rec[(base + N_STATE + 11u) * rc + j] = f32(status);
+    if (RECORD_ENV) {
+        for (var k = 0u; k < 3u; k++) {
+            rec[(base + N_STATE + RAW_WIND + k) * rc + j] = e.wind[k];
+            rec[(base + N_STATE + RAW_FORCE + k) * rc + j] = e.force[k];
+            rec[(base + N_STATE + RAW_TORQUE + k) * rc + j] = e.torque[k];
+        }
+        for (var r = 0u; r < 4u; r++) {
+            rec[(base + N_STATE + RAW_KT + r) * rc + j] = e.kt[r];
+            rec[(base + N_STATE + RAW_KQ + r) * rc + j] = e.kq[r];
+        }
+    }
+}
+
+// Thrust and torque factors of each rotor at step `s` from the drone's spread `kt0`, `kq0` and
+// faults: twin of `fault_factors_f32` in src/mc/reference.rs. Per-rotor factors by masks rather
+// than kt[rotor] (a dynamically indexed vector lands in memory on some drivers).
+struct RotorFactors {
+    kt: vec4<f32>,
+    kq: vec4<f32>,
+}
+
+fn fault_factors(kt0: vec4<f32>, kq0: vec4<f32>, loss_fraction: f32, fail_rotor: u32, fail_step: u32, loss_rotor: u32, loss_step: u32, s: u32) -> RotorFactors {
+    let fail_on = (rotor_mask(fail_rotor) & vec4<bool>(s >= fail_step));
+    let loss_on = (rotor_mask(loss_rotor) & vec4<bool>(s >= loss_step));
+    let kt1 = select(kt0, kt0 * 0.0, fail_on);
+    let kq1 = select(kq0, kq0 * 0.0, fail_on);
+    return RotorFactors(select(kt1, kt1 * loss_fraction, loss_on), select(kq1, kq1 * loss_fraction, loss_on));
 }
 
 // Offsets of the engine's own columns after the model state, in `state`.
@@ -205,7 +242,19 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     if (flags[i] != STATUS_ACTIVE) {
         if (RECORD) {
             let o = N_STATE;
-            record_row(i, load4(o + DYN_W_CMD, i), load4(o + DYN_W_ACT, i), vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i)), flags[i]);
+            var e = McEnv(vec4<f32>(0.0), vec4<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
+            if (RECORD_ENV) {
+                // The environment of the last step simulated, `event step - 1`, rebuilt from
+                // the stored gust, impulse and the drone's faults.
+                let sl = flags[n + i] - 1u;
+                let k = fault_factors(vec4<f32>(pcol(14u, i), pcol(15u, i), pcol(16u, i), pcol(17u, i)), vec4<f32>(pcol(18u, i), pcol(19u, i), pcol(20u, i), pcol(21u, i)), pcol(22u, i), faults[i], faults[n + i], faults[2u * n + i], faults[3u * n + i], sl);
+                let on = sl < flags[3u * n + i];
+                let gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
+                let imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
+                let imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
+                e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+            }
+            record_row(i, load4(o + DYN_W_CMD, i), load4(o + DYN_W_ACT, i), vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i)), e, flags[i]);
         }
         return;
     }
@@ -306,21 +355,15 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         let run_end = min(s + until_tick, u.step_end);
         until_tick = until_tick - (run_end - s);
         for (; s < run_end; s++) {
-        // Per-rotor factors by masks rather than kt[rotor] (see the gusts above).
-        let fail_on = (rotor_mask(fail_rotor) & vec4<bool>(s >= fail_step));
-        let loss_on = (rotor_mask(loss_rotor) & vec4<bool>(s >= loss_step));
+        let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
         let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
-        let kt1 = select(kt0, kt0 * 0.0, fail_on);
-        let kq1 = select(kq0, kq0 * 0.0, fail_on);
-        let kt = select(kt1, kt1 * loss_fraction, loss_on);
-        let kq = select(kq1, kq1 * loss_fraction, loss_on);
         let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
         w_act = w_act + lag * (w_cmd - w_act);
-        if (RECORD && s == u.step_begin) {
-            record_row(i, w_cmd, w_act, p_ref, STATUS_ACTIVE);
-        }
         let on = s < imp_end;
-        env = McEnv(kt, kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+        env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+        if (RECORD && s == u.step_begin) {
+            record_row(i, w_cmd, w_act, p_ref, env, STATUS_ACTIVE);
+        }
         let nx = integrate(x, w_act, p, u.dt);
         if (!all_finite(nx)) {
             status = STATUS_DIVERGED;

@@ -719,11 +719,22 @@ pub enum FieldGroup {
     MotorSpeeds,
     /// The controller's position setpoint [m], NED.
     Setpoint,
+    /// The air velocity disturbance in effect over the step [m/s]: constant wind plus gust,
+    /// NED (model B has no drag: it does not act there).
+    Wind,
+    /// The random impulse in effect over the step: force [N] in the model's inertial frame
+    /// (NED; model B: Z up) and torque [N m] in its body frame (FRD; model B: FLU); zero
+    /// between impulses.
+    Impulse,
+    /// The effective per-rotor thrust and torque factors over the step [1]: manufacturing
+    /// spread times the fault in effect (a failed rotor 0, a loss of effectiveness its
+    /// remaining fraction).
+    RotorFactors,
 }
 
 impl FieldGroup {
     /// Every group, in column order.
-    pub const ALL: [FieldGroup; 10] = [
+    pub const ALL: [FieldGroup; 13] = [
         FieldGroup::State,
         FieldGroup::Position,
         FieldGroup::Velocity,
@@ -734,6 +745,9 @@ impl FieldGroup {
         FieldGroup::MotorCommands,
         FieldGroup::MotorSpeeds,
         FieldGroup::Setpoint,
+        FieldGroup::Wind,
+        FieldGroup::Impulse,
+        FieldGroup::RotorFactors,
     ];
 }
 

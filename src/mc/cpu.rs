@@ -3,6 +3,7 @@
 //! over the cores. Same steps, names and order of operations as [`super::reference`];
 //! `shaders/mc.wgsl` transcribes it.
 
+use super::record::{RAW_CMD, RAW_EXTRA};
 use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, NEVER, Plan};
 use crate::backend::cpu::Wide;
 use crate::control::twin::{
@@ -417,8 +418,9 @@ struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
     rec_lanes: Vec<usize>,
     /// Recorded drones before this group's first (its rows' offset in a block).
     rec_base: usize,
-    /// Which of commands, speeds and setpoint the writer reads (`RecordPlan::reads_extras`).
-    rec_extras: [bool; 3],
+    /// Which of commands, speeds, setpoint, wind, impulse and rotor factors the writer reads
+    /// (`RecordPlan::reads_extras`).
+    rec_extras: [bool; 6],
     x: [Wide; N],
     p: M::P<Wide>,
     ctrl: ControlState<Wide>,
@@ -454,8 +456,9 @@ struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
     next_tick: u32,
     /// Next physics step.
     s: u32,
-    /// Commands, speeds and setpoint of each lane when its event happened.
-    frozen: [[f32; 11]; W],
+    /// Raw values after the state of each lane when its event happened (commands, speeds,
+    /// setpoint, the environment of its last step).
+    frozen: [[f32; RAW_EXTRA]; W],
 }
 
 impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
@@ -491,7 +494,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             rec_extras: plan
                 .record
                 .as_ref()
-                .map_or([false; 3], |r| r.reads_extras()),
+                .map_or([false; 6], |r| r.reads_extras()),
             x,
             p: M::load(&pcols),
             ctrl: ControlState::<Wide>::default(),
@@ -526,30 +529,43 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             until_tick: 0,
             next_tick: 0,
             s: 0,
-            frozen: [[0f32; 11]; W],
+            frozen: [[0f32; RAW_EXTRA]; W],
             setups,
         }
     }
 
-    /// Commands, speeds and setpoint of every lane, as recorded.
-    fn motors_now(&self) -> [[f32; 11]; W] {
-        let (c, a, r) = (
-            self.w_cmd.map(lanes),
-            self.w_act.map(lanes),
-            self.p_ref.map(lanes),
-        );
-        core::array::from_fn(|l| {
-            core::array::from_fn(|k| match k {
-                0..4 => c[k][l],
-                4..8 => a[k - 4][l],
-                _ => r[k - 8][l],
-            })
-        })
+    /// Raw value `RAW_CMD + c` after the state (`c` < `RAW_EXTRA`; the status slot is 0) of
+    /// every lane in environment `env`: commands, speeds, setpoint, wind plus gust, impulse
+    /// force and torque, rotor factors.
+    #[inline(always)]
+    fn extra(&self, env: &McEnv<Wide>, c: usize) -> Wide {
+        use super::record::{
+            RAW_ACT, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
+        };
+        match c {
+            RAW_CMD..RAW_ACT => self.w_cmd[c - RAW_CMD],
+            RAW_ACT..RAW_SETPOINT => self.w_act[c - RAW_ACT],
+            RAW_SETPOINT..RAW_STATUS => self.p_ref[c - RAW_SETPOINT],
+            RAW_STATUS => zero_f(),
+            RAW_WIND..RAW_FORCE => env.wind[c - RAW_WIND],
+            RAW_FORCE..RAW_TORQUE => env.force[c - RAW_FORCE],
+            RAW_TORQUE..RAW_KT => env.torque[c - RAW_TORQUE],
+            RAW_KT..RAW_KQ => env.kt[c - RAW_KT],
+            RAW_KQ..RAW_EXTRA => env.kq[c - RAW_KQ],
+            _ => zero_f(),
+        }
     }
 
-    /// Writes sample `k` of the recorded lanes into `out`: twin of the reference's
-    /// `record_row`, for every lane.
-    fn record_row(&self, out: &super::record::BlockOut, k: u32) {
+    /// The raw values after the state of every lane, as recorded ([`Self::extra`]).
+    fn extras_now(&self, env: &McEnv<Wide>) -> [[f32; RAW_EXTRA]; W] {
+        let v: [[f32; W]; RAW_EXTRA] = core::array::from_fn(|c| lanes(self.extra(env, c)));
+        core::array::from_fn(|l| core::array::from_fn(|c| v[c][l]))
+    }
+
+    /// Writes sample `k` of the recorded lanes into `out`, flying lanes in environment `env`
+    /// (frozen lanes repeat their last row): twin of the reference's `record_row`, for every
+    /// lane.
+    fn record_row(&self, out: &super::record::BlockOut, k: u32, env: &McEnv<Wide>) {
         let m = self.rec_lanes.len();
         if m == 0 {
             return;
@@ -559,26 +575,21 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
         // Usually every lane is recorded and flying: each value is one run of lanes.
         let all = m == W && (0..W).all(|l| Wide::mask_lane(self.active, l));
         if all {
-            let extra: [Wide; 11] = core::array::from_fn(|c| match c {
-                0..4 => self.w_cmd[c],
-                4..8 => self.w_act[c - 4],
-                _ => self.p_ref[c - 8],
-            });
             // SAFETY: recorded drones `j0..j0 + W` belong to this lane group alone.
             unsafe {
                 for (c, x) in xs.iter().enumerate() {
                     out.put_run(k, c, j0, x);
                 }
-                for (c, v) in extra.iter().enumerate() {
+                for c in (0..RAW_EXTRA).filter(|&c| c != super::record::RAW_STATUS) {
                     if self.rec_extras[super::record::extra_group(c)] {
-                        out.put_run(k, N + c, j0, &lanes(*v));
+                        out.put_run(k, N + c, j0, &lanes(self.extra(env, c)));
                     }
                 }
                 out.put_run(k, N + super::record::RAW_STATUS, j0, &[0.0; W]);
             }
             return;
         }
-        let now = self.motors_now();
+        let now = self.extras_now(env);
         for (jj, &l) in self.rec_lanes.iter().enumerate() {
             let j = j0 + jj;
             let flying = Wide::mask_lane(self.active, l);
@@ -589,7 +600,9 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     out.put(k, c, j, x[l]);
                 }
                 for (c, &v) in extra.iter().enumerate() {
-                    if self.rec_extras[super::record::extra_group(c)] {
+                    if c != super::record::RAW_STATUS
+                        && self.rec_extras[super::record::extra_group(c)]
+                    {
                         out.put(k, N + c, j, v);
                     }
                 }
@@ -631,7 +644,8 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     let mut k = s.div_ceil(every);
                     // In u64: one past the last sample may lie beyond u32 steps.
                     while (k as u64) * (every as u64) < until as u64 {
-                        self.record_row(out, k);
+                        // No lane flies: the environment is not read.
+                        self.record_row(out, k, &McEnv::still());
                         k += 1;
                     }
                 }
@@ -725,13 +739,6 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             for r in 0..4 {
                 self.w_act[r] = self.w_act[r] + self.lag[r] * (self.w_cmd[r] - self.w_act[r]);
             }
-            if until_rec == 0 {
-                until_rec = every;
-                if let Some(out) = rec {
-                    self.record_row(out, s / every);
-                }
-            }
-            until_rec -= 1;
             if s >= self.imp_next_end {
                 let on: [bool; W] = core::array::from_fn(|l| s < self.imp_end[l]);
                 self.f_now = core::array::from_fn(|k| {
@@ -756,6 +763,13 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                 force: self.f_now,
                 torque: self.t_now,
             };
+            if until_rec == 0 {
+                until_rec = every;
+                if let Some(out) = rec {
+                    self.record_row(out, s / every, &env);
+                }
+            }
+            until_rec -= 1;
             let nx = S::step::<Wide, N, M>(&self.x, &self.w_act, &M::pack(self.p, env), dt);
             let fin = nx
                 .iter()
@@ -786,7 +800,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             );
             self.s = s + 1;
             if Wide::any(ev) {
-                let now = self.motors_now();
+                let now = self.extras_now(&env);
                 for (l, now) in now.iter().enumerate() {
                     if !Wide::mask_lane(ev, l) {
                         continue;

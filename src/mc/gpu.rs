@@ -601,6 +601,16 @@ impl<'a> Engine<'a> {
                 flag(matches!(plan.law, ControlLaw::OpenLoop { .. })),
             ),
             ("RECORD", flag(record)),
+            (
+                "RECORD_ENV",
+                flag(
+                    record
+                        && plan
+                            .record
+                            .as_ref()
+                            .is_some_and(|r| r.reads_extras()[3..].contains(&true)),
+                ),
+            ),
         ];
         let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some("quadbatch:mc_step"),

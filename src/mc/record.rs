@@ -4,9 +4,12 @@
 //!
 //! Sample `k` is taken at physics step `s = k every` (time `s dt`), for `s < steps`: the state
 //! at the start of step `s`, the motor commands and speeds held over step `s` (after the
-//! controller tick and the motor lag of that step) and the setpoint of the controller at `s`.
-//! A drone with an event keeps its last state, commands and setpoint from then on; its status
-//! column says which event. Rows come in the order (sample, drone index).
+//! controller tick and the motor lag of that step), the setpoint of the controller at `s`, and
+//! the environment of step `s` (wind plus gust, impulse force and torque, effective rotor
+//! factors). A drone with an event keeps its last state, commands, setpoint and environment
+//! from then on; its status column says which event. Rows come in the order (sample, drone
+//! index). Each file also holds its drones' draws ([`draw_columns`]), so that it alone
+//! describes the dynamics of its rows.
 
 use super::{EngineKind, Plan};
 use crate::error::{Error, Result};
@@ -33,8 +36,10 @@ use std::sync::atomic::{AtomicU8, Ordering};
 /// bytes, split apart by the byte-stream-split encoding); BENCHMARKS.md has the trade.
 pub const DEFAULT_ZSTD_LEVEL: i32 = 1;
 
-/// Raw values per row after the model state: commands (4), speeds (4), setpoint (3), status.
-pub const RAW_EXTRA: usize = 12;
+/// Raw values per row after the model state: commands (4), speeds (4), setpoint (3), status,
+/// then the disturbance and rotors in effect over the step: wind plus gust (3), impulse force
+/// (3) and torque (3), thrust factors (4), torque factors (4).
+pub const RAW_EXTRA: usize = 29;
 /// Offset of the motor commands after the state in a raw row.
 pub const RAW_CMD: usize = 0;
 /// Offset of the motor speeds.
@@ -43,6 +48,26 @@ pub const RAW_ACT: usize = 4;
 pub const RAW_SETPOINT: usize = 8;
 /// Offset of the status code (as f32).
 pub const RAW_STATUS: usize = 11;
+/// Offset of the air velocity disturbance, wind plus gust [m/s] (NED).
+pub const RAW_WIND: usize = 12;
+/// Offset of the impulse force [N] (the model's inertial frame).
+pub const RAW_FORCE: usize = 15;
+/// Offset of the impulse torque [N m] (the model's body frame).
+pub const RAW_TORQUE: usize = 18;
+/// Offset of the effective thrust factors [1].
+pub const RAW_KT: usize = 21;
+/// Offset of the effective torque factors [1].
+pub const RAW_KQ: usize = 25;
+/// The field groups of the raw values after the state other than the status, in
+/// [`RecordPlan::reads_extras`] order, each with its offset and count.
+pub const RAW_GROUPS: [(FieldGroup, usize, usize); 6] = [
+    (FieldGroup::MotorCommands, RAW_CMD, 4),
+    (FieldGroup::MotorSpeeds, RAW_ACT, 4),
+    (FieldGroup::Setpoint, RAW_SETPOINT, 3),
+    (FieldGroup::Wind, RAW_WIND, 3),
+    (FieldGroup::Impulse, RAW_FORCE, 6),
+    (FieldGroup::RotorFactors, RAW_KT, 8),
+];
 
 /// Raw values per row for `model`.
 pub const fn raw_width(model: ModelKind) -> usize {
@@ -117,17 +142,12 @@ impl RecordPlan {
         }
     }
 
-    /// Whether the writer reads the raw values `RAW_CMD..`, `RAW_ACT..` and `RAW_SETPOINT..`
-    /// (motor commands, speeds, setpoint) of a block; the state and the status it always
-    /// reads. An engine may leave the others unwritten: in a lean recording, fewer writes per
-    /// row is most of what recording costs the simulation.
-    pub fn reads_extras(&self) -> [bool; 3] {
-        [
-            FieldGroup::MotorCommands,
-            FieldGroup::MotorSpeeds,
-            FieldGroup::Setpoint,
-        ]
-        .map(|g| self.fields.contains(&g))
+    /// Whether the writer reads each group of raw values of [`RAW_GROUPS`] (motor commands,
+    /// speeds, setpoint, wind, impulse, rotor factors) of a block; the state and the status it
+    /// always reads. An engine may leave the others unwritten: in a lean recording, fewer
+    /// writes per row is most of what recording costs the simulation.
+    pub fn reads_extras(&self) -> [bool; 6] {
+        RAW_GROUPS.map(|(g, _, _)| self.fields.contains(&g))
     }
 }
 
@@ -165,13 +185,13 @@ impl Plan {
     }
 }
 
-/// Which of [`RecordPlan::reads_extras`] raw value `RAW_CMD + c` (`c` < 11) belongs to.
+/// Which of [`RecordPlan::reads_extras`] raw value `RAW_CMD + c` (`c` < [`RAW_EXTRA`], not
+/// [`RAW_STATUS`]) belongs to.
 pub(crate) fn extra_group(c: usize) -> usize {
-    match c {
-        RAW_CMD..RAW_ACT => 0,
-        RAW_ACT..RAW_SETPOINT => 1,
-        _ => 2,
-    }
+    RAW_GROUPS
+        .iter()
+        .position(|&(_, at, count)| (at..at + count).contains(&c))
+        .expect("a raw value of a group")
 }
 
 /// Samples per block for `drones` recorded drones of `model`.
@@ -314,6 +334,37 @@ pub fn columns(plan: &Plan) -> Vec<Column> {
             ),
             FieldGroup::MotorSpeeds => push(&["motor_1", "motor_2", "motor_3", "motor_4"], motor),
             FieldGroup::Setpoint => push(&["setpoint_n", "setpoint_e", "setpoint_d"], "m"),
+            FieldGroup::Wind => push(&["wind_n", "wind_e", "wind_d"], "m/s"),
+            FieldGroup::Impulse => {
+                push(
+                    &["impulse_force_x", "impulse_force_y", "impulse_force_z"],
+                    "N",
+                );
+                push(
+                    &["impulse_torque_x", "impulse_torque_y", "impulse_torque_z"],
+                    "N m",
+                );
+            }
+            FieldGroup::RotorFactors => {
+                push(
+                    &[
+                        "thrust_factor_1",
+                        "thrust_factor_2",
+                        "thrust_factor_3",
+                        "thrust_factor_4",
+                    ],
+                    "1",
+                );
+                push(
+                    &[
+                        "torque_factor_1",
+                        "torque_factor_2",
+                        "torque_factor_3",
+                        "torque_factor_4",
+                    ],
+                    "1",
+                );
+            }
         }
     }
     out
@@ -378,6 +429,15 @@ fn fill_row(model: ModelKind, fields: &[FieldGroup], raw: &[f32], out: &mut [f32
             FieldGroup::Setpoint => raw[nd + RAW_SETPOINT..nd + RAW_SETPOINT + 3]
                 .iter()
                 .for_each(|&v| put(v as f64)),
+            FieldGroup::Wind => raw[nd + RAW_WIND..nd + RAW_WIND + 3]
+                .iter()
+                .for_each(|&v| put(v as f64)),
+            FieldGroup::Impulse => raw[nd + RAW_FORCE..nd + RAW_FORCE + 6]
+                .iter()
+                .for_each(|&v| put(v as f64)),
+            FieldGroup::RotorFactors => raw[nd + RAW_KT..nd + RAW_KT + 8]
+                .iter()
+                .for_each(|&v| put(v as f64)),
             g => {
                 let v = view.as_ref().expect("derived fields need the view");
                 match g {
@@ -402,6 +462,100 @@ fn fill_row(model: ModelKind, fields: &[FieldGroup], raw: &[f32], out: &mut [f32
             }
         }
     }
+}
+
+/// How a per-drone column ([`draw_columns`]) is stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DrawKind {
+    /// A real value (Parquet Float64, NPZ f8).
+    Real,
+    /// A rotor number 1..=4 (Parquet UInt8), absent without the fault.
+    Rotor,
+    /// A physics step (Parquet UInt32), absent without the fault.
+    Step,
+}
+
+/// One per-drone column of a trajectories file: name, unit and storage.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DrawColumn {
+    /// Column name (the names of `outcomes.parquet` where it has the value).
+    pub name: String,
+    /// Unit, `1` for dimensionless.
+    pub unit: &'static str,
+    /// Storage.
+    pub kind: DrawKind,
+}
+
+/// Units of model A's parameters, in [`crate::model::a::PARAM_NAMES`] order.
+const PARAM_UNITS: [&str; 14] = [
+    "kg",
+    "m/s^2",
+    "kg m^2",
+    "kg m^2",
+    "kg m^2",
+    "m",
+    "N s^2/rad^2",
+    "N m s^2/rad^2",
+    "N s/m",
+    "N s/m",
+    "N s/m",
+    "N m s/rad",
+    "N m s/rad",
+    "N m s/rad",
+];
+
+/// The faults of a drone as the per-drone columns name them.
+const FAULT_NAMES: [&str; 3] = ["rotor_failure", "loss_of_effectiveness", "stuck_motor"];
+
+/// The per-drone columns of a trajectories file, after its `drone` index: everything drawn for
+/// the drone before the run ([`super::DroneSetup`]) that its dynamics depend on. Vehicle
+/// parameters in model A's set (model B takes them through `ParamsA::to_b`), manufacturing
+/// spread of each rotor's thrust and torque coefficients, each fault's rotor and first step,
+/// the remaining fraction of a loss of effectiveness, the initial state in model A's layout
+/// (Euler angles).
+pub fn draw_columns() -> Vec<DrawColumn> {
+    let real = |name: String, unit| DrawColumn {
+        name,
+        unit,
+        kind: DrawKind::Real,
+    };
+    let mut out: Vec<DrawColumn> = crate::model::a::PARAM_NAMES
+        .iter()
+        .zip(PARAM_UNITS)
+        .map(|(n, u)| real(format!("param_{n}"), u))
+        .collect();
+    for c in ["T", "Q"] {
+        out.extend((1..=4).map(|r| real(format!("rotor_c_{c}_factor_{r}"), "1")));
+    }
+    for f in FAULT_NAMES {
+        for (what, kind) in [("rotor", DrawKind::Rotor), ("step", DrawKind::Step)] {
+            out.push(DrawColumn {
+                name: format!("{f}_{what}"),
+                unit: "1",
+                kind,
+            });
+        }
+    }
+    out.push(real("loss_of_effectiveness_fraction".into(), "1"));
+    let units = state_units(ModelKind::A);
+    for (n, u) in crate::model::a::STATE_NAMES.iter().zip(units) {
+        out.push(real(format!("initial_{n}"), u));
+    }
+    out
+}
+
+/// The values of [`draw_columns`] for drone `d`; `None` for a fault the drone does not get
+/// (its rotor, step and, for a loss of effectiveness, fraction).
+pub fn draw_values(d: &super::DroneSetup) -> Vec<Option<f64>> {
+    let mut out: Vec<Option<f64>> = d.params.to_array().iter().map(|&v| Some(v)).collect();
+    out.extend(d.kt.iter().chain(&d.kq).map(|&v| Some(v)));
+    for f in [&d.failure, &d.loss, &d.stuck] {
+        out.push(f.occurs().then_some(f.rotor as f64 + 1.0));
+        out.push(f.occurs().then_some(f.step as f64));
+    }
+    out.push(d.loss.occurs().then_some(d.loss.fraction));
+    out.extend(d.initial.iter().map(|&v| Some(v)));
+    out
 }
 
 /// What the dataset files carry about the run.
@@ -432,8 +586,10 @@ pub fn metadata(
         "record_fraction": r.fraction,
         "samples": r.samples,
         "row_order": "sample (step), then drone index",
-        "sample_semantics": "state at the start of the step; motor commands and speeds held over it; the controller's setpoint; status 0 while flying, else the event code (1 diverged, 2 ground, 3 tilt, 4 position_error) with the state frozen at the event",
+        "sample_semantics": "state at the start of the step; motor commands and speeds held over it; the controller's setpoint; the wind plus gust, impulse force and torque and rotor factors in effect over it; status 0 while flying, else the event code (1 diverged, 2 ground, 3 tilt, 4 position_error) with the state frozen at the event",
         "columns": columns(plan).iter().map(|c| serde_json::json!({"name": c.name, "unit": c.unit})).collect::<Vec<_>>(),
+        "draw_columns": draw_columns().iter().map(|c| serde_json::json!({"name": c.name, "unit": c.unit})).collect::<Vec<_>>(),
+        "draw_semantics": "per-drone draws: Parquet columns non-null on each drone's row of step 0 only (null elsewhere, and for a fault the drone does not get); NPZ draws.npy [drones, draw_fields] (NaN for a fault the drone does not get), rows in drone.npy order. Fault rotors 1..4, steps the first physics step the fault acts on",
     })
 }
 
@@ -468,6 +624,9 @@ enum Kind {
         props: Arc<WriterProperties>,
         // The drone column of one sample (UInt32 as INT32 bits), written once per sample.
         drone: Vec<i32>,
+        // The per-drone columns ([`draw_columns`]), one value per recorded drone, written on
+        // the rows of step 0 (the first block's first sample).
+        draws: Vec<Vec<Option<f64>>>,
         // The encoded column chunks' buffers, one per column, kept from one row group to the
         // next: fresh buffers of this size would be faulted in page by page every block. Empty
         // until the first block.
@@ -632,8 +791,8 @@ impl<'a> parquet::file::reader::ChunkReader for Chunk<'a> {
     }
 }
 
-/// Most values of a row: 42 for model Q with every field group and the status (field groups
-/// are deduplicated by the plan).
+/// Most values of a row: 59 for model Q with every field group and the status (field groups
+/// are deduplicated by the plan); also bounds a raw row (42 values for model Q).
 const MAX_ROW: usize = 64;
 
 /// Rows of an NPY piece transposed at a time: 16 rows of at most [`MAX_ROW`] values (4 KiB)
@@ -749,6 +908,9 @@ fn sources(model: ModelKind, fields: &[FieldGroup]) -> (Vec<Src>, Vec<FieldGroup
             FieldGroup::MotorCommands => raw(nd + RAW_CMD, 4),
             FieldGroup::MotorSpeeds => raw(nd + RAW_ACT, 4),
             FieldGroup::Setpoint => raw(nd + RAW_SETPOINT, 3),
+            FieldGroup::Wind => raw(nd + RAW_WIND, 3),
+            FieldGroup::Impulse => raw(nd + RAW_FORCE, 6),
+            FieldGroup::RotorFactors => raw(nd + RAW_KT, 8),
             FieldGroup::Position if b => vec![Src::Raw(0), Src::Neg(1), Src::Neg(2)],
             FieldGroup::Velocity if b => vec![Src::Raw(6), Src::Neg(7), Src::Neg(8)],
             FieldGroup::Position => raw(0, 3),
@@ -773,11 +935,13 @@ fn sources(model: ModelKind, fields: &[FieldGroup]) -> (Vec<Src>, Vec<FieldGroup
 }
 
 impl DatasetWriter {
-    /// Creates the writer of `plan`'s recording of `drones` (global indices) in `dir`.
+    /// Creates the writer of `plan`'s recording of `drones` (global indices) in `dir`; the
+    /// drones' draws ([`draw_columns`]) are drawn again here from the plan, for the file's
+    /// per-drone table.
     ///
     /// # Panics
     /// If a row has 64 columns or more, which a plan from [`RecordPlan::new`] (field groups
-    /// deduplicated, 42 at most) never has.
+    /// deduplicated, 59 at most) never has.
     pub fn create(
         dir: &Path,
         plan: &Plan,
@@ -812,6 +976,12 @@ impl DatasetWriter {
         let file =
             BufWriter::with_capacity(64 << 10, File::create(tmp).map_err(|e| Error::io(tmp, e))?);
         let meta_text = serde_json::to_string(meta).expect("json");
+        // The per-drone table, one row per recorded drone, in index order.
+        let draw_cols = draw_columns();
+        let draw_rows: Vec<Vec<Option<f64>>> = drones
+            .par_iter()
+            .map(|&i| plan.setup(i).map(|d| draw_values(&d)))
+            .collect::<Result<_>>()?;
         let kind = match r.format {
             RecordFormat::Parquet => {
                 let mut fields = vec![
@@ -822,6 +992,15 @@ impl DatasetWriter {
                 ];
                 for c in &cols {
                     fields.push(Field::new(&c.name, DataType::Float32, false));
+                }
+                // Nullable: only the rows of step 0 carry them.
+                for c in &draw_cols {
+                    let t = match c.kind {
+                        DrawKind::Real => DataType::Float64,
+                        DrawKind::Rotor => DataType::UInt8,
+                        DrawKind::Step => DataType::UInt32,
+                    };
+                    fields.push(Field::new(&c.name, t, true));
                 }
                 let schema = Arc::new(Schema::new(fields));
                 // Floats as byte-stream-split pages: zstd then finds the exponents' redundancy;
@@ -876,10 +1055,14 @@ impl DatasetWriter {
                         .map_err(|e| parquet_io(tmp, e))?;
                 // Plans hold at most 2^32 - 1 drones.
                 let drone = drones.iter().map(|&d| d as u32 as i32).collect();
+                let draws = (0..draw_cols.len())
+                    .map(|c| draw_rows.iter().map(|row| row[c]).collect())
+                    .collect();
                 Kind::Parquet {
                     writer: Box::new(writer),
                     props,
                     drone,
+                    draws,
                     chunks: Vec::new(),
                 }
             }
@@ -915,6 +1098,16 @@ impl DatasetWriter {
                 units.push("1");
                 entry("units.npy", &npy_strings(&units, false))?;
                 entry("metadata.npy", &npy_strings(&[&meta_text], true))?;
+                // The per-drone table: NaN for a fault the drone does not get.
+                let mut b = npy_header("<f8", &[drones.len(), draw_cols.len()]);
+                for v in draw_rows.iter().flatten() {
+                    b.extend_from_slice(&v.unwrap_or(f64::NAN).to_le_bytes());
+                }
+                entry("draws.npy", &b)?;
+                let names: Vec<&str> = draw_cols.iter().map(|c| c.name.as_str()).collect();
+                entry("draw_fields.npy", &npy_strings(&names, false))?;
+                let units: Vec<&str> = draw_cols.iter().map(|c| c.unit).collect();
+                entry("draw_units.npy", &npy_strings(&units, false))?;
                 z.start_file("data.npy", opts)
                     .map_err(|e| zip_err(tmp, e))?;
                 z.write_all(&npy_header("<f4", &[s, drones.len(), cols.len() + 1]))
@@ -1016,7 +1209,7 @@ impl DatasetWriter {
             }
         }
         if !der_at.is_empty() {
-            let mut rawrow = [0f32; 32];
+            let mut rawrow = [0f32; MAX_ROW];
             let mut row = [0f32; MAX_ROW];
             let nder = der_at.len();
             for &(k, j, t, m) in &runs {
@@ -1103,6 +1296,7 @@ impl DatasetWriter {
             writer,
             props,
             drone,
+            draws,
             chunks,
         } = &mut self.kind
         else {
@@ -1123,7 +1317,12 @@ impl DatasetWriter {
         let tmp = self.tmp.path();
         // None yet at the first block (or lost by an earlier error): those start empty.
         let mut bufs = std::mem::take(chunks);
-        bufs.resize_with(4 + self.ncols, Vec::new);
+        let first_draw = 4 + self.ncols;
+        bufs.resize_with(first_draw + draws.len(), Vec::new);
+        let draws = &*draws;
+        // Only the block of sample 0 (step 0) carries the per-drone values, on its first `n`
+        // rows; every other row holds nulls, one definition level each.
+        let nulls = vec![0i16; n];
         let encoded = bufs
             .into_par_iter()
             .enumerate()
@@ -1138,6 +1337,42 @@ impl DatasetWriter {
                         let pages = Box::new(SerializedPageWriter::new(&mut sink));
                         let mut w = get_column_writer(descr.column(c), props.clone(), pages);
                         match (c, &mut w) {
+                            (c, w) if c >= first_draw => {
+                                let v = &draws[c - first_draw];
+                                let k0 = match first {
+                                    0 => {
+                                        let def: Vec<i16> =
+                                            v.iter().map(|x| i16::from(x.is_some())).collect();
+                                        let present = v.iter().flatten();
+                                        match w {
+                                            ColumnWriter::DoubleColumnWriter(w) => {
+                                                let x: Vec<f64> = present.copied().collect();
+                                                w.write_batch(&x, Some(&def), None)?;
+                                            }
+                                            ColumnWriter::Int32ColumnWriter(w) => {
+                                                // Rotor (UInt8) or step (UInt32) as INT32 bits.
+                                                let x: Vec<i32> =
+                                                    present.map(|&x| x as u32 as i32).collect();
+                                                w.write_batch(&x, Some(&def), None)?;
+                                            }
+                                            _ => unreachable!("the schema built in create"),
+                                        }
+                                        1
+                                    }
+                                    _ => 0,
+                                };
+                                for _ in k0..s {
+                                    match w {
+                                        ColumnWriter::DoubleColumnWriter(w) => {
+                                            w.write_batch(&[], Some(&nulls), None)?;
+                                        }
+                                        ColumnWriter::Int32ColumnWriter(w) => {
+                                            w.write_batch(&[], Some(&nulls), None)?;
+                                        }
+                                        _ => unreachable!("the schema built in create"),
+                                    }
+                                }
+                            }
                             (0, ColumnWriter::Int32ColumnWriter(w)) => {
                                 // UInt32 as its INT32 bit pattern, as Parquet stores it.
                                 for k in 0..s {

@@ -29,8 +29,9 @@ pub(crate) struct CtrlView {
 /// A model as the engine needs it: derivative with an environment, the controller's view,
 /// altitude, tilt and mixer.
 trait McModel<const N: usize>: Reference<N> {
-    /// The integrator's parameters of drone `d` in environment `env`.
-    fn make(d: &DroneSetup, env: Env) -> Self::Params;
+    /// The integrator's parameters of a drone with vehicle `p` (model A's set) in environment
+    /// `env`.
+    fn make(p: &ParamsA, env: Env) -> Self::Params;
     /// The controller's view of `x`.
     fn view(x: &SVector<f64, N>) -> CtrlView;
     /// NED position [m] (the view's `p`, without the rest).
@@ -65,8 +66,8 @@ impl Reference<12> for McA {
     const CONFIG: [bool; 12] = crate::model::a::ModelA::CONFIG;
 }
 impl McModel<12> for McA {
-    fn make(d: &DroneSetup, env: Env) -> Self::Params {
-        (d.params, env)
+    fn make(p: &ParamsA, env: Env) -> Self::Params {
+        (*p, env)
     }
     fn view(x: &SVector<f64, 12>) -> CtrlView {
         view_ned(
@@ -103,8 +104,8 @@ impl Reference<13> for McQ {
     const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Reference<13>>::CONFIG;
 }
 impl McModel<13> for McQ {
-    fn make(d: &DroneSetup, env: Env) -> Self::Params {
-        (d.params, env)
+    fn make(p: &ParamsA, env: Env) -> Self::Params {
+        (*p, env)
     }
     fn view(x: &SVector<f64, 13>) -> CtrlView {
         let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
@@ -147,8 +148,8 @@ impl Reference<12> for McB {
     const CONFIG: [bool; 12] = <crate::model::b::ModelB as Reference<12>>::CONFIG;
 }
 impl McModel<12> for McB {
-    fn make(d: &DroneSetup, env: Env) -> Self::Params {
-        (d.params.to_b(), env)
+    fn make(p: &ParamsA, env: Env) -> Self::Params {
+        (p.to_b(), env)
     }
     /// Z up / FLU to NED / FRD: `S = diag(1, -1, -1)` on positions, velocities and rates,
     /// `R_NED = S R_B S = Rz(-psi) Ry(-theta) Rx(phi)`.
@@ -229,6 +230,84 @@ pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
     }
 }
 
+fn step_as<const N: usize, M: McModel<N>>(
+    integrator: crate::integrator::Integrator,
+    p: &ParamsA,
+    env: &Env,
+    x: &[f64],
+    u: &[f64; 4],
+    dt: f64,
+) -> Vec<f64> {
+    let x = SVector::<f64, N>::from_column_slice(x);
+    let nx = integrator::reference::step::<N, M>(
+        integrator,
+        &x,
+        &Vector4::from(*u),
+        &M::make(p, *env),
+        dt,
+    );
+    nx.as_slice().to_vec()
+}
+
+/// One physics step of `dt` [s] of the engine's f64 dynamics: state `x` of `model` (its own
+/// layout) advanced by `integrator` with the motor speeds [rad/s] (model B: rotor thrusts [N])
+/// `u` held over the step, vehicle `p` (model A's set; model B converts it) and environment
+/// `env` (rotor factors, wind plus gust, impulse force and torque). What a drone's step is in
+/// [`run`], for re-integrating a recorded row from its own columns ([`super::record`]).
+///
+/// # Panics
+/// If `x` does not have the model's state dimension.
+pub fn step(
+    model: ModelKind,
+    integrator: crate::integrator::Integrator,
+    p: &ParamsA,
+    env: &Env,
+    x: &[f64],
+    u: &[f64; 4],
+    dt: f64,
+) -> Vec<f64> {
+    assert_eq!(
+        x.len(),
+        model.state_dim(),
+        "state of model {}",
+        model.name()
+    );
+    match model {
+        ModelKind::Q => step_as::<13, McQ>(integrator, p, env, x, u, dt),
+        ModelKind::B => step_as::<12, McB>(integrator, p, env, x, u, dt),
+        ModelKind::A => step_as::<12, McA>(integrator, p, env, x, u, dt),
+    }
+}
+
+/// The derivative of [`step`]'s dynamics at `x` (units of the state per second).
+///
+/// # Panics
+/// If `x` does not have the model's state dimension.
+pub fn derivative(model: ModelKind, p: &ParamsA, env: &Env, x: &[f64], u: &[f64; 4]) -> Vec<f64> {
+    fn of<const N: usize, M: McModel<N>>(
+        p: &ParamsA,
+        env: &Env,
+        x: &[f64],
+        u: &[f64; 4],
+    ) -> Vec<f64> {
+        let x = SVector::<f64, N>::from_column_slice(x);
+        M::derivative(&x, &Vector4::from(*u), &M::make(p, *env))
+            .as_slice()
+            .to_vec()
+    }
+    assert_eq!(
+        x.len(),
+        model.state_dim(),
+        "state of model {}",
+        model.name()
+    );
+    match model {
+        ModelKind::Q => of::<13, McQ>(p, env, x, u),
+        ModelKind::B => of::<12, McB>(p, env, x, u),
+        ModelKind::A => of::<12, McA>(p, env, x, u),
+    }
+}
+
 /// Writes drone `j`'s raw values of sample `k` ([`super::record`]) into `out`: twin of
 /// `LaneGroup::record_row` and `record_row` in mc.wgsl.
 #[allow(
@@ -243,9 +322,12 @@ fn record_row<const N: usize>(
     w_cmd: &Vector4<f64>,
     w_act: &Vector4<f64>,
     p_ref: &Vector3<f64>,
+    env: &Env,
     status: McStatus,
 ) {
-    use super::record::{RAW_ACT, RAW_CMD, RAW_SETPOINT, RAW_STATUS};
+    use super::record::{
+        RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
+    };
     // SAFETY: recorded drone `j` is simulated by this call alone.
     unsafe {
         for (c, v) in x.iter().enumerate() {
@@ -259,6 +341,15 @@ fn record_row<const N: usize>(
             out.put(k, N + RAW_SETPOINT + c, j, p_ref[c] as f32);
         }
         out.put(k, N + RAW_STATUS, j, status as u32 as f32);
+        for c in 0..3 {
+            out.put(k, N + RAW_WIND + c, j, env.wind[c] as f32);
+            out.put(k, N + RAW_FORCE + c, j, env.force[c] as f32);
+            out.put(k, N + RAW_TORQUE + c, j, env.torque[c] as f32);
+        }
+        for r in 0..4 {
+            out.put(k, N + RAW_KT + r, j, env.kt[r] as f32);
+            out.put(k, N + RAW_KQ + r, j, env.kq[r] as f32);
+        }
     }
 }
 
@@ -284,6 +375,8 @@ fn drone<const N: usize, M: McModel<N>>(
     let wind = Vector3::from(plan.wind);
     let (mut status, mut event_step) = (McStatus::Success, plan.steps);
     let (mut sum_sq, mut max_e2, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
+    // The environment of the last step simulated, recorded again after an event.
+    let mut env = Env::still();
     for s in 0..plan.steps {
         if s % plan.per == 0 {
             let tick = s / plan.per;
@@ -346,12 +439,7 @@ fn drone<const N: usize, M: McModel<N>>(
                 w_act[r] += plan.motor_alpha * (w_cmd[r] - w_act[r]);
             }
         }
-        if let Some((out, j)) = rec
-            && s.is_multiple_of(every)
-        {
-            record_row(out, s / every, j, &x, &w_cmd, &w_act, &p_ref, status);
-        }
-        let env = Env {
+        env = Env {
             kt: Vector4::from(kt),
             kq: Vector4::from(kq),
             wind: wind + gust,
@@ -366,11 +454,16 @@ fn drone<const N: usize, M: McModel<N>>(
                 Vector3::zeros()
             },
         };
+        if let Some((out, j)) = rec
+            && s.is_multiple_of(every)
+        {
+            record_row(out, s / every, j, &x, &w_cmd, &w_act, &p_ref, &env, status);
+        }
         let nx = integrator::reference::step::<N, M>(
             plan.integrator,
             &x,
             &w_act,
-            &M::make(d, env),
+            &M::make(&d.params, env),
             plan.dt,
         );
         if !nx.iter().all(|v| v.is_finite()) {
@@ -400,9 +493,10 @@ fn drone<const N: usize, M: McModel<N>>(
         }
     }
     if let Some((out, j)) = rec {
-        // After an event the drone keeps its state, commands and setpoint.
+        // After an event the drone keeps its state, commands, setpoint and the environment of
+        // its last step.
         for k in event_step.div_ceil(every)..samples {
-            record_row(out, k, j, &x, &w_cmd, &w_act, &p_ref, status);
+            record_row(out, k, j, &x, &w_cmd, &w_act, &p_ref, &env, status);
         }
     }
     DroneOutcome {

@@ -17,4 +17,5 @@ mod layout;
 mod montecarlo;
 mod plot;
 mod record;
+mod reproduce;
 mod scenario;

@@ -524,15 +524,15 @@ fn npz_has_the_documented_header_shape_and_values() {
 
 /// The NPZ file of a study of `model` recording `fields`: header, shape, indices, values equal
 /// to [`record::row_values`] of the engine's raw rows and to the Parquet file of the same
-/// study. 400 samples of ~24 drones (24 or 25 raw values a row) in blocks of 600 kB (~6400
+/// study. 400 samples of ~24 drones (41 or 42 raw values a row) in blocks of 1 MiB (~6300
 /// rows): two blocks, the first written as two pieces of rows (4096 each at most), piece and
 /// block ends inside a sample. The Parquet file is written at `zstd_level`.
 fn check_npz_against_parquet(model: ModelKind, fields: Vec<FieldGroup>, zstd_level: Option<i32>) {
     let mut s = study(model, 3, 0.4, RecordFormat::Npy);
     s.record.as_mut().expect("record").fields = fields.clone();
-    let p = plan_blocks(&s, 60, 600 << 10);
+    let p = plan_blocks(&s, 60, 1 << 20);
     assert_eq!(p.record.as_ref().expect("plan").samples, 400, "samples");
-    let rows_per_block = (600 << 10) / (record::raw_width(model) * 4);
+    let rows_per_block = (1 << 20) / (record::raw_width(model) * 4);
     assert!(
         (4096..400 * p.recorded_in(0..60).len()).contains(&rows_per_block),
         "more than one piece per block, more than one block"
@@ -542,7 +542,7 @@ fn check_npz_against_parquet(model: ModelKind, fields: Vec<FieldGroup>, zstd_lev
     let mut sp = s.clone();
     sp.record.as_mut().expect("record").format = RecordFormat::Parquet;
     sp.record.as_mut().expect("record").zstd_level = zstd_level;
-    let pp = plan_blocks(&sp, 60, 600 << 10);
+    let pp = plan_blocks(&sp, 60, 1 << 20);
     let dir2 = TempDir::new("record-npz-parquet");
     mc::run_to_dir(
         &pp,
@@ -812,7 +812,7 @@ fn a_lean_recording_writes_every_value_its_fields_read() {
     let pl = plan_blocks(&lean, 80, 16 << 10);
     assert_eq!(
         pl.record.as_ref().expect("plan").reads_extras(),
-        [false, false, true],
+        [false, false, true, false, false, false],
         "lean reads only the setpoint of the extras"
     );
     let (of, rf) = record_run(&pf, EngineKind::Cpu, None);
