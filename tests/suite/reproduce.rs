@@ -564,3 +564,46 @@ fn a_dataset_reproduces_its_own_dynamics_on_gpu() {
     );
     check(EngineKind::Gpu, Some(&ctx), ModelKind::A, RecordFormat::Npy);
 }
+
+#[test]
+fn a_shard_file_holds_its_own_drones_draws() {
+    // A shard of drones 10..24 writes the draws of its own drones, under their global
+    // indices, equal to the whole study's for the same drones; in both formats.
+    for format in [RecordFormat::Parquet, RecordFormat::Npy] {
+        let p = Plan::new(&study(ModelKind::Q, format), Some(24), None).expect("plan");
+        let read = |range: core::ops::Range<u64>| {
+            let dir = TempDir::new("reproduce-shard");
+            let report =
+                mc::run_to_dir(&p, range, EngineKind::Cpu, None, dir.path(), false, &|_| {})
+                    .expect("run");
+            let (path, _) = report.dataset.expect("a dataset");
+            match format {
+                RecordFormat::Parquet => read_parquet(&path),
+                RecordFormat::Npy => read_npz(&path),
+            }
+        };
+        let (whole, shard) = (read(0..24), read(10..24));
+        assert_eq!(
+            shard.drone[..shard.drones],
+            (10..24).collect::<Vec<u64>>(),
+            "global indices"
+        );
+        assert_eq!(
+            whole.draws.len(),
+            shard.draws.len(),
+            "same per-drone columns"
+        );
+        for (name, v) in &shard.draws {
+            for (j, x) in v.iter().enumerate() {
+                let w = whole.draws[name][10 + j];
+                assert!(
+                    x.to_bits() == w.to_bits(),
+                    "{}: drone {} {name}: shard {x}, whole study {w}",
+                    format.name(),
+                    10 + j
+                );
+            }
+        }
+        check_draws(&shard);
+    }
+}
