@@ -17,6 +17,7 @@ mod layout;
 mod montecarlo;
 mod plot;
 mod record;
+mod reproduce;
 mod scenario;
 mod slurm;
 mod study_dir;
