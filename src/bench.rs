@@ -196,17 +196,29 @@ pub fn measure(
 /// Prints records as a table.
 pub fn print_records(records: &[BenchRecord]) {
     if let Some(r) = records.first() {
-        println!(
+        crate::console::outln!(
             "model {}, {}, dt {} s, {}, host CPU {}",
-            r.model, r.integrator, r.dt, r.precision, r.cpu_model
+            r.model,
+            r.integrator,
+            r.dt,
+            r.precision,
+            r.cpu_model
         );
     }
-    println!(
+    crate::console::outln!(
         "{:<4} {:>10} {:>6} {:>5} {:>13} {:>23} {:>10} {:>9} {:>9}  device",
-        "be", "N", "K", "runs", "median /s", "min - max /s", "step [s]", "up [s]", "down [s]"
+        "be",
+        "N",
+        "K",
+        "runs",
+        "median /s",
+        "min - max /s",
+        "step [s]",
+        "up [s]",
+        "down [s]"
     );
     for r in records {
-        println!(
+        crate::console::outln!(
             "{:<4} {:>10} {:>6} {:>5} {:>13.3e} {:>11.3e} - {:>9.3e} {:>10.4} {:>9.4} {:>9.4}  {} ({} threads)",
             r.backend,
             r.n,

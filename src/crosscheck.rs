@@ -459,13 +459,17 @@ pub fn print_comparisons(model: ModelKind, cmp: &[Comparison]) -> bool {
     let fields = model.state_names();
     let mut ok = true;
     for c in cmp {
-        println!("{} ({}):", c.label, c.metric);
-        println!(
+        crate::console::outln!("{} ({}):", c.label, c.metric);
+        crate::console::outln!(
             "  {:<14} {:>10} {:>10} {:>10} {:>10}  worst drone / field: a vs b",
-            "block", "max", "p99", "bound", "violations"
+            "block",
+            "max",
+            "p99",
+            "bound",
+            "violations"
         );
         for (b, s) in c.blocks.iter().enumerate() {
-            println!(
+            crate::console::outln!(
                 "  {:<14} {:>10.3e} {:>10.3e} {:>10.3e} {:>10}  drone {} {}: {:.9e} vs {:.9e}",
                 names[b],
                 s.max,
@@ -478,11 +482,12 @@ pub fn print_comparisons(model: ModelKind, cmp: &[Comparison]) -> bool {
                 s.values.1
             );
         }
-        println!(
+        crate::console::outln!(
             "  status mismatches: {}; guard-boundary drones left out: {}",
-            c.status_mismatches, c.boundary_excluded
+            c.status_mismatches,
+            c.boundary_excluded
         );
-        println!("  => {}", if c.pass() { "pass" } else { "FAIL" });
+        crate::console::outln!("  => {}", if c.pass() { "pass" } else { "FAIL" });
         ok &= c.pass();
     }
     ok

@@ -23,6 +23,7 @@
 pub mod backend;
 pub mod batch;
 pub mod bench;
+pub mod console;
 pub mod control;
 pub mod crosscheck;
 pub mod error;

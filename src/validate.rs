@@ -243,15 +243,21 @@ fn file_name(p: &Path) -> String {
 
 /// Prints group reports as a table; returns true when everything passed.
 pub fn print_reports(reports: &[GroupReport]) -> bool {
-    println!(
+    crate::console::outln!(
         "{:<28} {:<9} {:<34} {:>5} {:>10} {:>10} {:<6} worst case",
-        "file", "backend", "group", "cases", "worst", "bound", "result"
+        "file",
+        "backend",
+        "group",
+        "cases",
+        "worst",
+        "bound",
+        "result"
     );
     let mut ok = true;
     for r in reports {
         let pass = r.failures == 0;
         ok &= pass;
-        println!(
+        crate::console::outln!(
             "{:<28} {:<9} {:<34} {:>5} {:>10.3e} {:>10.3e} {:<6} {}",
             r.file,
             r.backend,

@@ -9,33 +9,17 @@ use quadbatch::{
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-/// Set once stdout is gone (a closed pipe: `quadbatch run ... | head -2`): the rest of the
-/// output is dropped and the command goes on to finish its files, as if the reader had read it.
-static STDOUT_GONE: AtomicBool = AtomicBool::new(false);
-
-/// Writes to stdout; a failed write (a closed pipe) ends the output, never the command.
-fn say(args: std::fmt::Arguments<'_>) {
-    if STDOUT_GONE.load(Ordering::Relaxed) {
-        return;
-    }
-    let mut o = std::io::stdout().lock();
-    if o.write_fmt(args).and_then(|()| o.flush()).is_err() {
-        STDOUT_GONE.store(true, Ordering::Relaxed);
-    }
-}
-
-/// `print!` that survives a closed stdout.
+/// `print!` that survives a closed stdout (`quadbatch::console::say`).
 macro_rules! out {
-    ($($t:tt)*) => { say(format_args!($($t)*)) };
+    ($($t:tt)*) => { quadbatch::console::say(format_args!($($t)*)) };
 }
 
-/// `println!` that survives a closed stdout.
+/// `println!` that survives a closed stdout (`quadbatch::console::say`).
 macro_rules! outln {
-    () => { say(format_args!("\n")) };
-    ($($t:tt)*) => { say(format_args!("{}\n", format_args!($($t)*))) };
+    () => { quadbatch::console::say(format_args!("\n")) };
+    ($($t:tt)*) => { quadbatch::console::say(format_args!("{}\n", format_args!($($t)*))) };
 }
 
 /// `eprintln!` that survives a closed stderr.
@@ -424,7 +408,7 @@ fn main() -> ExitCode {
     // as a shell reports an interrupted command.
     let _ = ctrlc::set_handler(|| {
         quadbatch::mc::output::remove_staging_folders();
-        errln!("quadbatch: interrupted; the output folder keeps its earlier results");
+        errln!("quadbatch: interrupted; no partial file is left in the output folder");
         std::process::exit(130);
     });
     match run(cli) {

@@ -698,23 +698,52 @@ pub fn host_bytes_per_drone(plan: &Plan, engine: EngineKind) -> u64 {
     2 * outcome + state + order + engine_state
 }
 
-/// Memory available to this process [B] (`MemAvailable` of `/proc/meminfo`, bounded by a cgroup
-/// limit where one is set), or `None` where it cannot be read.
+/// Memory available to this process [B]: `MemAvailable` of `/proc/meminfo`, bounded by what
+/// its cgroup and every cgroup above it still allow (limit less usage: a Slurm job's limit sits
+/// on an ancestor of the task's cgroup; a container's on its own), cgroup v2 or v1; `None`
+/// where `/proc/meminfo` cannot be read.
 pub fn available_memory() -> Option<u64> {
     let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let avail = meminfo
+    let mut avail = meminfo
         .lines()
         .find_map(|l| l.strip_prefix("MemAvailable:"))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())?
         .saturating_mul(1024);
-    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
-        .ok()
-        .and_then(|v| v.trim().parse::<u64>().ok());
-    Some(cgroup.map_or(avail, |c| c.min(avail)))
+    let num = |p: std::path::PathBuf| -> Option<u64> {
+        std::fs::read_to_string(p).ok()?.trim().parse().ok()
+    };
+    let cgroups = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
+    for line in cgroups.lines() {
+        let mut f = line.splitn(3, ':');
+        let (_, controllers, path) = (f.next(), f.next().unwrap_or(""), f.next().unwrap_or(""));
+        let (root, limit, usage) = if controllers.is_empty() {
+            ("/sys/fs/cgroup", "memory.max", "memory.current")
+        } else if controllers.split(',').any(|c| c == "memory") {
+            (
+                "/sys/fs/cgroup/memory",
+                "memory.limit_in_bytes",
+                "memory.usage_in_bytes",
+            )
+        } else {
+            continue;
+        };
+        let mut dir = std::path::PathBuf::from(root).join(path.trim_start_matches('/'));
+        loop {
+            if let Some(l) = num(dir.join(limit)) {
+                let used = num(dir.join(usage)).unwrap_or(0);
+                avail = avail.min(l.saturating_sub(used));
+            }
+            if dir.as_os_str().len() <= root.len() || !dir.pop() {
+                break;
+            }
+        }
+    }
+    Some(avail)
 }
 
 /// Refuses a run of drones `range` whose host memory ([`host_bytes_per_drone`]) exceeds what
-/// the machine has available, before anything runs, with the figures and how to split it.
+/// the machine has available, before anything runs, with the figures and the shard count the
+/// whole study would need.
 pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKind) -> Result<()> {
     let n = range.end - range.start;
     let per = host_bytes_per_drone(plan, engine);
@@ -723,7 +752,12 @@ pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKi
         return Ok(());
     };
     if need > avail {
-        let shards = need.div_ceil(avail.max(1)).saturating_mul(2);
+        // Half the available memory per shard, for the whole study, not just this range.
+        let shards = plan
+            .drones
+            .saturating_mul(per)
+            .div_ceil((avail / 2).max(1))
+            .max(2);
         return Err(Error::BatchTooLarge {
             requested: n,
             reason: format!(

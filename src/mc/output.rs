@@ -69,20 +69,23 @@ static LIVE_STAGING: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec:
 /// Removes the staging folders of the runs in progress in this process, for a signal handler
 /// that is about to end the process: an interrupted run leaves no `.partial` file behind and
 /// the published results of the folder untouched. Files still being written by other threads
-/// are unlinked with their folder.
+/// are unlinked with their folder. A publish in progress holds the list's lock and takes its
+/// folder off the list first: the handler waits for it and then leaves its results alone.
 pub fn remove_staging_folders() {
     let dirs = match LIVE_STAGING.lock() {
-        Ok(d) => d.clone(),
-        Err(p) => p.into_inner().clone(),
+        Ok(d) => d,
+        Err(p) => p.into_inner(),
     };
-    for d in dirs {
+    for d in dirs.iter() {
         // A writer thread may create a file while the folder is being removed: retry a little.
         for _ in 0..8 {
-            if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
+            if std::fs::remove_dir_all(d).is_ok() || !d.exists() {
                 break;
             }
         }
     }
+    // Held until the process exits: no publish starts after the folders are gone.
+    std::mem::forget(dirs);
 }
 
 /// Who holds a lock, as written into the lock file.
@@ -107,9 +110,35 @@ fn holder_of(path: &Path) -> String {
     }
 }
 
-/// Opens (creating it) and locks the lock file of `dir`: exclusively for a writer, shared for a
-/// reader; never waits.
-fn lock_dir(dir: &Path, exclusive: bool, command: &str) -> Result<File> {
+/// True for an error saying the file system has no `flock` (Lustre without `-o flock`, some
+/// FUSE and SMB mounts): such a folder cannot be locked at all.
+fn no_locks_here(e: &std::io::Error) -> bool {
+    matches!(e.raw_os_error(), Some(38 | 95 | 37)) // ENOSYS, EOPNOTSUPP, ENOLCK
+        || e.kind() == std::io::ErrorKind::Unsupported
+}
+
+/// Tries the lock on open file `f` (`path`, of folder `dir`): `Ok(true)` when held, `Ok(false)`
+/// when the file system has no locks, an error naming the holder when another process has it.
+fn try_lock(f: &File, path: &Path, dir: &Path, exclusive: bool) -> Result<bool> {
+    let locked = if exclusive {
+        f.try_lock()
+    } else {
+        f.try_lock_shared()
+    };
+    match locked {
+        Ok(()) => Ok(true),
+        Err(std::fs::TryLockError::WouldBlock) => {
+            Err(Error::study(dir, format!("in use by {}", holder_of(path))))
+        }
+        Err(std::fs::TryLockError::Error(e)) if no_locks_here(&e) => Ok(false),
+        Err(std::fs::TryLockError::Error(e)) => Err(Error::io(path, e)),
+    }
+}
+
+/// Opens (creating it) and locks the lock file of `dir` exclusively for writer `command`, never
+/// waiting, and writes the holder into it. On a file system without locks the folder goes
+/// unlocked (nothing can lock it).
+fn lock_dir(dir: &Path, command: &str) -> Result<File> {
     use std::io::Write;
     let path = dir.join(LOCK);
     let mut f = std::fs::OpenOptions::new()
@@ -119,19 +148,7 @@ fn lock_dir(dir: &Path, exclusive: bool, command: &str) -> Result<File> {
         .truncate(false)
         .open(&path)
         .map_err(|e| Error::io(&path, e))?;
-    let locked = if exclusive {
-        f.try_lock()
-    } else {
-        f.try_lock_shared()
-    };
-    match locked {
-        Ok(()) => {}
-        Err(std::fs::TryLockError::WouldBlock) => {
-            return Err(Error::study(dir, format!("in use by {}", holder_of(&path))));
-        }
-        Err(std::fs::TryLockError::Error(e)) => return Err(Error::io(&path, e)),
-    }
-    if exclusive {
+    if try_lock(&f, &path, dir, true)? {
         f.set_len(0).map_err(|e| Error::io(&path, e))?;
         f.write_all(holder_text(command).as_bytes())
             .map_err(|e| Error::io(&path, e))?;
@@ -140,18 +157,37 @@ fn lock_dir(dir: &Path, exclusive: bool, command: &str) -> Result<File> {
 }
 
 /// Takes a shared lock on study folder `dir` for as long as the returned file lives: it fails
-/// at once, naming the holder, while a run or merge writes into that folder.
-pub fn lock_for_reading(dir: &Path) -> Result<File> {
+/// at once, naming the holder, while a run or merge writes into that folder. Reading needs no
+/// write access: an existing lock file is opened read-only; where there is none and none can be
+/// made (a colleague's folder, a read-only mount), no quadbatch process can be writing there
+/// either, and the folder is read without a lock (`None`).
+pub fn lock_for_reading(dir: &Path) -> Result<Option<File>> {
     if !dir.is_dir() {
         return Err(Error::study(dir, "not a folder"));
     }
-    // A folder written before locks existed, or on a read-only file system, has no lock file
-    // and cannot get one: nothing can be writing into it through quadbatch then.
-    if !dir.join(LOCK).exists() && std::fs::metadata(dir).is_ok_and(|m| m.permissions().readonly())
-    {
-        return File::open(dir).map_err(|e| Error::io(dir, e));
-    }
-    lock_dir(dir, false, "read")
+    let path = dir.join(LOCK);
+    let opened = File::open(&path).or_else(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path),
+        _ => Err(e),
+    });
+    let f = match opened {
+        Ok(f) => f,
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::PermissionDenied | std::io::ErrorKind::ReadOnlyFilesystem
+            ) =>
+        {
+            return Ok(None);
+        }
+        Err(e) => return Err(Error::io(&path, e)),
+    };
+    Ok(try_lock(&f, &path, dir, false)?.then_some(f))
 }
 
 /// True for the files and folders quadbatch itself keeps in an output folder besides results.
@@ -188,7 +224,7 @@ impl StudyDir {
             return Err(Error::study(dir, "exists and is not a folder"));
         }
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        let lock = lock_dir(dir, true, command)?;
+        let lock = lock_dir(dir, command)?;
         let non_empty = std::fs::read_dir(dir)
             .map_err(|e| Error::io(dir, e))?
             .filter_map(|e| e.ok())
@@ -228,47 +264,82 @@ impl StudyDir {
     }
 
     /// Replaces the folder's results by the staged files, all of them complete: the old
-    /// `summary.json` goes first (from then on the folder holds no study), then every other
-    /// earlier result and the figures `quadbatch plot` listed, then the new files move in,
-    /// `summary.json` last. Files that are not quadbatch's stay.
+    /// `summary.json` goes first (from then on the folder holds no study), earlier results the
+    /// new study does not replace go next, then the new files move in (a rename replaces a file
+    /// in one step), `summary.json` last; the figures `quadbatch plot` listed go at the end,
+    /// stale by then. Files that are not quadbatch's stay. A failure once the old summary is
+    /// gone keeps the staging folder, which the error names: the new results are not lost.
+    /// Signals wait for it: it holds the staging list's lock throughout.
     pub fn publish(mut self) -> Result<()> {
+        let mut live = match LIVE_STAGING.lock() {
+            Ok(l) => l,
+            Err(p) => p.into_inner(),
+        };
+        live.retain(|d| d != &self.staging);
+        let moved = self.move_in();
+        drop(live);
+        match moved {
+            Ok(()) => {
+                self.published = true;
+                let _ = std::fs::remove_dir_all(&self.staging);
+                if self.overwrite {
+                    // Best effort: a figure that cannot be removed is stale, not lost data.
+                    let _ = remove_listed_plots(&self.dir.join(crate::plot::PLOTS));
+                }
+                Ok(())
+            }
+            Err((e, false)) => Err(e),
+            Err((e, true)) => {
+                // Kept: the complete new results that did not move in are only there now.
+                self.published = true;
+                Err(Error::study(
+                    &self.dir,
+                    format!(
+                        "publishing the results failed ({e}); the folder holds no complete study, the new results that did not move in are in {}",
+                        self.staging.display()
+                    ),
+                ))
+            }
+        }
+    }
+
+    /// The moves of [`StudyDir::publish`]; an error says whether the old summary was gone.
+    fn move_in(&self) -> std::result::Result<(), (Error, bool)> {
+        let early = |e| (e, false);
         let staged: Vec<String> = std::fs::read_dir(&self.staging)
-            .map_err(|e| Error::io(&self.staging, e))?
+            .map_err(|e| early(Error::io(&self.staging, e)))?
             .filter_map(|e| e.ok())
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .collect();
         if let Some(f) = staged.iter().find(|f| !RESULT_FILES.contains(&f.as_str())) {
-            return Err(Error::study(
+            return Err(early(Error::study(
                 &self.staging,
                 format!("unexpected file {f} among the staged results"),
-            ));
+            )));
         }
         if !staged.iter().any(|f| f == SUMMARY) {
-            return Err(Error::study(
+            return Err(early(Error::study(
                 &self.staging,
                 "no summary.json staged: the study is incomplete",
-            ));
+            )));
         }
+        let late = |e| (e, true);
+        remove_if_present(&self.dir.join(SUMMARY)).map_err(early)?;
         if self.overwrite {
-            let summary = self.dir.join(SUMMARY);
-            remove_if_present(&summary)?;
-            for entry in std::fs::read_dir(&self.dir).map_err(|e| Error::io(&self.dir, e))? {
-                let path = entry.map_err(|e| Error::io(&self.dir, e))?.path();
+            for entry in std::fs::read_dir(&self.dir).map_err(|e| late(Error::io(&self.dir, e)))? {
+                let path = entry.map_err(|e| late(Error::io(&self.dir, e)))?.path();
                 let name = path.file_name().unwrap_or_default().to_string_lossy();
-                if is_result(&name) && path.is_file() {
-                    remove_if_present(&path)?;
+                if is_result(&name) && !staged.iter().any(|f| *f == name) && path.is_file() {
+                    remove_if_present(&path).map_err(late)?;
                 }
             }
-            remove_listed_plots(&self.dir.join(crate::plot::PLOTS))?;
         }
         for name in RESULT_FILES {
             if staged.iter().any(|f| f == name) {
                 let (from, to) = (self.staging.join(name), self.dir.join(name));
-                std::fs::rename(&from, &to).map_err(|e| Error::io(&to, e))?;
+                std::fs::rename(&from, &to).map_err(|e| late(Error::io(&to, e)))?;
             }
         }
-        self.published = true;
-        self.remove_staging();
         Ok(())
     }
 
@@ -541,31 +612,35 @@ fn ranges_text(r: &[[u64; 2]]) -> String {
         .join(", ")
 }
 
-/// The canonical form of `p`, also for a path that does not exist yet (its deepest existing
-/// ancestor canonicalised, the rest appended).
+/// The canonical form of `p`, also for a path that does not exist yet: its deepest existing
+/// ancestor canonicalised, the rest appended with `.` and `..` resolved lexically.
 fn canonical(p: &Path) -> PathBuf {
+    use std::path::Component;
     let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
-    let mut rest = Vec::new();
-    let mut cur = abs.as_path();
-    loop {
-        if let Ok(c) = cur.canonicalize() {
-            return rest.iter().rev().fold(c, |acc: PathBuf, n| acc.join(n));
-        }
-        match (cur.parent(), cur.file_name()) {
-            (Some(parent), Some(name)) => {
-                rest.push(name.to_os_string());
-                cur = parent;
+    let parts: Vec<Component<'_>> = abs.components().collect();
+    for k in (1..=parts.len()).rev() {
+        let head: PathBuf = parts[..k].iter().collect();
+        if let Ok(mut c) = head.canonicalize() {
+            for part in &parts[k..] {
+                match part {
+                    Component::ParentDir => {
+                        c.pop();
+                    }
+                    Component::CurDir => {}
+                    other => c.push(other),
+                }
             }
-            _ => return abs,
+            return c;
         }
     }
+    abs
 }
 
 /// One shard folder read for a merge, held under a shared lock.
 struct Shard {
     dir: PathBuf,
     summary: Summary,
-    _lock: File,
+    _lock: Option<File>,
 }
 
 /// Reads shard folder `d`: its lock (shared), `summary.json` (the completion marker) and the
@@ -584,6 +659,15 @@ fn read_shard(d: &Path) -> Result<Shard> {
         path: path.clone(),
         reason: e.to_string(),
     })?;
+    if let Some(m) = &summary.missing_drone_ranges {
+        return Err(Error::study(
+            d,
+            format!(
+                "is a partial merge (drones {} missing): merge its shards with the others instead",
+                ranges_text(m)
+            ),
+        ));
+    }
     let src = d.join(OUTCOMES);
     let f = File::open(&src).map_err(|e| Error::io(&src, e))?;
     let meta = parquet::file::reader::FileReader::metadata(

@@ -170,12 +170,28 @@ fn merges_cover_the_whole_study_from_matching_files_into_a_folder_of_their_own()
     assert!(e.to_string().contains("overlap"), "{e}");
     // OUT equal to, or inside, an input: refused before anything is touched.
     let shard0 = read(&dirs[0].join(output::SUMMARY));
-    for out in [dirs[0].clone(), dirs[0].join("merged")] {
+    let detour = tmp.path().join("new").join("..").join("shard-0");
+    for out in [dirs[0].clone(), dirs[0].join("merged"), detour] {
         let e = output::merge(&out, &dirs, true, false).expect_err("out inside an input");
         assert!(e.to_string().contains("inside"), "{e}");
     }
     assert_eq!(read(&dirs[0].join(output::SUMMARY)), shard0, "shard kept");
     assert!(!dirs[0].join("merged").exists(), "nothing created");
+    assert!(
+        !tmp.path().join("new").exists(),
+        "nothing created on the detour"
+    );
+    // A partial merge is no shard: its own gaps would pass unseen.
+    let part = tmp.path().join("part");
+    output::merge(&part, &[dirs[0].clone(), dirs[2].clone()], false, true).expect("partial");
+    let e = output::merge(
+        &tmp.path().join("m5"),
+        &[part, dirs[1].clone(), dirs[3].clone()],
+        false,
+        false,
+    )
+    .expect_err("a partial merge as a shard");
+    assert!(e.to_string().contains("partial merge"), "{e}");
     // A shard whose outcomes.parquet was copied from another run of the same drones (another
     // seed): the rows' indices match, the summary they were written with does not.
     let mut other = p.scenario.clone();
@@ -422,6 +438,36 @@ fn a_closed_stdout_ends_the_output_not_the_run() {
         out.join("plots").join(output::PLOTS_MANIFEST).is_file(),
         "figures drawn"
     );
+    // The library's own tables (bench, validate) write through the same guard.
+    for args in [
+        vec![
+            "bench",
+            "--backend",
+            "cpu",
+            "--sizes",
+            "16",
+            "--steps",
+            "2",
+            "--runs",
+            "1",
+        ],
+        vec!["validate", "--random", "16", "--backend", "cpu"],
+    ] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_quadbatch"))
+            .args(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start");
+        drop(child.stdout.take());
+        let o = child.wait_with_output().expect("wait");
+        assert!(
+            o.status.success(),
+            "{args:?}: {:?} {}",
+            o.status,
+            text(&o.stderr)
+        );
+    }
 }
 
 /// Sends `signal` to `pid` with kill(1).
@@ -523,5 +569,32 @@ fn a_full_disk_fails_the_rerun_and_keeps_the_earlier_results() {
         listing,
         [output::LOCK, output::OUTCOMES, output::RUN, output::SUMMARY],
         "no staging folder, no .partial file, no half-published file"
+    );
+}
+
+#[test]
+fn a_publish_that_fails_midway_keeps_the_new_results_and_names_them() {
+    let tmp = TempDir::new("publish");
+    let dir = tmp.path().join("study");
+    let p = short(4);
+    run(&p, 0..4, &dir, false).expect("first run");
+    // run.json replaced by a non-empty folder: the rename of the new run.json fails after the
+    // old summary.json is gone.
+    std::fs::remove_file(dir.join(output::RUN)).expect("rm");
+    std::fs::create_dir_all(dir.join(output::RUN).join("x")).expect("a folder in the way");
+    let e = run(&p, 0..4, &dir, true).expect_err("the rename fails");
+    let msg = e.to_string();
+    assert!(
+        msg.contains(output::STAGING),
+        "names where the results are: {msg}"
+    );
+    let staged = dir.join(output::STAGING);
+    assert!(
+        staged.join(output::SUMMARY).is_file(),
+        "the new summary.json is kept in the staging folder"
+    );
+    assert!(
+        !dir.join(output::SUMMARY).exists(),
+        "the folder does not claim a complete study"
     );
 }
