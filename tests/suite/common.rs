@@ -63,6 +63,26 @@ impl Drop for TempDir {
 }
 
 /// Reads a JSON file into a `serde_json::Value`.
+/// `scenarios/robustness_f450.toml` with random impulses at `rate` [1/s] lasting `duration` [s]
+/// (force 0.5 - 4 N, torque 0.005 - 0.05 N m) and the `[faults]` table `faults` (TOML
+/// lines), parsed as scenario `origin`; model, duration and recording are the caller's.
+pub(crate) fn robustness_with(
+    rate: f64,
+    duration: f64,
+    faults: &str,
+    origin: &str,
+) -> quadbatch::scenario::Scenario {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml");
+    let base = std::fs::read_to_string(&path).expect("read robustness_f450.toml");
+    let impulses = format!(
+        "impulses = {{ rate = {rate:?}, force = {{ dist = \"uniform\", min = 0.5, max = 4.0 }}, \
+         torque = {{ dist = \"uniform\", min = 0.005, max = 0.05 }}, duration = {duration:?} }}\ngusts = {{"
+    );
+    let base = base.replacen("gusts = {", &impulses, 1);
+    quadbatch::scenario::Scenario::from_toml(&format!("{base}\n[faults]\n{faults}\n"), origin)
+        .expect("valid")
+}
+
 pub(crate) fn read_json(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));

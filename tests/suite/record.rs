@@ -20,16 +20,8 @@ use std::path::Path;
 /// The robustness study with a dead rotor for a third of the drones and random impulses, so
 /// that rows after events (frozen drones) are exercised.
 fn study(model: ModelKind, every: u32, fraction: f64, format: RecordFormat) -> Scenario {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml");
-    let base = std::fs::read_to_string(&path).expect("read robustness_f450.toml");
-    let impulses = "impulses = { rate = 1.0, force = { dist = \"uniform\", min = 0.5, max = 4.0 }, \
-                    torque = { dist = \"uniform\", min = 0.005, max = 0.05 }, duration = 0.05 }\ngusts = {";
-    let base = base.replacen("gusts = {", impulses, 1);
-    let extra = r#"
-[faults]
-rotor_failure = { rotor = "random", time = { dist = "uniform", min = 0.2, max = 0.8 }, probability = 0.35 }
-"#;
-    let mut s = Scenario::from_toml(&format!("{base}\n{extra}"), "recorded").expect("valid");
+    let faults = r#"rotor_failure = { rotor = "random", time = { dist = "uniform", min = 0.2, max = 0.8 }, probability = 0.35 }"#;
+    let mut s = crate::common::robustness_with(1.0, 0.05, faults, "recorded");
     s.sim.model = model;
     s.sim.duration = 1.2;
     s.record = Some(Record {

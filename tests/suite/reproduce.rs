@@ -25,17 +25,11 @@ use std::path::Path;
 /// frequent random impulses, a rotor failure or a partial loss for about half the drones each
 /// within the run, every step recorded with the groups a re-integration needs.
 fn study(model: ModelKind, format: RecordFormat) -> Scenario {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml");
-    let base = std::fs::read_to_string(&path).expect("read robustness_f450.toml");
-    let impulses = "impulses = { rate = 20.0, force = { dist = \"uniform\", min = 0.5, max = 4.0 }, \
-                    torque = { dist = \"uniform\", min = 0.005, max = 0.05 }, duration = 0.02 }\ngusts = {";
-    let base = base.replacen("gusts = {", impulses, 1);
-    let extra = r#"
-[faults]
+    let faults = r#"
 rotor_failure = { rotor = "random", time = { dist = "uniform", min = 0.05, max = 0.2 }, probability = 0.5 }
 loss_of_effectiveness = { rotor = "random", time = { dist = "uniform", min = 0.02, max = 0.2 }, fraction = { dist = "uniform", min = 0.3, max = 0.8 }, probability = 0.5 }
 "#;
-    let mut s = Scenario::from_toml(&format!("{base}\n{extra}"), "reproduce").expect("valid");
+    let mut s = crate::common::robustness_with(20.0, 0.02, faults, "reproduce");
     s.sim.model = model;
     s.sim.duration = 0.25;
     s.record = Some(Record {
