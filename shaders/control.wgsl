@@ -65,10 +65,21 @@ fn integrate_clamped(int_: vec3<f32>, e: vec3<f32>, h: f32, lim: f32) -> vec3<f3
     return clamp_each(vec3<f32>(int_.x + e.x * h, int_.y + e.y * h, int_.z + e.z * h), lim);
 }
 
-// `r` holds the columns [b1, b2, b3] of the body -> inertial rotation.
-fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: vec3<f32>, heading: vec2<f32>, st_in: ControlState, h: f32) -> PidOut {
+// Position loop: the velocity setpoint towards `p_ref`.
+fn position_loop(p: vec3<f32>, p_ref: vec3<f32>) -> vec3<f32> {
+    return clamp_norm((p_ref - p) * u.position_p, u.max_velocity);
+}
+
+struct AttitudeOut {
+    thrust: f32,
+    w_sp: vec3<f32>,
+    st: ControlState,
+}
+
+// Velocity and attitude loops: collective thrust and the body-rate setpoint; `r` holds the
+// columns [b1, b2, b3] of the body -> inertial rotation.
+fn attitude_loop(v_sp: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, heading: vec2<f32>, st_in: ControlState, h: f32) -> AttitudeOut {
     var st = st_in;
-    let v_sp = clamp_norm((p_ref - p) * u.position_p, u.max_velocity);
     let e_v = v_sp - v;
     st.vel_int = integrate_clamped(st.vel_int, e_v, h, u.integral_limit);
     let a_sp = vec3<f32>(
@@ -95,6 +106,18 @@ fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: 
         (dot3(b2, r[0]) - dot3(r[1], b1)) * 0.5,
     );
     let w_sp = clamp_norm(e_r * -u.attitude_p, u.max_rate);
+    let thrust = u.ctrl_m * dot3(f, r[2]);
+    return AttitudeOut(thrust, w_sp, st);
+}
+
+struct RateOut {
+    tau: vec3<f32>,
+    st: ControlState,
+}
+
+// Rate loop: the body torque that tracks `w_sp` from the body rates `w`.
+fn rate_loop(w_sp: vec3<f32>, w: vec3<f32>, st_in: ControlState, h: f32) -> RateOut {
+    var st = st_in;
     let e_w = w_sp - w;
     st.rate_int = integrate_clamped(st.rate_int, e_w, h, u.integral_limit);
     let alpha = vec3<f32>(
@@ -106,8 +129,15 @@ fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: 
     let iw = vec3<f32>(inertia.x * w.x, inertia.y * w.y, inertia.z * w.z);
     let gyro = cross3(w, iw);
     let tau = vec3<f32>(inertia.x * alpha.x + gyro.x, inertia.y * alpha.y + gyro.y, inertia.z * alpha.z + gyro.z);
-    let thrust = u.ctrl_m * dot3(f, r[2]);
-    return PidOut(mixer(thrust, tau), st);
+    return RateOut(tau, st);
+}
+
+// The whole cascade: position_loop, attitude_loop, rate_loop, mixer.
+fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: vec3<f32>, heading: vec2<f32>, st_in: ControlState, h: f32) -> PidOut {
+    let v_sp = position_loop(p, p_ref);
+    let att = attitude_loop(v_sp, v, r, heading, st_in, h);
+    let rr = rate_loop(att.w_sp, w, att.st, h);
+    return PidOut(mixer(att.thrust, rr.tau), rr.st);
 }
 
 // "+" mixer (`mix` in the twin; WGSL has a builtin of that name).

@@ -58,7 +58,8 @@ struct McUniforms {
     two_over_b: f32,
     two_over_a: f32,
     inv_k_q_b: f32,
-    _pad0: u32,
+    // Physics steps of an episode (the scenario's duration).
+    episode_steps: u32,
     _pad1: u32,
     wind: vec4<f32>,
     inertia: vec4<f32>,
@@ -80,6 +81,8 @@ override RECORD: bool = false;
 // Recording writes the environment of the step too (wind plus gust, impulse, rotor factors):
 // only when the dataset has those field groups (`RecordPlan::reads_extras`).
 override RECORD_ENV: bool = false;
+// Where the commands come from: ACTION_* (`mc::ActionKind::code`).
+override ACTIONS: u32 = 0u;
 
 const TASK_HOVER: u32 = 0u;
 const TASK_WAYPOINTS: u32 = 1u;
@@ -100,6 +103,8 @@ const TASK_OPEN_LOOP: u32 = 3u;
 // Raw rows (src/mc/record.rs): value `f` of recorded drone `j` in slot `k` at
 // `(k * REC_WIDTH + f) * rec_count + j`.
 @group(0) @binding(5) var<storage, read_write> rec: array<f32>;
+// The caller's action of each drone for this dispatch's tick (`ActionKind`, ACTION_WIDTH = 4).
+@group(0) @binding(7) var<storage, read> actions: array<vec4<f32>>;
 
 const REC_NONE: u32 = 0xffffffffu;
 // RAW_EXTRA and the RAW_* offsets of src/mc/record.rs.
@@ -222,6 +227,16 @@ fn rotor_mask(r: u32) -> vec4<bool> {
     return vec4<u32>(0u, 1u, 2u, 3u) == vec4<u32>(r);
 }
 
+// Motor commands clamped to the actuator limits (NaN to the lower one, as in the twin).
+fn clamp_command(sw: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(
+        select(select(u.w_min, sw.x, sw.x >= u.w_min), u.w_max, sw.x >= u.w_max),
+        select(select(u.w_min, sw.y, sw.y >= u.w_min), u.w_max, sw.y >= u.w_max),
+        select(select(u.w_min, sw.z, sw.z >= u.w_min), u.w_max, sw.z >= u.w_max),
+        select(select(u.w_min, sw.w, sw.w >= u.w_min), u.w_max, sw.w >= u.w_max),
+    );
+}
+
 fn schedule_at(s: u32) -> vec4<f32> {
     var w = vec4<f32>(0.0);
     for (var k = 0u; k < u.n_segments; k++) {
@@ -289,6 +304,11 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     var imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
     // Constant per task, as in the twin.
     let heading = sin_cos(u.yaw);
+    // Global step at which the drone's episode began (a multiple of `per`): faults (shifted on
+    // the host), noise counters, task and events run on the episode's clock.
+    let origin = flags[4u * n + i];
+    let ep_end = select(origin + u.episode_steps, 0xffffffffu, origin + u.episode_steps < origin);
+    let tick0 = origin / u.per;
     var status = STATUS_ACTIVE;
     var ev_step = 0u;
     // A countdown rather than `s % per` per step: integer division has no SIMD form on CPU
@@ -304,9 +324,15 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         if (s >= u.step_end || status != STATUS_ACTIVE) {
             break;
         }
+        if (s >= ep_end) {
+            // The episode has flown the scenario's duration (stepping API only).
+            status = STATUS_EPISODE_DONE;
+            ev_step = u.episode_steps;
+            break;
+        }
         if (until_tick == 0u) {
             until_tick = u.per;
-            let tick = next_tick;
+            let tick = next_tick - tick0;
             next_tick = next_tick + 1u;
             if (HAS_GUST) {
                 // Components spelled out: a dynamically indexed vector lands in memory on some
@@ -322,16 +348,9 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 let e = s + u.impulse_steps;
                 imp_end = select(e, 0xffffffffu, e < s);
             }
-            if (OPEN_LOOP) {
-                let sw = schedule_at(s);
-                w_cmd = vec4<f32>(
-                    select(select(u.w_min, sw.x, sw.x >= u.w_min), u.w_max, sw.x >= u.w_max),
-                    select(select(u.w_min, sw.y, sw.y >= u.w_min), u.w_max, sw.y >= u.w_max),
-                    select(select(u.w_min, sw.z, sw.z >= u.w_min), u.w_max, sw.z >= u.w_max),
-                    select(select(u.w_min, sw.w, sw.w >= u.w_min), u.w_max, sw.w >= u.w_max),
-                );
-            } else {
-                let pos = ctrl_pos(x);
+            let pos = ctrl_pos(x);
+            // The task's setpoint: what the outcome checks measure, whoever commands.
+            if (!OPEN_LOOP) {
                 if (u.task == TASK_WAYPOINTS) {
                     let q = u.points[wp].xyz;
                     let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
@@ -341,18 +360,41 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     }
                     p_ref = u.points[wp].xyz;
                 } else {
-                    let k = select(0u, 1u, u.task == TASK_STEP && s >= u.switch_step);
+                    let k = select(0u, 1u, u.task == TASK_STEP && s - origin >= u.switch_step);
                     p_ref = u.points[k].xyz;
                 }
+            }
+            if (ACTIONS == ACTION_BUILTIN && OPEN_LOOP) {
+                w_cmd = clamp_command(schedule_at(s - origin));
+            } else if (ACTIONS == ACTION_BUILTIN) {
                 let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, ctrl, u.h);
                 ctrl = po.st;
                 w_cmd = po.w;
+            } else if (ACTIONS == ACTION_MOTORS) {
+                w_cmd = clamp_command(actions[i]);
+            } else if (ACTIONS == ACTION_THRUST_RATES) {
+                let a = actions[i];
+                let rr = rate_loop(clamp_norm(a.yzw, u.max_rate), ctrl_rates(x), ctrl, u.h);
+                ctrl = rr.st;
+                w_cmd = mixer(a.x, rr.tau);
+            } else {
+                let a = actions[i];
+                var v_sp: vec3<f32>;
+                if (ACTIONS == ACTION_POSITION) {
+                    v_sp = position_loop(pos, a.xyz);
+                } else {
+                    v_sp = clamp_norm(a.xyz, u.max_velocity);
+                }
+                let att = attitude_loop(v_sp, ctrl_vel(x), rotation(x), sin_cos(a.w), ctrl, u.h);
+                let rr = rate_loop(att.w_sp, ctrl_rates(x), att.st, u.h);
+                ctrl = rr.st;
+                w_cmd = mixer(att.thrust, rr.tau);
             }
-            if (s == 0u) {
+            if (s == origin) {
                 w_act = w_cmd;
             }
         }
-        let run_end = min(s + until_tick, u.step_end);
+        let run_end = min(min(s + until_tick, u.step_end), ep_end);
         until_tick = until_tick - (run_end - s);
         for (; s < run_end; s++) {
         let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
@@ -367,7 +409,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         let nx = integrate(x, w_act, p, u.dt);
         if (!all_finite(nx)) {
             status = STATUS_DIVERGED;
-            ev_step = s + 1u;
+            ev_step = s + 1u - origin;
             break;
         }
         x = nx;
@@ -385,10 +427,16 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             status = STATUS_POSITION_ERROR;
         }
         if (status != STATUS_ACTIVE) {
-            ev_step = s + 1u;
+            ev_step = s + 1u - origin;
             break;
         }
         }
+    }
+    if (status == STATUS_ACTIVE && s >= ep_end) {
+        // The episode has flown the scenario's duration: it stops with a success (the end of a
+        // study, or of an episode of the stepping API).
+        status = STATUS_EPISODE_DONE;
+        ev_step = u.episode_steps;
     }
     store_state(i, x);
     store4(o + DYN_W_ACT, i, w_act);

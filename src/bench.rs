@@ -334,3 +334,152 @@ pub fn plot_svg(path: &Path, records: &[BenchRecord]) -> Result<()> {
     }
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
+
+/// One timed variant of [`measure_loop`].
+#[derive(Clone, Debug, Serialize)]
+pub struct LoopRecord {
+    /// What ran: `study` (the built-in PID study, each lane group start to end), `sim builtin`
+    /// (the stepping API with the built-in PID), `sim position` / `sim thrust_rates` (caller
+    /// commands each control period).
+    pub variant: String,
+    /// Engine description.
+    pub device: String,
+    /// Host CPU model.
+    pub cpu_model: String,
+    /// Drones.
+    pub n: u64,
+    /// Physics steps of the run.
+    pub steps: u32,
+    /// Physics step [s].
+    pub dt: f64,
+    /// Physics steps per control period.
+    pub per: u32,
+    /// Timed runs.
+    pub runs: usize,
+    /// Median drone-steps/s (`n * steps / wall time`).
+    pub drone_steps_per_s: f64,
+    /// Slowest run.
+    pub drone_steps_per_s_min: f64,
+    /// Fastest run.
+    pub drone_steps_per_s_max: f64,
+}
+
+/// Times the built-in PID study of `scenario` against the stepping API flown by the built-in
+/// PID and by caller commands (position setpoints at the task's point, and hover thrust with
+/// zero body rates), each `runs` times on one engine. The caller's own work is part of the
+/// loop's time: writing each drone's command every control period.
+pub fn measure_loop(
+    scenario: &crate::scenario::Scenario,
+    drones: u64,
+    choice: crate::backend::EngineChoice,
+    adapter: Option<&str>,
+    runs: usize,
+) -> Result<Vec<LoopRecord>> {
+    use crate::mc::{self, ActionKind, Plan};
+    use crate::sim::{Sim, SimOptions};
+    if runs == 0 {
+        return Err(Error::invalid("--runs", 0, "must be >= 1"));
+    }
+    let sel = crate::backend::select_engine(choice, adapter)?;
+    let plan = Plan::new(scenario, Some(drones), None)?;
+    let work = drones as f64 * plan.steps as f64;
+    let periods = plan.steps.div_ceil(plan.per);
+    let (vehicle, _) = plan.control();
+    let hover_thrust = (vehicle.params.m * vehicle.params.g) as f32;
+    let setpoint = match &plan.law {
+        mc::ControlLaw::Pid { points, yaw, .. } => {
+            [points[0][0], points[0][1], points[0][2], *yaw].map(|v| v as f32)
+        }
+        mc::ControlLaw::OpenLoop { .. } => [0.0, 0.0, -10.0, 0.0],
+    };
+    let mut out = Vec::new();
+    let record = |variant: &str, times: &mut Vec<f64>| {
+        times.sort_by(f64::total_cmp);
+        LoopRecord {
+            variant: variant.into(),
+            device: sel.description.clone(),
+            cpu_model: cpu_model(),
+            n: drones,
+            steps: plan.steps,
+            dt: plan.dt,
+            per: plan.per,
+            runs,
+            drone_steps_per_s: work / times[times.len() / 2],
+            drone_steps_per_s_min: work / times[times.len() - 1],
+            drone_steps_per_s_max: work / times[0],
+        }
+    };
+    let mut times = Vec::new();
+    for _ in 0..runs {
+        let t = Instant::now();
+        mc::simulate(
+            &plan,
+            0..drones,
+            sel.engine,
+            sel.gpu.as_deref(),
+            &|_| {},
+            None,
+        )?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    out.push(record("study", &mut times));
+    for kind in [
+        ActionKind::Builtin,
+        ActionKind::Position,
+        ActionKind::ThrustRates,
+    ] {
+        let opts = SimOptions {
+            drones: Some(drones),
+            actions: kind,
+            ..SimOptions::default()
+        };
+        let mut times = Vec::new();
+        for _ in 0..runs {
+            let sel = crate::backend::EngineSelection {
+                engine: sel.engine,
+                gpu: sel.gpu.clone(),
+                description: sel.description.clone(),
+            };
+            let mut sim = Sim::with_engine(scenario, &opts, sel)?;
+            let mut actions = vec![0f32; sim.action_len()];
+            let t = Instant::now();
+            for _ in 0..periods {
+                // The caller writes every drone's command each period, as a policy would.
+                for a in actions.chunks_mut(crate::mc::ACTION_WIDTH) {
+                    match kind {
+                        ActionKind::Position => a.copy_from_slice(&setpoint),
+                        ActionKind::ThrustRates => {
+                            a.copy_from_slice(&[hover_thrust, 0.0, 0.0, 0.0])
+                        }
+                        _ => {}
+                    }
+                }
+                sim.step(&actions)?;
+            }
+            times.push(t.elapsed().as_secs_f64());
+        }
+        out.push(record(&format!("sim {}", kind.name()), &mut times));
+    }
+    Ok(out)
+}
+
+/// Prints [`measure_loop`]'s records, each with its ratio to the study.
+pub fn print_loop_records(records: &[LoopRecord]) {
+    let Some(base) = records.first() else {
+        return;
+    };
+    crate::console::say(format_args!(
+        "{} drones, {} steps of {} s, {} physics steps per control period, {} runs; {}; CPU {}",
+        base.n, base.steps, base.dt, base.per, base.runs, base.device, base.cpu_model
+    ));
+    for r in records {
+        crate::console::say(format_args!(
+            "{:>18}: {:.3e} drone-steps/s (min {:.3e}, max {:.3e}), {:.2}x the study",
+            r.variant,
+            r.drone_steps_per_s,
+            r.drone_steps_per_s_min,
+            r.drone_steps_per_s_max,
+            r.drone_steps_per_s / base.drone_steps_per_s
+        ));
+    }
+}

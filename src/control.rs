@@ -72,18 +72,27 @@ pub mod reference {
         clamp_each(int + e * h, lim)
     }
 
-    /// Collective thrust [N] and body torque [N m] (FRD) for one control period of `h` [s];
-    /// updates the integrators. `r` is the body -> inertial rotation, `w` the body rates [rad/s].
+    /// Position loop: the velocity setpoint [m/s] (NED) towards `p_ref` [m] from `p` [m].
+    pub fn position_loop(p: &Vector3<f64>, p_ref: &Vector3<f64>, k: &Gains) -> Vector3<f64> {
+        clamp_norm((p_ref - p) * k.position_p, k.max_velocity)
+    }
+
+    /// A velocity command [m/s] (NED) limited as the position loop limits its own.
+    pub fn velocity_setpoint(v_cmd: &Vector3<f64>, k: &Gains) -> Vector3<f64> {
+        clamp_norm(*v_cmd, k.max_velocity)
+    }
+
+    /// Velocity and attitude loops: collective thrust [N] and the body-rate setpoint [rad/s]
+    /// (FRD) that track the velocity setpoint `v_sp` [m/s] at yaw `psi_ref` [rad]; updates the
+    /// velocity integrator.
     #[allow(
         clippy::too_many_arguments,
         reason = "the physical inputs of one control law"
     )]
-    pub fn pid_wrench(
-        p: &Vector3<f64>,
+    pub fn attitude_loop(
+        v_sp: &Vector3<f64>,
         v: &Vector3<f64>,
         r: &Matrix3<f64>,
-        w: &Vector3<f64>,
-        p_ref: &Vector3<f64>,
         psi_ref: f64,
         veh: &ControlVehicle,
         k: &Gains,
@@ -91,7 +100,6 @@ pub mod reference {
         h: f64,
     ) -> (f64, Vector3<f64>) {
         let pa = &veh.params;
-        let v_sp = clamp_norm((p_ref - p) * k.position_p, k.max_velocity);
         let e_v = v_sp - v;
         st.vel_int = integrate_clamped(st.vel_int, e_v, h, k.integral_limit);
         let a_sp = e_v * k.velocity_p + st.vel_int * k.velocity_i;
@@ -114,12 +122,55 @@ pub mod reference {
         let e_m = r_d.transpose() * r - r.transpose() * r_d;
         let e_r = Vector3::new(e_m[(2, 1)], e_m[(0, 2)], e_m[(1, 0)]) * 0.5;
         let w_sp = clamp_norm(-e_r * k.attitude_p, k.max_rate);
+        let thrust = pa.m * f.dot(&r.column(2));
+        (thrust, w_sp)
+    }
+
+    /// A body-rate command [rad/s] (FRD) limited as the attitude loop limits its own.
+    pub fn rate_setpoint(w_cmd: &Vector3<f64>, k: &Gains) -> Vector3<f64> {
+        clamp_norm(*w_cmd, k.max_rate)
+    }
+
+    /// Rate loop: the body torque [N m] (FRD) that tracks the rate setpoint `w_sp` [rad/s] from
+    /// the body rates `w`; updates the rate integrator.
+    pub fn rate_loop(
+        w_sp: &Vector3<f64>,
+        w: &Vector3<f64>,
+        veh: &ControlVehicle,
+        k: &Gains,
+        st: &mut ControlState,
+        h: f64,
+    ) -> Vector3<f64> {
+        let pa = &veh.params;
         let e_w = w_sp - w;
         st.rate_int = integrate_clamped(st.rate_int, e_w, h, k.integral_limit);
         let alpha = e_w * k.rate_p + st.rate_int * k.rate_i;
         let inertia = Vector3::new(pa.ixx, pa.iyy, pa.izz);
-        let tau = inertia.component_mul(&alpha) + w.cross(&inertia.component_mul(w));
-        let thrust = pa.m * f.dot(&r.column(2));
+        inertia.component_mul(&alpha) + w.cross(&inertia.component_mul(w))
+    }
+
+    /// Collective thrust [N] and body torque [N m] (FRD) for one control period of `h` [s]:
+    /// [`position_loop`], [`attitude_loop`], [`rate_loop`]; updates the integrators. `r` is the
+    /// body -> inertial rotation, `w` the body rates [rad/s].
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the physical inputs of one control law"
+    )]
+    pub fn pid_wrench(
+        p: &Vector3<f64>,
+        v: &Vector3<f64>,
+        r: &Matrix3<f64>,
+        w: &Vector3<f64>,
+        p_ref: &Vector3<f64>,
+        psi_ref: f64,
+        veh: &ControlVehicle,
+        k: &Gains,
+        st: &mut ControlState,
+        h: f64,
+    ) -> (f64, Vector3<f64>) {
+        let v_sp = position_loop(p, p_ref, k);
+        let (thrust, w_sp) = attitude_loop(&v_sp, v, r, psi_ref, veh, k, st, h);
+        let tau = rate_loop(&w_sp, w, veh, k, st, h);
         (thrust, tau)
     }
 
@@ -336,27 +387,35 @@ pub mod twin {
         )
     }
 
-    /// Collective thrust [N] and body torque [N m] (FRD) for one control period of `h` [s];
-    /// `r` is the body -> inertial rotation as columns `[b1, b2, b3]`, `w` the body rates
-    /// [rad/s], `heading` the `sin_cos` of the yaw setpoint (constant per task: the caller
-    /// computes it once).
+    /// Position loop: the velocity setpoint [m/s] (NED) towards `p_ref` [m] from `p` [m].
+    #[inline(always)]
+    pub fn position_loop<R: Lane>(p: V3<R>, p_ref: V3<R>, c: &ControlParams<R>) -> V3<R> {
+        clamp_norm(scale3(sub3(p_ref, p), c.position_p), c.max_velocity)
+    }
+
+    /// A velocity command [m/s] (NED) limited as the position loop limits its own.
+    #[inline(always)]
+    pub fn velocity_setpoint<R: Lane>(v_cmd: V3<R>, c: &ControlParams<R>) -> V3<R> {
+        clamp_norm(v_cmd, c.max_velocity)
+    }
+
+    /// Velocity and attitude loops: collective thrust [N] and the body-rate setpoint [rad/s]
+    /// (FRD) that track `v_sp` [m/s]; `r` is the body -> inertial rotation as columns
+    /// `[b1, b2, b3]`, `heading` the `sin_cos` of the yaw setpoint.
     #[allow(
         clippy::too_many_arguments,
         reason = "the physical inputs of one control law"
     )]
     #[inline(always)]
-    pub fn pid_wrench<R: Lane>(
-        p: V3<R>,
+    pub fn attitude_loop<R: Lane>(
+        v_sp: V3<R>,
         v: V3<R>,
         r: [V3<R>; 3],
-        w: V3<R>,
-        p_ref: V3<R>,
         heading: (R, R),
         c: &ControlParams<R>,
         st: &mut ControlState<R>,
         h: R,
     ) -> (R, V3<R>) {
-        let v_sp = clamp_norm(scale3(sub3(p_ref, p), c.position_p), c.max_velocity);
         let e_v = sub3(v_sp, v);
         st.vel_int = integrate_clamped(st.vel_int, e_v, h, c.integral_limit);
         let a_sp: V3<R> =
@@ -389,6 +448,26 @@ pub mod twin {
             (dot3(r_d[1], r[0]) - dot3(r[1], r_d[0])) * R::splat(0.5),
         ];
         let w_sp = clamp_norm(scale3(e_r, -c.attitude_p), c.max_rate);
+        let thrust = c.m * dot3(f, r[2]);
+        (thrust, w_sp)
+    }
+
+    /// A body-rate command [rad/s] (FRD) limited as the attitude loop limits its own.
+    #[inline(always)]
+    pub fn rate_setpoint<R: Lane>(w_cmd: V3<R>, c: &ControlParams<R>) -> V3<R> {
+        clamp_norm(w_cmd, c.max_rate)
+    }
+
+    /// Rate loop: the body torque [N m] (FRD) that tracks `w_sp` [rad/s] from the body rates
+    /// `w`; updates the rate integrator.
+    #[inline(always)]
+    pub fn rate_loop<R: Lane>(
+        w_sp: V3<R>,
+        w: V3<R>,
+        c: &ControlParams<R>,
+        st: &mut ControlState<R>,
+        h: R,
+    ) -> V3<R> {
         let e_w = sub3(w_sp, w);
         st.rate_int = integrate_clamped(st.rate_int, e_w, h, c.integral_limit);
         let alpha: V3<R> = core::array::from_fn(|k| e_w[k] * c.rate_p + st.rate_int[k] * c.rate_i);
@@ -398,8 +477,32 @@ pub mod twin {
             c.inertia[2] * w[2],
         ];
         let gyro = cross3(w, iw);
-        let tau: V3<R> = core::array::from_fn(|k| c.inertia[k] * alpha[k] + gyro[k]);
-        let thrust = c.m * dot3(f, r[2]);
+        core::array::from_fn(|k| c.inertia[k] * alpha[k] + gyro[k])
+    }
+
+    /// Collective thrust [N] and body torque [N m] (FRD) for one control period of `h` [s]:
+    /// [`position_loop`], [`attitude_loop`], [`rate_loop`]. `r` is the body -> inertial
+    /// rotation as columns `[b1, b2, b3]`, `w` the body rates [rad/s], `heading` the `sin_cos`
+    /// of the yaw setpoint (constant per task: the caller computes it once).
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the physical inputs of one control law"
+    )]
+    #[inline(always)]
+    pub fn pid_wrench<R: Lane>(
+        p: V3<R>,
+        v: V3<R>,
+        r: [V3<R>; 3],
+        w: V3<R>,
+        p_ref: V3<R>,
+        heading: (R, R),
+        c: &ControlParams<R>,
+        st: &mut ControlState<R>,
+        h: R,
+    ) -> (R, V3<R>) {
+        let v_sp = position_loop(p, p_ref, c);
+        let (thrust, w_sp) = attitude_loop(v_sp, v, r, heading, c, st, h);
+        let tau = rate_loop(w_sp, w, c, st, h);
         (thrust, tau)
     }
 

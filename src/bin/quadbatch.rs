@@ -224,6 +224,33 @@ enum Command {
         /// The scenario (TOML, see docs/scenario.md).
         scenario: PathBuf,
     },
+    /// Measure the stepping API against the built-in PID study of a scenario: the study, the
+    /// API flown by the built-in PID, and by caller commands each control period.
+    BenchLoop {
+        /// The scenario (its dt and control_rate set the physics and command rates).
+        scenario: PathBuf,
+        /// Drones.
+        #[arg(long, default_value_t = 100_000)]
+        drones: u64,
+        /// Engine: auto, gpu or cpu.
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: EngineArg,
+        /// Physics step [s] (overrides sim.dt).
+        #[arg(long)]
+        dt: Option<f64>,
+        /// Control (command) rate [Hz] (overrides sim.control_rate).
+        #[arg(long)]
+        control_rate: Option<f64>,
+        /// Duration [s] (overrides sim.duration).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Timed runs per variant (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        /// GPU adapter name (substring).
+        #[arg(long)]
+        adapter: Option<String>,
+    },
     /// Measure throughput (drone-steps/s) against N: median of several runs per size.
     Bench {
         /// Backend: gpu, cpu, or auto/all for both where available.
@@ -500,6 +527,37 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 quadbatch::bench::plot_svg(&p, &records)?;
                 outln!("wrote {}", p.display());
             }
+            Ok(true)
+        }
+        Command::BenchLoop {
+            scenario,
+            drones,
+            backend,
+            dt,
+            control_rate,
+            duration,
+            runs,
+            adapter,
+        } => {
+            let mut s = quadbatch::scenario::Scenario::load(&scenario)?;
+            if let Some(v) = dt {
+                s.sim.dt = v;
+            }
+            if let Some(v) = control_rate {
+                s.sim.control_rate = v;
+            }
+            if let Some(v) = duration {
+                s.sim.duration = v;
+            }
+            s.validate()?;
+            let r = quadbatch::bench::measure_loop(
+                &s,
+                drones,
+                backend.into(),
+                adapter.as_deref(),
+                runs,
+            )?;
+            quadbatch::bench::print_loop_records(&r);
             Ok(true)
         }
         Command::Run(a) => run_study(a),

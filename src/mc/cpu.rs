@@ -4,10 +4,13 @@
 //! `shaders/mc.wgsl` transcribes it.
 
 use super::record::{RAW_CMD, RAW_EXTRA};
-use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, NEVER, Plan};
+use super::{
+    ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, McStatus, NEVER, Plan,
+};
 use crate::backend::cpu::Wide;
 use crate::control::twin::{
-    ControlParams, ControlState, mix, mix_x, pid_wrench, rotation_from_quaternion,
+    ControlParams, ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop,
+    rate_setpoint, rotation_from_quaternion, velocity_setpoint,
 };
 use crate::error::Result;
 use crate::integrator::Integrator;
@@ -350,8 +353,28 @@ fn pcg_hash_lanes(x: WideU) -> WideU {
 /// group, so its hash is computed once.
 #[inline(always)]
 fn normal_lanes(keys: WideU, c: u32) -> Wide {
-    let d0 = pcg_hash_lanes(keys ^ WideU::splat(rng::pcg_hash(2 * c)));
-    let d1 = pcg_hash_lanes(keys ^ WideU::splat(rng::pcg_hash(2 * c + 1)));
+    normal_hashed(
+        keys,
+        WideU::splat(rng::pcg_hash(c.wrapping_mul(2))),
+        WideU::splat(rng::pcg_hash(c.wrapping_mul(2).wrapping_add(1))),
+    )
+}
+
+/// [`rng::normal_keyed_f32`] on every lane with its own counter `c[l]`.
+#[inline(always)]
+fn normal_lanes_each(keys: WideU, c: [u32; W]) -> Wide {
+    normal_hashed(
+        keys,
+        WideU::new(c.map(|c| rng::pcg_hash(c.wrapping_mul(2)))),
+        WideU::new(c.map(|c| rng::pcg_hash(c.wrapping_mul(2).wrapping_add(1)))),
+    )
+}
+
+/// The normal of the hashed counters `h0`, `h1` (`pcg_hash(2 c)`, `pcg_hash(2 c + 1)`).
+#[inline(always)]
+fn normal_hashed(keys: WideU, h0: WideU, h1: WideU) -> Wide {
+    let d0 = pcg_hash_lanes(keys ^ h0);
+    let d1 = pcg_hash_lanes(keys ^ h1);
     let m = WideU::splat(0xffff);
     let s = (d0 & m) + (d0 >> 16) + (d1 & m) + (d1 >> 16);
     // s < 2^18: exact as i32 and as f32.
@@ -409,9 +432,15 @@ fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
 /// One lane group in flight: everything the step loop carries from one step to the next, so
 /// that a run can stop at any step and go on (recording runs advance every group one block of
 /// samples at a time).
-struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
-    plan: &'p Plan,
-    ctrl_params: Option<&'p ControlParams<Wide>>,
+pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
+    /// Where the commands come from at each tick.
+    acts: ActionKind,
+    /// Global step at which each lane's episode began (all 0 in a study; `Sim::reset` moves
+    /// them), so that faults, noise counters, tasks and events run on each drone's own clock.
+    t0: [u32; W],
+    /// Every `t0` is 0: the per-lane clocks are the group's.
+    aligned: bool,
+    /// The lanes' draws; fault steps on the group's clock (shifted by `t0`).
     setups: Vec<DroneSetup>,
     live: usize,
     /// Lanes recorded, in index order.
@@ -461,13 +490,9 @@ struct LaneGroup<'p, const N: usize, M: McTwin<N>> {
     frozen: [[f32; RAW_EXTRA]; W],
 }
 
-impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
+impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
     /// Idle lanes repeat the last drone and are inactive from the start.
-    fn new(
-        plan: &'p Plan,
-        ctrl_params: Option<&'p ControlParams<Wide>>,
-        setups: Vec<DroneSetup>,
-    ) -> Self {
+    pub(crate) fn new(plan: &Plan, acts: ActionKind, setups: Vec<DroneSetup>) -> Self {
         let live = setups.len();
         let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
         let x0: Vec<Vec<f64>> = d.iter().map(|d| d.initial_state(plan.model)).collect();
@@ -486,8 +511,9 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             .filter(|&l| plan.is_recorded(setups[l].index))
             .collect();
         LaneGroup {
-            plan,
-            ctrl_params,
+            acts,
+            t0: [0; W],
+            aligned: true,
             live,
             rec_lanes,
             rec_base: 0,
@@ -616,10 +642,17 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
         }
     }
 
-    /// Advances every lane to step `until`; with `rec = (rows, first, samples)` records the
-    /// samples on the way.
-    fn advance<S: Scheme>(&mut self, until: u32, rec: Option<&super::record::BlockOut>) {
-        let plan = self.plan;
+    /// Advances every lane to step `until`; with `rec` records the samples on the way. `act`
+    /// holds each lane's action for the ticks on the way (caller-driven groups advance one
+    /// control period per call); `ctrl_params` the built-in loops' constants.
+    pub(crate) fn advance<S: Scheme>(
+        &mut self,
+        plan: &Plan,
+        ctrl_params: Option<&ControlParams<Wide>>,
+        until: u32,
+        rec: Option<&super::record::BlockOut>,
+        act: Option<&[[f32; ACTION_WIDTH]; W]>,
+    ) {
         let every = plan.record.as_ref().map_or(NEVER, |r| r.every);
         let splat = |v: f64| Wide::splat(v as f32);
         let dt = splat(plan.dt);
@@ -650,6 +683,10 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     }
                 }
                 self.s = until;
+                // The countdown and the tick counter as if the steps had run (ticks fall on
+                // multiples of `per` of the group's clock).
+                self.until_tick = (plan.per - until % plan.per) % plan.per;
+                self.next_tick = until.div_ceil(plan.per);
                 break;
             }
             // A countdown rather than `s % per`: an integer division per step costs ~10 % here.
@@ -657,57 +694,99 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                 self.until_tick = plan.per;
                 let tick = self.next_tick;
                 self.next_tick += 1;
+                // Each lane's own tick and step since its episode began: the group's in a
+                // study, where they are not computed.
+                let (lt, ls): ([u32; W], [u32; W]) = if self.aligned {
+                    ([tick; W], [s; W])
+                } else {
+                    (
+                        core::array::from_fn(|l| tick - self.t0[l] / plan.per),
+                        core::array::from_fn(|l| s - self.t0[l]),
+                    )
+                };
                 if let Some((a, b, sigma)) = plan.gust {
                     for (c, g) in self.gust.iter_mut().enumerate() {
-                        let n = normal_lanes(
-                            self.gust_keys,
-                            tick.wrapping_mul(3).wrapping_add(c as u32),
-                        );
-                        *g = if tick == 0 {
-                            splat(sigma) * n
+                        let n = if self.aligned {
+                            normal_lanes(
+                                self.gust_keys,
+                                tick.wrapping_mul(3).wrapping_add(c as u32),
+                            )
                         } else {
-                            splat(a) * *g + splat(b) * n
+                            normal_lanes_each(
+                                self.gust_keys,
+                                lt.map(|t| t.wrapping_mul(3).wrapping_add(c as u32)),
+                            )
+                        };
+                        *g = if self.aligned {
+                            if tick == 0 {
+                                splat(sigma) * n
+                            } else {
+                                splat(a) * *g + splat(b) * n
+                            }
+                        } else {
+                            let first = gather(|l| if lt[l] == 0 { 1.0 } else { 0.0 });
+                            Wide::select(
+                                first.ge(Wide::splat(0.5)),
+                                splat(sigma) * n,
+                                splat(a) * *g + splat(b) * n,
+                            )
                         };
                     }
                 }
                 if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &self.imp_q) {
-                    let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
-                    let draws = pcg_hash_lanes(self.imp_keys ^ c).to_array();
+                    let draws: [u32; W] = if self.aligned {
+                        let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
+                        pcg_hash_lanes(self.imp_keys ^ c).to_array()
+                    } else {
+                        core::array::from_fn(|l| {
+                            rng::draw_keyed(d[l].impulse_key, lt[l].wrapping_mul(16))
+                        })
+                    };
                     for l in 0..self.live {
                         if s >= self.imp_end[l] && draws[l] < ip.threshold {
                             (self.imp_f[l], self.imp_t[l]) =
-                                super::impulse_draw_f32(fq, tq, d[l].impulse_key, tick);
+                                super::impulse_draw_f32(fq, tq, d[l].impulse_key, lt[l]);
                             self.imp_end[l] = s.saturating_add(ip.steps);
                             self.imp_next_end = s;
                         }
                     }
                 }
-                self.w_cmd = match &plan.law {
-                    ControlLaw::Pid {
-                        task,
-                        points,
-                        switch_step,
-                        radius,
-                        ..
-                    } => {
-                        let c = self.ctrl_params.expect("built for a pid law");
-                        let cv = M::view(&self.x);
-                        let pos = cv.p;
-                        self.p_ref = if *task == TaskKind::Waypoints {
-                            let px = pos.map(lanes);
-                            for (l, k) in self.wp.iter_mut().enumerate() {
-                                let q = points[*k];
-                                let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
-                                let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
-                                if *k + 1 < points.len() && dist < *radius as f32 {
-                                    *k += 1;
-                                }
+                // The task's setpoint: what the outcome checks measure, whoever commands.
+                if let ControlLaw::Pid {
+                    task,
+                    points,
+                    switch_step,
+                    radius,
+                    ..
+                } = &plan.law
+                {
+                    self.p_ref = if *task == TaskKind::Waypoints {
+                        let px = M::position(&self.x).map(lanes);
+                        for (l, k) in self.wp.iter_mut().enumerate() {
+                            let q = points[*k];
+                            let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
+                            let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
+                            if *k + 1 < points.len() && dist < *radius as f32 {
+                                *k += 1;
                             }
-                            core::array::from_fn(|j| gather(|l| points[self.wp[l]][j] as f32))
-                        } else {
-                            let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
-                            points[k].map(splat)
-                        };
+                        }
+                        core::array::from_fn(|j| gather(|l| points[self.wp[l]][j] as f32))
+                    } else if self.aligned {
+                        let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
+                        points[k].map(splat)
+                    } else {
+                        let k: [usize; W] = core::array::from_fn(|l| {
+                            usize::from(*task == TaskKind::Step && ls[l] >= *switch_step)
+                        });
+                        core::array::from_fn(|j| gather(|l| points[k[l]][j] as f32))
+                    };
+                }
+                let clamp_cmd =
+                    |u: Wide| Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min));
+                self.w_cmd = match (self.acts, &plan.law) {
+                    (ActionKind::Builtin, ControlLaw::Pid { .. }) => {
+                        let c = ctrl_params.expect("built for a pid law");
+                        let cv = M::view(&self.x);
                         let (thrust, tau) = pid_wrench(
                             cv.p,
                             cv.v,
@@ -721,14 +800,61 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                         );
                         M::mix(thrust, tau, c)
                     }
-                    ControlLaw::OpenLoop { segments } => super::reference::schedule_at(segments, s)
-                        .map(|u| {
-                            let u = splat(u);
-                            Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min))
-                        }),
+                    (ActionKind::Builtin, ControlLaw::OpenLoop { segments }) => {
+                        if self.aligned {
+                            super::reference::schedule_at(segments, s).map(|u| clamp_cmd(splat(u)))
+                        } else {
+                            let w: [[f64; 4]; W] = core::array::from_fn(|l| {
+                                super::reference::schedule_at(segments, ls[l])
+                            });
+                            core::array::from_fn(|r| clamp_cmd(gather(|l| w[l][r] as f32)))
+                        }
+                    }
+                    (kind, _) => {
+                        let a = act.expect("actions for a caller-driven group");
+                        let col = |k: usize| gather(|l| a[l][k]);
+                        let c = || ctrl_params.expect("built for the built-in loops");
+                        let cv = M::view(&self.x);
+                        match kind {
+                            ActionKind::Motors => core::array::from_fn(|r| clamp_cmd(col(r))),
+                            ActionKind::ThrustRates => {
+                                let w_sp = rate_setpoint([col(1), col(2), col(3)], c());
+                                let tau = rate_loop(w_sp, cv.w, c(), &mut self.ctrl, h);
+                                M::mix(col(0), tau, c())
+                            }
+                            ActionKind::Velocity | ActionKind::Position => {
+                                let target = [col(0), col(1), col(2)];
+                                let v_sp = if kind == ActionKind::Position {
+                                    position_loop(cv.p, target, c())
+                                } else {
+                                    velocity_setpoint(target, c())
+                                };
+                                let (thrust, w_sp) = attitude_loop(
+                                    v_sp,
+                                    cv.v,
+                                    cv.r,
+                                    sin_cos(col(3)),
+                                    c(),
+                                    &mut self.ctrl,
+                                    h,
+                                );
+                                let tau = rate_loop(w_sp, cv.w, c(), &mut self.ctrl, h);
+                                M::mix(thrust, tau, c())
+                            }
+                            ActionKind::Builtin => unreachable!("matched above"),
+                        }
+                    }
                 };
-                if s == 0 {
-                    self.w_act = self.w_cmd;
+                if self.aligned {
+                    if s == 0 {
+                        self.w_act = self.w_cmd;
+                    }
+                } else {
+                    // A lane's first tick starts its motors at the command.
+                    let first = gather(|l| if ls[l] == 0 { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
+                    for r in 0..4 {
+                        self.w_act[r] = Wide::select(first, self.w_cmd[r], self.w_act[r]);
+                    }
                 }
             }
             self.until_tick -= 1;
@@ -814,7 +940,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                     } else {
                         McStatus::PositionError
                     };
-                    self.event[l] = s + 1;
+                    self.event[l] = s + 1 - self.t0[l];
                     self.frozen[l] = *now;
                 }
                 self.active = Wide::and(active, Wide::not(ev));
@@ -823,7 +949,126 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
         self.setups = setups;
     }
 
-    fn outcomes(&self) -> Vec<DroneOutcome> {
+    /// Starts lane `l` again at the group's current step with draws `d` (a new episode of
+    /// its drone): state, controller, motors, noise, impulses, statistics and status as at the
+    /// start of a study; the other lanes are untouched.
+    pub(crate) fn reset_lane(&mut self, plan: &Plan, l: usize, mut d: DroneSetup) {
+        let s = self.s;
+        // Fault steps move onto the group's clock.
+        for f in [&mut d.failure, &mut d.loss, &mut d.stuck] {
+            if f.step != NEVER {
+                f.step = f.step.saturating_add(s).min(NEVER - 1);
+            }
+        }
+        let x0 = d.initial_state(plan.model);
+        let set = |v: &mut Wide, x: f32| {
+            let mut a = lanes(*v);
+            a[l] = x;
+            *v = Wide::load(&a);
+        };
+        for (c, v) in self.x.iter_mut().enumerate() {
+            set(v, x0[c] as f32);
+        }
+        let xl: [f32; N] = core::array::from_fn(|c| x0[c] as f32);
+        let mut keys = self.gust_keys.to_array();
+        keys[l] = d.gust_key;
+        self.gust_keys = WideU::new(keys);
+        let mut keys = self.imp_keys.to_array();
+        keys[l] = d.impulse_key;
+        self.imp_keys = WideU::new(keys);
+        self.setups[l] = d;
+        let live = self.live;
+        let dd: [&DroneSetup; W] = core::array::from_fn(|k| &self.setups[k.min(live - 1)]);
+        let pa: Vec<Vec<f64>> = dd.iter().map(|d| M::columns(&d.params)).collect();
+        let pcols: Vec<Wide> = (0..pa[0].len())
+            .map(|c| gather(|k| pa[k][c] as f32))
+            .collect();
+        self.p = M::load(&pcols);
+        (self.kt, self.kq, self.lag) = faults_at(plan, &dd, s);
+        self.next = next_fault(&dd, s);
+        for k in 0..3 {
+            set(&mut self.ctrl.vel_int[k], 0.0);
+            set(&mut self.ctrl.rate_int[k], 0.0);
+            set(&mut self.gust[k], 0.0);
+        }
+        let pos = M::position(&xl);
+        for (p, v) in self.p_ref.iter_mut().zip(pos) {
+            set(p, v);
+        }
+        for r in 0..4 {
+            set(&mut self.w_cmd[r], 0.0);
+            set(&mut self.w_act[r], 0.0);
+        }
+        self.imp_end[l] = 0;
+        self.imp_f[l] = [0.0; 3];
+        self.imp_t[l] = [0.0; 3];
+        // The impulse columns are rebuilt at the next step.
+        self.imp_next_end = s;
+        self.wp[l] = 0;
+        self.status[l] = McStatus::Success;
+        self.event[l] = plan.steps;
+        set(&mut self.sum_sq, 0.0);
+        set(&mut self.max_e2, 0.0);
+        set(&mut self.min_cos, M::cos_tilt(&xl));
+        self.frozen[l] = [0.0; RAW_EXTRA];
+        let mut on = [false; W];
+        for (k, o) in on.iter_mut().enumerate() {
+            *o = if k == l {
+                true
+            } else {
+                Wide::mask_lane(self.active, k)
+            };
+        }
+        self.active = gather(|k| if on[k] { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
+        self.t0[l] = s;
+        self.aligned = self.t0.iter().all(|&t| t == 0);
+    }
+
+    /// Ends the episodes that have flown the scenario's whole duration: their drones stop with
+    /// a success, as at the end of a study.
+    pub(crate) fn finish_episodes(&mut self, plan: &Plan) {
+        let s = self.s;
+        let mut on = [false; W];
+        for (l, o) in on.iter_mut().enumerate() {
+            *o = Wide::mask_lane(self.active, l) && s - self.t0[l] < plan.steps;
+        }
+        self.active = gather(|k| if on[k] { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
+    }
+
+    /// Lanes in use (the rest repeat the last drone, inactive).
+    pub(crate) fn live(&self) -> usize {
+        self.live
+    }
+
+    /// The group's current step (its clock).
+    pub(crate) fn step_now(&self) -> u32 {
+        self.s
+    }
+
+    /// Writes each live lane's state into `x` (drone-major rows of `N`), its status code into
+    /// `status` and its steps flown in the episode (at the event for a stopped drone) into
+    /// `steps`.
+    pub(crate) fn write_state(&self, x: &mut [f32], status: &mut [u32], steps: &mut [u32]) {
+        let xs = self.x.map(lanes);
+        for l in 0..self.live {
+            for c in 0..N {
+                x[l * N + c] = xs[c][l];
+            }
+            let flying = Wide::mask_lane(self.active, l);
+            status[l] = if flying {
+                super::SIM_ACTIVE
+            } else {
+                self.status[l] as u32
+            };
+            steps[l] = if flying {
+                self.s - self.t0[l]
+            } else {
+                self.event[l]
+            };
+        }
+    }
+
+    pub(crate) fn outcomes(&self) -> Vec<DroneOutcome> {
         let xs = self.x.map(lanes);
         let (sum_sq, max_e2, min_cos) =
             (lanes(self.sum_sq), lanes(self.max_e2), lanes(self.min_cos));
@@ -880,8 +1125,8 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
             let live = ids.len();
             let setups: Vec<DroneSetup> =
                 ids.iter().map(|&i| plan.setup(i)).collect::<Result<_>>()?;
-            let mut g = LaneGroup::<N, M>::new(plan, ctrl.as_ref(), setups);
-            g.advance::<S>(plan.steps, None);
+            let mut g = LaneGroup::<N, M>::new(plan, ActionKind::Builtin, setups);
+            g.advance::<S>(plan, ctrl.as_ref(), plan.steps, None, None);
             progress(done.fetch_add(live as u64, Ordering::Relaxed) + live as u64);
             Ok(g.outcomes())
         })
@@ -911,7 +1156,7 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
         .par_chunks(W)
         .map(|ids| {
             let setups = ids.iter().map(|&i| plan.setup(i)).collect::<Result<_>>()?;
-            Ok(LaneGroup::<N, M>::new(plan, ctrl, setups))
+            Ok(LaneGroup::<N, M>::new(plan, ActionKind::Builtin, setups))
         })
         .collect::<Result<_>>()?;
     let mut recorded = 0;
@@ -932,7 +1177,7 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
             let out = super::record::BlockOut::new(&mut data, recorded, raw, first);
             groups
                 .par_iter_mut()
-                .for_each(|g| g.advance::<S>(until, Some(&out)));
+                .for_each(|g| g.advance::<S>(plan, ctrl, until, Some(&out), None));
         }
         spare = sink(super::record::RawBlock {
             first,
@@ -978,13 +1223,157 @@ pub fn run(
     }
 }
 
+/// The CPU engine held between calls of the stepping API: every lane group resident, advanced
+/// one control period per call in parallel, drones in index order.
+struct Resident<const N: usize, M: McTwin<N>, S: Scheme> {
+    plan: Plan,
+    ctrl: Option<ControlParams<Wide>>,
+    groups: Vec<LaneGroup<N, M>>,
+    scheme: core::marker::PhantomData<S>,
+}
+
+impl<const N: usize, M: McTwin<N> + Send + Sync, S: Scheme + Send> super::SimCore
+    for Resident<N, M, S>
+where
+    LaneGroup<N, M>: Send,
+{
+    fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
+        let plan = &self.plan;
+        let ctrl = self.ctrl.as_ref();
+        let wa = ACTION_WIDTH;
+        let kind_reads = self
+            .groups
+            .first()
+            .is_some_and(|g| g.acts != ActionKind::Builtin);
+        let until = self
+            .groups
+            .first()
+            .map_or(0, |g| g.step_now())
+            .saturating_add(plan.per);
+        self.groups
+            .par_iter_mut()
+            .zip(out.state.par_chunks_mut(W * N))
+            .zip(out.status.par_chunks_mut(W))
+            .zip(out.steps.par_chunks_mut(W))
+            .enumerate()
+            .for_each(|(g, (((grp, x), st), sp))| {
+                let live = grp.live();
+                let act: Option<[[f32; ACTION_WIDTH]; W]> = kind_reads.then(|| {
+                    core::array::from_fn(|l| {
+                        let i = g * W + l.min(live - 1);
+                        core::array::from_fn(|k| actions[i * wa + k])
+                    })
+                });
+                grp.advance::<S>(plan, ctrl, until, None, act.as_ref());
+                grp.finish_episodes(plan);
+                grp.write_state(x, st, sp);
+            });
+        Ok(())
+    }
+
+    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut super::SimBuffers) -> Result<()> {
+        for (i, d) in drones {
+            let g = &mut self.groups[i / W];
+            g.reset_lane(&self.plan, i % W, d.clone());
+        }
+        for (i, _) in drones {
+            let g = &self.groups[i / W];
+            let b = (i / W) * W;
+            let n = g.live();
+            g.write_state(
+                &mut out.state[b * N..(b + n) * N],
+                &mut out.status[b..b + n],
+                &mut out.steps[b..b + n],
+            );
+        }
+        Ok(())
+    }
+
+    fn outcomes(&mut self) -> Result<Vec<DroneOutcome>> {
+        Ok(self.groups.iter().flat_map(|g| g.outcomes()).collect())
+    }
+}
+
+fn resident_with<const N: usize, M: McTwin<N> + Send + Sync + 'static, S: Scheme + Send + 'static>(
+    plan: &Plan,
+    acts: ActionKind,
+    setups: Vec<DroneSetup>,
+    out: &mut super::SimBuffers,
+) -> Result<Box<dyn super::SimCore>>
+where
+    LaneGroup<N, M>: Send,
+{
+    let mut plan = plan.clone();
+    plan.record = None;
+    let ctrl = match (&plan.law, acts) {
+        (_, ActionKind::Motors) | (ControlLaw::OpenLoop { .. }, ActionKind::Builtin) => None,
+        _ => {
+            let (vehicle, gains) = plan.control();
+            Some(ControlParams::new(&vehicle, &gains))
+        }
+    };
+    let groups: Vec<LaneGroup<N, M>> = setups
+        .chunks(W)
+        .map(|c| LaneGroup::<N, M>::new(&plan, acts, c.to_vec()))
+        .collect();
+    let r = Resident::<N, M, S> {
+        plan,
+        ctrl,
+        groups,
+        scheme: core::marker::PhantomData,
+    };
+    for (g, grp) in r.groups.iter().enumerate() {
+        let b = g * W;
+        let n = grp.live();
+        grp.write_state(
+            &mut out.state[b * N..(b + n) * N],
+            &mut out.status[b..b + n],
+            &mut out.steps[b..b + n],
+        );
+    }
+    Ok(Box::new(r))
+}
+
+/// The CPU engine for the stepping API: the drones `setups` (in order) held resident, with
+/// commands from `acts`; their initial states written into `out`.
+pub(crate) fn resident(
+    plan: &Plan,
+    acts: ActionKind,
+    setups: Vec<DroneSetup>,
+    out: &mut super::SimBuffers,
+) -> Result<Box<dyn super::SimCore>> {
+    match (plan.model, plan.integrator) {
+        (ModelKind::Q, Integrator::Rk4) => resident_with::<13, McQ, Rk4>(plan, acts, setups, out),
+        (ModelKind::Q, Integrator::Euler) => {
+            resident_with::<13, McQ, Euler>(plan, acts, setups, out)
+        }
+        (ModelKind::Q, Integrator::SemiImplicitEuler) => {
+            resident_with::<13, McQ, SemiImplicitEuler>(plan, acts, setups, out)
+        }
+        (ModelKind::B, Integrator::Rk4) => resident_with::<12, McB, Rk4>(plan, acts, setups, out),
+        (ModelKind::B, Integrator::Euler) => {
+            resident_with::<12, McB, Euler>(plan, acts, setups, out)
+        }
+        (ModelKind::B, Integrator::SemiImplicitEuler) => {
+            resident_with::<12, McB, SemiImplicitEuler>(plan, acts, setups, out)
+        }
+        (ModelKind::A, Integrator::Rk4) => resident_with::<12, McA, Rk4>(plan, acts, setups, out),
+        (ModelKind::A, Integrator::Euler) => {
+            resident_with::<12, McA, Euler>(plan, acts, setups, out)
+        }
+        (ModelKind::A, Integrator::SemiImplicitEuler) => {
+            resident_with::<12, McA, SemiImplicitEuler>(plan, acts, setups, out)
+        }
+    }
+}
+
 /// Host memory [B] per drone of the lane groups a recording run keeps alive all at once: the
 /// group's lanes (a share of the group) and the drone's draws.
 pub(crate) fn lane_bytes_per_drone(plan: &Plan) -> u64 {
     let group = match plan.model {
-        ModelKind::Q => std::mem::size_of::<LaneGroup<'_, 13, McQ>>(),
-        ModelKind::B => std::mem::size_of::<LaneGroup<'_, 12, McB>>(),
-        ModelKind::A => std::mem::size_of::<LaneGroup<'_, 12, McA>>(),
+        ModelKind::Q => std::mem::size_of::<LaneGroup<13, McQ>>(),
+        ModelKind::B => std::mem::size_of::<LaneGroup<12, McB>>(),
+        ModelKind::A => std::mem::size_of::<LaneGroup<12, McA>>(),
     };
     (group as u64).div_ceil(W as u64) + std::mem::size_of::<DroneSetup>() as u64 + 8
 }

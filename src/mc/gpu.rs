@@ -4,7 +4,7 @@
 //! binding limits, and each chunk is read back once at the end.
 
 use super::cpu::{McA, McB, McQ, McTwin};
-use super::{ControlLaw, DroneOutcome, DroneSetup, MAX_TABLE, McStatus, Plan};
+use super::{ActionKind, ControlLaw, DroneOutcome, DroneSetup, MAX_TABLE, McStatus, Plan};
 use crate::backend::gpu::GpuContext;
 use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE};
 use crate::control::twin::ControlParams;
@@ -19,21 +19,59 @@ use std::num::NonZeroU64;
 pub const DYN_COLUMNS: usize = 29;
 /// Columns of the `params` buffer: 14 model parameters, 4 + 4 rotor factors, loss fraction.
 pub const PARAM_COLUMNS: usize = 23;
-/// Columns of the `flags` buffer: status, event step, waypoint index, impulse end step.
-pub const FLAG_COLUMNS: usize = 4;
+/// Columns of the `flags` buffer: status, event step, waypoint index, impulse end step, the
+/// global step at which the drone's episode began (0 in a study).
+pub const FLAG_COLUMNS: usize = 5;
+
+/// Kernel status of a drone of the stepping API whose episode has flown the scenario's whole
+/// duration (a success, stopped); the other codes are [`McStatus`]'s, 0 meaning still flying.
+pub const STATUS_EPISODE_DONE: u32 = 5;
 /// Columns of the `faults` buffer: three faults (rotor, step), the gust and impulse keys, the
 /// drone's row in the recording (`u32::MAX`: not recorded).
 pub const FAULT_COLUMNS: usize = 9;
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
-pub const MC_BINDINGS: [(&str, u32); 6] = [
+pub const MC_BINDINGS: [(&str, u32); 7] = [
     ("u", 0),
     ("state", 1),
     ("params", 2),
     ("flags", 3),
     ("faults", 4),
     ("rec", 5),
+    ("actions", 7),
 ];
+
+/// Binding numbers of mc_reset.wgsl.
+pub const RESET_BINDINGS: [(&str, u32); 6] = [
+    ("r", 0),
+    ("state", 1),
+    ("params", 2),
+    ("flags", 3),
+    ("faults", 4),
+    ("rows", 5),
+];
+
+/// Per-dispatch constants of mc_reset.wgsl; field for field `ResetUniforms` there.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct ResetUniforms {
+    /// Drones to reset.
+    pub count: u32,
+    /// Column stride of the chunk's buffers.
+    pub stride: u32,
+    /// Columns of `state`.
+    pub state_cols: u32,
+    /// Columns of `params`.
+    pub param_cols: u32,
+    /// Columns of `flags`.
+    pub flag_cols: u32,
+    /// Columns of `faults`.
+    pub fault_cols: u32,
+    /// Workgroups along x.
+    pub groups_x: u32,
+    /// Padding.
+    pub _pad: u32,
+}
 
 /// Most drone-steps per dispatch: bounds one dispatch to well under a second on a CPU adapter
 /// and keeps desktop GPU watchdogs quiet.
@@ -135,8 +173,8 @@ pub struct McUniforms {
     pub two_over_a: f32,
     /// Model B mixer: 1 / k_Q [1/m].
     pub inv_k_q_b: f32,
-    /// Padding.
-    pub _pad0: u32,
+    /// Physics steps of an episode (the scenario's duration).
+    pub episode_steps: u32,
     /// Padding.
     pub _pad1: u32,
     /// Wind [m/s], w unused.
@@ -240,7 +278,10 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
     ("two_over_b", core::mem::offset_of!(McUniforms, two_over_b)),
     ("two_over_a", core::mem::offset_of!(McUniforms, two_over_a)),
     ("inv_k_q_b", core::mem::offset_of!(McUniforms, inv_k_q_b)),
-    ("_pad0", core::mem::offset_of!(McUniforms, _pad0)),
+    (
+        "episode_steps",
+        core::mem::offset_of!(McUniforms, episode_steps),
+    ),
     ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
     ("inertia", core::mem::offset_of!(McUniforms, inertia)),
@@ -272,6 +313,7 @@ fn uniforms(plan: &Plan) -> McUniforms {
     let mut u = McUniforms::zeroed();
     let f = |v: f64| v as f32;
     u.per = plan.per;
+    u.episode_steps = plan.steps;
     u.dt = f(plan.dt);
     u.h = f(plan.h);
     u.motor_alpha = f(plan.motor_alpha);
@@ -296,13 +338,12 @@ fn uniforms(plan: &Plan) -> McUniforms {
     }
     match &plan.law {
         ControlLaw::Pid {
-            vehicle,
-            gains: k,
             task,
             points,
             switch_step,
             radius,
             yaw,
+            ..
         } => {
             u.task = match task {
                 TaskKind::Hover => 0,
@@ -316,29 +357,6 @@ fn uniforms(plan: &Plan) -> McUniforms {
             u.switch_step = *switch_step;
             u.radius = f(*radius);
             u.yaw = f(*yaw);
-            // The CPU twin's constants themselves, so the roundings cannot drift apart.
-            let c = ControlParams::<f32>::new(vehicle, k);
-            u.ctrl_m = c.m;
-            u.ctrl_g = c.g;
-            u.ctrl_inv_l = c.inv_l;
-            u.ctrl_inv_c_t = c.inv_c_t;
-            u.ctrl_inv_kq = c.inv_kq;
-            u.w2_min = c.w2_min;
-            u.w2_max = c.w2_max;
-            u.inertia = [c.inertia[0], c.inertia[1], c.inertia[2], 0.0];
-            u.two_over_b = c.two_over_b;
-            u.two_over_a = c.two_over_a;
-            u.inv_k_q_b = c.inv_k_q_b;
-            u.position_p = c.position_p;
-            u.velocity_p = c.velocity_p;
-            u.velocity_i = c.velocity_i;
-            u.attitude_p = c.attitude_p;
-            u.rate_p = c.rate_p;
-            u.rate_i = c.rate_i;
-            u.max_velocity = c.max_velocity;
-            u.tan_max_tilt = c.tan_max_tilt;
-            u.max_rate = c.max_rate;
-            u.integral_limit = c.integral_limit;
         }
         ControlLaw::OpenLoop { segments } => {
             u.task = 3;
@@ -349,6 +367,31 @@ fn uniforms(plan: &Plan) -> McUniforms {
             }
         }
     }
+    // The built-in loops' constants, also for caller actions on an open-loop scenario.
+    let (vehicle, k) = plan.control();
+    // The CPU twin's constants themselves, so the roundings cannot drift apart.
+    let c = ControlParams::<f32>::new(&vehicle, &k);
+    u.ctrl_m = c.m;
+    u.ctrl_g = c.g;
+    u.ctrl_inv_l = c.inv_l;
+    u.ctrl_inv_c_t = c.inv_c_t;
+    u.ctrl_inv_kq = c.inv_kq;
+    u.w2_min = c.w2_min;
+    u.w2_max = c.w2_max;
+    u.inertia = [c.inertia[0], c.inertia[1], c.inertia[2], 0.0];
+    u.two_over_b = c.two_over_b;
+    u.two_over_a = c.two_over_a;
+    u.inv_k_q_b = c.inv_k_q_b;
+    u.position_p = c.position_p;
+    u.velocity_p = c.velocity_p;
+    u.velocity_i = c.velocity_i;
+    u.attitude_p = c.attitude_p;
+    u.rate_p = c.rate_p;
+    u.rate_i = c.rate_i;
+    u.max_velocity = c.max_velocity;
+    u.tan_max_tilt = c.tan_max_tilt;
+    u.max_rate = c.max_rate;
+    u.integral_limit = c.integral_limit;
     u
 }
 
@@ -363,6 +406,17 @@ pub fn shader_source(model: ModelKind) -> String {
         McStatus::Tilt as u32,
         McStatus::PositionError as u32,
     );
+    let mut consts = consts;
+    consts.push_str(&format!(
+        "const STATUS_EPISODE_DONE: u32 = {STATUS_EPISODE_DONE}u;\n"
+    ));
+    for k in super::ActionKind::ALL {
+        consts.push_str(&format!(
+            "const ACTION_{}: u32 = {}u;\n",
+            k.name().to_uppercase(),
+            k.code()
+        ));
+    }
     let parts: Vec<&str> = match model {
         ModelKind::Q => vec![
             shaders::COMMON,
@@ -506,8 +560,8 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
 }
 
 /// The Monte Carlo kernel on one device: pipeline and bind group layout for one plan.
-struct Engine<'a> {
-    ctx: &'a GpuContext,
+struct Engine<C: std::ops::Deref<Target = GpuContext>> {
+    ctx: C,
     pipeline: wgpu::ComputePipeline,
     bgl: wgpu::BindGroupLayout,
     /// Most drone-steps per dispatch.
@@ -522,7 +576,10 @@ const REC_NONE: u32 = u32::MAX;
 struct Chunk {
     setups: Vec<DroneSetup>,
     state: wgpu::Buffer,
+    params: wgpu::Buffer,
     flags: wgpu::Buffer,
+    faults: wgpu::Buffer,
+    actions: wgpu::Buffer,
     rec: wgpu::Buffer,
     ubuf: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
@@ -532,6 +589,8 @@ struct Chunk {
     rec_count: usize,
     /// Read-back buffers of the recording, used in turn.
     rec_staging: Vec<wgpu::Buffer>,
+    /// The stepping API's current step (`None` in a study).
+    clock: Option<u32>,
 }
 
 /// Where a `map_async` callback reports.
@@ -551,8 +610,13 @@ fn mapped(rx: &MapReceiver) -> Result<()> {
         .map_err(|e| Error::Gpu(format!("map_async: {e}")))
 }
 
-impl<'a> Engine<'a> {
-    fn new(ctx: &'a GpuContext, plan: &Plan, record: bool) -> Result<Self> {
+impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
+    fn new(ctx: C, plan: &Plan, record: bool) -> Result<Self> {
+        Self::with_actions(ctx, plan, record, ActionKind::Builtin)
+    }
+
+    /// The kernel with commands from `acts`.
+    fn with_actions(ctx: C, plan: &Plan, record: bool, acts: ActionKind) -> Result<Self> {
         let dev = &ctx.device;
         let entries: Vec<wgpu::BindGroupLayoutEntry> = MC_BINDINGS
             .iter()
@@ -568,10 +632,11 @@ impl<'a> Engine<'a> {
                 } else {
                     wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Storage {
-                            read_only: matches!(name, "params" | "faults"),
+                            read_only: matches!(name, "params" | "faults" | "actions"),
                         },
                         has_dynamic_offset: false,
-                        min_binding_size: NonZeroU64::new(4),
+                        // `actions` holds vec4 elements.
+                        min_binding_size: NonZeroU64::new(if name == "actions" { 16 } else { 4 }),
                     }
                 },
                 count: None,
@@ -601,6 +666,7 @@ impl<'a> Engine<'a> {
                 flag(matches!(plan.law, ControlLaw::OpenLoop { .. })),
             ),
             ("RECORD", flag(record)),
+            ("ACTIONS", acts.code() as f64),
             (
                 "RECORD_ENV",
                 flag(
@@ -670,6 +736,13 @@ impl<'a> Engine<'a> {
             bytemuck::cast_slice(&host.faults),
             wgpu::BufferUsages::empty(),
         );
+        // One action per drone (the stepping API writes them before each dispatch).
+        let actions = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:mc_actions"),
+            size: (n * super::ACTION_WIDTH * 4).max(16) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
         drop(host);
         let rec_bytes = (rec_slots as usize * super::record::raw_width(plan.model) * rec_count * 4)
             .max(4) as u64;
@@ -703,7 +776,7 @@ impl<'a> Engine<'a> {
             "quadbatch:mc_bind_group",
             &self.bgl,
             &MC_BINDINGS,
-            &[&ubuf, &state, &params, &flags, &faults, &rec],
+            &[&ubuf, &state, &params, &flags, &faults, &rec, &actions],
         );
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::BatchTooLarge {
@@ -721,7 +794,10 @@ impl<'a> Engine<'a> {
         Ok(Chunk {
             setups,
             state,
+            params,
             flags,
+            faults,
+            actions,
             rec,
             ubuf,
             bind_group,
@@ -729,6 +805,7 @@ impl<'a> Engine<'a> {
             groups: (gx, wg.div_ceil(gx)),
             rec_count,
             rec_staging,
+            clock: None,
         })
     }
 
@@ -839,11 +916,15 @@ impl<'a> Engine<'a> {
         (0..n)
             .map(|i| {
                 let code = fl[i];
-                let status = McStatus::from_code(code)?;
-                let event_step = if status == McStatus::Success {
-                    plan.steps
-                } else {
-                    fl[n + i]
+                let status = match code {
+                    STATUS_EPISODE_DONE => McStatus::Success,
+                    c => McStatus::from_code(c)?,
+                };
+                let event_step = match (code, chunk.clock) {
+                    // Still flying: at the end of a study, or the steps of its episode so far.
+                    (0, None) => plan.steps,
+                    (0, Some(now)) => now - fl[4 * n + i],
+                    _ => fl[n + i],
                 };
                 let c = |k: usize| st[k * n + i];
                 Ok(DroneOutcome {
@@ -931,7 +1012,7 @@ pub fn run_split(
 /// sample (its row written at the dispatch's first step), the recording copied to one of two
 /// staging buffers after each block and read while the device runs the next.
 fn run_recorded(
-    engine: &Engine,
+    engine: &Engine<&GpuContext>,
     plan: &Plan,
     range: &core::ops::Range<u64>,
     starts: &[u64],
@@ -1087,4 +1168,342 @@ pub fn run(
     sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     run_chunked(ctx, plan, range, None, progress, sink)
+}
+
+const MC_RESET: &str = include_str!("../../shaders/mc_reset.wgsl");
+
+/// The complete WGSL module of the reset scatter kernel (entry point `mc_reset`).
+pub fn reset_shader_source() -> String {
+    let mut s = shaders::prelude();
+    s.push('\n');
+    s.push_str(MC_RESET);
+    s
+}
+
+/// The GPU engine held between calls of the stepping API: every chunk resident on the device,
+/// one dispatch per control period and chunk, the model state and flags read back once per
+/// call; resets scattered on the device by `mc_reset.wgsl`.
+struct Resident {
+    plan: Plan,
+    acts: ActionKind,
+    engine: Engine<std::sync::Arc<GpuContext>>,
+    chunks: Vec<Chunk>,
+    /// Batch index of each chunk's first drone.
+    starts: Vec<usize>,
+    /// Read-back buffer of each chunk: model state columns, then the flags.
+    staging: Vec<wgpu::Buffer>,
+    reset_pipeline: wgpu::ComputePipeline,
+    reset_bgl: wgpu::BindGroupLayout,
+    /// Global step (the group clock every drone's episode origin is measured on).
+    clock: u32,
+}
+
+impl Resident {
+    fn read_back(&mut self, out: &mut super::SimBuffers) -> Result<()> {
+        let ctx = &self.engine.ctx;
+        let nd = self.plan.model.state_dim();
+        let mut rxs = Vec::with_capacity(self.chunks.len());
+        let mut last = None;
+        for (c, st) in self.chunks.iter().zip(&self.staging) {
+            let n = c.setups.len() as u64;
+            let state_bytes = nd as u64 * n * 4;
+            let mut enc = ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("quadbatch:sim_readback"),
+                });
+            // Columns 0..nd of the SoA state are one contiguous run.
+            enc.copy_buffer_to_buffer(&c.state, 0, st, 0, state_bytes);
+            enc.copy_buffer_to_buffer(&c.flags, 0, st, state_bytes, FLAG_COLUMNS as u64 * n * 4);
+            last = Some(ctx.queue.submit([enc.finish()]));
+            rxs.push(map_read(st));
+        }
+        if let Some(idx) = last {
+            ctx.wait(idx)?;
+        }
+        let now = self.clock;
+        for ((c, st), (rx, &b)) in self
+            .chunks
+            .iter()
+            .zip(&self.staging)
+            .zip(rxs.iter().zip(&self.starts))
+        {
+            mapped(rx)?;
+            let n = c.setups.len();
+            {
+                let view = st
+                    .get_mapped_range(..)
+                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+                let words: &[u32] = bytemuck::cast_slice(&view);
+                let (x, fl) = words.split_at(nd * n);
+                out.state[b * nd..(b + n) * nd]
+                    .par_chunks_mut(nd)
+                    .enumerate()
+                    .for_each(|(i, row)| {
+                        for (k, v) in row.iter_mut().enumerate() {
+                            *v = f32::from_bits(x[k * n + i]);
+                        }
+                    });
+                for i in 0..n {
+                    let (code, origin) = (fl[i], fl[4 * n + i]);
+                    (out.status[b + i], out.steps[b + i]) = match code {
+                        0 => (super::SIM_ACTIVE, now - origin),
+                        STATUS_EPISODE_DONE => (McStatus::Success as u32, fl[n + i]),
+                        c => (c, fl[n + i]),
+                    };
+                }
+            }
+            st.unmap();
+        }
+        ctx.take_errors()
+    }
+}
+
+impl super::SimCore for Resident {
+    fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
+        let per = self.plan.per;
+        let s0 = self.clock;
+        let s1 = s0
+            .checked_add(per)
+            .ok_or_else(|| Error::invalid("step", s0, "the batch has flown 2^32 physics steps"))?;
+        let w = super::ACTION_WIDTH;
+        let mut last = None;
+        for (c, &b) in self.chunks.iter_mut().zip(&self.starts) {
+            let n = c.setups.len();
+            if self.acts != ActionKind::Builtin {
+                self.engine.ctx.queue.write_buffer(
+                    &c.actions,
+                    0,
+                    bytemuck::cast_slice(&actions[b * w..(b + n) * w]),
+                );
+            }
+            let block = self.engine.block(&self.plan, n);
+            let mut s = s0;
+            while s < s1 {
+                let e = s.saturating_add(block).min(s1);
+                last = Some(self.engine.dispatch(c, s, e, REC_NONE, None));
+                s = e;
+            }
+            c.clock = Some(s1);
+        }
+        if let Some(idx) = last {
+            self.engine.ctx.wait(idx)?;
+        }
+        self.clock = s1;
+        self.read_back(out)
+    }
+
+    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut super::SimBuffers) -> Result<()> {
+        use wgpu::util::DeviceExt;
+        let ctx = self.engine.ctx.clone();
+        let plan = &self.plan;
+        let nd = plan.model.state_dim();
+        let (sc, pc, fc, qc) = (nd + DYN_COLUMNS, PARAM_COLUMNS, FLAG_COLUMNS, FAULT_COLUMNS);
+        let width = 1 + sc + pc + fc + qc;
+        let mut last = None;
+        for (k, c) in self.chunks.iter_mut().enumerate() {
+            let b = self.starts[k];
+            let n = c.setups.len();
+            let mut rows: Vec<u32> = Vec::new();
+            for (i, d) in drones.iter().filter(|(i, _)| (b..b + n).contains(i)) {
+                let mut d = d.clone();
+                for f in [&mut d.failure, &mut d.loss, &mut d.stuck] {
+                    if f.step != super::NEVER {
+                        f.step = f.step.saturating_add(self.clock).min(super::NEVER - 1);
+                    }
+                }
+                let h = host_columns(plan, std::slice::from_ref(&d), &[REC_NONE]);
+                rows.push((i - b) as u32);
+                rows.extend(h.state.iter().map(|v| v.to_bits()));
+                rows.extend(h.params.iter().map(|v| v.to_bits()));
+                let mut fl = h.flags.clone();
+                fl[4] = self.clock;
+                rows.extend(fl);
+                rows.extend(h.faults.iter().copied());
+                for (o, v) in out.state[i * nd..(i + 1) * nd].iter_mut().zip(&h.state) {
+                    *o = *v;
+                }
+                out.status[*i] = super::SIM_ACTIVE;
+                out.steps[*i] = 0;
+                c.setups[i - b] = d;
+            }
+            if rows.is_empty() {
+                continue;
+            }
+            let count = (rows.len() / width) as u32;
+            let limit = ctx.limits.max_compute_workgroups_per_dimension;
+            let wg = count.div_ceil(WORKGROUP_SIZE);
+            let gx = wg.min(limit);
+            let u = ResetUniforms {
+                count,
+                stride: n as u32,
+                state_cols: sc as u32,
+                param_cols: pc as u32,
+                flag_cols: fc as u32,
+                fault_cols: qc as u32,
+                groups_x: gx,
+                _pad: 0,
+            };
+            let dev = &ctx.device;
+            let ubuf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("quadbatch:mc_reset_uniforms"),
+                contents: bytemuck::bytes_of(&u),
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+            let rbuf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("quadbatch:mc_reset_rows"),
+                contents: bytemuck::cast_slice(&rows),
+                usage: wgpu::BufferUsages::STORAGE,
+            });
+            let bg = ctx.bind_buffers(
+                "quadbatch:mc_reset_bind_group",
+                &self.reset_bgl,
+                &RESET_BINDINGS,
+                &[&ubuf, &c.state, &c.params, &c.flags, &c.faults, &rbuf],
+            );
+            let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("quadbatch:mc_reset"),
+            });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("quadbatch:mc_reset"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(&self.reset_pipeline);
+                pass.set_bind_group(0, &bg, &[]);
+                pass.dispatch_workgroups(gx, wg.div_ceil(gx), 1);
+            }
+            last = Some(ctx.queue.submit([enc.finish()]));
+        }
+        if let Some(idx) = last {
+            ctx.wait(idx)?;
+        }
+        Ok(())
+    }
+
+    fn outcomes(&mut self) -> Result<Vec<DroneOutcome>> {
+        let mut out = Vec::with_capacity(self.starts.len());
+        for c in &self.chunks {
+            out.extend(self.engine.outcomes(&self.plan, c)?);
+        }
+        Ok(out)
+    }
+}
+
+fn reset_pipeline(ctx: &GpuContext) -> Result<(wgpu::ComputePipeline, wgpu::BindGroupLayout)> {
+    let dev = &ctx.device;
+    let entries: Vec<wgpu::BindGroupLayoutEntry> = RESET_BINDINGS
+        .iter()
+        .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: if name == "r" {
+                    wgpu::BufferBindingType::Uniform
+                } else {
+                    wgpu::BufferBindingType::Storage {
+                        read_only: name == "rows",
+                    }
+                },
+                has_dynamic_offset: false,
+                min_binding_size: NonZeroU64::new(if name == "r" {
+                    size_of::<ResetUniforms>() as u64
+                } else {
+                    4
+                }),
+            },
+            count: None,
+        })
+        .collect();
+    let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
+    let bgl = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("quadbatch:mc_reset_bgl"),
+        entries: &entries,
+    });
+    let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some("quadbatch:mc_reset_layout"),
+        bind_group_layouts: &[Some(&bgl)],
+        immediate_size: 0,
+    });
+    let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some("quadbatch:mc_reset"),
+        source: wgpu::ShaderSource::Wgsl(reset_shader_source().into()),
+    });
+    let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some("quadbatch:mc_reset"),
+        layout: Some(&layout),
+        module: &module,
+        entry_point: Some("mc_reset"),
+        compilation_options: Default::default(),
+        cache: None,
+    });
+    if let Some(e) = pollster::block_on(scope.pop()) {
+        return Err(Error::Gpu(format!("reset pipeline: {e}")));
+    }
+    ctx.take_errors()?;
+    Ok((pipeline, bgl))
+}
+
+/// The GPU engine for the stepping API: the drones `setups` (in order) resident on `ctx`'s
+/// device in chunks that fit its limits, commands from `acts`; their initial states written
+/// into `out`.
+pub(crate) fn resident(
+    ctx: std::sync::Arc<GpuContext>,
+    plan: &Plan,
+    acts: ActionKind,
+    setups: Vec<DroneSetup>,
+    out: &mut super::SimBuffers,
+) -> Result<Box<dyn super::SimCore>> {
+    let mut plan = plan.clone();
+    plan.record = None;
+    let (reset_pipeline, reset_bgl) = reset_pipeline(&ctx)?;
+    let engine = Engine::with_actions(ctx.clone(), &plan, false, acts)?;
+    let cap = chunk_capacity(&ctx, plan.model);
+    if cap == 0 {
+        return Err(Error::BatchTooLarge {
+            requested: setups.len() as u64,
+            reason: "the device cannot bind one drone's columns".into(),
+        });
+    }
+    let nd = plan.model.state_dim();
+    let mut chunks = Vec::new();
+    let mut starts = Vec::new();
+    let mut staging = Vec::new();
+    let mut b = 0usize;
+    let mut rest = setups;
+    while !rest.is_empty() {
+        let tail = rest.split_off(cap.min(rest.len()));
+        let part = std::mem::replace(&mut rest, tail);
+        let n = part.len();
+        for (i, d) in part.iter().enumerate() {
+            let x = d.initial_state(plan.model);
+            for (o, v) in out.state[(b + i) * nd..(b + i + 1) * nd].iter_mut().zip(&x) {
+                *o = *v as f32;
+            }
+        }
+        let none = vec![REC_NONE; n];
+        chunks.push(engine.load(&plan, part, &none, 0)?);
+        staging.push(ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:sim_staging"),
+            size: ((nd + FLAG_COLUMNS) * n * 4) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        }));
+        starts.push(b);
+        b += n;
+    }
+    for c in chunks.iter_mut() {
+        c.clock = Some(0);
+    }
+    Ok(Box::new(Resident {
+        plan,
+        acts,
+        engine,
+        chunks,
+        starts,
+        staging,
+        reset_pipeline,
+        reset_bgl,
+        clock: 0,
+    }))
 }

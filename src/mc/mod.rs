@@ -85,6 +85,10 @@ impl McStatus {
     }
 }
 
+/// Status code of a drone still flying, as the stepping API ([`crate::sim::Sim`]) reports it
+/// beside the [`McStatus`] codes of stopped drones.
+pub const SIM_ACTIVE: u32 = 255;
+
 /// No fault: the step at which it starts is never reached.
 pub const NEVER: u32 = u32::MAX;
 
@@ -226,7 +230,109 @@ pub struct Plan {
     pub drones: u64,
     /// Trajectory recording, if any.
     pub record: Option<record::RecordPlan>,
+    /// The vehicle the controllers assume (the scenario's nominal vehicle and actuator limits),
+    /// also for an open-loop scenario flown by caller actions that use the built-in loops.
+    pub nominal: ControlVehicle,
 }
+
+/// Where the motor commands of a control tick come from. Setpoints and commands are in model
+/// A's frames for every model: NED inertial [m], [m/s]; FRD body rates [rad/s]; yaw [rad].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ActionKind {
+    /// The scenario's own controller: the built-in cascaded PID on its task, or its open-loop
+    /// schedule. No actions are read.
+    Builtin,
+    /// Motor commands: speeds [rad/s] for models A and Q, rotor thrusts [N] for model B,
+    /// clamped to the actuator limits; the motors follow them with the scenario's lag.
+    Motors,
+    /// Collective thrust [N] and FRD body rates `p, q, r` [rad/s], tracked by the built-in
+    /// rate loop (rates limited to `controller.gains.max_rate`).
+    ThrustRates,
+    /// NED velocity [m/s] and yaw [rad] setpoints for the built-in velocity, attitude and rate
+    /// loops (speed limited to `controller.gains.max_velocity`).
+    Velocity,
+    /// NED position [m] and yaw [rad] setpoints for the whole built-in cascade.
+    Position,
+}
+
+impl ActionKind {
+    /// Every kind, in the order of [`ActionKind::code`].
+    pub const ALL: [ActionKind; 5] = [
+        ActionKind::Builtin,
+        ActionKind::Motors,
+        ActionKind::ThrustRates,
+        ActionKind::Velocity,
+        ActionKind::Position,
+    ];
+
+    /// Values per drone and control period (0 for [`ActionKind::Builtin`]).
+    pub const fn width(self) -> usize {
+        match self {
+            ActionKind::Builtin => 0,
+            _ => ACTION_WIDTH,
+        }
+    }
+
+    /// Name as in the APIs (`builtin`, `motors`, `thrust_rates`, `velocity`, `position`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            ActionKind::Builtin => "builtin",
+            ActionKind::Motors => "motors",
+            ActionKind::ThrustRates => "thrust_rates",
+            ActionKind::Velocity => "velocity",
+            ActionKind::Position => "position",
+        }
+    }
+
+    /// Code shared with the kernel (`ACTION_*` in mc.wgsl).
+    pub const fn code(self) -> u32 {
+        self as u32
+    }
+
+    /// Parses [`ActionKind::name`].
+    pub fn parse(field: &str, s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                Error::invalid(
+                    field,
+                    s,
+                    "expected builtin, motors, thrust_rates, velocity or position",
+                )
+            })
+    }
+
+    /// What each of the four values is, with its unit, for `model`.
+    pub fn fields(self, model: ModelKind) -> [&'static str; ACTION_WIDTH] {
+        match self {
+            ActionKind::Builtin => ["", "", "", ""],
+            ActionKind::Motors if model == ModelKind::B => [
+                "rotor 1 thrust [N]",
+                "rotor 2 thrust [N]",
+                "rotor 3 thrust [N]",
+                "rotor 4 thrust [N]",
+            ],
+            ActionKind::Motors => [
+                "motor 1 speed [rad/s]",
+                "motor 2 speed [rad/s]",
+                "motor 3 speed [rad/s]",
+                "motor 4 speed [rad/s]",
+            ],
+            ActionKind::ThrustRates => [
+                "collective thrust [N]",
+                "roll rate p [rad/s]",
+                "pitch rate q [rad/s]",
+                "yaw rate r [rad/s]",
+            ],
+            ActionKind::Velocity => ["v_north [m/s]", "v_east [m/s]", "v_down [m/s]", "yaw [rad]"],
+            ActionKind::Position => ["north [m]", "east [m]", "down [m]", "yaw [rad]"],
+        }
+    }
+}
+
+/// Values per drone of every action kind but [`ActionKind::Builtin`].
+pub const ACTION_WIDTH: usize = 4;
 
 /// Intervals of the impulse magnitude tables (piecewise-linear inverse CDFs).
 pub const IMPULSE_TABLE: usize = 64;
@@ -490,14 +596,19 @@ impl Plan {
                 Some(r) => Some(record::RecordPlan::new(r, steps)?),
                 None => None,
             },
+            nominal: ControlVehicle {
+                params: nominal,
+                w_min,
+                w_max,
+            },
         })
     }
 
-    fn fault(&self, f: &Option<RotorFault>, i: u64, base: u32) -> FaultDraw {
+    fn fault(&self, seed: u64, f: &Option<RotorFault>, i: u64, base: u32) -> FaultDraw {
         let Some(f) = f else {
             return FaultDraw::NONE;
         };
-        let u = |k: u32| rng::uniform(self.seed, i, stream::FAULTS, base + k);
+        let u = |k: u32| rng::uniform(seed, i, stream::FAULTS, base + k);
         if u(0) >= f.probability {
             return FaultDraw::NONE;
         }
@@ -512,37 +623,65 @@ impl Plan {
         }
     }
 
+    /// The vehicle and gains of the built-in loops: the PID's, or for an open-loop scenario the
+    /// nominal vehicle with default gains (what caller actions other than motor commands use).
+    pub fn control(&self) -> (ControlVehicle, Gains) {
+        match &self.law {
+            ControlLaw::Pid { vehicle, gains, .. } => (*vehicle, gains.clone()),
+            ControlLaw::OpenLoop { .. } => (self.nominal, Gains::default()),
+        }
+    }
+
     /// First physics step at which drone `i` has any fault ([`NEVER`] without one).
     pub fn first_fault_step(&self, i: u64) -> u32 {
         let f = &self.scenario.faults;
         [
-            self.fault(&f.rotor_failure, i, 0).step,
-            self.fault(&f.loss_of_effectiveness, i, 4).step,
-            self.fault(&f.stuck_motor, i, 8).step,
+            self.fault(self.seed, &f.rotor_failure, i, 0).step,
+            self.fault(self.seed, &f.loss_of_effectiveness, i, 4).step,
+            self.fault(self.seed, &f.stuck_motor, i, 8).step,
         ]
         .into_iter()
         .min()
         .unwrap_or(NEVER)
     }
 
-    /// Draws of drone `i` (global index).
+    /// Draws of drone `i` (global index): its first episode, the one a study flies.
     pub fn setup(&self, i: u64) -> Result<DroneSetup> {
+        self.setup_episode(i, 0)
+    }
+
+    /// Draws of episode `episode` of drone `i`: a pure function of (seed, drone, episode);
+    /// episode 0 is [`Plan::setup`].
+    pub fn setup_episode(&self, i: u64, episode: u32) -> Result<DroneSetup> {
         let s = &self.scenario;
-        let f = s.sample_rotor_factors(self.seed, i);
+        let seed = episode_seed(self.seed, episode);
+        let f = s.sample_rotor_factors(seed, i);
         let faults = &s.faults;
         Ok(DroneSetup {
             index: i,
-            params: s.sample_vehicle(self.seed, i)?,
+            params: s.sample_vehicle(seed, i)?,
             kt: core::array::from_fn(|r| f[r][0]),
             kq: core::array::from_fn(|r| f[r][1]),
-            failure: self.fault(&faults.rotor_failure, i, 0),
-            loss: self.fault(&faults.loss_of_effectiveness, i, 4),
-            stuck: self.fault(&faults.stuck_motor, i, 8),
-            initial: s.sample_initial(self.seed, i),
-            gust_key: rng::stream_key(self.seed, i, stream::GUST),
-            impulse_key: rng::stream_key(self.seed, i, stream::IMPULSE),
+            failure: self.fault(seed, &faults.rotor_failure, i, 0),
+            loss: self.fault(seed, &faults.loss_of_effectiveness, i, 4),
+            stuck: self.fault(seed, &faults.stuck_motor, i, 8),
+            initial: s.sample_initial(seed, i),
+            gust_key: rng::stream_key(seed, i, stream::GUST),
+            impulse_key: rng::stream_key(seed, i, stream::IMPULSE),
         })
     }
+}
+
+/// The seed of episode `episode` of a study seeded `seed`: the seed itself for episode 0, else
+/// a SplitMix64 mix of the two, so every episode draws its own vehicles, faults and noise.
+pub fn episode_seed(seed: u64, episode: u32) -> u64 {
+    if episode == 0 {
+        return seed;
+    }
+    let mut z = seed ^ (episode as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 /// Steps in the error statistics of a drone: all completed steps, less the step that
@@ -636,6 +775,32 @@ pub fn simulate(
             gpu::run(ctx, plan, range, progress, sink)
         }
     }
+}
+
+/// Host buffers the stepping API lends its caller, written by the engines after each call:
+/// drone-major states (`state_dim` values per drone, the model's own layout), status codes
+/// ([`McStatus`] codes of stopped drones, [`SIM_ACTIVE`] while flying) and the physics steps
+/// each drone has flown in its episode (at its event for a stopped drone).
+#[derive(Clone, Debug, Default)]
+pub struct SimBuffers {
+    /// States, `drone * state_dim + column`.
+    pub state: Vec<f32>,
+    /// Status codes.
+    pub status: Vec<u32>,
+    /// Physics steps flown in the episode.
+    pub steps: Vec<u32>,
+}
+
+/// An engine held between calls of the stepping API.
+pub(crate) trait SimCore: Send {
+    /// One control period of every drone with `actions` (drone-major, [`ACTION_WIDTH`] each;
+    /// empty for [`ActionKind::Builtin`]); writes the new states into `out`.
+    fn step(&mut self, actions: &[f32], out: &mut SimBuffers) -> Result<()>;
+    /// Starts drones `(batch index, draws)` again at the current step; writes their states into
+    /// `out`.
+    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut SimBuffers) -> Result<()>;
+    /// The outcome of every drone so far (its episode's statistics), in batch order.
+    fn outcomes(&mut self) -> Result<Vec<DroneOutcome>>;
 }
 
 /// The drones of shard `k` of `m` of a study of `n`: a contiguous slice
@@ -762,6 +927,43 @@ pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKi
             requested: n,
             reason: format!(
                 "the {} engine needs about {:.1} GiB of host memory ({per} B per drone), {:.1} GiB available; split the study with --shard k/M (M >= {shards}) and merge the shards",
+                engine.name(),
+                need as f64 / (1u64 << 30) as f64,
+                avail as f64 / (1u64 << 30) as f64,
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Fails before anything is allocated when `n` drones of the stepping API would not fit in host
+/// memory: the lent buffers, the draws and the engine's resident state of each drone.
+pub fn check_memory_sim(plan: &Plan, n: u64, engine: EngineKind) -> Result<()> {
+    let dim = plan.model.state_dim() as u64;
+    let buffers = dim * 4 + 8 + 4 * ACTION_WIDTH as u64 + 4;
+    let setup = std::mem::size_of::<DroneSetup>() as u64;
+    let resident = match engine {
+        EngineKind::Cpu => cpu::lane_bytes_per_drone(plan),
+        EngineKind::Reference => reference::resident_bytes_per_drone(plan),
+        // Host columns during the upload.
+        EngineKind::Gpu => {
+            ((dim as usize
+                + gpu::DYN_COLUMNS
+                + gpu::PARAM_COLUMNS
+                + gpu::FLAG_COLUMNS
+                + gpu::FAULT_COLUMNS)
+                * 4) as u64
+        }
+    };
+    let per = buffers + setup + resident;
+    let need = n.saturating_mul(per);
+    if let Some(avail) = available_memory()
+        && need > avail
+    {
+        return Err(Error::BatchTooLarge {
+            requested: n,
+            reason: format!(
+                "the {} engine needs about {:.1} GiB of host memory ({per} B per drone), {:.1} GiB available; fly fewer drones per batch (first_drone splits a study)",
                 engine.name(),
                 need as f64 / (1u64 << 30) as f64,
                 avail as f64 / (1u64 << 30) as f64,

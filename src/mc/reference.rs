@@ -3,9 +3,12 @@
 //! `shaders/mc.wgsl` are its f32 twins.
 
 use super::record::BlockOut;
-use super::{ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
+use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
 use crate::control::ControlVehicle;
-use crate::control::reference::{ControlState, mix, mix_x, pid_wrench};
+use crate::control::reference::{
+    ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop, rate_setpoint,
+    velocity_setpoint,
+};
 use crate::error::{Error, Result};
 use crate::integrator;
 use crate::model::a::reference::Env;
@@ -353,6 +356,293 @@ fn record_row<const N: usize>(
     }
 }
 
+/// One drone in flight on its own clock: everything the step loop carries from one step to the
+/// next, so that a run can stop at any step and go on (the stepping API advances it one control
+/// period per call).
+pub(crate) struct RefDrone<const N: usize> {
+    d: DroneSetup,
+    x: SVector<f64, N>,
+    ctrl: ControlState,
+    gust: Vector3<f64>,
+    imp_end: u32,
+    imp_force: Vector3<f64>,
+    imp_torque: Vector3<f64>,
+    w_cmd: Vector4<f64>,
+    w_act: Vector4<f64>,
+    wp: usize,
+    p_ref: Vector3<f64>,
+    status: McStatus,
+    event_step: u32,
+    /// Still flying.
+    active: bool,
+    sum_sq: f64,
+    max_e2: f64,
+    min_cos: f64,
+    /// The environment of the last step simulated, recorded again after an event.
+    env: Env,
+    /// Next physics step of the drone's episode.
+    s: u32,
+}
+
+impl<const N: usize> RefDrone<N> {
+    fn new<M: McModel<N>>(plan: &Plan, d: DroneSetup) -> Self {
+        let x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
+        RefDrone {
+            ctrl: ControlState::default(),
+            gust: Vector3::zeros(),
+            imp_end: 0,
+            imp_force: Vector3::zeros(),
+            imp_torque: Vector3::zeros(),
+            w_cmd: Vector4::zeros(),
+            w_act: Vector4::zeros(),
+            wp: 0,
+            p_ref: M::position(&x),
+            status: McStatus::Success,
+            event_step: plan.steps,
+            active: true,
+            sum_sq: 0.0,
+            max_e2: 0.0,
+            min_cos: M::cos_tilt(&x),
+            env: Env::still(),
+            s: 0,
+            x,
+            d,
+        }
+    }
+
+    /// Advances the drone to step `until` of its episode (or its event), commands from `acts`
+    /// (`act` the caller's action of the ticks on the way); with `rec = (block, j)` writes the
+    /// samples on the way as recorded drone `j`.
+    fn advance<M: McModel<N>>(
+        &mut self,
+        plan: &Plan,
+        until: u32,
+        acts: ActionKind,
+        act: Option<&[f64; ACTION_WIDTH]>,
+        rec: Option<(&BlockOut, usize)>,
+    ) {
+        let every = plan.record.as_ref().map_or(0, |r| r.every);
+        let wind = Vector3::from(plan.wind);
+        let d = &self.d;
+        while self.active && self.s < until {
+            let s = self.s;
+            if s.is_multiple_of(plan.per) {
+                let tick = s / plan.per;
+                if let Some((a, b, sigma)) = plan.gust {
+                    for c in 0..3 {
+                        let n = rng::normal_keyed(d.gust_key, tick.wrapping_mul(3).wrapping_add(c));
+                        let g = &mut self.gust[c as usize];
+                        *g = if tick == 0 { sigma * n } else { a * *g + b * n };
+                    }
+                }
+                if let Some(ip) = &plan.impulse
+                    && s >= self.imp_end
+                    && super::impulse_starts(ip, d.impulse_key, tick)
+                {
+                    let (f, t) = super::impulse_draw(ip, d.impulse_key, tick);
+                    self.imp_end = s.saturating_add(ip.steps);
+                    self.imp_force = Vector3::from(f);
+                    self.imp_torque = Vector3::from(t);
+                }
+                // The task's setpoint: what the outcome checks measure, whoever commands.
+                if let ControlLaw::Pid {
+                    task,
+                    points,
+                    switch_step,
+                    radius,
+                    ..
+                } = &plan.law
+                {
+                    if *task == TaskKind::Waypoints
+                        && self.wp + 1 < points.len()
+                        && (M::position(&self.x) - Vector3::from(points[self.wp])).norm() < *radius
+                    {
+                        self.wp += 1;
+                    }
+                    let k = if *task == TaskKind::Step && s >= *switch_step {
+                        1
+                    } else {
+                        self.wp
+                    };
+                    self.p_ref = Vector3::from(points[k]);
+                }
+                let cmd = match (acts, &plan.law) {
+                    (
+                        ActionKind::Builtin,
+                        ControlLaw::Pid {
+                            vehicle,
+                            gains,
+                            yaw,
+                            ..
+                        },
+                    ) => {
+                        let cv = M::view(&self.x);
+                        let (thrust, tau) = pid_wrench(
+                            &cv.p,
+                            &cv.v,
+                            &cv.r,
+                            &cv.w,
+                            &self.p_ref,
+                            *yaw,
+                            vehicle,
+                            gains,
+                            &mut self.ctrl,
+                            plan.h,
+                        );
+                        M::mix(thrust, &tau, vehicle)
+                    }
+                    (ActionKind::Builtin, ControlLaw::OpenLoop { segments }) => {
+                        Vector4::from(schedule_at(segments, s))
+                            .map(|u| u.clamp(plan.w_min, plan.w_max))
+                    }
+                    (kind, _) => {
+                        let a = act.expect("actions for a caller-driven drone");
+                        let (vehicle, gains) = plan.control();
+                        let cv = M::view(&self.x);
+                        let target = Vector3::new(a[0], a[1], a[2]);
+                        match kind {
+                            ActionKind::Motors => {
+                                Vector4::from(*a).map(|u| u.clamp(plan.w_min, plan.w_max))
+                            }
+                            ActionKind::ThrustRates => {
+                                let rates = Vector3::new(a[1], a[2], a[3]);
+                                let w_sp = rate_setpoint(&rates, &gains);
+                                let tau = rate_loop(
+                                    &w_sp,
+                                    &cv.w,
+                                    &vehicle,
+                                    &gains,
+                                    &mut self.ctrl,
+                                    plan.h,
+                                );
+                                M::mix(a[0], &tau, &vehicle)
+                            }
+                            ActionKind::Velocity | ActionKind::Position => {
+                                let v_sp = if kind == ActionKind::Position {
+                                    position_loop(&cv.p, &target, &gains)
+                                } else {
+                                    velocity_setpoint(&target, &gains)
+                                };
+                                let (thrust, w_sp) = attitude_loop(
+                                    &v_sp,
+                                    &cv.v,
+                                    &cv.r,
+                                    a[3],
+                                    &vehicle,
+                                    &gains,
+                                    &mut self.ctrl,
+                                    plan.h,
+                                );
+                                let tau = rate_loop(
+                                    &w_sp,
+                                    &cv.w,
+                                    &vehicle,
+                                    &gains,
+                                    &mut self.ctrl,
+                                    plan.h,
+                                );
+                                M::mix(thrust, &tau, &vehicle)
+                            }
+                            ActionKind::Builtin => unreachable!("matched above"),
+                        }
+                    }
+                };
+                self.w_cmd = cmd;
+                if s == 0 {
+                    self.w_act = self.w_cmd;
+                }
+            }
+            let (kt, kq, stuck) = fault_factors(d, s);
+            for (r, stuck) in stuck.iter().enumerate() {
+                if !stuck {
+                    self.w_act[r] += plan.motor_alpha * (self.w_cmd[r] - self.w_act[r]);
+                }
+            }
+            self.env = Env {
+                kt: Vector4::from(kt),
+                kq: Vector4::from(kq),
+                wind: wind + self.gust,
+                force: if s < self.imp_end {
+                    self.imp_force
+                } else {
+                    Vector3::zeros()
+                },
+                torque: if s < self.imp_end {
+                    self.imp_torque
+                } else {
+                    Vector3::zeros()
+                },
+            };
+            if let Some((out, j)) = rec
+                && s.is_multiple_of(every)
+            {
+                record_row(
+                    out,
+                    s / every,
+                    j,
+                    &self.x,
+                    &self.w_cmd,
+                    &self.w_act,
+                    &self.p_ref,
+                    &self.env,
+                    self.status,
+                );
+            }
+            self.s = s + 1;
+            let nx = integrator::reference::step::<N, M>(
+                plan.integrator,
+                &self.x,
+                &self.w_act,
+                &M::make(&d.params, self.env),
+                plan.dt,
+            );
+            if !nx.iter().all(|v| v.is_finite()) {
+                self.status = McStatus::Diverged;
+                self.event_step = s + 1;
+                self.active = false;
+                break;
+            }
+            self.x = nx;
+            let e2 = (M::position(&self.x) - self.p_ref).norm_squared();
+            let cos_tilt = M::cos_tilt(&self.x);
+            self.sum_sq += e2;
+            self.max_e2 = self.max_e2.max(e2);
+            self.min_cos = self.min_cos.min(cos_tilt);
+            let event = if M::altitude(&self.x) < plan.ground_altitude {
+                Some(McStatus::Ground)
+            } else if cos_tilt < plan.cos_max_tilt {
+                Some(McStatus::Tilt)
+            } else if e2 > plan.max_position_error * plan.max_position_error {
+                Some(McStatus::PositionError)
+            } else {
+                None
+            };
+            if let Some(ev) = event {
+                self.status = ev;
+                self.event_step = s + 1;
+                self.active = false;
+                break;
+            }
+        }
+        if self.active && self.s >= plan.steps {
+            // The episode has flown the scenario's whole duration.
+            self.active = false;
+        }
+    }
+
+    fn outcome(&self) -> DroneOutcome {
+        DroneOutcome {
+            index: self.d.index,
+            status: self.status,
+            event_step: self.event_step,
+            sum_sq_error: self.sum_sq,
+            max_error: self.max_e2.sqrt(),
+            min_cos_tilt: self.min_cos,
+            state: self.x.as_slice().to_vec(),
+        }
+    }
+}
+
 /// Simulates one drone; with `rec = (block, j)`, writes every sample as recorded drone `j`.
 fn drone<const N: usize, M: McModel<N>>(
     plan: &Plan,
@@ -363,150 +653,126 @@ fn drone<const N: usize, M: McModel<N>>(
         .record
         .as_ref()
         .map_or((0, 0), |r| (r.every, r.samples));
-    let mut x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
-    let mut ctrl = ControlState::default();
-    let mut gust = Vector3::zeros();
-    let mut imp_end = 0u32;
-    let (mut imp_force, mut imp_torque) = (Vector3::zeros(), Vector3::zeros());
-    let mut w_cmd = Vector4::zeros();
-    let mut w_act = Vector4::zeros();
-    let mut wp = 0usize;
-    let mut p_ref = M::position(&x);
-    let wind = Vector3::from(plan.wind);
-    let (mut status, mut event_step) = (McStatus::Success, plan.steps);
-    let (mut sum_sq, mut max_e2, mut min_cos) = (0.0, 0.0f64, M::cos_tilt(&x));
-    // The environment of the last step simulated, recorded again after an event.
-    let mut env = Env::still();
-    for s in 0..plan.steps {
-        if s % plan.per == 0 {
-            let tick = s / plan.per;
-            if let Some((a, b, sigma)) = plan.gust {
-                for c in 0..3 {
-                    let n = rng::normal_keyed(d.gust_key, tick.wrapping_mul(3).wrapping_add(c));
-                    let g = &mut gust[c as usize];
-                    *g = if tick == 0 { sigma * n } else { a * *g + b * n };
-                }
-            }
-            if let Some(ip) = &plan.impulse
-                && s >= imp_end
-                && super::impulse_starts(ip, d.impulse_key, tick)
-            {
-                let (f, t) = super::impulse_draw(ip, d.impulse_key, tick);
-                imp_end = s.saturating_add(ip.steps);
-                imp_force = Vector3::from(f);
-                imp_torque = Vector3::from(t);
-            }
-            let cmd = match &plan.law {
-                ControlLaw::Pid {
-                    vehicle,
-                    gains,
-                    task,
-                    points,
-                    switch_step,
-                    radius,
-                    yaw,
-                } => {
-                    let cv = M::view(&x);
-                    if *task == TaskKind::Waypoints
-                        && wp + 1 < points.len()
-                        && (cv.p - Vector3::from(points[wp])).norm() < *radius
-                    {
-                        wp += 1;
-                    }
-                    let k = if *task == TaskKind::Step && s >= *switch_step {
-                        1
-                    } else {
-                        wp
-                    };
-                    p_ref = Vector3::from(points[k]);
-                    let (thrust, tau) = pid_wrench(
-                        &cv.p, &cv.v, &cv.r, &cv.w, &p_ref, *yaw, vehicle, gains, &mut ctrl, plan.h,
-                    );
-                    M::mix(thrust, &tau, vehicle)
-                }
-                ControlLaw::OpenLoop { segments } => {
-                    Vector4::from(schedule_at(segments, s)).map(|u| u.clamp(plan.w_min, plan.w_max))
-                }
-            };
-            w_cmd = cmd;
-            if s == 0 {
-                w_act = w_cmd;
-            }
-        }
-        let (kt, kq, stuck) = fault_factors(d, s);
-        for r in 0..4 {
-            if !stuck[r] {
-                w_act[r] += plan.motor_alpha * (w_cmd[r] - w_act[r]);
-            }
-        }
-        env = Env {
-            kt: Vector4::from(kt),
-            kq: Vector4::from(kq),
-            wind: wind + gust,
-            force: if s < imp_end {
-                imp_force
-            } else {
-                Vector3::zeros()
-            },
-            torque: if s < imp_end {
-                imp_torque
-            } else {
-                Vector3::zeros()
-            },
-        };
-        if let Some((out, j)) = rec
-            && s.is_multiple_of(every)
-        {
-            record_row(out, s / every, j, &x, &w_cmd, &w_act, &p_ref, &env, status);
-        }
-        let nx = integrator::reference::step::<N, M>(
-            plan.integrator,
-            &x,
-            &w_act,
-            &M::make(&d.params, env),
-            plan.dt,
-        );
-        if !nx.iter().all(|v| v.is_finite()) {
-            status = McStatus::Diverged;
-            event_step = s + 1;
-            break;
-        }
-        x = nx;
-        let e2 = (M::position(&x) - p_ref).norm_squared();
-        let cos_tilt = M::cos_tilt(&x);
-        sum_sq += e2;
-        max_e2 = max_e2.max(e2);
-        min_cos = min_cos.min(cos_tilt);
-        let event = if M::altitude(&x) < plan.ground_altitude {
-            Some(McStatus::Ground)
-        } else if cos_tilt < plan.cos_max_tilt {
-            Some(McStatus::Tilt)
-        } else if e2 > plan.max_position_error * plan.max_position_error {
-            Some(McStatus::PositionError)
-        } else {
-            None
-        };
-        if let Some(ev) = event {
-            status = ev;
-            event_step = s + 1;
-            break;
-        }
-    }
+    let mut r = RefDrone::<N>::new::<M>(plan, d.clone());
+    r.advance::<M>(plan, plan.steps, ActionKind::Builtin, None, rec);
     if let Some((out, j)) = rec {
         // After an event the drone keeps its state, commands, setpoint and the environment of
         // its last step.
-        for k in event_step.div_ceil(every)..samples {
-            record_row(out, k, j, &x, &w_cmd, &w_act, &p_ref, &env, status);
+        for k in r.event_step.div_ceil(every)..samples {
+            record_row(
+                out, k, j, &r.x, &r.w_cmd, &r.w_act, &r.p_ref, &r.env, r.status,
+            );
         }
     }
-    DroneOutcome {
-        index: d.index,
-        status,
-        event_step,
-        sum_sq_error: sum_sq,
-        max_error: max_e2.sqrt(),
-        min_cos_tilt: min_cos,
-        state: x.as_slice().to_vec(),
+    r.outcome()
+}
+
+/// The reference engine held between calls of the stepping API: every drone on its own clock,
+/// advanced one control period per call in parallel.
+struct Resident<const N: usize, M> {
+    plan: Plan,
+    acts: ActionKind,
+    drones: Vec<RefDrone<N>>,
+    model: core::marker::PhantomData<M>,
+}
+
+impl<const N: usize> RefDrone<N> {
+    fn write_state(&self, x: &mut [f32], status: &mut u32, steps: &mut u32) {
+        for (o, v) in x.iter_mut().zip(self.x.iter()) {
+            *o = *v as f32;
+        }
+        (*status, *steps) = if self.active {
+            (super::SIM_ACTIVE, self.s)
+        } else {
+            (self.status as u32, self.event_step)
+        };
+    }
+}
+
+impl<const N: usize, M: McModel<N> + Send + Sync> super::SimCore for Resident<N, M> {
+    fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
+        let (plan, acts) = (&self.plan, self.acts);
+        self.drones
+            .par_iter_mut()
+            .zip(out.state.par_chunks_mut(N))
+            .zip(out.status.par_iter_mut())
+            .zip(out.steps.par_iter_mut())
+            .enumerate()
+            .for_each(|(i, (((d, x), st), sp))| {
+                let a: Option<[f64; ACTION_WIDTH]> = (acts != ActionKind::Builtin)
+                    .then(|| core::array::from_fn(|k| actions[i * ACTION_WIDTH + k] as f64));
+                let until = d.s.saturating_add(plan.per);
+                d.advance::<M>(plan, until, acts, a.as_ref(), None);
+                d.write_state(x, st, sp);
+            });
+        Ok(())
+    }
+
+    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut super::SimBuffers) -> Result<()> {
+        for (i, setup) in drones {
+            let d = RefDrone::<N>::new::<M>(&self.plan, setup.clone());
+            d.write_state(
+                &mut out.state[i * N..(i + 1) * N],
+                &mut out.status[*i],
+                &mut out.steps[*i],
+            );
+            self.drones[*i] = d;
+        }
+        Ok(())
+    }
+
+    fn outcomes(&mut self) -> Result<Vec<DroneOutcome>> {
+        Ok(self.drones.iter().map(|d| d.outcome()).collect())
+    }
+}
+
+fn resident_with<const N: usize, M: McModel<N> + Send + Sync + 'static>(
+    plan: &Plan,
+    acts: ActionKind,
+    setups: Vec<DroneSetup>,
+    out: &mut super::SimBuffers,
+) -> Result<Box<dyn super::SimCore>> {
+    let mut plan = plan.clone();
+    plan.record = None;
+    let drones: Vec<RefDrone<N>> = setups
+        .into_iter()
+        .map(|d| RefDrone::<N>::new::<M>(&plan, d))
+        .collect();
+    for (i, d) in drones.iter().enumerate() {
+        d.write_state(
+            &mut out.state[i * N..(i + 1) * N],
+            &mut out.status[i],
+            &mut out.steps[i],
+        );
+    }
+    Ok(Box::new(Resident::<N, M> {
+        plan,
+        acts,
+        drones,
+        model: core::marker::PhantomData,
+    }))
+}
+
+/// Host memory [B] of one resident drone of the stepping API.
+pub(crate) fn resident_bytes_per_drone(plan: &Plan) -> u64 {
+    match plan.model {
+        ModelKind::Q => std::mem::size_of::<RefDrone<13>>() as u64,
+        _ => std::mem::size_of::<RefDrone<12>>() as u64,
+    }
+}
+
+/// The reference engine for the stepping API: the drones `setups` (in order) held resident,
+/// commands from `acts`; their initial states written into `out`.
+pub(crate) fn resident(
+    plan: &Plan,
+    acts: ActionKind,
+    setups: Vec<DroneSetup>,
+    out: &mut super::SimBuffers,
+) -> Result<Box<dyn super::SimCore>> {
+    match plan.model {
+        ModelKind::Q => resident_with::<13, McQ>(plan, acts, setups, out),
+        ModelKind::B => resident_with::<12, McB>(plan, acts, setups, out),
+        ModelKind::A => resident_with::<12, McA>(plan, acts, setups, out),
     }
 }
 

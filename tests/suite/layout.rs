@@ -37,6 +37,8 @@ fn every_shader_parses_and_validates() {
     for m in MC_MODELS {
         mc_module(m);
     }
+    // The reset scatter kernel of the stepping API.
+    parse(ModelKind::Q, quadbatch::mc::gpu::reset_shader_source());
 }
 
 #[test]
@@ -50,6 +52,7 @@ fn every_wgsl_file_is_part_of_a_module() {
                 .iter()
                 .map(|&m| quadbatch::mc::gpu::shader_source(m)),
         )
+        .chain([quadbatch::mc::gpu::reset_shader_source()])
         .collect();
     let mut n = 0;
     for e in std::fs::read_dir(&dir).expect("shaders/") {

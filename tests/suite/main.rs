@@ -19,6 +19,7 @@ mod plot;
 mod record;
 mod reproduce;
 mod scenario;
+mod sim;
 mod slurm;
 mod study_dir;
 mod view;

@@ -1,0 +1,321 @@
+//! The stepping API (`quadbatch::sim::Sim`) on every engine: the built-in controller stepped one
+//! control period at a time gives a study's outcomes bit for bit; a position action equal to
+//! the task's setpoint is the built-in PID; every drone runs on its own clock, so a reset drone
+//! flies the same episode whenever it is reset; reruns are bit-identical; caller commands of
+//! every kind fly; bad input is refused naming the field.
+
+use crate::common::{context, lock};
+use quadbatch::backend::{EngineSelection, gpu::GpuContext};
+use quadbatch::mc::{self, EngineKind, McStatus, Plan};
+use quadbatch::scenario::Scenario;
+use quadbatch::sim::{ActionKind, DroneStatus, Sim, SimOptions};
+use std::path::Path;
+use std::sync::Arc;
+
+fn scenario(name: &str) -> Scenario {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(name);
+    Scenario::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// Reference, CPU, and the GPU when an adapter exists.
+fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
+    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
+    match context() {
+        Some(c) => v.push((EngineKind::Gpu, Some(c))),
+        None => crate::common::skip("gpu engine left out: no wgpu adapter"),
+    }
+    v
+}
+
+fn build(
+    s: &Scenario,
+    drones: u64,
+    acts: ActionKind,
+    engine: EngineKind,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Sim {
+    let opts = SimOptions {
+        drones: Some(drones),
+        actions: acts,
+        ..SimOptions::default()
+    };
+    let sel = EngineSelection {
+        engine,
+        gpu: ctx.clone(),
+        description: engine.name().into(),
+    };
+    Sim::with_engine(s, &opts, sel).unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+}
+
+/// A short robustness study (gusts, impulses, motor lag, spreads) with rotor failures, so that
+/// drones stop at different steps.
+fn faulty(seconds: f64) -> Scenario {
+    let mut s = scenario("robustness_f450.toml");
+    s.sim.duration = seconds;
+    let f = scenario("rotor_failure_f450.toml");
+    s.faults = f.faults;
+    s
+}
+
+fn bits(v: &[f64]) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+#[test]
+fn builtin_stepping_gives_the_study_outcomes_bit_for_bit_on_every_engine() {
+    let s = faulty(3.0);
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        let n = 40;
+        let plan = Plan::new(&s, Some(n), None).unwrap();
+        let study = mc::simulate(&plan, 0..n, engine, ctx.as_deref(), &|_| {}, None).unwrap();
+        let mut sim = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let periods = plan.steps.div_ceil(plan.per);
+        for _ in 0..periods {
+            sim.step(&[]).unwrap();
+        }
+        assert!(
+            sim.flying().all(|f| !f),
+            "{}: every episode ended",
+            engine.name()
+        );
+        let got = sim.outcomes().unwrap();
+        let mut stopped = 0;
+        for (a, b) in study.iter().zip(&got) {
+            let what = format!("{} drone {}", engine.name(), a.index);
+            assert_eq!(a.status, b.status, "{what}");
+            assert_eq!(a.event_step, b.event_step, "{what}");
+            assert_eq!(bits(&a.state), bits(&b.state), "{what}: final state");
+            assert_eq!(a.sum_sq_error.to_bits(), b.sum_sq_error.to_bits(), "{what}");
+            assert_eq!(a.max_error.to_bits(), b.max_error.to_bits(), "{what}");
+            assert_eq!(a.min_cos_tilt.to_bits(), b.min_cos_tilt.to_bits(), "{what}");
+            stopped += usize::from(a.status != McStatus::Success);
+        }
+        // The comparison covers drones stopped by events and drones that flew the whole run.
+        assert!(
+            stopped > 0 && stopped < n as usize,
+            "{}: {stopped}",
+            engine.name()
+        );
+        for (i, o) in study.iter().enumerate() {
+            let want = match o.status {
+                McStatus::Success => plan.steps,
+                _ => o.event_step,
+            };
+            assert_eq!(sim.steps()[i], want, "{} drone {i}: steps", engine.name());
+            assert_eq!(sim.status_of(i), DroneStatus::Stopped(o.status));
+            let x: Vec<f32> = o.state.iter().map(|&v| v as f32).collect();
+            assert_eq!(
+                sim.state_of(i),
+                &x[..],
+                "{} drone {i}: lent state",
+                engine.name()
+            );
+        }
+    }
+}
+
+#[test]
+fn a_position_action_at_the_task_setpoint_is_the_builtin_pid() {
+    // hover_f450 holds (0, 0, -10) (exact in f32, so the f64 reference sees the same setpoint)
+    // at yaw 0, with a spread initial state.
+    let s = scenario("hover_f450.toml");
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        let n = 24;
+        let mut a = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let mut b = build(&s, n, ActionKind::Position, engine, &ctx);
+        let p_ref = match &b.plan().law {
+            mc::ControlLaw::Pid { points, yaw, .. } => {
+                [points[0][0], points[0][1], points[0][2], *yaw].map(|v| v as f32)
+            }
+            _ => unreachable!("hover is a pid task"),
+        };
+        assert_eq!(p_ref.map(|v| v as f64), [0.0, 0.0, -10.0, 0.0]);
+        let act: Vec<f32> = (0..n).flat_map(|_| p_ref).collect();
+        for _ in 0..500 {
+            a.step(&[]).unwrap();
+            b.step(&act).unwrap();
+        }
+        assert_eq!(a.state(), b.state(), "{}", engine.name());
+        assert_eq!(a.status_codes(), b.status_codes(), "{}", engine.name());
+    }
+}
+
+/// Steps `sim` with commands from `f(sim)` for `periods` periods.
+fn fly(sim: &mut Sim, periods: usize, f: &dyn Fn(&Sim) -> Vec<f32>) {
+    for _ in 0..periods {
+        let a = f(sim);
+        sim.step(&a).unwrap();
+    }
+}
+
+#[test]
+fn a_reset_drone_flies_the_same_episode_whenever_it_is_reset() {
+    let s = faulty(2.0);
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        let n = 16;
+        let builtin = |_: &Sim| Vec::new();
+        let mut a = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let mut b = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let mask: Vec<bool> = (0..n).map(|i| i % 3 == 1).collect();
+        // a resets at period 10, b at period 37; then both fly past the end of every episode.
+        let periods = a.episode_steps().div_ceil(a.steps_per_period()) as usize + 50;
+        fly(&mut a, 10, &builtin);
+        a.reset(&mask).unwrap();
+        fly(&mut a, periods, &builtin);
+        fly(&mut b, 37, &builtin);
+        b.reset(&mask).unwrap();
+        fly(&mut b, periods, &builtin);
+        let mut moved = 0;
+        for i in (0..n as usize).filter(|&i| mask[i]) {
+            assert_eq!(a.episodes()[i], 1);
+            assert_eq!(a.state_of(i), b.state_of(i), "{} drone {i}", engine.name());
+            assert_eq!(
+                a.status_of(i),
+                b.status_of(i),
+                "{} drone {i}",
+                engine.name()
+            );
+            assert_eq!(a.steps()[i], b.steps()[i], "{} drone {i}", engine.name());
+            moved += usize::from(a.steps()[i] > 0);
+        }
+        assert!(moved > 0);
+        // The others were not reset: they ended their first episode as a study would.
+        let plan = Plan::new(&s, Some(n), None).unwrap();
+        let study = mc::simulate(&plan, 0..n, engine, ctx.as_deref(), &|_| {}, None).unwrap();
+        let oa = a.outcomes().unwrap();
+        for i in (0..n as usize).filter(|&i| !mask[i]) {
+            assert_eq!(a.episodes()[i], 0);
+            assert_eq!(
+                bits(&oa[i].state),
+                bits(&study[i].state),
+                "{} drone {i}",
+                engine.name()
+            );
+            assert_eq!(oa[i].event_step, study[i].event_step);
+        }
+        // Episode 1 draws another vehicle than episode 0.
+        let e0 = plan.setup(1).unwrap();
+        let e1 = plan.setup_episode(1, 1).unwrap();
+        assert_ne!(e0.params, e1.params);
+        assert_eq!(plan.setup_episode(1, 1).unwrap(), e1);
+    }
+}
+
+/// Hover commands of every kind for every drone, from its lent state: thrust of the nominal
+/// weight and zero rates, zero velocity at yaw 0, the start position, or the nominal hover
+/// speed on every motor.
+fn hover_commands(sim: &Sim, kind: ActionKind, start: &[f32]) -> Vec<f32> {
+    let (veh, _) = sim.plan().control();
+    let p = veh.params;
+    let d = sim.state_dim();
+    (0..sim.len())
+        .flat_map(|i| match kind {
+            ActionKind::ThrustRates => [(p.m * p.g) as f32, 0.0, 0.0, 0.0],
+            ActionKind::Velocity => [0.0; 4],
+            ActionKind::Position => [start[i * d], start[i * d + 1], start[i * d + 2], 0.0],
+            ActionKind::Motors => [p.hover_speed() as f32; 4],
+            ActionKind::Builtin => unreachable!(),
+        })
+        .collect()
+}
+
+#[test]
+fn caller_commands_of_every_kind_fly_the_nominal_vehicle_on_every_engine() {
+    // The nominal f450 in still air, no spread: every kind of hover command keeps it up for
+    // 2 s. Motor speeds are open loop (the attitude drifts from rounding only), the others close
+    // the loop in the built-in rate, attitude or position loops.
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/hover_f450.toml"),
+    )
+    .unwrap();
+    let mut s = Scenario::from_toml(&text, "hover_f450.toml").unwrap();
+    s.sim.duration = 2.0;
+    s.initial = Default::default();
+    s.initial.position = [-0.0, 0.0, -10.0].map(quadbatch::scenario::Dist::fixed);
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        for kind in [
+            ActionKind::Motors,
+            ActionKind::ThrustRates,
+            ActionKind::Velocity,
+            ActionKind::Position,
+        ] {
+            let mut sim = build(&s, 8, kind, engine, &ctx);
+            let start = sim.state().to_vec();
+            let cmd = hover_commands(&sim, kind, &start);
+            let periods = (2.0 * sim.periods_per_second()).round() as usize;
+            fly(&mut sim, periods, &|_| cmd.clone());
+            for i in 0..sim.len() {
+                assert_eq!(
+                    sim.status_of(i),
+                    DroneStatus::Stopped(McStatus::Success),
+                    "{} {}: drone {i}",
+                    engine.name(),
+                    kind.name()
+                );
+                // NED altitude within 5 cm of the start after 2 s: a 0.5 % thrust error alone
+                // would move it 10 cm in that time (g t^2 / 2 x 0.005).
+                let z = sim.state_of(i)[2];
+                assert!(
+                    (z + 10.0).abs() < 0.05,
+                    "{} {}: z {z}",
+                    engine.name(),
+                    kind.name()
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_input_is_refused_naming_the_field() {
+    let s = scenario("hover_f450.toml");
+    let mut sim = build(&s, 4, ActionKind::ThrustRates, EngineKind::Cpu, &None);
+    let e = sim.step(&[0.0; 15]).unwrap_err().to_string();
+    assert!(e.contains("actions") && e.contains("expected 16"), "{e}");
+    let mut a = vec![15.0f32; 16];
+    a[6] = f32::NAN;
+    let e = sim.step(&a).unwrap_err().to_string();
+    assert!(
+        e.contains("actions[6]") && e.contains("drone 1") && e.contains("pitch rate"),
+        "{e}"
+    );
+    let e = sim.reset(&[true; 3]).unwrap_err().to_string();
+    assert!(
+        e.contains("mask") && e.contains("expected one per drone (4)"),
+        "{e}"
+    );
+    assert_eq!(sim.periods(), 0, "refused calls change nothing");
+    let mut b = build(&s, 4, ActionKind::Builtin, EngineKind::Cpu, &None);
+    assert!(b.step(&[1.0]).is_err());
+}
+
+#[test]
+fn reruns_are_bit_identical() {
+    let s = faulty(1.0);
+    let run = || {
+        let mut sim = build(&s, 30, ActionKind::Velocity, EngineKind::Cpu, &None);
+        let mut log = Vec::new();
+        for k in 0..300 {
+            let a: Vec<f32> = (0..sim.len())
+                .flat_map(|i| {
+                    let x = sim.state_of(i);
+                    [-x[0], -x[1], -10.0 - x[2], 0.0]
+                })
+                .collect();
+            sim.step(&a).unwrap();
+            if k % 50 == 49 {
+                let m: Vec<bool> = sim.flying().map(|f| !f).collect();
+                sim.reset(&m).unwrap();
+            }
+            log.extend_from_slice(sim.state());
+        }
+        log.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    };
+    assert_eq!(run(), run());
+}
