@@ -6,6 +6,7 @@
 //! next to the assertion.
 
 mod cli;
+mod closed_loop;
 mod common;
 mod control;
 mod cpu_vs_reference;

@@ -1,0 +1,638 @@
+//! Closed-loop validation, drone by drone, on every engine pair: the built-in PID flies hover
+//! and step tasks (models A, B and Q; RK4, semi-implicit Euler and Euler) with every
+//! disturbance on (wind, gusts, random impulses, motor lag, per-rotor c_T/c_Q spread, vehicle
+//! spread, initial-state spread) and no faults, and each drone's final state, `rms_error()`,
+//! `max_error` and `max_tilt()` are compared between the f64 reference and the f32 CPU twin,
+//! and between the CPU twin and the WGSL kernel, within bounds derived below.
+//!
+//! # The bound
+//!
+//! Write the f32 run as the f64 run plus a local perturbation `d_k` at every physics step `k`
+//! (rounding of the state update, of the derivative, of the controller, the motor lag, the
+//! gust and impulse arithmetic). To first order the error after step `n` is
+//! `e_n = Phi(n, 0) e_0 + sum_{k < n} Phi(n, k) d_k`, `Phi` the transition matrix of the closed
+//! loop linearised along the reference trajectory. Per state block `b` (position, velocity or
+//! angles, attitude, rates), with `G_b = sup ||Phi_b(n, k)||` the induced norm of the rows of
+//! block `b`, from the mixed metric (`quadbatch::validate::mixed`) to that block's part of it:
+//!
+//! `sup_n ||(e_n)_b|| <= B_b = G_b (||e_0|| + N d)`, `N` physics steps, `d` the per-step budget.
+//!
+//! Per block, because the inner loops amplify into the rates (a position perturbation becomes
+//! a tilt, then a rate: `G` of the rate block is ~100) while the position block is barely
+//! amplified (`G` ~1-2): one scalar `G` would hand the rates' gain to the position checks.
+//!
+//! Why `G` is finite and does not grow like `exp(L t)` (the open-loop Gronwall factor, which
+//! with the PID's rate-loop gain of 20/s would be e^60 over 3 s): the loop is a stable cascade
+//! (position -> velocity -> attitude -> rate), every disturbance enters additively (wind and gust
+//! on the airspeed of a drag that is linear in it, impulses as forces and torques, rotor spread
+//! as a constant gain), so the linearisation about the trajectory contracts perturbations at the
+//! rate of the slowest loop (position_p = 1/s) once the transient of a perturbation has died
+//! out; the clamps (velocity, tilt and rate setpoints, integrators, motor limits) are
+//! 1-Lipschitz and only lower the gain of a perturbation. Two things would break this and are
+//! kept out: faults (a rotor failure is a different vehicle after a random time: by design the
+//! drones crash and diverge) and state-dependent decisions (the waypoint task's acceptance
+//! radius, a yaw error near pi where the geometric attitude law has its unstable equilibrium):
+//! the step task is used instead of waypoints (its switch is a fixed step), and the initial yaw
+//! stays within +-1 rad.
+//!
+//! `G` is not assumed: it is measured for each drone on the f64 reference by perturbation runs
+//! (the run's own contraction property). Each of the 12 initial-state coordinates (model A
+//! layout: position, velocity, Euler angles, body rates) is shifted by `EPS` (in units of its
+//! block's scale), the perturbed reference is recorded at every step, and the induced max-norm
+//! `G_b(t) = max_{c in b} sum_j |Phi_cj(t)|` (rows `c` scaled by the reference's block scale at
+//! `t`) is taken over every step; `G_b = max_t G_b(t)`. This measures `Phi(t, 0)`; `Phi(n, k)` is taken as
+//! `Phi(n - k, 0)` (the loop is time-invariant up to the additive disturbances above). For model
+//! B the 12 directions map to B's coordinates by a signed permutation (positions, velocities,
+//! angles) and the Euler-rate map (within O(tilt) of one); for Q the three angle directions span
+//! the quaternion's tangent space, and the norm direction is not amplified (quaternion
+//! kinematics preserve |q|). Responses are read from f32 recordings: `u / EPS = 6e-3` relative
+//! noise per entry, which can only raise `G`.
+//!
+//! Per-step budgets `d` (mixed metric):
+//! * reference vs CPU: `F32_PER_STEP_MIXED + F32_DERIV_PER_MARGIN / margin` (SPEC 7.2-7.4, as
+//!   the open-loop checks; `margin = pi/2 - max |theta|` of the run for A and B, 1 for Q). The
+//!   rest of the loop's arithmetic is inside it: motor speeds, PID integrals, commands,
+//!   impulse forces carry a relative rounding of a few `u` (`u = 2^-24`) that reaches the state
+//!   as `dt` times an acceleration of at most ~40 m/s^2: ~1e-11 per step; the f32 gust (an AR(1)
+//!   with `a = exp(-h/T)`) accumulates at most `u |g| / (1 - a) = 1e3 u |g|` m/s of airspeed,
+//!   times `D_v / m` (~0.5/s), times `dt`: ~1e-7 m/s per step for |g| = 3 m/s.
+//!   `e_0 = u`: the drawn initial state, parameters and setpoints rounded to f32.
+//! * CPU vs GPU: the same f32 operations in the same order (own trigonometry and RNG, bit-equal
+//!   to the CPU's, see `montecarlo::kernel_rng_gives_the_cpu_bits` and
+//!   `gpu::sin_cos_in_every_quadrant_matches_the_cpu_twin_bit_for_bit`); WGSL lets the driver
+//!   fuse multiply-adds (one rounding fewer) and compute division and sqrt within 2.5 ulp:
+//!   `crosscheck::GPU_CPU_RTOL_PER_STEP (1 + dt ACCEL_SCALE)` per step, the `--random`
+//!   cross-check's per-step bound with the value term at most the block scale (mixed metric).
+//!   `e_0 = 0`: both engines read the same host-rounded f32 inputs.
+//!
+//! The final state is checked block by block against `B_b`. From the state bounds (every step,
+//! so the final state too) to the outcome quantities, per drone (`B_p` the position block's,
+//! `B_att` the attitude block's):
+//! * position error: `|d_a(t) - d_b(t)| <= |p_a - p_b|_2 + |p_ref,a - p_ref,b|_2
+//!   <= sqrt(3) (B_p s_p + e_0 |p_ref|)`, `s_p` the largest position scale of the run; call it `D`;
+//! * `max_error`: a max over the same steps moves by at most `D`, plus the f32 evaluation of
+//!   the squared distance (3 differences, 3 squares, 2 sums: 8 u relative on each side that
+//!   rounds);
+//! * `rms_error()`: by Minkowski, `|rms(d_a) - rms(d_b)| <= max |d_a - d_b| <= D`, plus the f32
+//!   running sum of `N` squares (relative `N u`, halved by the root) and the squares' own 8 u:
+//!   `(N + 8) u` relative on each side that rounds;
+//! * `max_tilt()`: the cosine of the tilt is `cos(phi) cos(theta)` (A, B: Lipschitz 1 in each
+//!   angle) or `q0^2 - q1^2 - q2^2 + q3^2` (Q: `|dc| <= 2 |q|_1 max|dq| <= 4 max|dq|`), so the
+//!   minimum over the run moves by `dc = L B_att s_att + 8 u` per rounding side; acos moves by at
+//!   most `dc / sqrt(1 - c^2)` at the larger cosine `c <= c_ref + dc` (mean value theorem, acos
+//!   steepest there), and never more than `pi sqrt(dc / 2)` (`acos(1 - h) = 2 asin(sqrt(h/2))`).
+//!
+//! The run is 3 s (3000 steps): the bound is linear in `N`, nothing in it needs shortening.
+
+use crate::common::{context, lock};
+use quadbatch::backend::gpu::GpuContext;
+use quadbatch::crosscheck::{ACCEL_SCALE, GPU_CPU_RTOL_PER_STEP};
+use quadbatch::mc::record::{RawBlock, raw_width};
+use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan};
+use quadbatch::scenario::{Dist, Scenario};
+use quadbatch::validate::{F32_DERIV_PER_MARGIN, F32_PER_STEP_MIXED};
+use quadbatch::{Integrator, ModelKind};
+
+/// f32 unit roundoff.
+const U: f64 = f32::EPSILON as f64 / 2.0;
+/// Size of the initial perturbations of the gain runs, in units of each block's scale: far
+/// above the f32 resolution of the recordings (`U / EPS = 6e-3`), small enough for the closed
+/// loop to respond linearly (the f32 errors it stands for are of the same order).
+const EPS: f64 = 1e-5;
+/// Drones per case; four cases.
+const DRONES: u64 = 64;
+
+#[derive(Clone, Copy, Debug)]
+enum Task {
+    Hover,
+    /// From the hover point to 1.1 m away at t = 1 s: the velocity and tilt clamps act.
+    Step,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Case {
+    model: ModelKind,
+    integrator: Integrator,
+    task: Task,
+}
+
+const CASES: [Case; 4] = [
+    Case {
+        model: ModelKind::A,
+        integrator: Integrator::Rk4,
+        task: Task::Hover,
+    },
+    Case {
+        model: ModelKind::Q,
+        integrator: Integrator::Rk4,
+        task: Task::Step,
+    },
+    Case {
+        model: ModelKind::B,
+        integrator: Integrator::SemiImplicitEuler,
+        task: Task::Step,
+    },
+    Case {
+        model: ModelKind::Q,
+        integrator: Integrator::Euler,
+        task: Task::Hover,
+    },
+];
+
+impl Case {
+    fn name(&self) -> String {
+        format!(
+            "model {} {} {:?}",
+            self.model.name(),
+            self.integrator.name(),
+            self.task
+        )
+    }
+
+    /// The study, with every disturbance and spread and no fault; the hover point, its
+    /// initial spread and the step's target moved by `shift` [m] along x (the detection check).
+    fn scenario(&self, shift: f64, record: bool) -> Scenario {
+        let x = |v: f64| v + shift;
+        let task = match self.task {
+            Task::Hover => format!(
+                "{{ type = \"hover\", position = [{:?}, 0.0, -10.0] }}",
+                x(0.0)
+            ),
+            Task::Step => format!(
+                "{{ type = \"step\", from = [{:?}, 0.0, -10.0], to = [{:?}, -0.5, -10.4], at = 1.0 }}",
+                x(0.0),
+                x(1.0)
+            ),
+        };
+        let u = |lo: f64, hi: f64| format!("{{ dist = \"uniform\", min = {lo:?}, max = {hi:?} }}");
+        let rel = |s: f64| format!("{{ dist = \"relative\", spread = {s:?} }}");
+        let text = format!(
+            r#"
+[sim]
+model = "{model}"
+integrator = "{integrator}"
+dt = 0.001
+duration = 3.0
+control_rate = 500.0
+drones = {DRONES}
+seed = 15
+
+[vehicle]
+preset = "f450"
+m = {r20}
+Ixx = {r20}
+Iyy = {r20}
+Izz = {r20}
+l = {r05}
+c_T = {r10}
+c_Q = {r10}
+D_v = [{r50}, {r50}, {r50}]
+rotor_c_T_spread = 0.05
+rotor_c_Q_spread = 0.05
+
+[initial]
+position = [{px}, {py}, {pz}]
+velocity = [{v5}, {v5}, {v3}]
+attitude = [{a2}, {a2}, {yaw}]
+rates = [{v5}, {v5}, {v5}]
+
+[actuators]
+motor_time_constant = 0.02
+
+[controller]
+kind = "pid"
+task = {task}
+
+[disturbances]
+wind = [2.0, -1.0, 0.0]
+gusts = {{ intensity = 1.0, time_constant = 2.0 }}
+impulses = {{ rate = 0.5, force = {force}, torque = {torque}, duration = 0.1 }}
+
+[outcome]
+ground_altitude = 0.0
+max_tilt = 1.2
+max_position_error = 5.0
+{rec}"#,
+            model = self.model.name(),
+            integrator = self.integrator.name(),
+            r20 = rel(0.2),
+            r10 = rel(0.1),
+            r05 = rel(0.05),
+            r50 = rel(0.5),
+            px = u(x(-1.0), x(1.0)),
+            py = u(-1.0, 1.0),
+            pz = u(-11.0, -9.0),
+            v5 = u(-0.5, 0.5),
+            v3 = u(-0.3, 0.3),
+            a2 = u(-0.2, 0.2),
+            yaw = u(-1.0, 1.0),
+            force = u(0.5, 2.0),
+            torque = u(0.005, 0.02),
+            rec = if record { "[record]\nevery = 1\n" } else { "" },
+        );
+        Scenario::from_toml(&text, "closed_loop").unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn plan(&self, shift: f64, record: bool) -> Plan {
+        Plan::new(&self.scenario(shift, record), None, None).unwrap_or_else(|e| panic!("{e}"))
+    }
+}
+
+fn sim(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
+    let _guard = (engine == EngineKind::Gpu).then(lock);
+    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+}
+
+/// Every step of every drone on the reference: `[step][value][drone]` (f32, state first) and
+/// the outcomes.
+fn recorded(p: &Plan) -> (Vec<f32>, Vec<DroneOutcome>) {
+    let mut data = Vec::new();
+    let mut sink = |b: RawBlock| -> quadbatch::Result<Option<Vec<f32>>> {
+        assert_eq!(b.first, 0, "the reference hands over one block");
+        data = b.data;
+        Ok(None)
+    };
+    let out = mc::simulate(
+        p,
+        0..p.drones,
+        EngineKind::Reference,
+        None,
+        &|_| {},
+        Some(&mut sink),
+    )
+    .unwrap_or_else(|e| panic!("reference: {e}"));
+    (data, out)
+}
+
+/// Block scales of the mixed metric (`max(1, max |x_c|)` per block) of state `x`.
+fn scales(model: ModelKind, x: impl Fn(usize) -> f64) -> Vec<f64> {
+    let mut s = vec![1.0f64; model.state_dim()];
+    for r in model.blocks() {
+        let m = r.clone().fold(1.0f64, |m, c| m.max(x(c).abs()));
+        for c in r.clone() {
+            s[c] = m;
+        }
+    }
+    s
+}
+
+/// What the measured loop gives each drone.
+#[derive(Clone, Debug)]
+struct Loop {
+    /// Largest induced gain of a perturbation over the run into each state block (position,
+    /// velocity or angles, attitude, rates; the model's block order), `G_b`.
+    gain: [f64; 4],
+    /// Largest position block scale over the run [m].
+    s_p: f64,
+    /// Largest attitude block scale over the run.
+    s_att: f64,
+    /// `pi/2 - max |theta|` over the run (A and B), 1 for Q.
+    margin: f64,
+    /// Largest setpoint coordinate [m].
+    p_ref: f64,
+}
+
+/// The attitude block of `model`'s state, and the pitch coordinate (A and B).
+fn attitude(model: ModelKind) -> (core::ops::Range<usize>, Option<usize>) {
+    match model {
+        ModelKind::A => (6..9, Some(7)),
+        ModelKind::B => (3..6, Some(4)),
+        ModelKind::Q => (6..10, None),
+    }
+}
+
+/// Index of the attitude block among the model's four blocks.
+fn attitude_block(model: ModelKind) -> usize {
+    match model {
+        ModelKind::B => 1,
+        ModelKind::A | ModelKind::Q => 2,
+    }
+}
+
+/// Measures [`Loop`] of every drone of `case` on the f64 reference (module docs).
+fn measure_loop(case: &Case) -> Vec<Loop> {
+    let model = case.model;
+    let n = DRONES as usize;
+    let dim = model.state_dim();
+    let base_plan = case.plan(0.0, true);
+    let raw = raw_width(model);
+    let steps = base_plan.steps as usize;
+    let (base, base_out) = recorded(&base_plan);
+    assert_eq!(base.len(), steps * raw * n, "every step recorded");
+    let at = |data: &[f32], k: usize, c: usize, j: usize| data[(k * raw + c) * n + j] as f64;
+    // Per drone, per step, per state coordinate: sum over directions of |Phi_cj(t)|.
+    let mut rows = vec![0.0f64; n * (steps + 1) * dim];
+    let base_setups: Vec<_> = (0..DRONES)
+        .map(|i| base_plan.setup(i).expect("setup"))
+        .collect();
+    for dir in 0..12 {
+        let mut s = case.scenario(0.0, true);
+        let ini = &mut s.initial;
+        let blocks = [
+            &mut ini.position,
+            &mut ini.velocity,
+            &mut ini.attitude,
+            &mut ini.rates,
+        ];
+        // The position block's scale is ~10 m (altitude): shift it in those units.
+        let shift = if dir < 3 { 10.0 * EPS } else { EPS };
+        match &mut blocks[dir / 3][dir % 3] {
+            Dist::Uniform { min, max } => {
+                *min += shift;
+                *max += shift;
+            }
+            d => panic!("uniform initial draws expected, got {d:?}"),
+        }
+        let p = Plan::new(&s, None, None).expect("plan");
+        let (data, out) = recorded(&p);
+        for j in 0..n {
+            // The perturbation's size in the mixed metric, exact (f64 draws).
+            let x0 = base_setups[j].initial_state(model);
+            let x1 = p.setup(j as u64).expect("setup").initial_state(model);
+            let a = quadbatch::validate::mixed(model, &x1, &x0);
+            // Model Q: an angle moves the quaternion by half as much.
+            assert!(a > 0.25 * EPS, "direction {dir} perturbs drone {j}: {a:e}");
+            for k in 0..=steps {
+                let (xb, xp): (Vec<f64>, Vec<f64>) = if k < steps {
+                    (0..dim)
+                        .map(|c| (at(&base, k, c, j), at(&data, k, c, j)))
+                        .unzip()
+                } else {
+                    (base_out[j].state.clone(), out[j].state.clone())
+                };
+                let sc = scales(model, |c| xb[c]);
+                for c in 0..dim {
+                    rows[(j * (steps + 1) + k) * dim + c] += (xp[c] - xb[c]).abs() / sc[c] / a;
+                }
+            }
+        }
+    }
+    let (att, pitch) = attitude(model);
+    let p_ref = match &base_plan.law {
+        mc::ControlLaw::Pid { points, .. } => {
+            points.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()))
+        }
+        mc::ControlLaw::OpenLoop { .. } => unreachable!("pid cases"),
+    };
+    (0..n)
+        .map(|j| {
+            let state = |k: usize, c: usize| {
+                if k < steps {
+                    at(&base, k, c, j)
+                } else {
+                    base_out[j].state[c]
+                }
+            };
+            let mut l = Loop {
+                gain: [0.0; 4],
+                s_p: 1.0,
+                s_att: 1.0,
+                margin: 1.0,
+                p_ref,
+            };
+            let mut max_pitch = 0.0f64;
+            for k in 0..=steps {
+                for (b, r) in model.blocks().iter().enumerate() {
+                    let g = r
+                        .clone()
+                        .map(|c| rows[(j * (steps + 1) + k) * dim + c])
+                        .fold(0.0, f64::max);
+                    l.gain[b] = l.gain[b].max(g);
+                }
+                for c in 0..3 {
+                    l.s_p = l.s_p.max(state(k, c).abs());
+                }
+                for c in att.clone() {
+                    l.s_att = l.s_att.max(state(k, c).abs());
+                }
+                if let Some(c) = pitch {
+                    max_pitch = max_pitch.max(state(k, c).abs());
+                }
+            }
+            if pitch.is_some() {
+                l.margin = core::f64::consts::FRAC_PI_2 - max_pitch;
+            }
+            l
+        })
+        .collect()
+}
+
+/// An engine pair and its budget (module docs).
+#[derive(Clone, Copy, Debug)]
+struct Pair {
+    a: EngineKind,
+    b: EngineKind,
+    /// Mixed-metric budget per physics step, before the margin term.
+    per_step: f64,
+    /// `F32_DERIV_PER_MARGIN` where one side is f64, 0 between two f32 engines.
+    per_margin: f64,
+    /// Mixed size of the input rounding `e_0`.
+    input: f64,
+    /// Sides whose output arithmetic (squared distance, running sum, cosine) rounds in f32.
+    rounding_sides: f64,
+}
+
+fn pairs(dt: f64) -> [Pair; 2] {
+    [
+        Pair {
+            a: EngineKind::Reference,
+            b: EngineKind::Cpu,
+            per_step: F32_PER_STEP_MIXED,
+            per_margin: F32_DERIV_PER_MARGIN,
+            input: U,
+            rounding_sides: 1.0,
+        },
+        Pair {
+            a: EngineKind::Cpu,
+            b: EngineKind::Gpu,
+            per_step: GPU_CPU_RTOL_PER_STEP * (1.0 + dt * ACCEL_SCALE),
+            per_margin: 0.0,
+            input: 0.0,
+            rounding_sides: 2.0,
+        },
+    ]
+}
+
+/// Worst `error / bound` of each quantity, and the drones over a bound.
+#[derive(Clone, Debug, Default)]
+struct Verdict {
+    state: f64,
+    rms: f64,
+    max_error: f64,
+    tilt: f64,
+    violations: Vec<String>,
+}
+
+/// The one comparison of every engine pair: `b` against `a`, drone by drone, scales from `a`.
+fn compare(
+    case: &Case,
+    plan: &Plan,
+    loops: &[Loop],
+    pair: &Pair,
+    a: &[DroneOutcome],
+    b: &[DroneOutcome],
+) -> Verdict {
+    let model = case.model;
+    let n_steps = plan.steps as f64;
+    let lc = if model == ModelKind::Q { 4.0 } else { 2.0 };
+    let mut v = Verdict::default();
+    assert_eq!(a.len(), b.len(), "same drones");
+    for ((x, y), l) in a.iter().zip(b).zip(loops) {
+        assert_eq!(x.index, y.index, "index order");
+        let who = format!(
+            "{} drone {}: {} vs {}",
+            case.name(),
+            x.index,
+            pair.a.name(),
+            pair.b.name()
+        );
+        if (x.status, x.event_step) != (y.status, y.event_step) || x.status != McStatus::Success {
+            v.violations.push(format!(
+                "{who}: status {:?} at {} vs {:?} at {}",
+                x.status, x.event_step, y.status, y.event_step
+            ));
+            continue;
+        }
+        let d = pair.per_step + pair.per_margin / l.margin;
+        // Per state block b: B_b = G_b (e_0 + N d), the rows of block b of the transition
+        // matrix applied to perturbations of mixed size e_0 and d.
+        let bound: [f64; 4] = l.gain.map(|g| g * (pair.input + n_steps * d));
+        let att = attitude_block(model);
+        let dist = 3f64.sqrt() * (bound[0] * l.s_p + pair.input * l.p_ref);
+        let dc = lc * bound[att] * l.s_att + pair.rounding_sides * 8.0 * U;
+        let c = (x.min_cos_tilt + dc).min(1.0);
+        let tilt_bound = (dc / (1.0 - c * c).sqrt()).min(core::f64::consts::PI * (dc / 2.0).sqrt());
+        let blocks = quadbatch::validate::mixed_blocks(model, &y.state, &x.state);
+        let (state_err, state_bound) = blocks
+            .iter()
+            .zip(bound)
+            .max_by(|p, q| (p.0 / p.1).total_cmp(&(q.0 / q.1)))
+            .map(|(e, b)| (*e, b))
+            .expect("four blocks");
+        let checks = [
+            (
+                "final state (mixed, worst block)",
+                state_err,
+                state_bound,
+                &mut v.state,
+            ),
+            (
+                "rms_error [m]",
+                (y.rms_error() - x.rms_error()).abs(),
+                dist + pair.rounding_sides * (n_steps + 8.0) * U * x.rms_error(),
+                &mut v.rms,
+            ),
+            (
+                "max_error [m]",
+                (y.max_error - x.max_error).abs(),
+                dist + pair.rounding_sides * 8.0 * U * x.max_error,
+                &mut v.max_error,
+            ),
+            (
+                "max_tilt [rad]",
+                (y.max_tilt() - x.max_tilt()).abs(),
+                tilt_bound,
+                &mut v.tilt,
+            ),
+        ];
+        for (what, err, bound, worst) in checks {
+            // NaN-safe: a NaN error or bound is a violation.
+            let ratio = if err.is_nan() || bound.is_nan() {
+                f64::INFINITY
+            } else {
+                err / bound
+            };
+            *worst = worst.max(ratio);
+            if ratio > 1.0 {
+                v.violations.push(format!(
+                    "{who}: {what} {err:e} > bound {bound:e} (G = {:.2?})",
+                    l.gain
+                ));
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn engines_agree_drone_by_drone_in_closed_loop_within_the_derived_bounds() {
+    let ctx = context();
+    if ctx.is_none() {
+        crate::common::skip("cpu vs gpu pair left out: no wgpu adapter");
+    }
+    let mut report = Vec::new();
+    for case in &CASES {
+        let loops = measure_loop(case);
+        let plan = case.plan(0.0, false);
+        let run = |p: &Plan, e: EngineKind| match e {
+            EngineKind::Gpu => ctx.as_deref().map(|c| sim(p, e, Some(c))),
+            _ => Some(sim(p, e, None)),
+        };
+        let outcomes = |e: EngineKind| run(&plan, e);
+        let results =
+            [EngineKind::Reference, EngineKind::Cpu, EngineKind::Gpu].map(|e| (e, outcomes(e)));
+        let get = |e: EngineKind| {
+            results
+                .iter()
+                .find(|(k, _)| *k == e)
+                .and_then(|r| r.1.as_ref())
+        };
+        let g_max: [f64; 4] =
+            core::array::from_fn(|b| loops.iter().map(|l| l.gain[b]).fold(0.0, f64::max));
+        for pair in pairs(plan.dt) {
+            let (Some(a), Some(b)) = (get(pair.a), get(pair.b)) else {
+                continue;
+            };
+            let v = compare(case, &plan, &loops, &pair, a, b);
+            assert!(v.violations.is_empty(), "{}", v.violations.join("\n"));
+            report.push(format!(
+                "{:<40} {:>9} vs {:<4}: worst error/bound: state {:.2e}, rms {:.2e}, max_error {:.2e}, max_tilt {:.2e}; G max per block {g_max:.2?}",
+                case.name(),
+                pair.a.name(),
+                pair.b.name(),
+                v.state,
+                v.rms,
+                v.max_error,
+                v.tilt
+            ));
+
+            // The comparison can fail: the hover point (and the spread and target around it)
+            // moved along x by three times the largest position bound of the case translates
+            // every trajectory by exactly that (the dynamics, wind and draws do not depend on
+            // the horizontal position), so every drone's final state is off by at least
+            // 3 B - B = 2 B in the mixed metric and must be flagged.
+            let shift = loops
+                .iter()
+                .zip(a)
+                .map(|(l, o)| {
+                    let s_fin = o.state[..3].iter().fold(1.0f64, |m, v| m.max(v.abs()));
+                    let d = pair.per_step + pair.per_margin / l.margin;
+                    3.0 * l.gain[0] * (pair.input + plan.steps as f64 * d) * s_fin
+                })
+                .fold(0.0, f64::max);
+            assert!(
+                shift < 0.5 * plan.max_position_error,
+                "{}: a bound of {shift} m is too loose to mean anything",
+                case.name()
+            );
+            let moved = run(&case.plan(shift, false), pair.b).expect("engine ran above");
+            let caught = compare(case, &plan, &loops, &pair, a, &moved);
+            let flagged = caught
+                .violations
+                .iter()
+                .filter(|s| s.contains("final state"))
+                .count();
+            assert_eq!(
+                flagged,
+                DRONES as usize,
+                "{} {} vs {}: a {shift:.3e} m shift is caught for every drone: {:?}",
+                case.name(),
+                pair.a.name(),
+                pair.b.name(),
+                caught.violations
+            );
+        }
+    }
+    println!("{}", report.join("\n"));
+}
