@@ -389,3 +389,104 @@ fn a_killed_recording_run_leaves_no_final_named_file() {
     );
     assert!(out.join("summary.json").exists(), "a complete run's files");
 }
+
+/// `examples/read_study.rs` through cargo (examples have no `CARGO_BIN_EXE_*`), in this
+/// checkout and profile.
+fn read_study(dir: &std::path::Path) -> Output {
+    let cargo = env!("CARGO");
+    Command::new(cargo)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["run", "--quiet", "--example", "read_study", "--"])
+        .arg(dir)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {cargo}: {e}"))
+}
+
+#[test]
+fn read_study_example_reports_a_small_study_and_names_a_missing_file() {
+    use arrow_array::{Float64Array, UInt64Array};
+    let tmp = crate::common::TempDir::new("read-study");
+    // The robustness study, 2 s: some drones fail, so the counts and the table have content.
+    let base = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/robustness_f450.toml"),
+    )
+    .expect("read robustness_f450.toml");
+    let scenario = tmp.path().join("short.toml");
+    std::fs::write(&scenario, base.replace("duration = 10.0", "duration = 2.0")).expect("write");
+    let study = tmp.path().join("study");
+    let o = quadbatch(&[
+        "run",
+        scenario.to_str().expect("utf-8 path"),
+        "--drones",
+        "40",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        study.to_str().expect("utf-8 path"),
+    ]);
+    assert!(o.status.success(), "run failed: {}", text(&o.stderr));
+
+    let o = read_study(&study);
+    let stdout = text(&o.stdout);
+    assert!(o.status.success(), "read_study failed: {}", text(&o.stderr));
+    // The figures are the files' own, read here independently.
+    let summary = crate::common::read_json(&study.join("summary.json"));
+    let p = summary["success_probability"]["estimate"]
+        .as_f64()
+        .expect("estimate");
+    let ci = &summary["success_probability"]["ci95"];
+    let (lo, hi) = (ci[0].as_f64().expect("lo"), ci[1].as_f64().expect("hi"));
+    assert!(
+        stdout.contains(&format!(
+            "success probability {p:.4} (95 % interval {lo:.4} .. {hi:.4}) over 40 drones"
+        )),
+        "{stdout}"
+    );
+    for (status, n) in summary["status_counts"].as_object().expect("counts") {
+        let n = n.as_u64().expect("count");
+        assert!(
+            stdout
+                .lines()
+                .any(|l| l.split_whitespace().eq([status.as_str(), &n.to_string()])),
+            "count line of {status}: {stdout}"
+        );
+    }
+    let f = std::fs::File::open(study.join("outcomes.parquet")).expect("open");
+    let batches = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.build())
+        .expect("parquet");
+    let mut rows: Vec<(f64, u64)> = Vec::new();
+    for b in batches {
+        let b = b.expect("batch");
+        let col = |n: &str| b.column_by_name(n).unwrap_or_else(|| panic!("{n}")).clone();
+        let e = col("max_position_error_m");
+        let e = e.as_any().downcast_ref::<Float64Array>().expect("f64");
+        let i = col("index");
+        let i = i.as_any().downcast_ref::<UInt64Array>().expect("u64");
+        rows.extend((0..b.num_rows()).map(|k| (e.value(k), i.value(k))));
+    }
+    rows.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let table: Vec<&str> = stdout
+        .lines()
+        .skip_while(|l| !l.starts_with("worst 5 of 40 drones"))
+        .skip(2)
+        .collect();
+    assert_eq!(table.len(), 5, "five rows: {stdout}");
+    for (line, (e, i)) in table.iter().zip(&rows) {
+        let w: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(w[0], i.to_string(), "drone of row {line}");
+        assert_eq!(w[2], format!("{e:.4}"), "max error of row {line}");
+    }
+
+    // A folder without outcomes.parquet: one line naming that file, exit status 1.
+    std::fs::remove_file(study.join("outcomes.parquet")).expect("remove");
+    let o = read_study(&study);
+    let stderr = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+    assert!(
+        stderr.contains("outcomes.parquet"),
+        "names the file: {stderr}"
+    );
+}
