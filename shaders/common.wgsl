@@ -1,5 +1,6 @@
 // Shared by every quadbatch kernel. Assembled after a prelude generated in src/backend/gpu/shaders.rs
-// (WORKGROUP_SIZE and the sin_cos constants come from Rust, never typed twice) and before the
+// (WORKGROUP_SIZE, the sin_cos constants and the STATUS_* codes come from Rust, never typed
+// twice; so do the Monte Carlo kernel's constants, src/mc/gpu.rs) and before the
 // kernel's bindings (step.wgsl or mc.wgsl), which declare `u` (with a `stride` field), `state` and
 // `params` as used here and by the model files.
 
@@ -20,10 +21,6 @@ struct RotorForces {
     f: vec4<f32>,
     t: vec4<f32>,
 }
-
-const STATUS_ACTIVE: u32 = 0u;
-const STATUS_NON_FINITE: u32 = 1u;
-const STATUS_PITCH_GUARD: u32 = 2u;
 
 // Twin of `lane::sin_cos`: WGSL's sin/cos are only guaranteed to 2^-11 absolute, so every kernel
 // uses this Cody-Waite reduction and the same minimax polynomials as the CPU backend.

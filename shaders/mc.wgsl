@@ -12,7 +12,7 @@ struct McUniforms {
     step_end: u32,
     // Physics steps per control period.
     per: u32,
-    // TASK_* below.
+    // TASK_* (generated from src/mc/gpu.rs).
     task: u32,
     n_points: u32,
     switch_step: u32,
@@ -62,12 +62,12 @@ struct McUniforms {
     _pad1: u32,
     wind: vec4<f32>,
     inertia: vec4<f32>,
-    points: array<vec4<f32>, 16>,
-    segments: array<vec4<f32>, 16>,
-    segment_steps: array<vec4<u32>, 4>,
-    // Impulse magnitudes at the quantiles k / 64, k = 0..=64.
-    force_q: array<vec4<f32>, 17>,
-    torque_q: array<vec4<f32>, 17>,
+    points: array<vec4<f32>, MAX_TABLE>,
+    segments: array<vec4<f32>, MAX_TABLE>,
+    segment_steps: array<vec4<u32>, SEGMENT_STEP_ROWS>,
+    // Impulse magnitudes at the quantiles k / IMPULSE_TABLE, k = 0..=IMPULSE_TABLE.
+    force_q: array<vec4<f32>, IMPULSE_ROWS>,
+    torque_q: array<vec4<f32>, IMPULSE_ROWS>,
 }
 
 // Fixed per pipeline, so that a CPU adapter, which runs untaken branches under a lane mask,
@@ -81,16 +81,14 @@ override RECORD: bool = false;
 // only when the dataset has those field groups (`RecordPlan::reads_extras`).
 override RECORD_ENV: bool = false;
 
-const TASK_HOVER: u32 = 0u;
-const TASK_WAYPOINTS: u32 = 1u;
-const TASK_STEP: u32 = 2u;
-const TASK_OPEN_LOOP: u32 = 3u;
-
-// Binding numbers: MC_BINDINGS in src/mc/gpu.rs.
+// Binding numbers: MC_BINDINGS in src/mc/gpu.rs. Column numbers of every buffer (DYN_*,
+// PARAM_*, FLAG_*, FAULT_*, RAW_*) are generated from the Rust constants of src/mc/gpu.rs and
+// src/mc/record.rs.
 @group(0) @binding(0) var<uniform> u: McUniforms;
 // Columns: the model state (N), then DYN_* offsets from N.
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
-// Columns: the 14 model parameters, c_T factors (4), c_Q factors (4), loss fraction.
+// Columns: the model parameters, c_T factors (4 from PARAM_KT), c_Q factors (4 from PARAM_KQ),
+// loss fraction (PARAM_LOSS).
 @group(0) @binding(2) var<storage, read> params: array<f32>;
 // Columns: status, event step, waypoint index, end step of the impulse in effect.
 @group(0) @binding(3) var<storage, read_write> flags: array<u32>;
@@ -101,20 +99,11 @@ const TASK_OPEN_LOOP: u32 = 3u;
 // `(k * REC_WIDTH + f) * rec_count + j`.
 @group(0) @binding(5) var<storage, read_write> rec: array<f32>;
 
-const REC_NONE: u32 = 0xffffffffu;
-// RAW_EXTRA and the RAW_* offsets of src/mc/record.rs.
-const REC_WIDTH: u32 = N_STATE + 29u;
-const RAW_WIND: u32 = 12u;
-const RAW_FORCE: u32 = 15u;
-const RAW_TORQUE: u32 = 18u;
-const RAW_KT: u32 = 21u;
-const RAW_KQ: u32 = 25u;
-
 // The raw row of drone `i`: its state as stored (the dispatch has not stepped it yet), the
 // commands, speeds and setpoint held over the step, the status, and the environment `e` of the
 // step (with RECORD_ENV).
 fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, e: McEnv, status: u32) {
-    let j = faults[8u * u.stride + i];
+    let j = faults[FAULT_REC_INDEX * u.stride + i];
     if (j == REC_NONE || u.rec_slot == REC_NONE) {
         return;
     }
@@ -124,13 +113,13 @@ fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, e: M
         rec[(base + c) * rc + j] = col(c, i);
     }
     for (var r = 0u; r < 4u; r++) {
-        rec[(base + N_STATE + r) * rc + j] = w_cmd[r];
-        rec[(base + N_STATE + 4u + r) * rc + j] = w_act[r];
+        rec[(base + N_STATE + RAW_CMD + r) * rc + j] = w_cmd[r];
+        rec[(base + N_STATE + RAW_ACT + r) * rc + j] = w_act[r];
     }
     for (var k = 0u; k < 3u; k++) {
-        rec[(base + N_STATE + 8u + k) * rc + j] = p_ref[k];
+        rec[(base + N_STATE + RAW_SETPOINT + k) * rc + j] = p_ref[k];
     }
-    rec[(base + N_STATE + 11u) * rc + j] = f32(status);
+    rec[(base + N_STATE + RAW_STATUS) * rc + j] = f32(status);
     if (RECORD_ENV) {
         for (var k = 0u; k < 3u; k++) {
             rec[(base + N_STATE + RAW_WIND + k) * rc + j] = e.wind[k];
@@ -160,19 +149,6 @@ fn fault_factors(kt0: vec4<f32>, kq0: vec4<f32>, loss_fraction: f32, fail_rotor:
     return RotorFactors(select(kt1, kt1 * loss_fraction, loss_on), select(kq1, kq1 * loss_fraction, loss_on));
 }
 
-// Offsets of the engine's own columns after the model state, in `state`.
-const DYN_W_ACT: u32 = 0u;
-const DYN_W_CMD: u32 = 4u;
-const DYN_VEL_INT: u32 = 8u;
-const DYN_RATE_INT: u32 = 11u;
-const DYN_GUST: u32 = 14u;
-const DYN_P_REF: u32 = 17u;
-const DYN_SUM_SQ: u32 = 20u;
-const DYN_MAX_E2: u32 = 21u;
-const DYN_MIN_COS: u32 = 22u;
-const DYN_IMP_F: u32 = 23u;
-const DYN_IMP_T: u32 = 26u;
-
 fn col(c: u32, i: u32) -> f32 {
     return state[c * u.stride + i];
 }
@@ -193,10 +169,14 @@ fn pcol(c: u32, i: u32) -> f32 {
     return params[c * u.stride + i];
 }
 
+fn pcol4(c: u32, i: u32) -> vec4<f32> {
+    return vec4<f32>(pcol(c, i), pcol(c + 1u, i), pcol(c + 2u, i), pcol(c + 3u, i));
+}
+
 // Twin of `mc::table_lookup_f32`; `force` picks the table.
 fn table_lookup(force: bool, d: u32) -> f32 {
-    let x = f32(d >> 8u) * (1.0 / 16777216.0) * 64.0;
-    let k = min(u32(x), 63u);
+    let x = f32(d >> 8u) * (1.0 / 16777216.0) * f32(IMPULSE_TABLE);
+    let k = min(u32(x), IMPULSE_TABLE - 1u);
     let frac = x - f32(k);
     var lo: f32;
     var hi: f32;
@@ -239,26 +219,26 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         return;
     }
     let n = u.stride;
-    if (flags[i] != STATUS_ACTIVE) {
+    if (flags[FLAG_STATUS * n + i] != STATUS_ACTIVE) {
         if (RECORD) {
             let o = N_STATE;
             var e = McEnv(vec4<f32>(0.0), vec4<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
             if (RECORD_ENV) {
                 // The environment of the last step simulated, `event step - 1`, rebuilt from
                 // the stored gust, impulse and the drone's faults.
-                let sl = flags[n + i] - 1u;
-                let k = fault_factors(vec4<f32>(pcol(14u, i), pcol(15u, i), pcol(16u, i), pcol(17u, i)), vec4<f32>(pcol(18u, i), pcol(19u, i), pcol(20u, i), pcol(21u, i)), pcol(22u, i), faults[i], faults[n + i], faults[2u * n + i], faults[3u * n + i], sl);
-                let on = sl < flags[3u * n + i];
+                let sl = flags[FLAG_EVENT_STEP * n + i] - 1u;
+                let k = fault_factors(pcol4(PARAM_KT, i), pcol4(PARAM_KQ, i), pcol(PARAM_LOSS, i), faults[FAULT_FAIL_ROTOR * n + i], faults[FAULT_FAIL_STEP * n + i], faults[FAULT_LOSS_ROTOR * n + i], faults[FAULT_LOSS_STEP * n + i], sl);
+                let on = sl < flags[FLAG_IMPULSE_END * n + i];
                 let gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
                 let imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
                 let imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
                 e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
             }
-            record_row(i, load4(o + DYN_W_CMD, i), load4(o + DYN_W_ACT, i), vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i)), e, flags[i]);
+            record_row(i, load4(o + DYN_W_CMD, i), load4(o + DYN_W_ACT, i), vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i)), e, flags[FLAG_STATUS * n + i]);
         }
         return;
     }
-    var wp = flags[2u * n + i];
+    var wp = flags[FLAG_WAYPOINT * n + i];
     var x = load_state(i);
     let p = load_params(i);
     let o = N_STATE;
@@ -273,18 +253,18 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     var sum_sq = col(o + DYN_SUM_SQ, i);
     var max_e2 = col(o + DYN_MAX_E2, i);
     var min_cos = col(o + DYN_MIN_COS, i);
-    let kt0 = vec4<f32>(pcol(14u, i), pcol(15u, i), pcol(16u, i), pcol(17u, i));
-    let kq0 = vec4<f32>(pcol(18u, i), pcol(19u, i), pcol(20u, i), pcol(21u, i));
-    let loss_fraction = pcol(22u, i);
-    let fail_rotor = faults[i];
-    let fail_step = faults[n + i];
-    let loss_rotor = faults[2u * n + i];
-    let loss_step = faults[3u * n + i];
-    let stuck_rotor = faults[4u * n + i];
-    let stuck_step = faults[5u * n + i];
-    let gust_key = faults[6u * n + i];
-    let imp_key = faults[7u * n + i];
-    var imp_end = flags[3u * n + i];
+    let kt0 = pcol4(PARAM_KT, i);
+    let kq0 = pcol4(PARAM_KQ, i);
+    let loss_fraction = pcol(PARAM_LOSS, i);
+    let fail_rotor = faults[FAULT_FAIL_ROTOR * n + i];
+    let fail_step = faults[FAULT_FAIL_STEP * n + i];
+    let loss_rotor = faults[FAULT_LOSS_ROTOR * n + i];
+    let loss_step = faults[FAULT_LOSS_STEP * n + i];
+    let stuck_rotor = faults[FAULT_STUCK_ROTOR * n + i];
+    let stuck_step = faults[FAULT_STUCK_STEP * n + i];
+    let gust_key = faults[FAULT_GUST_KEY * n + i];
+    let imp_key = faults[FAULT_IMPULSE_KEY * n + i];
+    var imp_end = flags[FLAG_IMPULSE_END * n + i];
     var imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
     var imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
     // Constant per task, as in the twin.
@@ -402,10 +382,10 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     state[(o + DYN_MIN_COS) * n + i] = min_cos;
     store3(o + DYN_IMP_F, i, imp_f);
     store3(o + DYN_IMP_T, i, imp_t);
-    flags[2u * n + i] = wp;
-    flags[3u * n + i] = imp_end;
+    flags[FLAG_WAYPOINT * n + i] = wp;
+    flags[FLAG_IMPULSE_END * n + i] = imp_end;
     if (status != STATUS_ACTIVE) {
-        flags[i] = status;
-        flags[n + i] = ev_step;
+        flags[FLAG_STATUS * n + i] = status;
+        flags[FLAG_EVENT_STEP * n + i] = ev_step;
     }
 }

@@ -4,9 +4,12 @@
 //! binding limits, and each chunk is read back once at the end.
 
 use super::cpu::{McA, McB, McQ, McTwin};
-use super::{ControlLaw, DroneOutcome, DroneSetup, MAX_TABLE, McStatus, Plan};
+use super::record::{
+    RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
+};
+use super::{ControlLaw, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, McStatus, Plan};
 use crate::backend::gpu::GpuContext;
-use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE};
+use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE, WgslConst, WgslValue, wgsl_u32};
 use crate::control::twin::ControlParams;
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
@@ -15,15 +18,92 @@ use bytemuck::{Pod, Zeroable};
 use rayon::prelude::*;
 use std::num::NonZeroU64;
 
-/// Engine columns after the model state in the `state` buffer (`DYN_*` in mc.wgsl).
-pub const DYN_COLUMNS: usize = 29;
+// Offsets of the engine's own columns after the model state in the `state` buffer
+// (`DYN_*` in mc.wgsl, generated from these).
+/// Actual motor speeds [rad/s] (4 columns).
+pub const DYN_W_ACT: usize = 0;
+/// Motor commands [rad/s] (4).
+pub const DYN_W_CMD: usize = 4;
+/// Velocity-error integral [m] (3).
+pub const DYN_VEL_INT: usize = 8;
+/// Rate-error integral [rad] (3).
+pub const DYN_RATE_INT: usize = 11;
+/// Gust velocity [m/s] (3).
+pub const DYN_GUST: usize = 14;
+/// Setpoint [m], NED (3).
+pub const DYN_P_REF: usize = 17;
+/// Sum of squared position errors [m^2].
+pub const DYN_SUM_SQ: usize = 20;
+/// Largest squared position error [m^2].
+pub const DYN_MAX_E2: usize = 21;
+/// Smallest cosine of the tilt.
+pub const DYN_MIN_COS: usize = 22;
+/// Impulse force in effect [N] (3).
+pub const DYN_IMP_F: usize = 23;
+/// Impulse torque in effect [N m] (3).
+pub const DYN_IMP_T: usize = 26;
+/// Engine columns after the model state in the `state` buffer (`DYN_*`).
+pub const DYN_COLUMNS: usize = DYN_IMP_T + 3;
+
+/// Columns of the model parameters at the start of the `params` buffer (model B uses 8).
+pub const MODEL_PARAM_COLUMNS: usize = 14;
+/// First of the 4 thrust (c_T) factor columns of the `params` buffer.
+pub const PARAM_KT: usize = MODEL_PARAM_COLUMNS;
+/// First of the 4 torque (c_Q) factor columns.
+pub const PARAM_KQ: usize = PARAM_KT + 4;
+/// Column of the loss-of-effectiveness fraction.
+pub const PARAM_LOSS: usize = PARAM_KQ + 4;
 /// Columns of the `params` buffer: 14 model parameters, 4 + 4 rotor factors, loss fraction.
-pub const PARAM_COLUMNS: usize = 23;
+pub const PARAM_COLUMNS: usize = PARAM_LOSS + 1;
+
+/// Column of the status code in the `flags` buffer.
+pub const FLAG_STATUS: usize = 0;
+/// Column of the event step (steps completed at the event).
+pub const FLAG_EVENT_STEP: usize = 1;
+/// Column of the current waypoint index.
+pub const FLAG_WAYPOINT: usize = 2;
+/// Column of the end step of the impulse in effect.
+pub const FLAG_IMPULSE_END: usize = 3;
 /// Columns of the `flags` buffer: status, event step, waypoint index, impulse end step.
-pub const FLAG_COLUMNS: usize = 4;
+pub const FLAG_COLUMNS: usize = FLAG_IMPULSE_END + 1;
+
+/// Column of the failed rotor in the `faults` buffer (then its first step).
+pub const FAULT_FAIL_ROTOR: usize = 0;
+/// First step of the rotor failure.
+pub const FAULT_FAIL_STEP: usize = 1;
+/// Rotor with a loss of effectiveness.
+pub const FAULT_LOSS_ROTOR: usize = 2;
+/// First step of the loss of effectiveness.
+pub const FAULT_LOSS_STEP: usize = 3;
+/// Stuck motor.
+pub const FAULT_STUCK_ROTOR: usize = 4;
+/// First step of the stuck motor.
+pub const FAULT_STUCK_STEP: usize = 5;
+/// Key of the drone's gust stream.
+pub const FAULT_GUST_KEY: usize = 6;
+/// Key of the drone's impulse stream.
+pub const FAULT_IMPULSE_KEY: usize = 7;
+/// The drone's row in the recording ([`REC_NONE`]: not recorded).
+pub const FAULT_REC_INDEX: usize = 8;
 /// Columns of the `faults` buffer: three faults (rotor, step), the gust and impulse keys, the
-/// drone's row in the recording (`u32::MAX`: not recorded).
-pub const FAULT_COLUMNS: usize = 9;
+/// drone's row in the recording.
+pub const FAULT_COLUMNS: usize = FAULT_REC_INDEX + 1;
+
+/// `task` of [`McUniforms`]: hold the first setpoint.
+pub const TASK_HOVER: u32 = 0;
+/// `task`: follow the waypoints.
+pub const TASK_WAYPOINTS: u32 = 1;
+/// `task`: first setpoint, the second from `switch_step` on.
+pub const TASK_STEP: u32 = 2;
+/// `task`: open-loop motor schedule.
+pub const TASK_OPEN_LOOP: u32 = 3;
+
+/// `vec4<u32>` rows of the segment step table of [`McUniforms`].
+pub const SEGMENT_STEP_ROWS: usize = MAX_TABLE / 4;
+/// `vec4<f32>` rows of each impulse quantile table of [`McUniforms`] (65 values, padded).
+pub const IMPULSE_ROWS: usize = (IMPULSE_TABLE + 1).div_ceil(4);
+
+const _: () = assert!(MAX_TABLE % 4 == 0, "segment steps fill whole vec4 rows");
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
 pub const MC_BINDINGS: [(&str, u32); 6] = [
@@ -53,7 +133,7 @@ pub struct McUniforms {
     pub step_end: u32,
     /// Physics steps per control period.
     pub per: u32,
-    /// 0 hover, 1 waypoints, 2 step, 3 open loop.
+    /// `TASK_*`: hover, waypoints, step, open loop.
     pub task: u32,
     /// Setpoints in `points`.
     pub n_points: u32,
@@ -148,11 +228,11 @@ pub struct McUniforms {
     /// Open-loop motor speeds [rad/s].
     pub segments: [[f32; 4]; MAX_TABLE],
     /// First step of each segment.
-    pub segment_steps: [[u32; 4]; MAX_TABLE / 4],
-    /// Impulse force magnitudes [N] at the quantiles `k / 64`, padded.
-    pub force_q: [[f32; 4]; 17],
+    pub segment_steps: [[u32; 4]; SEGMENT_STEP_ROWS],
+    /// Impulse force magnitudes [N] at the quantiles `k / IMPULSE_TABLE`, padded.
+    pub force_q: [[f32; 4]; IMPULSE_ROWS],
     /// Impulse torque magnitudes [N m].
-    pub torque_q: [[f32; 4]; 17],
+    pub torque_q: [[f32; 4]; IMPULSE_ROWS],
 }
 
 /// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
@@ -305,9 +385,9 @@ fn uniforms(plan: &Plan) -> McUniforms {
             yaw,
         } => {
             u.task = match task {
-                TaskKind::Hover => 0,
-                TaskKind::Waypoints => 1,
-                TaskKind::Step => 2,
+                TaskKind::Hover => TASK_HOVER,
+                TaskKind::Waypoints => TASK_WAYPOINTS,
+                TaskKind::Step => TASK_STEP,
             };
             u.n_points = points.len() as u32;
             for (d, p) in u.points.iter_mut().zip(points) {
@@ -341,7 +421,7 @@ fn uniforms(plan: &Plan) -> McUniforms {
             u.integral_limit = c.integral_limit;
         }
         ControlLaw::OpenLoop { segments } => {
-            u.task = 3;
+            u.task = TASK_OPEN_LOOP;
             u.n_segments = segments.len() as u32;
             for (k, (s, w)) in segments.iter().enumerate() {
                 u.segments[k] = w.map(f);
@@ -352,16 +432,81 @@ fn uniforms(plan: &Plan) -> McUniforms {
     u
 }
 
+/// The constants the Monte Carlo kernel of `model` adds to [`shaders::prelude`]: the RNG's,
+/// the column layout of its buffers, the raw row of src/mc/record.rs, task and status codes,
+/// table sizes.
+pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
+    let u = WgslValue::U32;
+    let c = wgsl_u32;
+    vec![
+        ("SQRT_3", WgslValue::F32(crate::rng::SQRT_3 as f32)),
+        ("N_STATE", c(model.state_dim())),
+        ("STATUS_DIVERGED", u(McStatus::Diverged as u32)),
+        ("STATUS_GROUND", u(McStatus::Ground as u32)),
+        ("STATUS_TILT", u(McStatus::Tilt as u32)),
+        ("STATUS_POSITION_ERROR", u(McStatus::PositionError as u32)),
+        ("TASK_HOVER", u(TASK_HOVER)),
+        ("TASK_WAYPOINTS", u(TASK_WAYPOINTS)),
+        ("TASK_STEP", u(TASK_STEP)),
+        ("TASK_OPEN_LOOP", u(TASK_OPEN_LOOP)),
+        ("DYN_W_ACT", c(DYN_W_ACT)),
+        ("DYN_W_CMD", c(DYN_W_CMD)),
+        ("DYN_VEL_INT", c(DYN_VEL_INT)),
+        ("DYN_RATE_INT", c(DYN_RATE_INT)),
+        ("DYN_GUST", c(DYN_GUST)),
+        ("DYN_P_REF", c(DYN_P_REF)),
+        ("DYN_SUM_SQ", c(DYN_SUM_SQ)),
+        ("DYN_MAX_E2", c(DYN_MAX_E2)),
+        ("DYN_MIN_COS", c(DYN_MIN_COS)),
+        ("DYN_IMP_F", c(DYN_IMP_F)),
+        ("DYN_IMP_T", c(DYN_IMP_T)),
+        ("PARAM_KT", c(PARAM_KT)),
+        ("PARAM_KQ", c(PARAM_KQ)),
+        ("PARAM_LOSS", c(PARAM_LOSS)),
+        ("FLAG_STATUS", c(FLAG_STATUS)),
+        ("FLAG_EVENT_STEP", c(FLAG_EVENT_STEP)),
+        ("FLAG_WAYPOINT", c(FLAG_WAYPOINT)),
+        ("FLAG_IMPULSE_END", c(FLAG_IMPULSE_END)),
+        ("FAULT_FAIL_ROTOR", c(FAULT_FAIL_ROTOR)),
+        ("FAULT_FAIL_STEP", c(FAULT_FAIL_STEP)),
+        ("FAULT_LOSS_ROTOR", c(FAULT_LOSS_ROTOR)),
+        ("FAULT_LOSS_STEP", c(FAULT_LOSS_STEP)),
+        ("FAULT_STUCK_ROTOR", c(FAULT_STUCK_ROTOR)),
+        ("FAULT_STUCK_STEP", c(FAULT_STUCK_STEP)),
+        ("FAULT_GUST_KEY", c(FAULT_GUST_KEY)),
+        ("FAULT_IMPULSE_KEY", c(FAULT_IMPULSE_KEY)),
+        ("FAULT_REC_INDEX", c(FAULT_REC_INDEX)),
+        ("REC_NONE", u(REC_NONE)),
+        ("REC_WIDTH", c(super::record::raw_width(model))),
+        ("RAW_CMD", c(RAW_CMD)),
+        ("RAW_ACT", c(RAW_ACT)),
+        ("RAW_SETPOINT", c(RAW_SETPOINT)),
+        ("RAW_STATUS", c(RAW_STATUS)),
+        ("RAW_WIND", c(RAW_WIND)),
+        ("RAW_FORCE", c(RAW_FORCE)),
+        ("RAW_TORQUE", c(RAW_TORQUE)),
+        ("RAW_KT", c(RAW_KT)),
+        ("RAW_KQ", c(RAW_KQ)),
+        ("MAX_TABLE", c(MAX_TABLE)),
+        ("SEGMENT_STEP_ROWS", c(SEGMENT_STEP_ROWS)),
+        ("IMPULSE_TABLE", c(IMPULSE_TABLE)),
+        ("IMPULSE_ROWS", c(IMPULSE_ROWS)),
+    ]
+}
+
+/// Every constant generated into the Monte Carlo kernel of `model`: [`shaders::prelude_constants`]
+/// then [`mc_constants`].
+pub fn generated_constants(model: ModelKind) -> Vec<WgslConst> {
+    let mut v = shaders::prelude_constants();
+    v.extend(mc_constants(model));
+    v
+}
+
 /// The complete WGSL module of the Monte Carlo kernel for `model` (entry point `mc_step`).
 pub fn shader_source(model: ModelKind) -> String {
     let consts = format!(
-        "{}const N_STATE: u32 = {}u;\nconst STATUS_DIVERGED: u32 = {}u;\nconst STATUS_GROUND: u32 = {}u;\nconst STATUS_TILT: u32 = {}u;\nconst STATUS_POSITION_ERROR: u32 = {}u;\n",
-        rng_prelude(),
-        model.state_dim(),
-        McStatus::Diverged as u32,
-        McStatus::Ground as u32,
-        McStatus::Tilt as u32,
-        McStatus::PositionError as u32,
+        "// Generated by src/mc/gpu.rs: do not edit.\n{}",
+        shaders::wgsl_constants(&mc_constants(model))
     );
     let parts: Vec<&str> = match model {
         ModelKind::Q => vec![
@@ -422,7 +567,7 @@ pub const RNG_WGSL: &str = include_str!("../../shaders/rng.wgsl");
 
 /// The constant `rng.wgsl` needs, as WGSL.
 pub fn rng_prelude() -> String {
-    format!("const SQRT_3: f32 = {:?};\n", crate::rng::SQRT_3 as f32)
+    shaders::wgsl_constants(&[("SQRT_3", WgslValue::F32(crate::rng::SQRT_3 as f32))])
 }
 
 /// Drones per chunk the device can hold for `model`.
@@ -472,9 +617,9 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
         }
         // The setpoint starts at the initial position, NED (model A layout) for every model.
         for (k, &v) in d.initial.iter().take(3).enumerate() {
-            h.state[(nd + 17 + k) * n + i] = v as f32;
+            h.state[(nd + DYN_P_REF + k) * n + i] = v as f32;
         }
-        h.state[(nd + 22) * n + i] = initial_cos_tilt(plan.model, &x);
+        h.state[(nd + DYN_MIN_COS) * n + i] = initial_cos_tilt(plan.model, &x);
         let p = match plan.model {
             ModelKind::B => d.params.to_b().to_array().to_vec(),
             _ => d.params.to_array().to_vec(),
@@ -483,22 +628,22 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
             h.params[c * n + i] = v as f32;
         }
         for r in 0..4 {
-            h.params[(14 + r) * n + i] = d.kt[r] as f32;
-            h.params[(18 + r) * n + i] = d.kq[r] as f32;
+            h.params[(PARAM_KT + r) * n + i] = d.kt[r] as f32;
+            h.params[(PARAM_KQ + r) * n + i] = d.kq[r] as f32;
         }
-        h.params[22 * n + i] = d.loss.fraction as f32;
+        h.params[PARAM_LOSS * n + i] = d.loss.fraction as f32;
         let f = [
-            d.failure.rotor,
-            d.failure.step,
-            d.loss.rotor,
-            d.loss.step,
-            d.stuck.rotor,
-            d.stuck.step,
-            d.gust_key,
-            d.impulse_key,
-            rec_index[i],
+            (FAULT_FAIL_ROTOR, d.failure.rotor),
+            (FAULT_FAIL_STEP, d.failure.step),
+            (FAULT_LOSS_ROTOR, d.loss.rotor),
+            (FAULT_LOSS_STEP, d.loss.step),
+            (FAULT_STUCK_ROTOR, d.stuck.rotor),
+            (FAULT_STUCK_STEP, d.stuck.step),
+            (FAULT_GUST_KEY, d.gust_key),
+            (FAULT_IMPULSE_KEY, d.impulse_key),
+            (FAULT_REC_INDEX, rec_index[i]),
         ];
-        for (c, v) in f.into_iter().enumerate() {
+        for (c, v) in f {
             h.faults[c * n + i] = v;
         }
     }
@@ -516,7 +661,7 @@ struct Engine<'a> {
 
 /// Row of an unrecorded drone in the `faults` record column, and `rec_slot` of a dispatch that
 /// records nothing (`REC_NONE` in mc.wgsl).
-const REC_NONE: u32 = u32::MAX;
+pub const REC_NONE: u32 = u32::MAX;
 
 /// One chunk of drones resident on the device.
 struct Chunk {
@@ -838,21 +983,21 @@ impl<'a> Engine<'a> {
         staging.unmap();
         (0..n)
             .map(|i| {
-                let code = fl[i];
+                let code = fl[FLAG_STATUS * n + i];
                 let status = McStatus::from_code(code)?;
                 let event_step = if status == McStatus::Success {
                     plan.steps
                 } else {
-                    fl[n + i]
+                    fl[FLAG_EVENT_STEP * n + i]
                 };
                 let c = |k: usize| st[k * n + i];
                 Ok(DroneOutcome {
                     index: chunk.setups[i].index,
                     status,
                     event_step,
-                    sum_sq_error: c(nd + 20) as f64,
-                    max_error: (c(nd + 21) as f64).sqrt(),
-                    min_cos_tilt: c(nd + 22) as f64,
+                    sum_sq_error: c(nd + DYN_SUM_SQ) as f64,
+                    max_error: (c(nd + DYN_MAX_E2) as f64).sqrt(),
+                    min_cos_tilt: c(nd + DYN_MIN_COS) as f64,
                     state: (0..nd).map(|k| c(k) as f64).collect(),
                 })
             })

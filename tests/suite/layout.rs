@@ -4,8 +4,9 @@
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 use quadbatch::ModelKind;
 use quadbatch::backend::gpu::layout::{BINDINGS, GPU_STEP_UNIFORMS_FIELDS, GpuStepUniforms};
+use quadbatch::backend::gpu::shaders::{WgslConst, WgslValue, prelude_constants};
 use quadbatch::backend::gpu::{WORKGROUP_SIZE, shader_source};
-use quadbatch::mc::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms};
+use quadbatch::mc::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms, generated_constants};
 
 fn module(model: ModelKind) -> naga::Module {
     parse(model, shader_source(model))
@@ -200,5 +201,81 @@ fn monte_carlo_uniforms_bindings_and_entry_point_match_host() {
             [WORKGROUP_SIZE, 1, 1],
             "model {m}: workgroup size"
         );
+    }
+}
+
+/// The value of the module-scope constant `name`, when its initializer is a `u32` or `f32`
+/// literal (as the generated declarations are).
+fn constant(module: &naga::Module, name: &str) -> Option<WgslValue> {
+    let (_, c) = module
+        .constants
+        .iter()
+        .find(|(_, c)| c.name.as_deref() == Some(name))?;
+    match module.global_expressions[c.init] {
+        naga::Expression::Literal(naga::Literal::U32(v)) => Some(WgslValue::U32(v)),
+        naga::Expression::Literal(naga::Literal::F32(v)) => Some(WgslValue::F32(v)),
+        _ => None,
+    }
+}
+
+fn assert_constants(module: &naga::Module, consts: &[WgslConst], what: &str) {
+    for &(name, want) in consts {
+        let got = constant(module, name)
+            .unwrap_or_else(|| panic!("{what}: constant {name} missing or not a literal"));
+        // Bits, so that an f32 constant must round-trip exactly.
+        let bits = |v: WgslValue| match v {
+            WgslValue::U32(v) => (0, v),
+            WgslValue::F32(v) => (1, v.to_bits()),
+        };
+        assert_eq!(bits(got), bits(want), "{what}: value of {name}");
+    }
+}
+
+#[test]
+fn generated_constants_hold_the_rust_values() {
+    for m in MODELS {
+        assert_constants(
+            &module(m),
+            &prelude_constants(),
+            &format!("step kernel {m}"),
+        );
+    }
+    for m in MC_MODELS {
+        assert_constants(
+            &mc_module(m),
+            &generated_constants(m),
+            &format!("Monte Carlo kernel {m}"),
+        );
+    }
+}
+
+#[test]
+fn no_wgsl_file_defines_a_generated_constant() {
+    let mut names: Vec<&str> = prelude_constants().iter().map(|c| c.0).collect();
+    for m in MC_MODELS {
+        names.extend(generated_constants(m).iter().map(|c| c.0));
+    }
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    for e in std::fs::read_dir(&dir).expect("shaders/") {
+        let p = e.expect("entry").path();
+        if p.extension().is_none_or(|x| x != "wgsl") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&p).expect("read");
+        for line in text.lines() {
+            let Some(rest) = line.trim_start().strip_prefix("const ") else {
+                continue;
+            };
+            let ident: String = rest
+                .trim_start()
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect();
+            assert!(
+                !names.contains(&ident.as_str()),
+                "{} defines {ident} by hand: it is generated from Rust",
+                p.display()
+            );
+        }
     }
 }
