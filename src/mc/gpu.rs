@@ -113,7 +113,10 @@ pub const SEGMENT_STEP_ROWS: usize = MAX_TABLE / 4;
 /// `vec4<f32>` rows of each impulse quantile table of [`McUniforms`] (65 values, padded).
 pub const IMPULSE_ROWS: usize = (IMPULSE_TABLE + 1).div_ceil(4);
 
-const _: () = assert!(MAX_TABLE % 4 == 0, "segment steps fill whole vec4 rows");
+const _: () = assert!(
+    MAX_TABLE.is_multiple_of(4),
+    "segment steps fill whole vec4 rows"
+);
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
 pub const MC_BINDINGS: [(&str, u32); 7] = [
