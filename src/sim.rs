@@ -138,6 +138,8 @@ impl Sim {
             ));
         }
         let dim = plan.model.state_dim();
+        // Before anything of the batch's size is allocated.
+        mc::check_memory_sim(&plan, n, sel.engine)?;
         let mut buf = SimBuffers {
             state: vec![0.0; n as usize * dim],
             status: vec![SIM_ACTIVE; n as usize],
@@ -146,7 +148,6 @@ impl Sim {
         let setups = (opts.first_drone..opts.first_drone + n)
             .map(|i| plan.setup(i))
             .collect::<Result<Vec<_>>>()?;
-        mc::check_memory_sim(&plan, n, sel.engine)?;
         let core = match sel.engine {
             EngineKind::Reference => {
                 mc::reference::resident(&plan, opts.actions, setups, &mut buf)?

@@ -293,6 +293,25 @@ fn bad_input_is_refused_naming_the_field() {
     assert_eq!(sim.periods(), 0, "refused calls change nothing");
     let mut b = build(&s, 4, ActionKind::Builtin, EngineKind::Cpu, &None);
     assert!(b.step(&[1.0]).is_err());
+    // A batch that cannot fit is refused before anything of its size is allocated.
+    let opts = SimOptions {
+        drones: Some(u32::MAX as u64),
+        backend: quadbatch::backend::EngineChoice::Cpu,
+        ..SimOptions::default()
+    };
+    let e = Sim::new(&s, &opts).unwrap_err().to_string();
+    assert!(
+        e.contains("does not fit") || e.contains("host memory"),
+        "{e}"
+    );
+    let opts = SimOptions {
+        drones: Some(4),
+        first_drone: u32::MAX as u64,
+        backend: quadbatch::backend::EngineChoice::Cpu,
+        ..SimOptions::default()
+    };
+    let e = Sim::new(&s, &opts).unwrap_err().to_string();
+    assert!(e.contains("first_drone"), "{e}");
 }
 
 #[test]
