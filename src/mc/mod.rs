@@ -923,17 +923,28 @@ pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKi
             .saturating_mul(per)
             .div_ceil((avail / 2).max(1))
             .max(2);
-        return Err(Error::BatchTooLarge {
-            requested: n,
-            reason: format!(
-                "the {} engine needs about {:.1} GiB of host memory ({per} B per drone), {:.1} GiB available; split the study with --shard k/M (M >= {shards}) and merge the shards",
-                engine.name(),
-                need as f64 / (1u64 << 30) as f64,
-                avail as f64 / (1u64 << 30) as f64,
-            ),
-        });
+        return Err(too_large(
+            n,
+            engine,
+            per,
+            avail,
+            &format!("split the study with --shard k/M (M >= {shards}) and merge the shards"),
+        ));
     }
     Ok(())
+}
+
+/// The error of `n` drones needing `per` bytes each of host memory where `avail` are free.
+fn too_large(n: u64, engine: EngineKind, per: u64, avail: u64, advice: &str) -> Error {
+    Error::BatchTooLarge {
+        requested: n,
+        reason: format!(
+            "the {} engine needs about {:.1} GiB of host memory ({per} B per drone), {:.1} GiB available; {advice}",
+            engine.name(),
+            n.saturating_mul(per) as f64 / (1u64 << 30) as f64,
+            avail as f64 / (1u64 << 30) as f64,
+        ),
+    }
 }
 
 /// Fails before anything is allocated when `n` drones of the stepping API would not fit in host
@@ -960,15 +971,13 @@ pub fn check_memory_sim(plan: &Plan, n: u64, engine: EngineKind) -> Result<()> {
     if let Some(avail) = available_memory()
         && need > avail
     {
-        return Err(Error::BatchTooLarge {
-            requested: n,
-            reason: format!(
-                "the {} engine needs about {:.1} GiB of host memory ({per} B per drone), {:.1} GiB available; fly fewer drones per batch (first_drone splits a study)",
-                engine.name(),
-                need as f64 / (1u64 << 30) as f64,
-                avail as f64 / (1u64 << 30) as f64,
-            ),
-        });
+        return Err(too_large(
+            n,
+            engine,
+            per,
+            avail,
+            "fly fewer drones per batch (first_drone splits a study)",
+        ));
     }
     Ok(())
 }

@@ -499,6 +499,9 @@ impl<const N: usize> RefDrone<N> {
                         let a = act.expect("actions for a caller-driven drone");
                         let (vehicle, gains) = plan.control();
                         let cv = M::view(&self.x);
+                        let rate_loop = |w_sp: &Vector3<f64>, st: &mut ControlState| {
+                            rate_loop(w_sp, &cv.w, &vehicle, &gains, st, plan.h)
+                        };
                         let target = Vector3::new(a[0], a[1], a[2]);
                         match kind {
                             ActionKind::Motors => {
@@ -507,14 +510,7 @@ impl<const N: usize> RefDrone<N> {
                             ActionKind::ThrustRates => {
                                 let rates = Vector3::new(a[1], a[2], a[3]);
                                 let w_sp = rate_setpoint(&rates, &gains);
-                                let tau = rate_loop(
-                                    &w_sp,
-                                    &cv.w,
-                                    &vehicle,
-                                    &gains,
-                                    &mut self.ctrl,
-                                    plan.h,
-                                );
+                                let tau = rate_loop(&w_sp, &mut self.ctrl);
                                 M::mix(a[0], &tau, &vehicle)
                             }
                             ActionKind::Velocity | ActionKind::Position => {
@@ -533,14 +529,7 @@ impl<const N: usize> RefDrone<N> {
                                     &mut self.ctrl,
                                     plan.h,
                                 );
-                                let tau = rate_loop(
-                                    &w_sp,
-                                    &cv.w,
-                                    &vehicle,
-                                    &gains,
-                                    &mut self.ctrl,
-                                    plan.h,
-                                );
+                                let tau = rate_loop(&w_sp, &mut self.ctrl);
                                 M::mix(thrust, &tau, &vehicle)
                             }
                             ActionKind::Builtin => unreachable!("matched above"),
