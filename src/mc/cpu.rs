@@ -636,10 +636,18 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
         let setups = std::mem::take(&mut self.setups);
         let live = self.live;
         let d: [&DroneSetup; W] = core::array::from_fn(|l| &setups[l.min(live - 1)]);
+        // The state and the error accumulators live in locals over the loop, written back to
+        // `self` where it is read (`record_row`, the end). Updated in place in `self`, LLVM
+        // turned their `select(ok, new, old)` into masked stores (`vmaskmovps` with AVX2, 15
+        // per step), microcoded on AMD cores: a fifth of the PID study's samples on Zen 2, which
+        // ran it at 2.8x the bare dynamics (BENCHMARKS.md, AMD EPYC). Same operations, same bits.
+        let mut x = self.x;
+        let (mut sum_sq, mut max_e2, mut min_cos) = (self.sum_sq, self.max_e2, self.min_cos);
         while self.s < until {
             let s = self.s;
             if !Wide::any(self.active) {
                 // Every lane is frozen: the remaining samples repeat the frozen rows.
+                self.x = x;
                 if let Some(out) = rec {
                     let mut k = s.div_ceil(every);
                     // In u64: one past the last sample may lie beyond u32 steps.
@@ -691,7 +699,7 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                         ..
                     } => {
                         let c = self.ctrl_params.expect("built for a pid law");
-                        let cv = M::view(&self.x);
+                        let cv = M::view(&x);
                         let pos = cv.p;
                         self.p_ref = if *task == TaskKind::Waypoints {
                             let px = pos.map(lanes);
@@ -766,11 +774,12 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             if until_rec == 0 {
                 until_rec = every;
                 if let Some(out) = rec {
+                    self.x = x;
                     self.record_row(out, s / every, &env);
                 }
             }
             until_rec -= 1;
-            let nx = S::step::<Wide, N, M>(&self.x, &self.w_act, &M::pack(self.p, env), dt);
+            let nx = S::step::<Wide, N, M>(&x, &self.w_act, &M::pack(self.p, env), dt);
             let fin = nx
                 .iter()
                 .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
@@ -781,16 +790,12 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
             let cos_tilt = M::cos_tilt(&nx);
             let active = self.active;
             let ok = Wide::and(active, fin);
-            for (x, n) in self.x.iter_mut().zip(nx) {
+            for (x, n) in x.iter_mut().zip(nx) {
                 *x = Wide::select(ok, n, *x);
             }
-            self.sum_sq += Wide::select(ok, e2, zero);
-            self.max_e2 = Wide::select(Wide::and(ok, e2.ge(self.max_e2)), e2, self.max_e2);
-            self.min_cos = Wide::select(
-                Wide::and(ok, self.min_cos.ge(cos_tilt)),
-                cos_tilt,
-                self.min_cos,
-            );
+            sum_sq += Wide::select(ok, e2, zero);
+            max_e2 = Wide::select(Wide::and(ok, e2.ge(max_e2)), e2, max_e2);
+            min_cos = Wide::select(Wide::and(ok, min_cos.ge(cos_tilt)), cos_tilt, min_cos);
             let ground = Wide::not(M::altitude(&nx).ge(splat(plan.ground_altitude)));
             let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
             let perr = Wide::not(max_err2.ge(e2));
@@ -820,6 +825,8 @@ impl<'p, const N: usize, M: McTwin<N>> LaneGroup<'p, N, M> {
                 self.active = Wide::and(active, Wide::not(ev));
             }
         }
+        self.x = x;
+        (self.sum_sq, self.max_e2, self.min_cos) = (sum_sq, max_e2, min_cos);
         self.setups = setups;
     }
 
