@@ -300,6 +300,17 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     // Ticks in the outer loop, physics steps in the inner one: what only the controller uses
     // stays out of the hot loop's registers (llvmpipe: 2x).
     var s = u.step_begin;
+    // The row of step `step_begin` is written after the loops, from what it needs of that
+    // step kept in registers (the state is still the stored one): the row's stores in the step
+    // loop, taken once, cost llvmpipe 2.6x the unrecorded run even at one sample per run
+    // (BENCHMARKS.md, AMD EPYC). Without RECORD these are dead.
+    var rec_cmd = w_cmd;
+    var rec_act = w_act;
+    var rec_ref = p_ref;
+    var rec_gust = gust;
+    var rec_imp_f = imp_f;
+    var rec_imp_t = imp_t;
+    var rec_imp_end = imp_end;
     loop {
         if (s >= u.step_end || status != STATUS_ACTIVE) {
             break;
@@ -351,6 +362,15 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             if (s == 0u) {
                 w_act = w_cmd;
             }
+            if (RECORD && s == u.step_begin) {
+                rec_cmd = w_cmd;
+                rec_act = w_act;
+                rec_ref = p_ref;
+                rec_gust = gust;
+                rec_imp_f = imp_f;
+                rec_imp_t = imp_t;
+                rec_imp_end = imp_end;
+            }
         }
         let run_end = min(s + until_tick, u.step_end);
         until_tick = until_tick - (run_end - s);
@@ -361,9 +381,6 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         w_act = w_act + lag * (w_cmd - w_act);
         let on = s < imp_end;
         env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
-        if (RECORD && s == u.step_begin) {
-            record_row(i, w_cmd, w_act, p_ref, env, STATUS_ACTIVE);
-        }
         let nx = integrate(x, w_act, p, u.dt);
         if (!all_finite(nx)) {
             status = STATUS_DIVERGED;
@@ -389,6 +406,16 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             break;
         }
         }
+    }
+    if (RECORD && u.step_begin < u.step_end) {
+        // The step loop's speeds and environment of step `step_begin`, by the same operations.
+        let sb = u.step_begin;
+        let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, sb);
+        let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(sb >= stuck_step));
+        let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
+        let on = sb < rec_imp_end;
+        let e = McEnv(k.kt, k.kq, u.wind.xyz + rec_gust, select(vec3<f32>(0.0), rec_imp_f, on), select(vec3<f32>(0.0), rec_imp_t, on));
+        record_row(i, rec_cmd, rec_act + lag * (rec_cmd - rec_act), rec_ref, e, STATUS_ACTIVE);
     }
     store_state(i, x);
     store4(o + DYN_W_ACT, i, w_act);
