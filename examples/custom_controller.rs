@@ -12,9 +12,9 @@
 //! `QUADBATCH_BACKEND` names, as for the command line.
 
 use quadbatch::backend::EngineChoice;
-use quadbatch::mc::{McStatus, stats};
+use quadbatch::mc::{Status, stats};
 use quadbatch::scenario::Scenario;
-use quadbatch::sim::{ActionKind, DroneStatus, Sim, SimOptions};
+use quadbatch::sim::{ActionKind, Sim, SimOptions};
 use quadbatch::view::DroneState;
 use rayon::prelude::*;
 
@@ -132,7 +132,7 @@ fn run() -> quadbatch::Result<()> {
 /// Drones whose episode ended with a success.
 fn count(sim: &Sim) -> u64 {
     (0..sim.len())
-        .filter(|&i| sim.status_of(i) == DroneStatus::Stopped(McStatus::Success))
+        .filter(|&i| sim.status_of(i) == Status::Success)
         .count() as u64
 }
 

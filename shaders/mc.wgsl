@@ -306,7 +306,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         }
         if (s >= ep_end) {
             // The episode has flown the scenario's duration (stepping API only).
-            status = STATUS_EPISODE_DONE;
+            status = STATUS_SUCCESS;
             ev_step = u.episode_steps;
             break;
         }
@@ -415,7 +415,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     if (status == STATUS_ACTIVE && s >= ep_end) {
         // The episode has flown the scenario's duration: it stops with a success (the end of a
         // study, or of an episode of the stepping API).
-        status = STATUS_EPISODE_DONE;
+        status = STATUS_SUCCESS;
         ev_step = u.episode_steps;
     }
     store_state(i, x);

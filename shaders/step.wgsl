@@ -47,7 +47,7 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     for (var s = 0u; s < u.steps; s++) {
         let nx = integrate(x, w, p, u.dt);
         if (!all_finite(nx)) {
-            status[i] = STATUS_NON_FINITE;
+            status[i] = STATUS_DIVERGED;
             event_step[i] = u.base_step + s + 1u;
             break;
         }

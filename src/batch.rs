@@ -37,40 +37,7 @@ impl Scalar for f64 {
     }
 }
 
-/// What happened to a drone. Stored as `u32` in batches and GPU buffers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-#[repr(u32)]
-#[non_exhaustive]
-pub enum Status {
-    /// Still integrating.
-    Active = 0,
-    /// A step produced a NaN or infinity; the drone keeps its last finite state, frozen.
-    NonFinite = 1,
-    /// |theta| reached the singularity guard (models A and B); frozen at that state.
-    PitchGuard = 2,
-}
-
-impl Status {
-    /// Decodes a stored status code.
-    pub fn from_code(c: u32) -> Option<Status> {
-        match c {
-            0 => Some(Status::Active),
-            1 => Some(Status::NonFinite),
-            2 => Some(Status::PitchGuard),
-            _ => None,
-        }
-    }
-
-    /// snake_case name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Status::Active => "active",
-            Status::NonFinite => "non_finite",
-            Status::PitchGuard => "pitch_guard",
-        }
-    }
-}
+pub use crate::status::Status;
 
 /// Default singularity guard on |theta| [rad] for the Euler-angle models: margin 0.07 rad to
 /// pi/2, where the f32 derivative error bound `2e-6 + 2e-7/margin` (SPEC 7.4) is still ~5e-6.
@@ -210,7 +177,7 @@ impl<T: Scalar> Batch<T> {
     }
     /// Status of drone `i`.
     pub fn status(&self, i: usize) -> Status {
-        Status::from_code(self.status[i]).unwrap_or(Status::NonFinite)
+        Status::from_code(self.status[i]).unwrap_or(Status::Diverged)
     }
     /// Step count at which drone `i` left [`Status::Active`] (0 while active).
     pub fn event_step(&self, i: usize) -> u32 {

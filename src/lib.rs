@@ -37,14 +37,16 @@ pub mod plot;
 pub mod rng;
 pub mod scenario;
 pub mod sim;
+pub mod status;
 pub mod threads;
 pub mod validate;
 pub mod view;
 
 pub use backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
-pub use batch::{Batch, Status, StepConfig};
+pub use batch::{Batch, StepConfig};
 pub use error::{Error, Result};
 pub use integrator::Integrator;
 pub use model::ModelKind;
 pub use params::{ParamsA, ParamsB};
 pub use sim::{ActionKind, Sim, SimOptions};
+pub use status::Status;

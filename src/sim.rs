@@ -37,11 +37,11 @@
 
 use crate::backend::{EngineChoice, EngineSelection, select_engine};
 use crate::error::{Error, Result};
-use crate::mc::{self, DroneOutcome, EngineKind, McStatus, Plan, SimBuffers, SimCore};
+use crate::mc::{self, DroneOutcome, EngineKind, Plan, SimBuffers, SimCore, Status};
 use crate::model::ModelKind;
 use crate::scenario::Scenario;
 
-pub use crate::mc::{ACTION_WIDTH, ActionKind, SIM_ACTIVE};
+pub use crate::mc::{ACTION_WIDTH, ActionKind};
 
 /// How to build a [`Sim`]; `Default` takes the scenario's drones and seed, the best engine and
 /// the scenario's own controller.
@@ -73,16 +73,6 @@ impl Default for SimOptions {
             actions: ActionKind::Builtin,
         }
     }
-}
-
-/// What a drone of a [`Sim`] is doing.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum DroneStatus {
-    /// In flight.
-    Flying,
-    /// Its episode ended: [`McStatus::Success`] after the scenario's whole duration, else the
-    /// event that stopped it. Frozen until reset.
-    Stopped(McStatus),
 }
 
 /// A batch of drones held on an engine, advanced one control period per [`Sim::step`].
@@ -140,7 +130,7 @@ impl Sim {
         let dim = plan.model.state_dim();
         let mut buf = SimBuffers {
             state: vec![0.0; n as usize * dim],
-            status: vec![SIM_ACTIVE; n as usize],
+            status: vec![Status::Active.code(); n as usize],
             steps: vec![0; n as usize],
         };
         let setups = (opts.first_drone..opts.first_drone + n)
@@ -338,25 +328,24 @@ impl Sim {
         &self.buf.state[i * d..(i + 1) * d]
     }
 
-    /// Status codes: [`SIM_ACTIVE`] while flying, else the [`McStatus`] code of the stop.
+    /// Status codes ([`Status::code`]): [`Status::Active`] (0) while flying, else the code of
+    /// the stop: [`Status::Success`] after the scenario's whole duration, or the event that
+    /// stopped the drone (frozen until reset). The same codes as the kernels' and the batches'.
     pub fn status_codes(&self) -> &[u32] {
         &self.buf.status
     }
 
-    /// Drone `i`'s status.
+    /// Drone `i`'s status (see [`Sim::status_codes`]).
     ///
     /// # Panics
     /// If `i >= len()`.
-    pub fn status_of(&self, i: usize) -> DroneStatus {
-        match self.buf.status[i] {
-            SIM_ACTIVE => DroneStatus::Flying,
-            c => DroneStatus::Stopped(McStatus::from_code(c).unwrap_or(McStatus::Diverged)),
-        }
+    pub fn status_of(&self, i: usize) -> Status {
+        Status::from_code(self.buf.status[i]).unwrap_or(Status::Diverged)
     }
 
     /// Whether each drone is flying.
     pub fn flying(&self) -> impl Iterator<Item = bool> + '_ {
-        self.buf.status.iter().map(|&c| c == SIM_ACTIVE)
+        self.buf.status.iter().map(|&c| c == Status::Active.code())
     }
 
     /// Physics steps each drone has flown in its episode (at its event for a stopped drone).

@@ -275,7 +275,7 @@ fn lane_group<R: Lane, const N: usize, M: Twin<N>, S: Scheme>(
                     st[j + l] = if R::mask_lane(finite, l) {
                         Status::PitchGuard as u32
                     } else {
-                        Status::NonFinite as u32
+                        Status::Diverged as u32
                     };
                     ev[j + l] = sh.base_step + s + 1;
                 }

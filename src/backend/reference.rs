@@ -109,7 +109,7 @@ fn run<const N: usize, M: Reference<N>>(batch: &mut Batch<f64>, cfg: &StepConfig
             for s in 0..steps {
                 let nx = step_one::<N, M>(cfg.integrator, &x, &u, &p, cfg.dt);
                 if !nx.iter().all(|v| v.is_finite()) {
-                    st = crate::batch::Status::NonFinite as u32;
+                    st = crate::batch::Status::Diverged as u32;
                     ev = base + s + 1;
                     break;
                 }

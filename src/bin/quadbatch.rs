@@ -884,7 +884,7 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
     );
     outln!("final altitude coordinate z: min {zmin:.4} m, max {zmax:.4} m");
     for (code, n) in out.status_counts() {
-        let name = quadbatch::Status::from_code(code).map_or("unknown", |s| s.name());
+        let name = quadbatch::Status::from_code(code).map_or("unknown", |s| s.step_name());
         outln!("status {name}: {n}");
     }
     Ok(true)

@@ -4,9 +4,7 @@
 //! `shaders/mc.wgsl` transcribes it.
 
 use super::record::{RAW_CMD, RAW_EXTRA};
-use super::{
-    ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, McStatus, NEVER, Plan,
-};
+use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, NEVER, Plan, Status};
 use crate::backend::cpu::Wide;
 use crate::control::twin::{
     ControlParams, ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop,
@@ -475,7 +473,7 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     kq: [Wide; 4],
     lag: [Wide; 4],
     next: u32,
-    status: [McStatus; W],
+    status: [Status; W],
     event: [u32; W],
     active: <Wide as Lane>::Mask,
     sum_sq: Wide,
@@ -546,7 +544,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             kq,
             lag,
             next: next_fault(&d, 0),
-            status: [McStatus::Success; W],
+            status: [Status::Active; W],
             event: [plan.steps; W],
             active: gather(|l| if l < live { 1.0 } else { 0.0 }).ge(Wide::splat(0.5)),
             sum_sq: zero_f(),
@@ -636,7 +634,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     k,
                     N + super::record::RAW_STATUS,
                     j,
-                    self.status[l] as u32 as f32,
+                    self.status[l].code() as f32,
                 );
             }
         }
@@ -932,13 +930,13 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                         continue;
                     }
                     self.status[l] = if !Wide::mask_lane(fin, l) {
-                        McStatus::Diverged
+                        Status::Diverged
                     } else if Wide::mask_lane(ground, l) {
-                        McStatus::Ground
+                        Status::Ground
                     } else if Wide::mask_lane(tilt, l) {
-                        McStatus::Tilt
+                        Status::Tilt
                     } else {
-                        McStatus::PositionError
+                        Status::PositionError
                     };
                     self.event[l] = s + 1 - self.t0[l];
                     self.frozen[l] = *now;
@@ -1005,7 +1003,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         // The impulse columns are rebuilt at the next step.
         self.imp_next_end = s;
         self.wp[l] = 0;
-        self.status[l] = McStatus::Success;
+        self.status[l] = Status::Active;
         self.event[l] = plan.steps;
         set(&mut self.sum_sq, 0.0);
         set(&mut self.max_e2, 0.0);
@@ -1031,6 +1029,9 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         let mut on = [false; W];
         for (l, o) in on.iter_mut().enumerate() {
             *o = Wide::mask_lane(self.active, l) && s - self.t0[l] < plan.steps;
+            if Wide::mask_lane(self.active, l) && !*o {
+                self.status[l] = Status::Success;
+            }
         }
         self.active = gather(|k| if on[k] { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
     }
@@ -1055,11 +1056,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 x[l * N + c] = xs[c][l];
             }
             let flying = Wide::mask_lane(self.active, l);
-            status[l] = if flying {
-                super::SIM_ACTIVE
-            } else {
-                self.status[l] as u32
-            };
+            status[l] = self.status[l].code();
             steps[l] = if flying {
                 self.s - self.t0[l]
             } else {
@@ -1075,7 +1072,11 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         (0..self.live)
             .map(|l| DroneOutcome {
                 index: self.setups[l].index,
-                status: self.status[l],
+                // Still flying at the end of the study: it flew the whole duration.
+                status: match self.status[l] {
+                    Status::Active => Status::Success,
+                    s => s,
+                },
                 event_step: self.event[l],
                 sum_sq_error: sum_sq[l] as f64,
                 max_error: (max_e2[l] as f64).sqrt(),

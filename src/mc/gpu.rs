@@ -8,7 +8,7 @@ use super::record::{
     RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
 };
 use super::{
-    ActionKind, ControlLaw, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, McStatus, Plan,
+    ActionKind, ControlLaw, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, Plan, Status,
 };
 use crate::backend::gpu::GpuContext;
 use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE, WgslConst, WgslValue, wgsl_u32};
@@ -71,11 +71,6 @@ pub const FLAG_IMPULSE_END: usize = 3;
 pub const FLAG_ORIGIN: usize = 4;
 /// Columns of the `flags` buffer: status, event step, waypoint index, impulse end step, origin.
 pub const FLAG_COLUMNS: usize = FLAG_ORIGIN + 1;
-
-/// Kernel status of a drone whose episode has flown the scenario's whole duration (a success,
-/// stopped: the end of a study or of a stepping-API episode); the other codes are
-/// [`McStatus`]'s, 0 meaning still flying.
-pub const STATUS_EPISODE_DONE: u32 = 5;
 
 /// Column of the failed rotor in the `faults` buffer (then its first step).
 pub const FAULT_FAIL_ROTOR: usize = 0;
@@ -484,7 +479,7 @@ fn uniforms(plan: &Plan) -> McUniforms {
 }
 
 /// The constants the Monte Carlo kernel of `model` adds to [`shaders::prelude`]: the RNG's,
-/// the column layout of its buffers, the raw row of src/mc/record.rs, task and status codes,
+/// the column layout of its buffers, the raw row of src/mc/record.rs, task and action codes (the status codes are the prelude's),
 /// table sizes.
 pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
     let u = WgslValue::U32;
@@ -492,10 +487,6 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
     vec![
         ("SQRT_3", WgslValue::F32(crate::rng::SQRT_3 as f32)),
         ("N_STATE", c(model.state_dim())),
-        ("STATUS_DIVERGED", u(McStatus::Diverged as u32)),
-        ("STATUS_GROUND", u(McStatus::Ground as u32)),
-        ("STATUS_TILT", u(McStatus::Tilt as u32)),
-        ("STATUS_POSITION_ERROR", u(McStatus::PositionError as u32)),
         ("TASK_HOVER", u(TASK_HOVER)),
         ("TASK_WAYPOINTS", u(TASK_WAYPOINTS)),
         ("TASK_STEP", u(TASK_STEP)),
@@ -519,7 +510,6 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("FLAG_WAYPOINT", c(FLAG_WAYPOINT)),
         ("FLAG_IMPULSE_END", c(FLAG_IMPULSE_END)),
         ("FLAG_ORIGIN", c(FLAG_ORIGIN)),
-        ("STATUS_EPISODE_DONE", u(STATUS_EPISODE_DONE)),
         ("ACTION_BUILTIN", u(ActionKind::Builtin.code())),
         ("ACTION_MOTORS", u(ActionKind::Motors.code())),
         ("ACTION_THRUST_RATES", u(ActionKind::ThrustRates.code())),
@@ -1066,20 +1056,23 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         (0..n)
             .map(|i| {
                 let code = fl[FLAG_STATUS * n + i];
-                let status = match code {
-                    STATUS_EPISODE_DONE => McStatus::Success,
-                    c => McStatus::from_code(c)?,
-                };
-                let event_step = match (code, chunk.clock) {
+                let status = Status::from_code(code).ok_or_else(|| {
+                    Error::Gpu(format!("kernel returned unknown status code {code}"))
+                })?;
+                let event_step = match (status, chunk.clock) {
                     // Still flying: at the end of a study, or the steps of its episode so far.
-                    (0, None) => plan.steps,
-                    (0, Some(now)) => now - fl[FLAG_ORIGIN * n + i],
+                    (Status::Active, None) => plan.steps,
+                    (Status::Active, Some(now)) => now - fl[FLAG_ORIGIN * n + i],
                     _ => fl[FLAG_EVENT_STEP * n + i],
                 };
                 let c = |k: usize| st[k * n + i];
                 Ok(DroneOutcome {
                     index: chunk.setups[i].index,
-                    status,
+                    // Still flying (a stepping-API episode so far): a success so far.
+                    status: match status {
+                        Status::Active => Status::Success,
+                        s => s,
+                    },
                     event_step,
                     sum_sq_error: c(nd + DYN_SUM_SQ) as f64,
                     max_error: (c(nd + DYN_MAX_E2) as f64).sqrt(),
@@ -1396,12 +1389,11 @@ impl Resident {
                     });
                 for i in 0..n {
                     let (code, origin) = (fl[FLAG_STATUS * n + i], fl[FLAG_ORIGIN * n + i]);
-                    (out.status[b + i], out.steps[b + i]) = match code {
-                        0 => (super::SIM_ACTIVE, now - origin),
-                        STATUS_EPISODE_DONE => {
-                            (McStatus::Success as u32, fl[FLAG_EVENT_STEP * n + i])
-                        }
-                        c => (c, fl[FLAG_EVENT_STEP * n + i]),
+                    out.status[b + i] = code;
+                    out.steps[b + i] = if code == Status::Active.code() {
+                        now - origin
+                    } else {
+                        fl[FLAG_EVENT_STEP * n + i]
                     };
                 }
             }
@@ -1475,7 +1467,7 @@ impl super::SimCore for Resident {
                 for (o, v) in out.state[i * nd..(i + 1) * nd].iter_mut().zip(&h.state) {
                     *o = *v;
                 }
-                out.status[*i] = super::SIM_ACTIVE;
+                out.status[*i] = Status::Active.code();
                 out.steps[*i] = 0;
                 c.setups[i - b] = d;
             }

@@ -39,55 +39,7 @@ use crate::params::ParamsA;
 use crate::rng;
 use crate::scenario::{ControllerKind, Gains, RotorChoice, RotorFault, Scenario, TaskKind};
 
-/// Outcome of one drone. Codes are shared with the kernels (`u32`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
-#[repr(u32)]
-pub enum McStatus {
-    /// Flew the whole duration without an event.
-    Success = 0,
-    /// The state became non-finite.
-    Diverged = 1,
-    /// Altitude fell below `outcome.ground_altitude`.
-    Ground = 2,
-    /// Tilt exceeded `outcome.max_tilt`.
-    Tilt = 3,
-    /// Distance to the setpoint exceeded `outcome.max_position_error`.
-    PositionError = 4,
-}
-
-impl McStatus {
-    /// Every status, in code order.
-    pub const ALL: [McStatus; 5] = [
-        McStatus::Success,
-        McStatus::Diverged,
-        McStatus::Ground,
-        McStatus::Tilt,
-        McStatus::PositionError,
-    ];
-
-    /// Name used in summary.json and outcomes.parquet.
-    pub const fn name(self) -> &'static str {
-        match self {
-            McStatus::Success => "success",
-            McStatus::Diverged => "diverged",
-            McStatus::Ground => "ground",
-            McStatus::Tilt => "tilt",
-            McStatus::PositionError => "position_error",
-        }
-    }
-
-    /// Status of a kernel code; unknown codes are an error (a corrupted readback).
-    pub fn from_code(c: u32) -> Result<Self> {
-        Self::ALL
-            .get(c as usize)
-            .copied()
-            .ok_or_else(|| Error::Gpu(format!("kernel returned unknown status code {c}")))
-    }
-}
-
-/// Status code of a drone still flying, as the stepping API ([`crate::sim::Sim`]) reports it
-/// beside the [`McStatus`] codes of stopped drones.
-pub const SIM_ACTIVE: u32 = 255;
+pub use crate::status::Status;
 
 /// No fault: the step at which it starts is never reached.
 pub const NEVER: u32 = u32::MAX;
@@ -686,9 +638,9 @@ pub fn episode_seed(seed: u64, episode: u32) -> u64 {
 
 /// Steps in the error statistics of a drone: all completed steps, less the step that
 /// diverged (its state is not kept).
-pub fn samples(status: McStatus, event_step: u32) -> u32 {
+pub fn samples(status: Status, event_step: u32) -> u32 {
     match status {
-        McStatus::Diverged => event_step - 1,
+        Status::Diverged => event_step - 1,
         _ => event_step,
     }
 }
@@ -699,7 +651,7 @@ pub struct DroneOutcome {
     /// Global index.
     pub index: u64,
     /// Outcome.
-    pub status: McStatus,
+    pub status: Status,
     /// Physics steps completed when the event happened (the run length on success).
     pub event_step: u32,
     /// Sum over the recorded steps of the squared distance to the setpoint [m^2].
@@ -779,7 +731,7 @@ pub fn simulate(
 
 /// Host buffers the stepping API lends its caller, written by the engines after each call:
 /// drone-major states (`state_dim` values per drone, the model's own layout), status codes
-/// ([`McStatus`] codes of stopped drones, [`SIM_ACTIVE`] while flying) and the physics steps
+/// ([`Status`] codes: [`Status::Active`] while flying) and the physics steps
 /// each drone has flown in its episode (at its event for a stopped drone).
 #[derive(Clone, Debug, Default)]
 pub struct SimBuffers {

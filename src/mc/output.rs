@@ -4,7 +4,7 @@
 //! complete, so a killed run leaves nothing that looks finished.
 
 use super::stats::{Accumulators, Study, Summary, fnv1a};
-use super::{DroneOutcome, DroneSetup, EngineKind, McStatus, Plan};
+use super::{DroneOutcome, DroneSetup, EngineKind, Plan, Status};
 use crate::error::{Error, Result};
 use arrow_array::builder::{Float64Builder, StringBuilder, UInt8Builder, UInt32Builder};
 use arrow_array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
@@ -461,12 +461,12 @@ fn batch(
     cols.push(Arc::new(st.finish()));
     let mut ev = Float64Builder::new();
     for x in o {
-        ev.append_option((x.status != McStatus::Success).then_some(x.event_step as f64 * plan.dt));
+        ev.append_option((x.status != Status::Success).then_some(x.event_step as f64 * plan.dt));
     }
     cols.push(Arc::new(ev.finish()));
     let mut es = UInt32Builder::new();
     for x in o {
-        es.append_option((x.status != McStatus::Success).then_some(x.event_step));
+        es.append_option((x.status != Status::Success).then_some(x.event_step));
     }
     cols.push(Arc::new(es.finish()));
     cols.push(col(&|i| o[i].rms_error()));

@@ -3,7 +3,7 @@
 //! `shaders/mc.wgsl` are its f32 twins.
 
 use super::record::BlockOut;
-use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, McStatus, Plan};
+use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, Plan, Status};
 use crate::control::ControlVehicle;
 use crate::control::reference::{
     ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop, rate_setpoint,
@@ -326,7 +326,7 @@ fn record_row<const N: usize>(
     w_act: &Vector4<f64>,
     p_ref: &Vector3<f64>,
     env: &Env,
-    status: McStatus,
+    status: Status,
 ) {
     use super::record::{
         RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
@@ -343,7 +343,7 @@ fn record_row<const N: usize>(
         for c in 0..3 {
             out.put(k, N + RAW_SETPOINT + c, j, p_ref[c] as f32);
         }
-        out.put(k, N + RAW_STATUS, j, status as u32 as f32);
+        out.put(k, N + RAW_STATUS, j, status.code() as f32);
         for c in 0..3 {
             out.put(k, N + RAW_WIND + c, j, env.wind[c] as f32);
             out.put(k, N + RAW_FORCE + c, j, env.force[c] as f32);
@@ -371,7 +371,7 @@ pub(crate) struct RefDrone<const N: usize> {
     w_act: Vector4<f64>,
     wp: usize,
     p_ref: Vector3<f64>,
-    status: McStatus,
+    status: Status,
     event_step: u32,
     /// Still flying.
     active: bool,
@@ -397,7 +397,7 @@ impl<const N: usize> RefDrone<N> {
             w_act: Vector4::zeros(),
             wp: 0,
             p_ref: M::position(&x),
-            status: McStatus::Success,
+            status: Status::Active,
             event_step: plan.steps,
             active: true,
             sum_sq: 0.0,
@@ -597,7 +597,7 @@ impl<const N: usize> RefDrone<N> {
                 plan.dt,
             );
             if !nx.iter().all(|v| v.is_finite()) {
-                self.status = McStatus::Diverged;
+                self.status = Status::Diverged;
                 self.event_step = s + 1;
                 self.active = false;
                 break;
@@ -609,11 +609,11 @@ impl<const N: usize> RefDrone<N> {
             self.max_e2 = self.max_e2.max(e2);
             self.min_cos = self.min_cos.min(cos_tilt);
             let event = if M::altitude(&self.x) < plan.ground_altitude {
-                Some(McStatus::Ground)
+                Some(Status::Ground)
             } else if cos_tilt < plan.cos_max_tilt {
-                Some(McStatus::Tilt)
+                Some(Status::Tilt)
             } else if e2 > plan.max_position_error * plan.max_position_error {
-                Some(McStatus::PositionError)
+                Some(Status::PositionError)
             } else {
                 None
             };
@@ -627,13 +627,18 @@ impl<const N: usize> RefDrone<N> {
         if self.active && self.s >= plan.steps {
             // The episode has flown the scenario's whole duration.
             self.active = false;
+            self.status = Status::Success;
         }
     }
 
     fn outcome(&self) -> DroneOutcome {
         DroneOutcome {
             index: self.d.index,
-            status: self.status,
+            // Still flying (the stepping API's episode so far): a success so far.
+            status: match self.status {
+                Status::Active => Status::Success,
+                s => s,
+            },
             event_step: self.event_step,
             sum_sq_error: self.sum_sq,
             max_error: self.max_e2.sqrt(),
@@ -681,11 +686,8 @@ impl<const N: usize> RefDrone<N> {
         for (o, v) in x.iter_mut().zip(self.x.iter()) {
             *o = *v as f32;
         }
-        (*status, *steps) = if self.active {
-            (super::SIM_ACTIVE, self.s)
-        } else {
-            (self.status as u32, self.event_step)
-        };
+        *status = self.status.code();
+        *steps = if self.active { self.s } else { self.event_step };
     }
 }
 

@@ -2,7 +2,7 @@
 //! histograms. Any split of the drones into shards, merged in any order, gives the same
 //! accumulators bit for bit, so a merged `summary.json` equals the unsharded one byte for byte.
 
-use super::{DroneOutcome, DroneSetup, McStatus, Plan};
+use super::{DroneOutcome, DroneSetup, Plan, Status};
 use crate::error::{Error, Result};
 use crate::scenario::{Dist, RotorFault};
 use serde::{Deserialize, Serialize};
@@ -369,7 +369,7 @@ pub const METRICS: [&str; 4] = [
 impl Accumulators {
     /// Statistics of `outcomes`, whose draws are `setups` (same order).
     pub fn new(plan: &Plan, outcomes: &[DroneOutcome], setups: &[DroneSetup]) -> Self {
-        let mut status_counts: BTreeMap<String, u64> = McStatus::ALL
+        let mut status_counts: BTreeMap<String, u64> = Status::OUTCOMES
             .iter()
             .map(|s| (s.name().to_string(), 0))
             .collect();
@@ -398,7 +398,7 @@ impl Accumulators {
             m(METRICS[0], &mut metrics, o.rms_error());
             m(METRICS[1], &mut metrics, o.max_error);
             m(METRICS[2], &mut metrics, o.max_tilt());
-            if o.status != McStatus::Success {
+            if o.status != Status::Success {
                 m(METRICS[3], &mut metrics, o.event_step as f64 * plan.dt);
             }
             for (acc, input) in sensitivity.iter_mut().zip(&ins) {
@@ -413,7 +413,7 @@ impl Accumulators {
                         0
                     };
                     acc.drones[b] += 1;
-                    acc.success[b] += u64::from(o.status == McStatus::Success);
+                    acc.success[b] += u64::from(o.status == Status::Success);
                 }
             }
         }

@@ -88,7 +88,7 @@ use crate::common::{context, lock};
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::crosscheck::{ACCEL_SCALE, GPU_CPU_RTOL_PER_STEP};
 use quadbatch::mc::record::{RawBlock, raw_width};
-use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan};
+use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status};
 use quadbatch::scenario::{Dist, Scenario};
 use quadbatch::validate::{F32_DERIV_PER_MARGIN, F32_PER_STEP_MIXED};
 use quadbatch::{Integrator, ModelKind};
@@ -487,7 +487,7 @@ fn compare(
             pair.a.name(),
             pair.b.name()
         );
-        if (x.status, x.event_step) != (y.status, y.event_step) || x.status != McStatus::Success {
+        if (x.status, x.event_step) != (y.status, y.event_step) || x.status != Status::Success {
             v.violations.push(format!(
                 "{who}: status {:?} at {} vs {:?} at {}",
                 x.status, x.event_step, y.status, y.event_step

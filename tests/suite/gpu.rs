@@ -176,7 +176,7 @@ fn flags_and_freezing_match_cpu() {
     CpuBackend::new().step(&mut c, &cfg, 200).expect("cpu");
     assert_eq!(g.status(0), Status::Active, "hovering drone continues");
     assert_eq!(g.status(1), Status::PitchGuard, "pitch guard flagged");
-    assert_eq!(g.status(2), Status::NonFinite, "overflow flagged");
+    assert_eq!(g.status(2), Status::Diverged, "overflow flagged");
     for i in 0..3 {
         assert_eq!(
             g.status(i),

@@ -865,13 +865,13 @@ fn non_finite_drone_is_flagged_and_keeps_a_finite_state() {
     check_flagged(
         &mut ReferenceBackend::new(),
         &(x, [1e200; 4]),
-        Status::NonFinite,
+        Status::Diverged,
         10,
     );
     check_flagged(
         &mut CpuBackend::new(),
         &(x, [1e30; 4]),
-        Status::NonFinite,
+        Status::Diverged,
         10,
     );
     let (mut b32, _) = mixed_batch::<f32>(&(x, [1e30; 4]));

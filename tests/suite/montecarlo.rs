@@ -8,7 +8,7 @@
 use crate::common::{TempDir, context, lock};
 use quadbatch::ModelKind;
 use quadbatch::backend::gpu::GpuContext;
-use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan, output};
+use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status, output};
 use quadbatch::scenario::{Dist, Scenario};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -71,7 +71,7 @@ fn pid_holds_both_presets_within_1_cm_for_10_s_on_every_backend_and_model() {
         for (engine, ctx) in engines() {
             for o in sim(&p, engine, ctx.as_deref()) {
                 let name = format!("{preset}, model {model}, on {}", engine.name());
-                assert_eq!(o.status, McStatus::Success, "{name}: {o:?}");
+                assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                 assert!(o.max_error < 0.01, "{name}: max error {} m", o.max_error);
                 // The perturbation is felt: a test that cannot see it could not fail.
                 assert!(o.max_error > 1e-4, "{name}: {}", o.max_error);
@@ -102,7 +102,7 @@ task = { type = "waypoints", points = [[0.0, 0.0, -10.0], [3.0, 0.0, -10.0], [3.
         for (engine, ctx) in engines() {
             let name = format!("model {model} on {}", engine.name());
             for o in sim(&p, engine, ctx.as_deref()) {
-                assert_eq!(o.status, McStatus::Success, "{name}: {o:?}");
+                assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                 let x = ned(model, &o.state);
                 let d = (0..3).map(|k| (x[k] - last[k]).powi(2)).sum::<f64>().sqrt();
                 assert!(d < 0.2, "{name}: ends {d} m from the last waypoint");
@@ -125,7 +125,7 @@ fn rotor_failure_crashes_the_nominal_vehicle_on_every_backend_and_model() {
             for o in sim(&p, engine, ctx.as_deref()) {
                 let t = o.event_step as f64 * p.dt;
                 let name = format!("{preset}, model {model}, on {}", engine.name());
-                assert_ne!(o.status, McStatus::Success, "{name}");
+                assert_ne!(o.status, Status::Success, "{name}");
                 // The scenario kills the rotor at t ~ U[2, 4] s: no crash before it.
                 assert!(t > 2.0, "{name}: crashed at {t} s");
             }
@@ -185,7 +185,7 @@ fn cpu_and_reference_agree_benign_every_drone_chaotic_99_percent() {
     let r = sim(&p, EngineKind::Reference, None);
     let c = sim(&p, EngineKind::Cpu, None);
     assert!(
-        r.iter().all(|o| o.status == McStatus::Success),
+        r.iter().all(|o| o.status == Status::Success),
         "benign: every drone succeeds"
     );
     assert_eq!(statuses_agree(&r, &c), r.len(), "every status agrees");
@@ -195,7 +195,7 @@ fn cpu_and_reference_agree_benign_every_drone_chaotic_99_percent() {
     let p = plan(&s, 256);
     let r = sim(&p, EngineKind::Reference, None);
     let c = sim(&p, EngineKind::Cpu, None);
-    let failed = r.iter().filter(|o| o.status != McStatus::Success).count();
+    let failed = r.iter().filter(|o| o.status != Status::Success).count();
     let same = statuses_agree(&r, &c);
     println!("chaotic vs f64: {failed} of 256 fail; {same} statuses agree");
     assert!(failed >= 10, "only {failed} failures");
@@ -230,7 +230,7 @@ max_position_error = 0.5
             "{}: only {pushed} of 64 pushed",
             engine.name()
         );
-        counts.push(out.iter().filter(|o| o.status != McStatus::Success).count());
+        counts.push(out.iter().filter(|o| o.status != Status::Success).count());
     }
     assert!(counts[0] > 0, "some pushes exceed the 0.5 m limit");
     for c in &counts[1..] {
@@ -263,7 +263,7 @@ fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
         let p = plan(&s, n as u64);
         let c = sim(&p, EngineKind::Cpu, None);
         let g = sim(&p, EngineKind::Gpu, Some(&ctx));
-        let failed = c.iter().filter(|o| o.status != McStatus::Success).count();
+        let failed = c.iter().filter(|o| o.status != Status::Success).count();
         let same = statuses_agree(&c, &g);
         println!("chaotic, model {model}: {failed} of {n} fail on the CPU; {same} statuses agree");
         // The scenario must be chaotic enough to test anything.

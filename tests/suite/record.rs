@@ -12,7 +12,7 @@ use arrow_array::{Array, Float32Array, Float64Array, RecordBatch, UInt8Array, UI
 use quadbatch::ModelKind;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::mc::record::{self, RawBlock};
-use quadbatch::mc::{self, DroneOutcome, EngineKind, McStatus, Plan};
+use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status};
 use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat, Scenario};
 use std::io::Read;
 use std::path::Path;
@@ -113,7 +113,7 @@ fn check_samples_against_short_runs(
     );
     let failed = outcomes
         .iter()
-        .filter(|o| o.status != McStatus::Success)
+        .filter(|o| o.status != Status::Success)
         .count();
     assert!(failed > 0, "the study has events (got none of 48)");
     let ids = p.recorded_in(0..p.drones);
@@ -159,9 +159,15 @@ fn check_samples_against_short_runs(
                     engine.name()
                 );
             }
+            // A drone that flew the short run to its end (a success there) is still flying at
+            // that sample of the long run: the dataset's code 0.
+            let want = match o.status {
+                Status::Success => Status::Active,
+                s => s,
+            };
             assert_eq!(
                 row[nd + record::RAW_STATUS] as u32,
-                o.status as u32,
+                want.code(),
                 "{} model {model}: drone {i} sample {k} status",
                 engine.name()
             );
@@ -811,7 +817,7 @@ fn a_lean_recording_writes_every_value_its_fields_read() {
     let (ol, rl) = record_run(&pl, EngineKind::Cpu, None);
     assert_eq!(of, ol, "recording fields change no outcome");
     assert!(
-        of.iter().any(|o| o.status != McStatus::Success),
+        of.iter().any(|o| o.status != Status::Success),
         "some drones crash, exercising the per-lane rows"
     );
     let raw = record::raw_width(ModelKind::Q);

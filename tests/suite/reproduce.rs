@@ -13,7 +13,7 @@ use arrow_array::{Array, Float32Array, Float64Array, UInt8Array, UInt32Array};
 use quadbatch::ModelKind;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::integrator::Integrator;
-use quadbatch::mc::{self, EngineKind, McStatus, Plan};
+use quadbatch::mc::{self, EngineKind, Plan, Status};
 use quadbatch::model::a::reference::Env;
 use quadbatch::params::ParamsA;
 use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat, Scenario};
@@ -343,7 +343,7 @@ fn reintegrate(ds: &Dataset, what: Use) -> (f64, usize, String) {
             let (r0, r1) = (k * n + j, (k + 1) * n + j);
             // A flying row whose next row is the state after its step: flying, or frozen at
             // an event of that step (a diverged drone keeps its last finite state instead).
-            if ds.status[r0] != 0 || ds.status[r1] == McStatus::Diverged as u8 {
+            if ds.status[r0] != 0 || ds.status[r1] == Status::Diverged as u8 {
                 continue;
             }
             let x: Vec<f64> = state.iter().map(|c| c[r0] as f64).collect();

@@ -6,9 +6,9 @@
 
 use crate::common::{context, lock};
 use quadbatch::backend::{EngineSelection, gpu::GpuContext};
-use quadbatch::mc::{self, EngineKind, McStatus, Plan};
+use quadbatch::mc::{self, EngineKind, Plan, Status};
 use quadbatch::scenario::Scenario;
-use quadbatch::sim::{ActionKind, DroneStatus, Sim, SimOptions};
+use quadbatch::sim::{ActionKind, Sim, SimOptions};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -91,7 +91,7 @@ fn builtin_stepping_gives_the_study_outcomes_bit_for_bit_on_every_engine() {
             assert_eq!(a.sum_sq_error.to_bits(), b.sum_sq_error.to_bits(), "{what}");
             assert_eq!(a.max_error.to_bits(), b.max_error.to_bits(), "{what}");
             assert_eq!(a.min_cos_tilt.to_bits(), b.min_cos_tilt.to_bits(), "{what}");
-            stopped += usize::from(a.status != McStatus::Success);
+            stopped += usize::from(a.status != Status::Success);
         }
         // The comparison covers drones stopped by events and drones that flew the whole run.
         assert!(
@@ -101,11 +101,11 @@ fn builtin_stepping_gives_the_study_outcomes_bit_for_bit_on_every_engine() {
         );
         for (i, o) in study.iter().enumerate() {
             let want = match o.status {
-                McStatus::Success => plan.steps,
+                Status::Success => plan.steps,
                 _ => o.event_step,
             };
             assert_eq!(sim.steps()[i], want, "{} drone {i}: steps", engine.name());
-            assert_eq!(sim.status_of(i), DroneStatus::Stopped(o.status));
+            assert_eq!(sim.status_of(i), o.status);
             let x: Vec<f32> = o.state.iter().map(|&v| v as f32).collect();
             assert_eq!(
                 sim.state_of(i),
@@ -253,7 +253,7 @@ fn caller_commands_of_every_kind_fly_the_nominal_vehicle_on_every_engine() {
             for i in 0..sim.len() {
                 assert_eq!(
                     sim.status_of(i),
-                    DroneStatus::Stopped(McStatus::Success),
+                    Status::Success,
                     "{} {}: drone {i}",
                     engine.name(),
                     kind.name()

@@ -335,7 +335,7 @@ fn outcomes_hold_the_steps_of_faults_and_events() {
             false => assert!(steps.is_null(i), "drone {i} has no failure"),
         }
         assert_eq!(status.value(i), o.status.name());
-        if o.status == mc::McStatus::Success {
+        if o.status == mc::Status::Success {
             assert!(events.is_null(i));
         } else {
             assert_eq!(events.value(i), o.event_step, "drone {i}");

@@ -4,6 +4,7 @@
 
 use crate::lane;
 use crate::model::ModelKind;
+use crate::status::Status;
 
 /// Invocations per workgroup of every kernel.
 pub const WORKGROUP_SIZE: u32 = 64;
@@ -37,11 +38,10 @@ pub(crate) const fn wgsl_u32(v: usize) -> WgslValue {
 }
 
 /// The constants of [`prelude`], shared by every kernel: workgroup size, the `sin_cos`
-/// constants of [`crate::lane`] and the status codes of [`crate::batch::Status`].
+/// constants of [`crate::lane`] and the codes of [`Status`] (`STATUS_ACTIVE`, ...).
 pub fn prelude_constants() -> Vec<WgslConst> {
-    use crate::batch::Status;
     let f = WgslValue::F32;
-    vec![
+    let mut v = vec![
         ("WORKGROUP_SIZE", WgslValue::U32(WORKGROUP_SIZE)),
         ("FRAC_2_PI", f(lane::FRAC_2_PI)),
         ("PIO2_1", f(lane::PIO2_1)),
@@ -53,16 +53,9 @@ pub fn prelude_constants() -> Vec<WgslConst> {
         ("COS_C1", f(lane::COS_C1)),
         ("COS_C2", f(lane::COS_C2)),
         ("COS_C3", f(lane::COS_C3)),
-        ("STATUS_ACTIVE", WgslValue::U32(Status::Active as u32)),
-        (
-            "STATUS_NON_FINITE",
-            WgslValue::U32(Status::NonFinite as u32),
-        ),
-        (
-            "STATUS_PITCH_GUARD",
-            WgslValue::U32(Status::PitchGuard as u32),
-        ),
-    ]
+    ];
+    v.extend(Status::ALL.map(|s| (s.wgsl_name(), WgslValue::U32(s.code()))));
+    v
 }
 
 /// `consts` as WGSL `const` declarations.
