@@ -1,6 +1,6 @@
 // Cascaded PID for the "+" layout: transcription of `control::twin` (src/control.rs), same names,
-// same order of operations. Constants come from `McUniforms` (mc.wgsl), which holds the fields of
-// `control::twin::ControlParams`.
+// same order of operations. Constants come from the uniform `ctrl` (binding 6 of mc.wgsl), whose
+// struct `CtrlUniforms` is generated from the field list of `control::twin::ControlParams`.
 
 // Columns [b1, b2, b3] of Rz(psi) Ry(theta) Rx(phi): `mc::cpu::rotation_from_euler`.
 fn rotation_from_euler(phi: f32, theta: f32, psi: f32) -> mat3x3<f32> {
@@ -67,7 +67,7 @@ fn integrate_clamped(int_: vec3<f32>, e: vec3<f32>, h: f32, lim: f32) -> vec3<f3
 
 // Position loop: the velocity setpoint towards `p_ref`.
 fn position_loop(p: vec3<f32>, p_ref: vec3<f32>) -> vec3<f32> {
-    return clamp_norm((p_ref - p) * u.position_p, u.max_velocity);
+    return clamp_norm((p_ref - p) * ctrl.position_p, ctrl.max_velocity);
 }
 
 struct AttitudeOut {
@@ -81,16 +81,16 @@ struct AttitudeOut {
 fn attitude_loop(v_sp: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, heading: vec2<f32>, st_in: ControlState, h: f32) -> AttitudeOut {
     var st = st_in;
     let e_v = v_sp - v;
-    st.vel_int = integrate_clamped(st.vel_int, e_v, h, u.integral_limit);
+    st.vel_int = integrate_clamped(st.vel_int, e_v, h, ctrl.integral_limit);
     let a_sp = vec3<f32>(
-        e_v.x * u.velocity_p + st.vel_int.x * u.velocity_i,
-        e_v.y * u.velocity_p + st.vel_int.y * u.velocity_i,
-        e_v.z * u.velocity_p + st.vel_int.z * u.velocity_i,
+        e_v.x * ctrl.velocity_p + st.vel_int.x * ctrl.velocity_i,
+        e_v.y * ctrl.velocity_p + st.vel_int.y * ctrl.velocity_i,
+        e_v.z * ctrl.velocity_p + st.vel_int.z * ctrl.velocity_i,
     );
-    var f = vec3<f32>(-a_sp.x, -a_sp.y, u.ctrl_g - a_sp.z);
-    f.z = max_l(f.z, 0.1 * u.ctrl_g);
+    var f = vec3<f32>(-a_sp.x, -a_sp.y, ctrl.g - a_sp.z);
+    f.z = max_l(f.z, 0.1 * ctrl.g);
     let horiz2 = f.x * f.x + f.y * f.y;
-    let horiz_max = f.z * u.tan_max_tilt;
+    let horiz_max = f.z * ctrl.tan_max_tilt;
     let over = !(horiz_max * horiz_max >= horiz2);
     let s = select(1.0, horiz_max / sqrt(select(1.0, horiz2, over)), over);
     f.x = f.x * s;
@@ -105,8 +105,8 @@ fn attitude_loop(v_sp: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, heading: vec2<f3
         (dot3(b1, r[2]) - dot3(r[0], b3)) * 0.5,
         (dot3(b2, r[0]) - dot3(r[1], b1)) * 0.5,
     );
-    let w_sp = clamp_norm(e_r * -u.attitude_p, u.max_rate);
-    let thrust = u.ctrl_m * dot3(f, r[2]);
+    let w_sp = clamp_norm(e_r * -ctrl.attitude_p, ctrl.max_rate);
+    let thrust = ctrl.m * dot3(f, r[2]);
     return AttitudeOut(thrust, w_sp, st);
 }
 
@@ -119,13 +119,13 @@ struct RateOut {
 fn rate_loop(w_sp: vec3<f32>, w: vec3<f32>, st_in: ControlState, h: f32) -> RateOut {
     var st = st_in;
     let e_w = w_sp - w;
-    st.rate_int = integrate_clamped(st.rate_int, e_w, h, u.integral_limit);
+    st.rate_int = integrate_clamped(st.rate_int, e_w, h, ctrl.integral_limit);
     let alpha = vec3<f32>(
-        e_w.x * u.rate_p + st.rate_int.x * u.rate_i,
-        e_w.y * u.rate_p + st.rate_int.y * u.rate_i,
-        e_w.z * u.rate_p + st.rate_int.z * u.rate_i,
+        e_w.x * ctrl.rate_p + st.rate_int.x * ctrl.rate_i,
+        e_w.y * ctrl.rate_p + st.rate_int.y * ctrl.rate_i,
+        e_w.z * ctrl.rate_p + st.rate_int.z * ctrl.rate_i,
     );
-    let inertia = u.inertia.xyz;
+    let inertia = ctrl.inertia.xyz;
     let iw = vec3<f32>(inertia.x * w.x, inertia.y * w.y, inertia.z * w.z);
     let gyro = cross3(w, iw);
     let tau = vec3<f32>(inertia.x * alpha.x + gyro.x, inertia.y * alpha.y + gyro.y, inertia.z * alpha.z + gyro.z);
@@ -143,28 +143,28 @@ fn pid_control(p: vec3<f32>, v: vec3<f32>, r: mat3x3<f32>, w: vec3<f32>, p_ref: 
 // "+" mixer (`mix` in the twin; WGSL has a builtin of that name).
 fn mix_motors(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
     let half = 0.5;
-    let s13 = (thrust + tau.z * u.ctrl_inv_kq) * half;
-    let s24 = (thrust - tau.z * u.ctrl_inv_kq) * half;
+    let s13 = (thrust + tau.z * ctrl.inv_kq) * half;
+    let s24 = (thrust - tau.z * ctrl.inv_kq) * half;
     let f = vec4<f32>(
-        (s13 + tau.y * u.ctrl_inv_l) * half,
-        (s24 + tau.x * u.ctrl_inv_l) * half,
-        (s13 - tau.y * u.ctrl_inv_l) * half,
-        (s24 - tau.x * u.ctrl_inv_l) * half,
+        (s13 + tau.y * ctrl.inv_l) * half,
+        (s24 + tau.x * ctrl.inv_l) * half,
+        (s13 - tau.y * ctrl.inv_l) * half,
+        (s24 - tau.x * ctrl.inv_l) * half,
     );
     return vec4<f32>(
-        sqrt(clamp_l(f.x * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
-        sqrt(clamp_l(f.y * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
-        sqrt(clamp_l(f.z * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
-        sqrt(clamp_l(f.w * u.ctrl_inv_c_t, u.w2_min, u.w2_max)),
+        sqrt(clamp_l(f.x * ctrl.inv_c_t, ctrl.w2_min, ctrl.w2_max)),
+        sqrt(clamp_l(f.y * ctrl.inv_c_t, ctrl.w2_min, ctrl.w2_max)),
+        sqrt(clamp_l(f.z * ctrl.inv_c_t, ctrl.w2_min, ctrl.w2_max)),
+        sqrt(clamp_l(f.w * ctrl.inv_c_t, ctrl.w2_min, ctrl.w2_max)),
     );
 }
 
 // "x" mixer of model B: transcription of `control::twin::mix_x`.
 fn mix_x(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
     let quarter = 0.25;
-    let bx = tau.x * u.two_over_b;
-    let by = tau.y * u.two_over_a;
-    let cz = -tau.z * u.inv_k_q_b;
+    let bx = tau.x * ctrl.two_over_b;
+    let by = tau.y * ctrl.two_over_a;
+    let cz = -tau.z * ctrl.inv_k_q_b;
     let f = vec4<f32>(
         (thrust + bx + by + cz) * quarter,
         (thrust + bx - by - cz) * quarter,
@@ -172,9 +172,9 @@ fn mix_x(thrust: f32, tau: vec3<f32>) -> vec4<f32> {
         (thrust - bx - by + cz) * quarter,
     );
     return vec4<f32>(
-        clamp_l(f.x, u.w_min, u.w_max),
-        clamp_l(f.y, u.w_min, u.w_max),
-        clamp_l(f.z, u.w_min, u.w_max),
-        clamp_l(f.w, u.w_min, u.w_max),
+        clamp_l(f.x, ctrl.f_min, ctrl.f_max),
+        clamp_l(f.y, ctrl.f_min, ctrl.f_max),
+        clamp_l(f.z, ctrl.f_min, ctrl.f_max),
+        clamp_l(f.w, ctrl.f_min, ctrl.f_max),
     );
 }

@@ -4,7 +4,10 @@
 // and mc_model_*.wgsl, which provides ctrl_pos, ctrl_vel, ctrl_rates, rotation (the
 // controller's NED / FRD view), altitude, cos_tilt and mixer.
 
-// Must stay in sync with `McUniforms` in src/mc/gpu.rs (checked by a naga reflection test).
+// Must stay in sync with `McUniforms` in src/mc/gpu.rs (checked by a naga reflection test). The
+// controller's constants are the uniform `ctrl` (binding 6), whose struct `CtrlUniforms` is
+// generated into the prelude from the field list of `control::twin::ControlParams`
+// (`control_params!` in src/control.rs).
 struct McUniforms {
     count: u32,
     stride: u32,
@@ -36,33 +39,11 @@ struct McUniforms {
     max_position_error2: f32,
     w_min: f32,
     w_max: f32,
-    ctrl_m: f32,
-    ctrl_g: f32,
-    ctrl_inv_l: f32,
-    ctrl_inv_c_t: f32,
-    ctrl_inv_kq: f32,
-    w2_min: f32,
-    w2_max: f32,
-    position_p: f32,
-    velocity_p: f32,
-    velocity_i: f32,
-    attitude_p: f32,
-    rate_p: f32,
-    rate_i: f32,
-    max_velocity: f32,
-    tan_max_tilt: f32,
-    max_rate: f32,
-    integral_limit: f32,
     impulse_steps: u32,
-    // "x" mixer of model B: 2 / b, 2 / a [1/m], 1 / k_Q [1/m].
-    two_over_b: f32,
-    two_over_a: f32,
-    inv_k_q_b: f32,
     // Physics steps of an episode (the scenario's duration).
     episode_steps: u32,
     _pad1: u32,
     wind: vec4<f32>,
-    inertia: vec4<f32>,
     points: array<vec4<f32>, MAX_TABLE>,
     segments: array<vec4<f32>, MAX_TABLE>,
     segment_steps: array<vec4<u32>, SEGMENT_STEP_ROWS>,
@@ -101,6 +82,9 @@ override ACTIONS: u32 = 0u;
 // Raw rows (src/mc/record.rs): value `f` of recorded drone `j` in slot `k` at
 // `(k * REC_WIDTH + f) * rec_count + j`.
 @group(0) @binding(5) var<storage, read_write> rec: array<f32>;
+// The nominal vehicle and the gains of the built-in loops (shaders/control.wgsl):
+// `control::twin::ControlParams::<f32>` field for field.
+@group(0) @binding(6) var<uniform> ctrl: CtrlUniforms;
 // The caller's action of each drone for this dispatch's tick (`ActionKind`, ACTION_WIDTH = 4).
 @group(0) @binding(7) var<storage, read> actions: array<vec4<f32>>;
 
@@ -259,7 +243,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let o = N_STATE;
     var w_act = load4(o + DYN_W_ACT, i);
     var w_cmd = load4(o + DYN_W_CMD, i);
-    var ctrl = ControlState(
+    var cst = ControlState(
         vec3<f32>(col(o + DYN_VEL_INT, i), col(o + DYN_VEL_INT + 1u, i), col(o + DYN_VEL_INT + 2u, i)),
         vec3<f32>(col(o + DYN_RATE_INT, i), col(o + DYN_RATE_INT + 1u, i), col(o + DYN_RATE_INT + 2u, i)),
     );
@@ -347,15 +331,15 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             if (ACTIONS == ACTION_BUILTIN && OPEN_LOOP) {
                 w_cmd = clamp_command(schedule_at(s - origin));
             } else if (ACTIONS == ACTION_BUILTIN) {
-                let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, ctrl, u.h);
-                ctrl = po.st;
+                let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, cst, u.h);
+                cst = po.st;
                 w_cmd = po.w;
             } else if (ACTIONS == ACTION_MOTORS) {
                 w_cmd = clamp_command(actions[i]);
             } else if (ACTIONS == ACTION_THRUST_RATES) {
                 let a = actions[i];
-                let rr = rate_loop(clamp_norm(a.yzw, u.max_rate), ctrl_rates(x), ctrl, u.h);
-                ctrl = rr.st;
+                let rr = rate_loop(clamp_norm(a.yzw, ctrl.max_rate), ctrl_rates(x), cst, u.h);
+                cst = rr.st;
                 w_cmd = mixer(a.x, rr.tau);
             } else {
                 let a = actions[i];
@@ -363,11 +347,11 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 if (ACTIONS == ACTION_POSITION) {
                     v_sp = position_loop(pos, a.xyz);
                 } else {
-                    v_sp = clamp_norm(a.xyz, u.max_velocity);
+                    v_sp = clamp_norm(a.xyz, ctrl.max_velocity);
                 }
-                let att = attitude_loop(v_sp, ctrl_vel(x), rotation(x), sin_cos(a.w), ctrl, u.h);
+                let att = attitude_loop(v_sp, ctrl_vel(x), rotation(x), sin_cos(a.w), cst, u.h);
                 let rr = rate_loop(att.w_sp, ctrl_rates(x), att.st, u.h);
-                ctrl = rr.st;
+                cst = rr.st;
                 w_cmd = mixer(att.thrust, rr.tau);
             }
             if (s == origin) {
@@ -421,8 +405,8 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     store_state(i, x);
     store4(o + DYN_W_ACT, i, w_act);
     store4(o + DYN_W_CMD, i, w_cmd);
-    store3(o + DYN_VEL_INT, i, ctrl.vel_int);
-    store3(o + DYN_RATE_INT, i, ctrl.rate_int);
+    store3(o + DYN_VEL_INT, i, cst.vel_int);
+    store3(o + DYN_RATE_INT, i, cst.rate_int);
     store3(o + DYN_GUST, i, gust);
     store3(o + DYN_P_REF, i, p_ref);
     state[(o + DYN_SUM_SQ) * n + i] = sum_sq;

@@ -12,7 +12,7 @@ use super::{
 };
 use crate::backend::gpu::GpuContext;
 use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE, WgslConst, WgslValue, wgsl_u32};
-use crate::control::twin::ControlParams;
+use crate::control::twin::{ControlParams, CtrlUniforms};
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
 use crate::scenario::TaskKind;
@@ -114,13 +114,14 @@ const _: () = assert!(
 );
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
-pub const MC_BINDINGS: [(&str, u32); 7] = [
+pub const MC_BINDINGS: [(&str, u32); 8] = [
     ("u", 0),
     ("state", 1),
     ("params", 2),
     ("flags", 3),
     ("faults", 4),
     ("rec", 5),
+    ("ctrl", 6),
     ("actions", 7),
 ];
 
@@ -214,56 +215,14 @@ pub struct McUniforms {
     pub w_min: f32,
     /// Highest motor speed [rad/s].
     pub w_max: f32,
-    /// Nominal mass [kg] (controller).
-    pub ctrl_m: f32,
-    /// Gravity [m/s^2] (controller).
-    pub ctrl_g: f32,
-    /// 1 / arm [1/m] (controller).
-    pub ctrl_inv_l: f32,
-    /// 1 / thrust coefficient (controller).
-    pub ctrl_inv_c_t: f32,
-    /// c_T / c_Q [1/m] (controller).
-    pub ctrl_inv_kq: f32,
-    /// Lowest squared motor speed.
-    pub w2_min: f32,
-    /// Highest squared motor speed.
-    pub w2_max: f32,
-    /// Gain [1/s].
-    pub position_p: f32,
-    /// Gain [1/s].
-    pub velocity_p: f32,
-    /// Gain [1/s^2].
-    pub velocity_i: f32,
-    /// Gain [1/s].
-    pub attitude_p: f32,
-    /// Gain [1/s].
-    pub rate_p: f32,
-    /// Gain [1/s^2].
-    pub rate_i: f32,
-    /// Velocity setpoint limit [m/s].
-    pub max_velocity: f32,
-    /// tan of the tilt setpoint limit.
-    pub tan_max_tilt: f32,
-    /// Rate setpoint limit [rad/s].
-    pub max_rate: f32,
-    /// Integrator clamp.
-    pub integral_limit: f32,
     /// Impulse duration [steps].
     pub impulse_steps: u32,
-    /// Model B mixer: 2 / b [1/m].
-    pub two_over_b: f32,
-    /// Model B mixer: 2 / a [1/m].
-    pub two_over_a: f32,
-    /// Model B mixer: 1 / k_Q [1/m].
-    pub inv_k_q_b: f32,
     /// Physics steps of an episode (the scenario's duration).
     pub episode_steps: u32,
     /// Padding.
     pub _pad1: u32,
     /// Wind [m/s], w unused.
     pub wind: [f32; 4],
-    /// Nominal inertia [kg m^2] (controller), w unused.
-    pub inertia: [f32; 4],
     /// Setpoints [m], w unused.
     pub points: [[f32; 4]; MAX_TABLE],
     /// Open-loop motor speeds [rad/s].
@@ -278,7 +237,7 @@ pub struct McUniforms {
 
 /// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
 /// struct by a naga test).
-pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
+pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
     ("count", core::mem::offset_of!(McUniforms, count)),
     ("stride", core::mem::offset_of!(McUniforms, stride)),
     ("step_begin", core::mem::offset_of!(McUniforms, step_begin)),
@@ -322,52 +281,16 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
     ),
     ("w_min", core::mem::offset_of!(McUniforms, w_min)),
     ("w_max", core::mem::offset_of!(McUniforms, w_max)),
-    ("ctrl_m", core::mem::offset_of!(McUniforms, ctrl_m)),
-    ("ctrl_g", core::mem::offset_of!(McUniforms, ctrl_g)),
-    ("ctrl_inv_l", core::mem::offset_of!(McUniforms, ctrl_inv_l)),
-    (
-        "ctrl_inv_c_t",
-        core::mem::offset_of!(McUniforms, ctrl_inv_c_t),
-    ),
-    (
-        "ctrl_inv_kq",
-        core::mem::offset_of!(McUniforms, ctrl_inv_kq),
-    ),
-    ("w2_min", core::mem::offset_of!(McUniforms, w2_min)),
-    ("w2_max", core::mem::offset_of!(McUniforms, w2_max)),
-    ("position_p", core::mem::offset_of!(McUniforms, position_p)),
-    ("velocity_p", core::mem::offset_of!(McUniforms, velocity_p)),
-    ("velocity_i", core::mem::offset_of!(McUniforms, velocity_i)),
-    ("attitude_p", core::mem::offset_of!(McUniforms, attitude_p)),
-    ("rate_p", core::mem::offset_of!(McUniforms, rate_p)),
-    ("rate_i", core::mem::offset_of!(McUniforms, rate_i)),
-    (
-        "max_velocity",
-        core::mem::offset_of!(McUniforms, max_velocity),
-    ),
-    (
-        "tan_max_tilt",
-        core::mem::offset_of!(McUniforms, tan_max_tilt),
-    ),
-    ("max_rate", core::mem::offset_of!(McUniforms, max_rate)),
-    (
-        "integral_limit",
-        core::mem::offset_of!(McUniforms, integral_limit),
-    ),
     (
         "impulse_steps",
         core::mem::offset_of!(McUniforms, impulse_steps),
     ),
-    ("two_over_b", core::mem::offset_of!(McUniforms, two_over_b)),
-    ("two_over_a", core::mem::offset_of!(McUniforms, two_over_a)),
-    ("inv_k_q_b", core::mem::offset_of!(McUniforms, inv_k_q_b)),
     (
         "episode_steps",
         core::mem::offset_of!(McUniforms, episode_steps),
     ),
     ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
-    ("inertia", core::mem::offset_of!(McUniforms, inertia)),
     ("points", core::mem::offset_of!(McUniforms, points)),
     ("segments", core::mem::offset_of!(McUniforms, segments)),
     (
@@ -378,17 +301,17 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 55] = [
     ("torque_q", core::mem::offset_of!(McUniforms, torque_q)),
 ];
 
-const _: () = assert!(size_of::<McUniforms>() == 1344, "McUniforms size");
+const _: () = assert!(size_of::<McUniforms>() == 1248, "McUniforms size");
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, wind) == 192,
+    core::mem::offset_of!(McUniforms, wind) == 112,
     "vec4 members start on 16 bytes"
 );
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, points) == 224,
+    core::mem::offset_of!(McUniforms, points) == 128,
     "uniform arrays start on 16 bytes"
 );
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, segment_steps) == 736,
+    core::mem::offset_of!(McUniforms, segment_steps) == 640,
     "uniform arrays start on 16 bytes"
 );
 
@@ -450,32 +373,15 @@ fn uniforms(plan: &Plan) -> McUniforms {
             }
         }
     }
-    // The built-in loops' constants, also for caller actions on an open-loop scenario.
-    let (vehicle, k) = plan.control();
-    // The CPU twin's constants themselves, so the roundings cannot drift apart.
-    let c = ControlParams::<f32>::new(&vehicle, &k);
-    u.ctrl_m = c.m;
-    u.ctrl_g = c.g;
-    u.ctrl_inv_l = c.inv_l;
-    u.ctrl_inv_c_t = c.inv_c_t;
-    u.ctrl_inv_kq = c.inv_kq;
-    u.w2_min = c.w2_min;
-    u.w2_max = c.w2_max;
-    u.inertia = [c.inertia[0], c.inertia[1], c.inertia[2], 0.0];
-    u.two_over_b = c.two_over_b;
-    u.two_over_a = c.two_over_a;
-    u.inv_k_q_b = c.inv_k_q_b;
-    u.position_p = c.position_p;
-    u.velocity_p = c.velocity_p;
-    u.velocity_i = c.velocity_i;
-    u.attitude_p = c.attitude_p;
-    u.rate_p = c.rate_p;
-    u.rate_i = c.rate_i;
-    u.max_velocity = c.max_velocity;
-    u.tan_max_tilt = c.tan_max_tilt;
-    u.max_rate = c.max_rate;
-    u.integral_limit = c.integral_limit;
     u
+}
+
+/// The controller's uniform (`ctrl`, binding 6) for `plan`: the built-in loops' constants, also
+/// for caller actions on an open-loop scenario; the CPU twin's constants themselves
+/// ([`ControlParams::<f32>::new`]), so that the roundings cannot drift apart.
+fn ctrl_uniforms(plan: &Plan) -> CtrlUniforms {
+    let (vehicle, k) = plan.control();
+    CtrlUniforms::from(&ControlParams::<f32>::new(&vehicle, &k))
 }
 
 /// The constants the Monte Carlo kernel of `model` adds to [`shaders::prelude`]: the RNG's,
@@ -554,8 +460,9 @@ pub fn generated_constants(model: ModelKind) -> Vec<WgslConst> {
 /// The complete WGSL module of the Monte Carlo kernel for `model` (entry point `mc_step`).
 pub fn shader_source(model: ModelKind) -> String {
     let consts = format!(
-        "// Generated by src/mc/gpu.rs: do not edit.\n{}",
-        shaders::wgsl_constants(&mc_constants(model))
+        "// Generated by src/mc/gpu.rs: do not edit.\n{}{}",
+        shaders::wgsl_constants(&mc_constants(model)),
+        CtrlUniforms::wgsl()
     );
     let parts: Vec<&str> = match model {
         ModelKind::Q => vec![
@@ -704,6 +611,8 @@ struct Engine<C: std::ops::Deref<Target = GpuContext>> {
     ctx: C,
     pipeline: wgpu::ComputePipeline,
     bgl: wgpu::BindGroupLayout,
+    /// The controller's uniform (`ctrl`), the same for every chunk.
+    cbuf: wgpu::Buffer,
     /// Most drone-steps per dispatch.
     dispatch_steps: u64,
 }
@@ -763,11 +672,15 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
             .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
                 binding,
                 visibility: wgpu::ShaderStages::COMPUTE,
-                ty: if name == "u" {
+                ty: if let Some(size) = match name {
+                    "u" => Some(size_of::<McUniforms>()),
+                    "ctrl" => Some(size_of::<CtrlUniforms>()),
+                    _ => None,
+                } {
                     wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Uniform,
                         has_dynamic_offset: false,
-                        min_binding_size: NonZeroU64::new(size_of::<McUniforms>() as u64),
+                        min_binding_size: NonZeroU64::new(size as u64),
                     }
                 } else {
                     wgpu::BindingType::Buffer {
@@ -832,11 +745,19 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(format!("Monte Carlo pipeline: {e}")));
         }
+        use wgpu::util::DeviceExt;
+        // Constant over the plan: one buffer bound by every chunk.
+        let cbuf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("quadbatch:mc_ctrl"),
+            contents: bytemuck::bytes_of(&ctrl_uniforms(plan)),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
         ctx.take_errors()?;
         Ok(Engine {
             ctx,
             pipeline,
             bgl,
+            cbuf,
             dispatch_steps: DRONE_STEPS_PER_DISPATCH,
         })
     }
@@ -916,7 +837,9 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
             "quadbatch:mc_bind_group",
             &self.bgl,
             &MC_BINDINGS,
-            &[&ubuf, &state, &params, &flags, &faults, &rec, &actions],
+            &[
+                &ubuf, &state, &params, &flags, &faults, &rec, &self.cbuf, &actions,
+            ],
         );
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::BatchTooLarge {

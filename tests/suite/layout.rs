@@ -6,6 +6,7 @@ use quadbatch::ModelKind;
 use quadbatch::backend::gpu::layout::{BINDINGS, GPU_STEP_UNIFORMS_FIELDS, GpuStepUniforms};
 use quadbatch::backend::gpu::shaders::{WgslConst, WgslValue, prelude_constants};
 use quadbatch::backend::gpu::{WORKGROUP_SIZE, shader_source};
+use quadbatch::control::twin::CtrlUniforms;
 use quadbatch::mc::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms, generated_constants};
 
 fn module(model: ModelKind) -> naga::Module {
@@ -279,6 +280,29 @@ fn no_wgsl_file_defines_a_generated_constant() {
                 "{} defines {ident} by hand: it is generated from Rust",
                 p.display()
             );
+        }
+    }
+}
+
+#[test]
+fn controller_uniform_layout_matches_host() {
+    let fields = CtrlUniforms::fields();
+    for m in MC_MODELS {
+        let module = mc_module(m);
+        let (span, members) = struct_members(&module, "CtrlUniforms");
+        assert_eq!(
+            span as usize,
+            size_of::<CtrlUniforms>(),
+            "model {m}: CtrlUniforms size"
+        );
+        assert_eq!(members.len(), fields.len(), "model {m}: member count");
+        for (mem, (name, off)) in members.iter().zip(&fields) {
+            assert_eq!(
+                mem.name.as_deref(),
+                Some(name.as_str()),
+                "model {m}: member order"
+            );
+            assert_eq!(mem.offset as usize, *off, "model {m}: offset of {name}");
         }
     }
 }
