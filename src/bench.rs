@@ -469,12 +469,12 @@ pub fn print_loop_records(records: &[LoopRecord]) {
         return;
     };
     crate::console::say(format_args!(
-        "{} drones, {} steps of {} s, {} physics steps per control period, {} runs; {}; CPU {}",
+        "{} drones, {} steps of {} s, {} physics steps per control period, {} runs; {}; CPU {}\n",
         base.n, base.steps, base.dt, base.per, base.runs, base.device, base.cpu_model
     ));
     for r in records {
         crate::console::say(format_args!(
-            "{:>18}: {:.3e} drone-steps/s (min {:.3e}, max {:.3e}), {:.2}x the study",
+            "{:>18}: {:.3e} drone-steps/s (min {:.3e}, max {:.3e}), {:.2}x the study\n",
             r.variant,
             r.drone_steps_per_s,
             r.drone_steps_per_s_min,

@@ -1231,6 +1231,25 @@ pub fn run(
     }
 }
 
+/// Asks the CPU to bring `v`'s bytes into the cache (a hint; nothing on other targets).
+#[inline(always)]
+fn prefetch<T>(v: &T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let p = v as *const T as *const i8;
+        for off in (0..size_of::<T>()).step_by(64) {
+            // SAFETY: a prefetch never faults; the addresses lie within `v`.
+            unsafe {
+                core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(
+                    p.wrapping_add(off),
+                )
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
+}
+
 /// The CPU engine held between calls of the stepping API: every lane group resident, advanced
 /// one control period per call in parallel, drones in index order.
 struct Resident<const N: usize, M: McTwin<N>, S: Scheme> {
@@ -1258,23 +1277,34 @@ where
             .first()
             .map_or(0, |g| g.step_now())
             .saturating_add(plan.per);
+        // Runs of groups per task: within one, the next group's memory is fetched while the
+        // current one flies (every group's state comes from DRAM once per call at large N).
+        const RUN: usize = 64;
         self.groups
-            .par_iter_mut()
-            .zip(out.state.par_chunks_mut(W * N))
-            .zip(out.status.par_chunks_mut(W))
-            .zip(out.steps.par_chunks_mut(W))
+            .par_chunks_mut(RUN)
+            .zip(out.state.par_chunks_mut(RUN * W * N))
+            .zip(out.status.par_chunks_mut(RUN * W))
+            .zip(out.steps.par_chunks_mut(RUN * W))
             .enumerate()
-            .for_each(|(g, (((grp, x), st), sp))| {
-                let live = grp.live();
-                let act: Option<[[f32; ACTION_WIDTH]; W]> = kind_reads.then(|| {
-                    core::array::from_fn(|l| {
-                        let i = g * W + l.min(live - 1);
-                        core::array::from_fn(|k| actions[i * wa + k])
-                    })
-                });
-                grp.advance::<S>(plan, ctrl, until, None, act.as_ref());
-                grp.finish_episodes(plan);
-                grp.write_state(x, st, sp);
+            .for_each(|(r, (((grps, x), st), sp))| {
+                for k in 0..grps.len() {
+                    if let Some(next) = grps.get(k + 1) {
+                        prefetch(next);
+                    }
+                    let g = r * RUN + k;
+                    let grp = &mut grps[k];
+                    let live = grp.live();
+                    let act: Option<[[f32; ACTION_WIDTH]; W]> = kind_reads.then(|| {
+                        core::array::from_fn(|l| {
+                            let i = g * W + l.min(live - 1);
+                            core::array::from_fn(|k| actions[i * wa + k])
+                        })
+                    });
+                    grp.advance::<S>(plan, ctrl, until, None, act.as_ref());
+                    grp.finish_episodes(plan);
+                    let (a, b) = (k * W, (k * W + live).min(st.len()));
+                    grp.write_state(&mut x[a * N..b * N], &mut st[a..b], &mut sp[a..b]);
+                }
             });
         Ok(())
     }
