@@ -157,6 +157,30 @@ pub struct ResetUniforms {
     pub _pad: u32,
 }
 
+/// Name and byte offset of every field of [`ResetUniforms`], in order (checked against the
+/// WGSL struct by a naga test).
+pub const RESET_UNIFORMS_FIELDS: [(&str, usize); 8] = [
+    ("count", core::mem::offset_of!(ResetUniforms, count)),
+    ("stride", core::mem::offset_of!(ResetUniforms, stride)),
+    (
+        "state_cols",
+        core::mem::offset_of!(ResetUniforms, state_cols),
+    ),
+    (
+        "param_cols",
+        core::mem::offset_of!(ResetUniforms, param_cols),
+    ),
+    ("flag_cols", core::mem::offset_of!(ResetUniforms, flag_cols)),
+    (
+        "fault_cols",
+        core::mem::offset_of!(ResetUniforms, fault_cols),
+    ),
+    ("groups_x", core::mem::offset_of!(ResetUniforms, groups_x)),
+    ("_pad", core::mem::offset_of!(ResetUniforms, _pad)),
+];
+
+const _: () = assert!(size_of::<ResetUniforms>() == 32, "ResetUniforms size");
+
 /// Most drone-steps per dispatch: bounds one dispatch to well under a second on a CPU adapter
 /// and keeps desktop GPU watchdogs quiet.
 const DRONE_STEPS_PER_DISPATCH: u64 = 1 << 26;

@@ -208,6 +208,46 @@ fn monte_carlo_uniforms_bindings_and_entry_point_match_host() {
     }
 }
 
+#[test]
+fn reset_kernel_uniforms_and_bindings_match_host() {
+    use quadbatch::mc::gpu::{RESET_BINDINGS, RESET_UNIFORMS_FIELDS, ResetUniforms};
+    let module = parse(ModelKind::Q, quadbatch::mc::gpu::reset_shader_source());
+    let (span, members) = struct_members(&module, "ResetUniforms");
+    assert_eq!(
+        span as usize,
+        size_of::<ResetUniforms>(),
+        "ResetUniforms size"
+    );
+    assert_eq!(members.len(), RESET_UNIFORMS_FIELDS.len(), "member count");
+    for (mem, (name, off)) in members.iter().zip(RESET_UNIFORMS_FIELDS) {
+        assert_eq!(mem.name.as_deref(), Some(name), "member order");
+        assert_eq!(mem.offset as usize, off, "offset of {name}");
+    }
+    let mut seen = 0;
+    for (_, g) in module.global_variables.iter() {
+        if let Some(b) = &g.binding {
+            let name = g.name.clone().unwrap_or_default();
+            let want = RESET_BINDINGS
+                .iter()
+                .find(|(n, _)| *n == name)
+                .unwrap_or_else(|| panic!("{name} not in RESET_BINDINGS"));
+            assert_eq!((b.group, b.binding), (0, want.1), "{name}");
+            seen += 1;
+        }
+    }
+    assert_eq!(seen, RESET_BINDINGS.len(), "every binding declared");
+    let names: Vec<&str> = module
+        .entry_points
+        .iter()
+        .map(|e| e.name.as_str())
+        .collect();
+    assert_eq!(names, ["mc_reset"]);
+    assert_eq!(
+        module.entry_points[0].workgroup_size,
+        [WORKGROUP_SIZE, 1, 1]
+    );
+}
+
 /// The value of the module-scope constant `name`, when its initializer is a `u32` or `f32`
 /// literal (as the generated declarations are).
 fn constant(module: &naga::Module, name: &str) -> Option<WgslValue> {
