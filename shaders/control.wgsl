@@ -70,6 +70,16 @@ fn position_loop(p: vec3<f32>, p_ref: vec3<f32>) -> vec3<f32> {
     return clamp_norm((p_ref - p) * ctrl.position_p, ctrl.max_velocity);
 }
 
+// A velocity command limited as the position loop limits its own.
+fn velocity_setpoint(v_cmd: vec3<f32>) -> vec3<f32> {
+    return clamp_norm(v_cmd, ctrl.max_velocity);
+}
+
+// A body-rate command limited as the attitude loop limits its own.
+fn rate_setpoint(w_cmd: vec3<f32>) -> vec3<f32> {
+    return clamp_norm(w_cmd, ctrl.max_rate);
+}
+
 struct AttitudeOut {
     thrust: f32,
     w_sp: vec3<f32>,

@@ -349,7 +349,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 w_cmd = clamp_command(actions[i]);
             } else if (ACTIONS == ACTION_THRUST_RATES) {
                 let a = actions[i];
-                let rr = rate_loop(clamp_norm(a.yzw, ctrl.max_rate), ctrl_rates(x), cst, u.h);
+                let rr = rate_loop(rate_setpoint(a.yzw), ctrl_rates(x), cst, u.h);
                 cst = rr.st;
                 w_cmd = mixer(a.x, rr.tau);
             } else {
@@ -358,7 +358,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 if (ACTIONS == ACTION_POSITION) {
                     v_sp = position_loop(pos, a.xyz);
                 } else {
-                    v_sp = clamp_norm(a.xyz, ctrl.max_velocity);
+                    v_sp = velocity_setpoint(a.xyz);
                 }
                 let att = attitude_loop(v_sp, ctrl_vel(x), rotation(x), sin_cos(a.w), cst, u.h);
                 let rr = rate_loop(att.w_sp, ctrl_rates(x), att.st, u.h);

@@ -1259,6 +1259,19 @@ struct Resident<const N: usize, M: McTwin<N>, S: Scheme> {
     scheme: core::marker::PhantomData<S>,
 }
 
+impl<const N: usize, M: McTwin<N>, S: Scheme> Resident<N, M, S> {
+    /// Writes lane group `g`'s drones into the lent buffers.
+    fn write_group(&self, g: usize, out: &mut super::SimBuffers) {
+        let grp = &self.groups[g];
+        let (b, n) = (g * W, grp.live());
+        grp.write_state(
+            &mut out.state[b * N..(b + n) * N],
+            &mut out.status[b..b + n],
+            &mut out.steps[b..b + n],
+        );
+    }
+}
+
 impl<const N: usize, M: McTwin<N> + Send + Sync, S: Scheme + Send> super::SimCore
     for Resident<N, M, S>
 where
@@ -1314,15 +1327,10 @@ where
             let g = &mut self.groups[i / W];
             g.reset_lane(&self.plan, i % W, d.clone());
         }
-        for (i, _) in drones {
-            let g = &self.groups[i / W];
-            let b = (i / W) * W;
-            let n = g.live();
-            g.write_state(
-                &mut out.state[b * N..(b + n) * N],
-                &mut out.status[b..b + n],
-                &mut out.steps[b..b + n],
-            );
+        let mut touched: Vec<usize> = drones.iter().map(|(i, _)| i / W).collect();
+        touched.dedup();
+        for g in touched {
+            self.write_group(g, out);
         }
         Ok(())
     }
@@ -1360,14 +1368,8 @@ where
         groups,
         scheme: core::marker::PhantomData,
     };
-    for (g, grp) in r.groups.iter().enumerate() {
-        let b = g * W;
-        let n = grp.live();
-        grp.write_state(
-            &mut out.state[b * N..(b + n) * N],
-            &mut out.status[b..b + n],
-            &mut out.steps[b..b + n],
-        );
+    for g in 0..r.groups.len() {
+        r.write_group(g, out);
     }
     Ok(Box::new(r))
 }
