@@ -5,6 +5,13 @@
 //! `max_error` and `max_tilt()` are compared between the f64 reference and the f32 CPU twin,
 //! and between the CPU twin and the WGSL kernel, within bounds derived below.
 //!
+//! The same comparison runs on the loop opened to the caller (`Sim::step`): a law of this file
+//! reads each engine's f32 state before every physics step and sends collective thrust + body
+//! rates (through the engine's rate loop) or velocity setpoints (through its attitude and rate
+//! loops) for hover; the gain `G` is measured on the reference through the same caller loop, so
+//! it includes the caller's law, and the per-step budget adds the caller's read of the f64
+//! state rounded to f32 (`Pair::read`).
+//!
 //! # The bound
 //!
 //! Write the f32 run as the f64 run plus a local perturbation `d_k` at every physics step `k`
@@ -85,13 +92,18 @@
 //! The run is 3 s (3000 steps): the bound is linear in `N`, nothing in it needs shortening.
 
 use crate::common::{context, lock};
+use glam::DVec3;
+use quadbatch::backend::EngineSelection;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::crosscheck::{ACCEL_SCALE, GPU_CPU_RTOL_PER_STEP};
 use quadbatch::mc::record::{RawBlock, raw_width};
 use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status};
 use quadbatch::scenario::{Dist, Scenario};
+use quadbatch::sim::{ActionKind, Sim, SimOptions};
 use quadbatch::validate::{F32_DERIV_PER_MARGIN, F32_PER_STEP_MIXED};
+use quadbatch::view::DroneState;
 use quadbatch::{Integrator, ModelKind};
+use std::sync::Arc;
 
 /// f32 unit roundoff.
 const U: f64 = f32::EPSILON as f64 / 2.0;
@@ -109,11 +121,22 @@ enum Task {
     Step,
 }
 
+/// Who closes the loop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Source {
+    /// The scenario's PID inside the engine (a study).
+    Builtin,
+    /// A law of this file on the caller's side of [`Sim`], reading each engine's f32 state and
+    /// writing actions of this kind every physics step ([`caller_law`]).
+    Caller(ActionKind),
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Case {
     model: ModelKind,
     integrator: Integrator,
     task: Task,
+    source: Source,
 }
 
 const CASES: [Case; 4] = [
@@ -121,32 +144,63 @@ const CASES: [Case; 4] = [
         model: ModelKind::A,
         integrator: Integrator::Rk4,
         task: Task::Hover,
+        source: Source::Builtin,
     },
     Case {
         model: ModelKind::Q,
         integrator: Integrator::Rk4,
         task: Task::Step,
+        source: Source::Builtin,
     },
     Case {
         model: ModelKind::B,
         integrator: Integrator::SemiImplicitEuler,
         task: Task::Step,
+        source: Source::Builtin,
     },
     Case {
         model: ModelKind::Q,
         integrator: Integrator::Euler,
         task: Task::Hover,
+        source: Source::Builtin,
+    },
+];
+
+/// The loop opened to the caller (`Sim::step`): the same disturbances and bounds, the commands
+/// from [`caller_law`] through the engine's rate loop (thrust + rates) or its attitude and rate
+/// loops (velocity). Hover only: the caller's law holds the hover point.
+const CALLER_CASES: [Case; 2] = [
+    Case {
+        model: ModelKind::A,
+        integrator: Integrator::Rk4,
+        task: Task::Hover,
+        source: Source::Caller(ActionKind::ThrustRates),
+    },
+    Case {
+        model: ModelKind::B,
+        integrator: Integrator::SemiImplicitEuler,
+        task: Task::Hover,
+        source: Source::Caller(ActionKind::Velocity),
     },
 ];
 
 impl Case {
     fn name(&self) -> String {
+        let by = match self.source {
+            Source::Builtin => String::new(),
+            Source::Caller(k) => format!(" caller {}", k.name()),
+        };
         format!(
-            "model {} {} {:?}",
+            "model {} {} {:?}{by}",
             self.model.name(),
             self.integrator.name(),
             self.task
         )
+    }
+
+    /// The hover point (NED [m]) of the scenario moved by `shift` [m] along x.
+    fn hover_point(&self, shift: f64) -> [f64; 3] {
+        [shift, 0.0, -10.0]
     }
 
     /// The study, with every disturbance and spread and no fault; the hover point, its
@@ -155,8 +209,8 @@ impl Case {
         let x = |v: f64| v + shift;
         let task = match self.task {
             Task::Hover => format!(
-                "{{ type = \"hover\", position = [{:?}, 0.0, -10.0] }}",
-                x(0.0)
+                "{{ type = \"hover\", position = {:?} }}",
+                self.hover_point(shift)
             ),
             Task::Step => format!(
                 "{{ type = \"step\", from = [{:?}, 0.0, -10.0], to = [{:?}, -0.5, -10.4], at = 1.0 }}",
@@ -173,7 +227,7 @@ model = "{model}"
 integrator = "{integrator}"
 dt = 0.001
 duration = 3.0
-control_rate = 500.0
+control_rate = {rate:?}
 drones = {DRONES}
 seed = 15
 
@@ -215,6 +269,11 @@ max_position_error = 5.0
 {rec}"#,
             model = self.model.name(),
             integrator = self.integrator.name(),
+            // The caller acts every physics step, so that its records are every step's.
+            rate = match self.source {
+                Source::Builtin => 500.0,
+                Source::Caller(_) => 1000.0,
+            },
             r20 = rel(0.2),
             r10 = rel(0.1),
             r05 = rel(0.05),
@@ -263,6 +322,111 @@ fn recorded(p: &Plan) -> (Vec<f32>, Vec<DroneOutcome>) {
     )
     .unwrap_or_else(|e| panic!("reference: {e}"));
     (data, out)
+}
+
+/// Gains of the caller's laws: position [1/s^2], velocity [1/s], tilt [1/s], yaw [1/s], and the
+/// velocity law's position gain [1/s] and speed limit [m/s].
+const KP: f64 = 4.0;
+const KD: f64 = 3.0;
+const K_TILT: f64 = 8.0;
+const K_YAW: f64 = 2.0;
+const K_VEL: f64 = 1.0;
+const V_MAX: f64 = 2.0;
+
+/// The caller's command for one drone of nominal mass `m` [kg] under gravity `g` [m/s^2]
+/// holding `target` (NED [m]) at yaw 0. Thrust + rates: a PD law on the position whose wanted
+/// specific force tilts body z onto it (the law of `examples/custom_controller.rs`); velocity:
+/// the position error times `K_VEL`, at most `V_MAX`. Every operation is Lipschitz (clamps,
+/// a normalisation away from zero), as the bound's argument asks of the loop.
+fn caller_law(kind: ActionKind, s: &DroneState, target: DVec3, m: f64, g: f64) -> [f32; 4] {
+    match kind {
+        ActionKind::ThrustRates => {
+            let a = (target - s.position) * KP - s.velocity * KD;
+            let mut f = DVec3::new(0.0, 0.0, g) - a;
+            f.z = f.z.max(0.1 * g);
+            let horiz = f.truncate().length();
+            let max_h = f.z * 0.7;
+            if horiz > max_h {
+                let k = max_h / horiz;
+                f.x *= k;
+                f.y *= k;
+            }
+            let b3 = s.attitude * DVec3::Z;
+            let w = s.attitude.inverse() * (b3.cross(f.normalize()) * K_TILT);
+            let (_, _, yaw) = s.euler();
+            let thrust = m * f.dot(b3);
+            [thrust as f32, w.x as f32, w.y as f32, (-K_YAW * yaw) as f32]
+        }
+        ActionKind::Velocity => {
+            let v = ((target - s.position) * K_VEL).clamp_length_max(V_MAX);
+            [v.x as f32, v.y as f32, v.z as f32, 0.0]
+        }
+        k => panic!("no caller law for {}", k.name()),
+    }
+}
+
+/// Flies `case`'s scenario `s` (hover point `target`) on `engine`: the outcomes and, with
+/// `record`, every step of every drone (`[step][value][drone]`, f32, state first) with the
+/// width of one step's rows. The built-in source runs the study; a caller source runs `Sim`,
+/// [`caller_law`] reading the engine's f32 state before every step.
+fn fly(
+    case: &Case,
+    s: &Scenario,
+    target: [f64; 3],
+    engine: EngineKind,
+    ctx: Option<&Arc<GpuContext>>,
+    record: bool,
+) -> (Vec<f32>, usize, Vec<DroneOutcome>) {
+    let model = case.model;
+    let kind = match case.source {
+        Source::Builtin => {
+            let p = Plan::new(s, None, None).unwrap_or_else(|e| panic!("{e}"));
+            if record {
+                assert_eq!(engine, EngineKind::Reference, "records of the reference");
+                let (data, out) = recorded(&p);
+                return (data, raw_width(model), out);
+            }
+            return (Vec::new(), 0, sim(&p, engine, ctx.map(|c| &**c)));
+        }
+        Source::Caller(kind) => kind,
+    };
+    let _guard = (engine == EngineKind::Gpu).then(lock);
+    let sel = EngineSelection {
+        engine,
+        gpu: ctx.cloned(),
+        description: engine.name().into(),
+    };
+    let opts = SimOptions {
+        actions: kind,
+        ..SimOptions::default()
+    };
+    let mut sim = Sim::with_engine(s, &opts, sel).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(sim.steps_per_period(), 1, "the caller acts every step");
+    let (vehicle, _) = sim.plan().control();
+    let (m, g) = (vehicle.params.m, vehicle.params.g);
+    let (n, dim) = (sim.len(), sim.state_dim());
+    let target = DVec3::from_array(target);
+    let mut data = Vec::new();
+    let mut actions = vec![0f32; sim.action_len()];
+    for _ in 0..sim.episode_steps() {
+        let x = sim.state();
+        if record {
+            for c in 0..dim {
+                data.extend((0..n).map(|j| x[j * dim + c]));
+            }
+        }
+        for (a, x) in actions.chunks_mut(4).zip(x.chunks(dim)) {
+            let x: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+            let s = DroneState::from_state(model, &x).expect("the model's dimension");
+            a.copy_from_slice(&caller_law(kind, &s, target, m, g));
+        }
+        sim.step(&actions)
+            .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
+    }
+    let out = sim
+        .outcomes()
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
+    (data, dim, out)
 }
 
 /// Block scales of the mixed metric (`max(1, max |x_c|)` per block) of state `x`.
@@ -316,9 +480,16 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
     let n = DRONES as usize;
     let dim = model.state_dim();
     let base_plan = case.plan(0.0, true);
-    let raw = raw_width(model);
     let steps = base_plan.steps as usize;
-    let (base, base_out) = recorded(&base_plan);
+    let target = case.hover_point(0.0);
+    let (base, raw, base_out) = fly(
+        case,
+        &case.scenario(0.0, true),
+        target,
+        EngineKind::Reference,
+        None,
+        true,
+    );
     assert_eq!(base.len(), steps * raw * n, "every step recorded");
     let at = |data: &[f32], k: usize, c: usize, j: usize| data[(k * raw + c) * n + j] as f64;
     // Per drone, per step, per state coordinate: sum over directions of |Phi_cj(t)|.
@@ -345,7 +516,7 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
             d => panic!("uniform initial draws expected, got {d:?}"),
         }
         let p = Plan::new(&s, None, None).expect("plan");
-        let (data, out) = recorded(&p);
+        let (data, _, out) = fly(case, &s, target, EngineKind::Reference, None, true);
         for j in 0..n {
             // The perturbation's size in the mixed metric, exact (f64 draws).
             let x0 = base_setups[j].initial_state(model);
@@ -431,6 +602,23 @@ struct Pair {
     input: f64,
     /// Sides whose output arithmetic (squared distance, running sum, cosine) rounds in f32.
     rounding_sides: f64,
+    /// Mixed size per step of what a caller's law reads differently on the two sides beyond
+    /// the state difference itself: the f64 reference's state rounded to f32 for the caller
+    /// (at most `u` of each coordinate, so `u` of its block's scale), nothing between two f32
+    /// engines (both lend their own f32 state). A read error perturbs the law's input as a
+    /// state error of the same size would, so it is budgeted as one.
+    read: f64,
+}
+
+impl Pair {
+    /// Budget per physics step `d` of `case` on a run whose pitch margin is `margin`.
+    fn per_step(&self, case: &Case, margin: f64) -> f64 {
+        let read = match case.source {
+            Source::Builtin => 0.0,
+            Source::Caller(_) => self.read,
+        };
+        self.per_step + self.per_margin / margin + read
+    }
 }
 
 fn pairs(dt: f64) -> [Pair; 2] {
@@ -442,6 +630,7 @@ fn pairs(dt: f64) -> [Pair; 2] {
             per_margin: F32_DERIV_PER_MARGIN,
             input: U,
             rounding_sides: 1.0,
+            read: U,
         },
         Pair {
             a: EngineKind::Cpu,
@@ -450,6 +639,7 @@ fn pairs(dt: f64) -> [Pair; 2] {
             per_margin: 0.0,
             input: 0.0,
             rounding_sides: 2.0,
+            read: 0.0,
         },
     ]
 }
@@ -494,7 +684,7 @@ fn compare(
             ));
             continue;
         }
-        let d = pair.per_step + pair.per_margin / l.margin;
+        let d = pair.per_step(case, l.margin);
         // Per state block b: B_b = G_b (e_0 + N d), the rows of block b of the transition
         // matrix applied to perturbations of mixed size e_0 and d.
         let bound: [f64; 4] = l.gain.map(|g| g * (pair.input + n_steps * d));
@@ -557,19 +747,35 @@ fn compare(
 
 #[test]
 fn engines_agree_drone_by_drone_in_closed_loop_within_the_derived_bounds() {
+    check_cases(&CASES);
+}
+
+#[test]
+fn the_callers_loop_agrees_drone_by_drone_on_every_engine_within_the_derived_bounds() {
+    check_cases(&CALLER_CASES);
+}
+
+/// The comparison of every engine pair on `cases`, and the check that it can fail.
+fn check_cases(cases: &[Case]) {
     let ctx = context();
     if ctx.is_none() {
         crate::common::skip("cpu vs gpu pair left out: no wgpu adapter");
     }
     let mut report = Vec::new();
-    for case in &CASES {
+    for case in cases {
         let loops = measure_loop(case);
         let plan = case.plan(0.0, false);
-        let run = |p: &Plan, e: EngineKind| match e {
-            EngineKind::Gpu => ctx.as_deref().map(|c| sim(p, e, Some(c))),
-            _ => Some(sim(p, e, None)),
+        let run = |shift: f64, e: EngineKind| {
+            let s = case.scenario(shift, false);
+            let target = case.hover_point(shift);
+            match e {
+                EngineKind::Gpu => ctx
+                    .as_ref()
+                    .map(|c| fly(case, &s, target, e, Some(c), false).2),
+                _ => Some(fly(case, &s, target, e, None, false).2),
+            }
         };
-        let outcomes = |e: EngineKind| run(&plan, e);
+        let outcomes = |e: EngineKind| run(0.0, e);
         let results =
             [EngineKind::Reference, EngineKind::Cpu, EngineKind::Gpu].map(|e| (e, outcomes(e)));
         let get = |e: EngineKind| {
@@ -607,7 +813,7 @@ fn engines_agree_drone_by_drone_in_closed_loop_within_the_derived_bounds() {
                 .zip(a)
                 .map(|(l, o)| {
                     let s_fin = o.state[..3].iter().fold(1.0f64, |m, v| m.max(v.abs()));
-                    let d = pair.per_step + pair.per_margin / l.margin;
+                    let d = pair.per_step(case, l.margin);
                     3.0 * l.gain[0] * (pair.input + plan.steps as f64 * d) * s_fin
                 })
                 .fold(0.0, f64::max);
@@ -616,7 +822,7 @@ fn engines_agree_drone_by_drone_in_closed_loop_within_the_derived_bounds() {
                 "{}: a bound of {shift} m is too loose to mean anything",
                 case.name()
             );
-            let moved = run(&case.plan(shift, false), pair.b).expect("engine ran above");
+            let moved = run(shift, pair.b).expect("engine ran above");
             let caught = compare(case, &plan, &loops, &pair, a, &moved);
             let flagged = caught
                 .violations
