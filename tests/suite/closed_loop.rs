@@ -7,8 +7,8 @@
 //!
 //! The same comparison runs on the loop opened to the caller (`Sim::step`): a law of this file
 //! reads each engine's f32 state before every physics step and sends collective thrust + body
-//! rates (through the engine's rate loop) or velocity setpoints (through its attitude and rate
-//! loops) for hover; the gain `G` is measured on the reference through the same caller loop, so
+//! rates (through the engine's rate loop), velocity setpoints (through its attitude and rate
+//! loops) or motor speeds (its own rate loop and the library's mixer) for hover; the gain `G` is measured on the reference through the same caller loop, so
 //! it includes the caller's law, and the per-step budget adds the caller's read of the f64
 //! state rounded to f32 (`Pair::read`).
 //!
@@ -93,8 +93,10 @@
 
 use crate::common::{context, lock};
 use glam::DVec3;
+use nalgebra::Vector3;
 use quadbatch::backend::EngineSelection;
 use quadbatch::backend::gpu::GpuContext;
+use quadbatch::control::ControlVehicle;
 use quadbatch::crosscheck::{ACCEL_SCALE, GPU_CPU_RTOL_PER_STEP};
 use quadbatch::mc::record::{RawBlock, raw_width};
 use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status};
@@ -168,8 +170,9 @@ const CASES: [Case; 4] = [
 
 /// The loop opened to the caller (`Sim::step`): the same disturbances and bounds, the commands
 /// from [`caller_law`] through the engine's rate loop (thrust + rates) or its attitude and rate
-/// loops (velocity). Hover only: the caller's law holds the hover point.
-const CALLER_CASES: [Case; 2] = [
+/// loops (velocity), or motor speeds mixed by the caller (the engine's motor lag and clamps
+/// only). Hover only: the caller's law holds the hover point.
+const CALLER_CASES: [Case; 3] = [
     Case {
         model: ModelKind::A,
         integrator: Integrator::Rk4,
@@ -181,6 +184,12 @@ const CALLER_CASES: [Case; 2] = [
         integrator: Integrator::SemiImplicitEuler,
         task: Task::Hover,
         source: Source::Caller(ActionKind::Velocity),
+    },
+    Case {
+        model: ModelKind::Q,
+        integrator: Integrator::Rk4,
+        task: Task::Hover,
+        source: Source::Caller(ActionKind::Motors),
     },
 ];
 
@@ -332,14 +341,28 @@ const K_TILT: f64 = 8.0;
 const K_YAW: f64 = 2.0;
 const K_VEL: f64 = 1.0;
 const V_MAX: f64 = 2.0;
+/// Rate gain of the caller's own rate loop for motor speeds [1/s].
+const K_RATE: f64 = 20.0;
 
-/// The caller's command for one drone of nominal mass `m` [kg] under gravity `g` [m/s^2]
-/// holding `target` (NED [m]) at yaw 0. Thrust + rates: a PD law on the position whose wanted
-/// specific force tilts body z onto it (the law of `examples/custom_controller.rs`); velocity:
-/// the position error times `K_VEL`, at most `V_MAX`. Every operation is Lipschitz (clamps,
-/// a normalisation away from zero), as the bound's argument asks of the loop.
-fn caller_law(kind: ActionKind, s: &DroneState, target: DVec3, m: f64, g: f64) -> [f32; 4] {
+/// The caller's command for one drone of the nominal vehicle `veh` holding `target` (NED
+/// [m]) at yaw 0. Thrust + rates: a PD law on the position whose wanted specific force tilts
+/// body z onto it (the law of `examples/custom_controller.rs`); velocity: the position error
+/// times `K_VEL`, at most `V_MAX`; motor speeds: the thrust + rates law, a proportional rate
+/// loop `tau = J K_RATE (w_cmd - w)` on the nominal inertia, mixed by the library's own
+/// "+" mixer (`control::reference::mix`, clamped to the motor limits). Every operation is
+/// Lipschitz (clamps, a normalisation away from zero), as the bound's argument asks of the
+/// loop.
+fn caller_law(kind: ActionKind, s: &DroneState, target: DVec3, veh: &ControlVehicle) -> [f32; 4] {
+    let (m, g) = (veh.params.m, veh.params.g);
     match kind {
+        ActionKind::Motors => {
+            let [thrust, p, q, r] = caller_law(ActionKind::ThrustRates, s, target, veh);
+            let w = DVec3::new(p as f64, q as f64, r as f64) - s.body_rates;
+            let pa = &veh.params;
+            let tau = Vector3::new(pa.ixx * w.x, pa.iyy * w.y, pa.izz * w.z) * K_RATE;
+            let u = quadbatch::control::reference::mix(thrust as f64, &tau, veh);
+            u.map(|v| v as f32).into()
+        }
         ActionKind::ThrustRates => {
             let a = (target - s.position) * KP - s.velocity * KD;
             let mut f = DVec3::new(0.0, 0.0, g) - a;
@@ -403,7 +426,6 @@ fn fly(
     let mut sim = Sim::with_engine(s, &opts, sel).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(sim.steps_per_period(), 1, "the caller acts every step");
     let (vehicle, _) = sim.plan().control();
-    let (m, g) = (vehicle.params.m, vehicle.params.g);
     let (n, dim) = (sim.len(), sim.state_dim());
     let target = DVec3::from_array(target);
     let mut data = Vec::new();
@@ -418,7 +440,7 @@ fn fly(
         for (a, x) in actions.chunks_mut(4).zip(x.chunks(dim)) {
             let x: Vec<f64> = x.iter().map(|&v| v as f64).collect();
             let s = DroneState::from_state(model, &x).expect("the model's dimension");
-            a.copy_from_slice(&caller_law(kind, &s, target, m, g));
+            a.copy_from_slice(&caller_law(kind, &s, target, &vehicle));
         }
         sim.step(&actions)
             .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
