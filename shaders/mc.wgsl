@@ -19,7 +19,9 @@ struct McUniforms {
     task: u32,
     n_points: u32,
     switch_step: u32,
-    // Recording: slot of this dispatch's sample in `rec`, and recorded drones in the chunk.
+    // Recording: slot in `rec` of the first sample step at or after step_begin (the dispatch
+    // writes the rows of every sample step it covers, in consecutive slots), and recorded drones
+    // in the chunk.
     rec_slot: u32,
     n_segments: u32,
     rec_count: u32,
@@ -42,7 +44,8 @@ struct McUniforms {
     impulse_steps: u32,
     // Physics steps of an episode (the scenario's duration).
     episode_steps: u32,
-    _pad1: u32,
+    // Recording: physics steps between samples (samples fall on its multiples).
+    rec_every: u32,
     wind: vec4<f32>,
     points: array<vec4<f32>, MAX_TABLE>,
     segments: array<vec4<f32>, MAX_TABLE>,
@@ -57,8 +60,11 @@ struct McUniforms {
 override HAS_GUST: bool = false;
 override HAS_IMPULSE: bool = false;
 override OPEN_LOOP: bool = false;
-// Recording dispatches cover one sample's `every` steps and write its row at the first.
+// Recording dispatches write the row of each sample step they cover.
 override RECORD: bool = false;
+// Which of the commands, speeds and setpoint the rows hold: the RECORD_*_BIT of the groups the
+// dataset's fields read (`RecordPlan::reads_extras`); the writer reads no other.
+override RECORD_GROUPS: u32 = 7u;
 // Recording writes the environment of the step too (wind plus gust, impulse, rotor factors):
 // only when the dataset has those field groups (`RecordPlan::reads_extras`).
 override RECORD_ENV: bool = false;
@@ -88,25 +94,37 @@ override ACTIONS: u32 = 0u;
 // The caller's action of each drone for this dispatch's tick (`ActionKind`, ACTION_WIDTH = 4).
 @group(0) @binding(7) var<storage, read> actions: array<vec4<f32>>;
 
-// The raw row of drone `i`: its state as stored (the dispatch has not stepped it yet), the
-// commands, speeds and setpoint held over the step, the status, and the environment `e` of the
-// step (with RECORD_ENV).
-fn record_row(i: u32, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, e: McEnv, status: u32) {
+// The raw row of drone `i` in slot `slot`: its state `x`, the commands, speeds and setpoint
+// held over the step (those of RECORD_GROUPS), the status, and the environment `e` of the step
+// (with RECORD_ENV).
+fn record_row(i: u32, slot: u32, x: State, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, e: McEnv, status: u32) {
     let j = faults[FAULT_REC_INDEX * u.stride + i];
-    if (j == REC_NONE || u.rec_slot == REC_NONE) {
+    if (j == REC_NONE || slot == REC_NONE) {
         return;
     }
     let rc = u.rec_count;
-    let base = u.rec_slot * REC_WIDTH;
-    for (var c = 0u; c < N_STATE; c++) {
-        rec[(base + c) * rc + j] = col(c, i);
+    let base = slot * REC_WIDTH;
+    // The state's blocks in the model's layout: 3 + 3 + 3 (angles) or 4 (quaternion) + 3.
+    for (var k = 0u; k < 3u; k++) {
+        rec[(base + k) * rc + j] = x.b0[k];
+        rec[(base + 3u + k) * rc + j] = x.b1[k];
+        rec[(base + N_STATE - 3u + k) * rc + j] = x.b3[k];
+    }
+    for (var k = 0u; k < N_STATE - 9u; k++) {
+        rec[(base + 6u + k) * rc + j] = x.b2[k];
     }
     for (var r = 0u; r < 4u; r++) {
-        rec[(base + N_STATE + RAW_CMD + r) * rc + j] = w_cmd[r];
-        rec[(base + N_STATE + RAW_ACT + r) * rc + j] = w_act[r];
+        if ((RECORD_GROUPS & RECORD_CMD_BIT) != 0u) {
+            rec[(base + N_STATE + RAW_CMD + r) * rc + j] = w_cmd[r];
+        }
+        if ((RECORD_GROUPS & RECORD_ACT_BIT) != 0u) {
+            rec[(base + N_STATE + RAW_ACT + r) * rc + j] = w_act[r];
+        }
     }
-    for (var k = 0u; k < 3u; k++) {
-        rec[(base + N_STATE + RAW_SETPOINT + k) * rc + j] = p_ref[k];
+    if ((RECORD_GROUPS & RECORD_SETPOINT_BIT) != 0u) {
+        for (var k = 0u; k < 3u; k++) {
+            rec[(base + N_STATE + RAW_SETPOINT + k) * rc + j] = p_ref[k];
+        }
     }
     rec[(base + N_STATE + RAW_STATUS) * rc + j] = f32(status);
     if (RECORD_ENV) {
@@ -211,6 +229,52 @@ fn schedule_at(s: u32) -> vec4<f32> {
     return w;
 }
 
+// First sample step at or after step `s` (0xffffffff: none within u32 steps).
+fn first_sample(s: u32) -> u32 {
+    let r = s % u.rec_every;
+    let t = s + (u.rec_every - r);
+    return select(select(t, 0xffffffffu, t < s), s, r == 0u);
+}
+
+// The rows of drone `i`, stopped by its event, for the dispatch's sample steps from `first`
+// (slot `slot0`) on: the stored state, commands, speeds, setpoint and status, and the
+// environment of the last step it flew.
+fn frozen_rows(i: u32, first: u32, slot0: u32) {
+    let n = u.stride;
+    let o = N_STATE;
+    var e = McEnv(vec4<f32>(0.0), vec4<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
+    if (RECORD_ENV) {
+        // The environment of the last step simulated, `event step - 1`, rebuilt from
+        // the stored gust, impulse and the drone's faults.
+        let sl = flags[FLAG_EVENT_STEP * n + i] - 1u;
+        let k = fault_factors(pcol4(PARAM_KT, i), pcol4(PARAM_KQ, i), pcol(PARAM_LOSS, i), faults[FAULT_FAIL_ROTOR * n + i], faults[FAULT_FAIL_STEP * n + i], faults[FAULT_LOSS_ROTOR * n + i], faults[FAULT_LOSS_STEP * n + i], sl);
+        let on = sl < flags[FLAG_IMPULSE_END * n + i];
+        let gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
+        let imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
+        let imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
+        e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+    }
+    let w_cmd = load4(o + DYN_W_CMD, i);
+    let w_act = load4(o + DYN_W_ACT, i);
+    let p_ref = vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i));
+    let status = flags[FLAG_STATUS * n + i];
+    let x = load_state(i);
+    var slot = slot0;
+    var t = first;
+    loop {
+        if (t >= u.step_end) {
+            break;
+        }
+        record_row(i, slot, x, w_cmd, w_act, p_ref, e, status);
+        slot = slot + 1u;
+        let nt = t + u.rec_every;
+        if (nt < t) {
+            break;
+        }
+        t = nt;
+    }
+}
+
 @compute @workgroup_size(WORKGROUP_SIZE)
 fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = drone_index(gid, nwg);
@@ -220,20 +284,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let n = u.stride;
     if (flags[FLAG_STATUS * n + i] != STATUS_ACTIVE) {
         if (RECORD) {
-            let o = N_STATE;
-            var e = McEnv(vec4<f32>(0.0), vec4<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
-            if (RECORD_ENV) {
-                // The environment of the last step simulated, `event step - 1`, rebuilt from
-                // the stored gust, impulse and the drone's faults.
-                let sl = flags[FLAG_EVENT_STEP * n + i] - 1u;
-                let k = fault_factors(pcol4(PARAM_KT, i), pcol4(PARAM_KQ, i), pcol(PARAM_LOSS, i), faults[FAULT_FAIL_ROTOR * n + i], faults[FAULT_FAIL_STEP * n + i], faults[FAULT_LOSS_ROTOR * n + i], faults[FAULT_LOSS_STEP * n + i], sl);
-                let on = sl < flags[FLAG_IMPULSE_END * n + i];
-                let gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
-                let imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
-                let imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
-                e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
-            }
-            record_row(i, load4(o + DYN_W_CMD, i), load4(o + DYN_W_ACT, i), vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i)), e, flags[FLAG_STATUS * n + i]);
+            frozen_rows(i, first_sample(u.step_begin), u.rec_slot);
         }
         return;
     }
@@ -284,144 +335,148 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     // Ticks in the outer loop, physics steps in the inner one: what only the controller uses
     // stays out of the hot loop's registers (llvmpipe: 2x).
     var s = u.step_begin;
-    // The row of step `step_begin` is written after the loops, from what it needs of that
-    // step kept in registers (the state is still the stored one): the row's stores in the step
-    // loop, taken once, cost llvmpipe 2.6x the unrecorded run even at one sample per run
-    // (BENCHMARKS.md, AMD EPYC). Without RECORD these are dead.
-    var rec_cmd = w_cmd;
-    var rec_act = w_act;
-    var rec_ref = p_ref;
-    var rec_gust = gust;
-    var rec_imp_f = imp_f;
-    var rec_imp_t = imp_t;
-    var rec_imp_end = imp_end;
-    loop {
-        if (s >= u.step_end || status != STATUS_ACTIVE) {
-            break;
-        }
-        if (s >= ep_end) {
-            // The episode has flown the scenario's duration (stepping API only).
-            status = STATUS_SUCCESS;
-            ev_step = u.episode_steps;
-            break;
-        }
-        if (until_tick == 0u) {
-            until_tick = u.per;
-            let tick = next_tick - tick0;
-            next_tick = next_tick + 1u;
-            if (HAS_GUST) {
-                // Components spelled out: a dynamically indexed vector lands in memory on some
-                // drivers (llvmpipe), which costs far more than the three lines.
-                let nz = vec3<f32>(normal_keyed(gust_key, 3u * tick), normal_keyed(gust_key, 3u * tick + 1u), normal_keyed(gust_key, 3u * tick + 2u));
-                gust = select(u.gust_a * gust + u.gust_b * nz, u.gust_sigma * nz, tick == 0u);
-            }
-            if (HAS_IMPULSE && s >= imp_end && draw_keyed(imp_key, 16u * tick) < u.impulse_threshold) {
-                let fm = table_lookup(true, draw_keyed(imp_key, 16u * tick + 1u));
-                let tm = table_lookup(false, draw_keyed(imp_key, 16u * tick + 2u));
-                imp_f = random_direction(imp_key, 8u * tick + 2u) * fm;
-                imp_t = random_direction(imp_key, 8u * tick + 5u) * tm;
-                let e = s + u.impulse_steps;
-                imp_end = select(e, 0xffffffffu, e < s);
-            }
-            let pos = ctrl_pos(x);
-            // The task's setpoint: what the outcome checks measure, whoever commands.
-            if (!OPEN_LOOP) {
-                if (u.task == TASK_WAYPOINTS) {
-                    let q = u.points[wp].xyz;
-                    let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
-                    let dist = sqrt(dd.x * dd.x + dd.y * dd.y + dd.z * dd.z);
-                    if (wp + 1u < u.n_points && dist < u.radius) {
-                        wp = wp + 1u;
-                    }
-                    p_ref = u.points[wp].xyz;
-                } else {
-                    let k = select(0u, 1u, u.task == TASK_STEP && s - origin >= u.switch_step);
-                    p_ref = u.points[k].xyz;
-                }
-            }
-            if (ACTIONS == ACTION_BUILTIN && OPEN_LOOP) {
-                w_cmd = clamp_command(schedule_at(s - origin));
-            } else if (ACTIONS == ACTION_BUILTIN) {
-                let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, cst, u.h);
-                cst = po.st;
-                w_cmd = po.w;
-            } else if (ACTIONS == ACTION_MOTORS) {
-                w_cmd = clamp_command(actions[i]);
-            } else if (ACTIONS == ACTION_THRUST_RATES) {
-                let a = actions[i];
-                let rr = rate_loop(rate_setpoint(a.yzw), ctrl_rates(x), cst, u.h);
-                cst = rr.st;
-                w_cmd = mixer(a.x, rr.tau);
-            } else {
-                let a = actions[i];
-                var v_sp: vec3<f32>;
-                if (ACTIONS == ACTION_POSITION) {
-                    v_sp = position_loop(pos, a.xyz);
-                } else {
-                    v_sp = velocity_setpoint(a.xyz);
-                }
-                let att = attitude_loop(v_sp, ctrl_vel(x), rotation(x), sin_cos(a.w), cst, u.h);
-                let rr = rate_loop(att.w_sp, ctrl_rates(x), att.st, u.h);
-                cst = rr.st;
-                w_cmd = mixer(att.thrust, rr.tau);
-            }
-            if (s == origin) {
-                w_act = w_cmd;
-            }
-            if (RECORD && s == u.step_begin) {
-                rec_cmd = w_cmd;
-                rec_act = w_act;
-                rec_ref = p_ref;
-                rec_gust = gust;
-                rec_imp_f = imp_f;
-                rec_imp_t = imp_t;
-                rec_imp_end = imp_end;
-            }
-        }
-        let run_end = min(min(s + until_tick, u.step_end), ep_end);
-        until_tick = until_tick - (run_end - s);
-        for (; s < run_end; s++) {
-        let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
-        let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
-        let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
-        w_act = w_act + lag * (w_cmd - w_act);
-        let on = s < imp_end;
-        env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
-        let nx = integrate(x, w_act, p, u.dt);
-        if (!all_finite(nx)) {
-            status = STATUS_DIVERGED;
-            ev_step = s + 1u - origin;
-            break;
-        }
-        x = nx;
-        let d3 = ctrl_pos(x) - p_ref;
-        let e2 = d3.x * d3.x + d3.y * d3.y + d3.z * d3.z;
-        let ct = cos_tilt(x);
-        sum_sq = sum_sq + e2;
-        max_e2 = select(max_e2, e2, e2 >= max_e2);
-        min_cos = select(min_cos, ct, min_cos >= ct);
-        if (!(altitude(x) >= u.ground_altitude)) {
-            status = STATUS_GROUND;
-        } else if (!(ct >= u.cos_max_tilt)) {
-            status = STATUS_TILT;
-        } else if (!(u.max_position_error2 >= e2)) {
-            status = STATUS_POSITION_ERROR;
-        }
-        if (status != STATUS_ACTIVE) {
-            ev_step = s + 1u - origin;
-            break;
-        }
-        }
+    // Recording: the next sample step and its slot. Its row is written in the samples' loop
+    // below, never in the tick or physics loops (a store in the physics loop cost llvmpipe 2.6x
+    // the unrecorded run even when taken once: BENCHMARKS.md, AMD EPYC); the physics runs stop
+    // at sample steps.
+    var next_rec = 0xffffffffu;
+    var slot = u.rec_slot;
+    if (RECORD) {
+        next_rec = first_sample(s);
     }
-    if (RECORD && u.step_begin < u.step_end) {
-        // The step loop's speeds and environment of step `step_begin`, by the same operations.
-        let sb = u.step_begin;
-        let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, sb);
-        let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(sb >= stuck_step));
-        let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
-        let on = sb < rec_imp_end;
-        let e = McEnv(k.kt, k.kq, u.wind.xyz + rec_gust, select(vec3<f32>(0.0), rec_imp_f, on), select(vec3<f32>(0.0), rec_imp_t, on));
-        record_row(i, rec_cmd, rec_act + lag * (rec_cmd - rec_act), rec_ref, e, STATUS_ACTIVE);
+    // Samples' loop (one pass without RECORD): the tick loop stops at each sample step after
+    // its tick, the row is written here, once per sample. In the tick loop, a CPU adapter ran
+    // the row's block under a lane mask at every tick (1.8x the unrecorded run for one sample).
+    loop {
+        loop {
+            if (s >= u.step_end || status != STATUS_ACTIVE) {
+                break;
+            }
+            if (s >= ep_end) {
+                // The episode has flown the scenario's duration (stepping API only).
+                status = STATUS_SUCCESS;
+                ev_step = u.episode_steps;
+                break;
+            }
+            if (until_tick == 0u) {
+                until_tick = u.per;
+                let tick = next_tick - tick0;
+                next_tick = next_tick + 1u;
+                if (HAS_GUST) {
+                    // Components spelled out: a dynamically indexed vector lands in memory on some
+                    // drivers (llvmpipe), which costs far more than the three lines.
+                    let nz = vec3<f32>(normal_keyed(gust_key, 3u * tick), normal_keyed(gust_key, 3u * tick + 1u), normal_keyed(gust_key, 3u * tick + 2u));
+                    gust = select(u.gust_a * gust + u.gust_b * nz, u.gust_sigma * nz, tick == 0u);
+                }
+                if (HAS_IMPULSE && s >= imp_end && draw_keyed(imp_key, 16u * tick) < u.impulse_threshold) {
+                    let fm = table_lookup(true, draw_keyed(imp_key, 16u * tick + 1u));
+                    let tm = table_lookup(false, draw_keyed(imp_key, 16u * tick + 2u));
+                    imp_f = random_direction(imp_key, 8u * tick + 2u) * fm;
+                    imp_t = random_direction(imp_key, 8u * tick + 5u) * tm;
+                    let e = s + u.impulse_steps;
+                    imp_end = select(e, 0xffffffffu, e < s);
+                }
+                let pos = ctrl_pos(x);
+                // The task's setpoint: what the outcome checks measure, whoever commands.
+                if (!OPEN_LOOP) {
+                    if (u.task == TASK_WAYPOINTS) {
+                        let q = u.points[wp].xyz;
+                        let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
+                        let dist = sqrt(dd.x * dd.x + dd.y * dd.y + dd.z * dd.z);
+                        if (wp + 1u < u.n_points && dist < u.radius) {
+                            wp = wp + 1u;
+                        }
+                        p_ref = u.points[wp].xyz;
+                    } else {
+                        let k = select(0u, 1u, u.task == TASK_STEP && s - origin >= u.switch_step);
+                        p_ref = u.points[k].xyz;
+                    }
+                }
+                if (ACTIONS == ACTION_BUILTIN && OPEN_LOOP) {
+                    w_cmd = clamp_command(schedule_at(s - origin));
+                } else if (ACTIONS == ACTION_BUILTIN) {
+                    let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, cst, u.h);
+                    cst = po.st;
+                    w_cmd = po.w;
+                } else if (ACTIONS == ACTION_MOTORS) {
+                    w_cmd = clamp_command(actions[i]);
+                } else if (ACTIONS == ACTION_THRUST_RATES) {
+                    let a = actions[i];
+                    let rr = rate_loop(rate_setpoint(a.yzw), ctrl_rates(x), cst, u.h);
+                    cst = rr.st;
+                    w_cmd = mixer(a.x, rr.tau);
+                } else {
+                    let a = actions[i];
+                    var v_sp: vec3<f32>;
+                    if (ACTIONS == ACTION_POSITION) {
+                        v_sp = position_loop(pos, a.xyz);
+                    } else {
+                        v_sp = velocity_setpoint(a.xyz);
+                    }
+                    let att = attitude_loop(v_sp, ctrl_vel(x), rotation(x), sin_cos(a.w), cst, u.h);
+                    let rr = rate_loop(att.w_sp, ctrl_rates(x), att.st, u.h);
+                    cst = rr.st;
+                    w_cmd = mixer(att.thrust, rr.tau);
+                }
+                if (s == origin) {
+                    w_act = w_cmd;
+                }
+            }
+            if (RECORD && s == next_rec) {
+                // The sample's row, in the samples' loop: after the tick, before the physics.
+                break;
+            }
+            let run_end = min(min(min(s + until_tick, u.step_end), ep_end), next_rec);
+            until_tick = until_tick - (run_end - s);
+            for (; s < run_end; s++) {
+            let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
+            let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
+            let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
+            w_act = w_act + lag * (w_cmd - w_act);
+            let on = s < imp_end;
+            env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+            let nx = integrate(x, w_act, p, u.dt);
+            if (!all_finite(nx)) {
+                status = STATUS_DIVERGED;
+                ev_step = s + 1u - origin;
+                break;
+            }
+            x = nx;
+            let d3 = ctrl_pos(x) - p_ref;
+            let e2 = d3.x * d3.x + d3.y * d3.y + d3.z * d3.z;
+            let ct = cos_tilt(x);
+            sum_sq = sum_sq + e2;
+            max_e2 = select(max_e2, e2, e2 >= max_e2);
+            min_cos = select(min_cos, ct, min_cos >= ct);
+            if (!(altitude(x) >= u.ground_altitude)) {
+                status = STATUS_GROUND;
+            } else if (!(ct >= u.cos_max_tilt)) {
+                status = STATUS_TILT;
+            } else if (!(u.max_position_error2 >= e2)) {
+                status = STATUS_POSITION_ERROR;
+            }
+            if (status != STATUS_ACTIVE) {
+                ev_step = s + 1u - origin;
+                break;
+            }
+            }
+        }
+        if (!(RECORD && s == next_rec && s < u.step_end && s < ep_end && status == STATUS_ACTIVE)) {
+            break;
+        }
+        if (RECORD && s == next_rec) {
+            // The row of sample step `s`: the state as it is, the speeds and environment of
+            // the step by the physics loop's own operations.
+            let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
+            let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
+            let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
+            let on = s < imp_end;
+            let e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+            record_row(i, slot, x, w_cmd, w_act + lag * (w_cmd - w_act), p_ref, e, STATUS_ACTIVE);
+            slot = slot + 1u;
+            let nr = next_rec + u.rec_every;
+            next_rec = select(nr, 0xffffffffu, nr < next_rec);
+        }
     }
     if (status == STATUS_ACTIVE && s >= ep_end) {
         // The episode has flown the scenario's duration: it stops with a success (the end of a
@@ -446,5 +501,9 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     if (status != STATUS_ACTIVE) {
         flags[FLAG_STATUS * n + i] = status;
         flags[FLAG_EVENT_STEP * n + i] = ev_step;
+        if (RECORD) {
+            // The sample steps after the event, from what was just stored.
+            frozen_rows(i, next_rec, slot);
+        }
     }
 }

@@ -205,7 +205,9 @@ pub struct McUniforms {
     pub n_points: u32,
     /// Step task: first step with the second setpoint.
     pub switch_step: u32,
-    /// Recording: slot of this dispatch's sample in the `rec` buffer.
+    /// Recording: slot in the `rec` buffer of the first sample at or after `step_begin` (the
+    /// dispatch writes the rows of every sample step in `step_begin..step_end`, in consecutive
+    /// slots).
     pub rec_slot: u32,
     /// Segments in `segments`.
     pub n_segments: u32,
@@ -243,8 +245,9 @@ pub struct McUniforms {
     pub impulse_steps: u32,
     /// Physics steps of an episode (the scenario's duration).
     pub episode_steps: u32,
-    /// Padding.
-    pub _pad1: u32,
+    /// Recording: physics steps between samples (samples fall on its multiples); 0 without
+    /// recording.
+    pub rec_every: u32,
     /// Wind [m/s], w unused.
     pub wind: [f32; 4],
     /// Setpoints [m], w unused.
@@ -313,7 +316,7 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
         "episode_steps",
         core::mem::offset_of!(McUniforms, episode_steps),
     ),
-    ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
+    ("rec_every", core::mem::offset_of!(McUniforms, rec_every)),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
     ("points", core::mem::offset_of!(McUniforms, points)),
     ("segments", core::mem::offset_of!(McUniforms, segments)),
@@ -344,6 +347,7 @@ fn uniforms(plan: &Plan) -> McUniforms {
     let f = |v: f64| v as f32;
     u.per = plan.per;
     u.episode_steps = plan.steps;
+    u.rec_every = plan.record.as_ref().map_or(0, |r| r.every);
     u.dt = f(plan.dt);
     u.h = f(plan.h);
     u.motor_alpha = f(plan.motor_alpha);
@@ -456,6 +460,9 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("FAULT_IMPULSE_KEY", c(FAULT_IMPULSE_KEY)),
         ("FAULT_REC_INDEX", c(FAULT_REC_INDEX)),
         ("REC_NONE", u(REC_NONE)),
+        ("RECORD_CMD_BIT", u(RECORD_CMD_BIT)),
+        ("RECORD_ACT_BIT", u(RECORD_ACT_BIT)),
+        ("RECORD_SETPOINT_BIT", u(RECORD_SETPOINT_BIT)),
         ("REC_WIDTH", c(super::record::raw_width(model))),
         ("RAW_CMD", c(RAW_CMD)),
         ("RAW_ACT", c(RAW_ACT)),
@@ -641,6 +648,16 @@ struct Engine<C: std::ops::Deref<Target = GpuContext>> {
     dispatch_steps: u64,
 }
 
+/// Bits of the kernel's `RECORD_GROUPS` override: the raw row groups it writes (motor
+/// commands, speeds, setpoint), those the dataset's fields read ([`RecordPlan::reads_extras`]).
+///
+/// [`RecordPlan::reads_extras`]: super::record::RecordPlan::reads_extras
+pub const RECORD_CMD_BIT: u32 = 1;
+/// See [`RECORD_CMD_BIT`].
+pub const RECORD_ACT_BIT: u32 = 2;
+/// See [`RECORD_CMD_BIT`].
+pub const RECORD_SETPOINT_BIT: u32 = 4;
+
 /// Row of an unrecorded drone in the `faults` record column, and `rec_slot` of a dispatch that
 /// records nothing (`REC_NONE` in mc.wgsl).
 pub const REC_NONE: u32 = u32::MAX;
@@ -744,6 +761,17 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
             ),
             ("RECORD", flag(record)),
             ("ACTIONS", acts.code() as f64),
+            (
+                "RECORD_GROUPS",
+                plan.record.as_ref().map_or(0.0, |r| {
+                    let g = r.reads_extras();
+                    [RECORD_CMD_BIT, RECORD_ACT_BIT, RECORD_SETPOINT_BIT]
+                        .iter()
+                        .zip(g)
+                        .filter(|(_, read)| *read)
+                        .fold(0, |m, (b, _)| m | b) as f64
+                }),
+            ),
             (
                 "RECORD_ENV",
                 flag(
@@ -1205,21 +1233,19 @@ fn run_recorded(
         let mut idx = None;
         for c in chunks.iter_mut() {
             let block = engine.block(plan, c.setups.len());
-            for slot in 0..samples {
-                let (s0, s1) = (r.step_of(first + slot), r.step_of(first + slot + 1));
-                let mut s = s0;
-                while s < s1 {
-                    let e = s.saturating_add(block).min(s1);
-                    let last = slot + 1 == samples && e == s1 && c.rec_count > 0;
-                    idx = Some(engine.dispatch(
-                        c,
-                        s,
-                        e,
-                        if s == s0 { slot } else { REC_NONE },
-                        last.then_some(k),
-                    ));
-                    s = e;
-                }
+            // Dispatches of up to `block` steps across the block's samples, each writing the
+            // rows of the sample steps it flies: on a CPU adapter every dispatch pays each
+            // drone's loads, stores and set-up (one per sample cost lavapipe 4x the
+            // unrecorded run at every 10th step).
+            let (b0, b1) = (r.step_of(first), r.step_of(first + samples));
+            let mut s = b0;
+            while s < b1 {
+                let e = s.saturating_add(block).min(b1);
+                let last = e == b1 && c.rec_count > 0;
+                // Samples fall on multiples of `every` (`RecordPlan::step_of`).
+                let slot = s.div_ceil(r.every) - first;
+                idx = Some(engine.dispatch(c, s, e, slot, last.then_some(k)));
+                s = e;
             }
             if c.rec_count > 0 {
                 rxs.push(map_read(&c.rec_staging[k]));
