@@ -5,7 +5,6 @@
 use crate::error::{Error, Result};
 use crate::integrator::Integrator;
 use crate::model::ModelKind;
-use crate::params::{ParamsA, ParamsB};
 
 /// Element type of a batch: `f64` for the reference backend, `f32` for the CPU and GPU backends.
 pub trait Scalar: Copy + Default + Send + Sync + PartialEq + std::fmt::Debug + 'static {
@@ -373,8 +372,5 @@ fn validate_finite(field: &str, v: &[f64]) -> Result<()> {
 /// Validates a parameter vector of `model` in storage order; `prefix` names it in errors.
 pub fn validate_params(model: ModelKind, p: &[f64], prefix: &str) -> Result<()> {
     check_len(prefix, model.param_dim(), p.len())?;
-    match model {
-        ModelKind::A | ModelKind::Q => ParamsA::from_array(p).validate(prefix),
-        ModelKind::B => ParamsB::from_array(p).validate(prefix),
-    }
+    (model.description().params.validate)(p, prefix)
 }

@@ -20,6 +20,7 @@ use crate::batch::{Batch, Status, StepConfig};
 use crate::error::Result;
 use crate::integrator::Integrator;
 use crate::model::ModelKind;
+use crate::model::description::StateParts;
 use crate::params::ParamsA;
 use crate::rng::uniform_in;
 use crate::validate::{F32_DERIV_PER_MARGIN, F32_PER_STEP_MIXED, abs_diff};
@@ -36,13 +37,14 @@ pub const GPU_CPU_RTOL_PER_STEP: f64 = 8.0 * f32::EPSILON as f64;
 /// `GPU_CPU_RTOL_PER_STEP * dt * ACCEL_SCALE` per step: the absolute floor of the bound.
 pub const ACCEL_SCALE: f64 = 100.0;
 
-/// Block names per model.
-pub fn block_names(model: ModelKind) -> [&'static str; 4] {
-    match model {
-        ModelKind::A => ["position", "velocity", "euler_angles", "body_rates"],
-        ModelKind::B => ["position", "euler_angles", "velocity", "euler_rates"],
-        ModelKind::Q => ["position", "velocity", "quaternion", "body_rates"],
-    }
+/// Block names per model, in [`ModelKind::blocks`] order (from its description).
+pub fn block_names(model: ModelKind) -> Vec<&'static str> {
+    model
+        .description()
+        .block_kinds
+        .iter()
+        .map(|k| k.name())
+        .collect()
 }
 
 // Streams of the counter-based RNG used for the random drones.
@@ -55,7 +57,8 @@ const S_INPUT: u32 = 3;
 /// 20 rad/s: fast spins and near-singular pitch for A and B, any attitude for Q) and inputs
 /// within +-20 % of hover speed. Drone i depends only on (seed, i).
 pub fn random_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>> {
-    let p0 = params_for(model, &ParamsA::f450());
+    let desc = model.description();
+    let p0 = (desc.params.from_a)(&ParamsA::f450());
     let x0 = vec![0.0; model.state_dim()];
     let mut batch = Batch::<f64>::uniform(model, n, &p0, &x0, &[0.0; 4])?;
     for i in 0..n {
@@ -87,36 +90,24 @@ pub fn random_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>>
         let rates: Vec<f64> = (0..3).map(|k| r(S_STATE, 6 + k, -20.0, 20.0)).collect();
         let phi = r(S_STATE, 9, -3.0, 3.0);
         let psi = r(S_STATE, 10, -3.0, 3.0);
-        let theta_max = if model == ModelKind::Q {
+        // Without an Euler singularity, any pitch.
+        let theta_max = if desc.pitch_index.is_none() {
             std::f64::consts::FRAC_PI_2
         } else {
             1.45
         };
         let theta = r(S_STATE, 11, -theta_max, theta_max);
-        let (x, u): (Vec<f64>, Vec<f64>) = match model {
-            ModelKind::A => {
-                let mut x = pos.clone();
-                x.extend(&vel);
-                x.extend([phi, theta, psi]);
-                x.extend(&rates);
-                (x, w)
-            }
-            ModelKind::Q => {
-                let mut x = pos.clone();
-                x.extend(&vel);
-                x.extend(crate::model::q::quaternion_from_euler(phi, theta, psi));
-                x.extend(&rates);
-                (x, w)
-            }
-            ModelKind::B => {
-                let mut x = pos.clone();
-                x.extend([psi, theta, phi]);
-                x.extend(&vel);
-                x.extend(&rates);
-                (x, w.iter().map(|w| pa.c_t * w * w).collect())
-            }
-        };
-        batch.set_params(i, &params_for(model, &pa))?;
+        let x = (desc.compose)(&StateParts {
+            position: [pos[0], pos[1], pos[2]],
+            velocity: [vel[0], vel[1], vel[2]],
+            euler: (phi, theta, psi),
+            rates: [rates[0], rates[1], rates[2]],
+        });
+        let u: Vec<f64> = w
+            .iter()
+            .map(|&w| desc.input.from_speed(w, pa.c_t))
+            .collect();
+        batch.set_params(i, &(desc.params.from_a)(&pa))?;
         batch.set_state(i, &x)?;
         batch.set_input(i, &u)?;
     }
@@ -138,38 +129,19 @@ pub fn benign_batch(model: ModelKind, n: usize, seed: u64) -> Result<Batch<f64>>
         let rates = [0.0; 3];
         let pos = [r(9, -50.0, 50.0), r(10, -50.0, 50.0), r(11, -50.0, 50.0)];
         let spread = [1.0; 4];
-        let mut x = pos.to_vec();
-        let u: Vec<f64> = match model {
-            ModelKind::A | ModelKind::Q => {
-                x.extend(vel);
-                if model == ModelKind::A {
-                    x.extend([phi, theta, psi]);
-                } else {
-                    x.extend(crate::model::q::quaternion_from_euler(phi, theta, psi));
-                }
-                x.extend(rates);
-                let w_h = ParamsA::from_array(&p).hover_speed();
-                spread.iter().map(|s| s * w_h).collect()
-            }
-            ModelKind::B => {
-                x.extend([psi, theta, phi]);
-                x.extend(vel);
-                x.extend(rates);
-                let f_h = crate::params::ParamsB::from_array(&p).hover_thrust();
-                spread.iter().map(|s| s * f_h).collect()
-            }
-        };
+        let desc = model.description();
+        let x = (desc.compose)(&StateParts {
+            position: pos,
+            velocity: vel,
+            euler: (phi, theta, psi),
+            rates,
+        });
+        let hover = (desc.params.hover_input)(&p);
+        let u: Vec<f64> = spread.iter().map(|s| s * hover).collect();
         batch.set_state(i, &x)?;
         batch.set_input(i, &u)?;
     }
     Ok(batch)
-}
-
-fn params_for(model: ModelKind, pa: &ParamsA) -> Vec<f64> {
-    match model {
-        ModelKind::A | ModelKind::Q => pa.to_array().to_vec(),
-        ModelKind::B => pa.to_b().to_array().to_vec(),
-    }
 }
 
 /// Statistics of one comparison for one state block.

@@ -300,7 +300,7 @@ pub fn params_from_json(model: ModelKind, v: &Value, path: &Path, id: &str) -> R
             reason: format!("case {id}: params.{k} missing or not a number"),
         })
     };
-    let arr3 = |k: &str| -> Result<[f64; 3]> {
+    let arr = |k: &str, len: usize| -> Result<Vec<f64>> {
         let a = v
             .get(k)
             .and_then(Value::as_array)
@@ -309,38 +309,36 @@ pub fn params_from_json(model: ModelKind, v: &Value, path: &Path, id: &str) -> R
                 reason: format!("case {id}: params.{k} missing"),
             })?;
         let f: Vec<f64> = a.iter().filter_map(Value::as_f64).collect();
-        f.try_into().map_err(|_| Error::Json {
-            path: path.into(),
-            reason: format!("case {id}: params.{k} must hold 3 numbers"),
-        })
-    };
-    Ok(match model {
-        ModelKind::A | ModelKind::Q => {
-            let mut p = vec![
-                num("m")?,
-                num("g")?,
-                num("Ixx")?,
-                num("Iyy")?,
-                num("Izz")?,
-                num("l")?,
-                num("c_T")?,
-                num("c_Q")?,
-            ];
-            p.extend(arr3("D_v")?);
-            p.extend(arr3("D_omega")?);
-            p
+        if f.len() == len {
+            Ok(f)
+        } else {
+            Err(Error::Json {
+                path: path.into(),
+                reason: format!("case {id}: params.{k} must hold {len} numbers"),
+            })
         }
-        ModelKind::B => vec![
-            num("m")?,
-            num("g")?,
-            num("Ixx")?,
-            num("Iyy")?,
-            num("Izz")?,
-            num("a")?,
-            num("b")?,
-            num("k_Q")?,
-        ],
-    })
+    };
+    // The model's parameter names, in storage order; `X[k]` is component k of the array `X`.
+    let names = model.param_names();
+    let mut p = Vec::with_capacity(names.len());
+    let mut k = 0;
+    while k < names.len() {
+        match names[k].split_once('[') {
+            None => {
+                p.push(num(names[k])?);
+                k += 1;
+            }
+            Some((base, _)) => {
+                let len = names[k..]
+                    .iter()
+                    .take_while(|n| n.split_once('[').map(|(b, _)| b) == Some(base))
+                    .count();
+                p.extend(arr(base, len)?);
+                k += len;
+            }
+        }
+    }
+    Ok(p)
 }
 
 /// Parses an oracle integrator name.

@@ -11,6 +11,7 @@ use crate::batch::validate_params;
 use crate::error::{Error, Result};
 use crate::integrator::Integrator;
 use crate::model::ModelKind;
+use crate::model::description::InputKind;
 use crate::params::ParamsA;
 use crate::rng;
 use serde::Deserialize;
@@ -401,7 +402,7 @@ pub struct Sim {
 }
 
 fn default_model() -> ModelKind {
-    ModelKind::Q
+    ModelKind::DEFAULT
 }
 fn default_integrator() -> Integrator {
     Integrator::Rk4
@@ -986,9 +987,9 @@ impl Scenario {
         }
         let preset = self.vehicle.preset.as_deref()?;
         let w = crate::params::preset_max_speed(preset)?;
-        Some(match self.sim.model {
-            ModelKind::B => self.nominal().ok()?.c_t * w * w,
-            _ => w,
+        Some(match self.sim.model.description().input {
+            InputKind::MotorSpeeds => w,
+            k @ InputKind::RotorThrusts => k.from_speed(w, self.nominal().ok()?.c_t),
         })
     }
 
@@ -1327,10 +1328,8 @@ impl Scenario {
 /// than run. `prefix` names the vehicle in the error.
 fn params_in_f32(model: ModelKind, p: &ParamsA, prefix: &str) -> Result<()> {
     let rounded = |v: &[f64]| v.iter().map(|&x| x as f32 as f64).collect::<Vec<_>>();
-    match model {
-        ModelKind::B => validate_params(model, &rounded(&p.to_b().to_array()), prefix),
-        ModelKind::A | ModelKind::Q => validate_params(model, &rounded(&p.to_array()), prefix),
-    }
+    let set = (model.description().params.from_a)(p);
+    validate_params(model, &rounded(&set), prefix)
 }
 
 /// `d` validates and its whole range is >= 0 (> 0 when `strictly`).

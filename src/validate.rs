@@ -8,6 +8,7 @@ use crate::backend::{Backend, CpuBackend, ReferenceBackend};
 use crate::batch::{Batch, StepConfig};
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
+use crate::model::description::ParamKind;
 use crate::oracle::{self, AnalyticCase, DerivativeCase, GoldenFile, InputSegment, TrajectoryCase};
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -334,7 +335,7 @@ fn check_derivatives(
             bound,
         });
         // The oracle gives intermediate values for the seed models only.
-        if ev.is_f64() && model != ModelKind::Q {
+        if ev.is_f64() && model.description().golden_aux {
             let p = batch.params(i);
             out.extend(check_aux(path, model, c, &p)?);
         }
@@ -371,8 +372,9 @@ fn check_aux(
             bound: F64_DERIVATIVE_SCALED,
         });
     };
-    match model {
-        ModelKind::A | ModelKind::Q => {
+    // The intermediate values are those of the model's parameter set's forces and torques.
+    match model.description().params.kind {
+        ParamKind::A => {
             let pa = crate::params::ParamsA::from_array(p);
             let (f, t) = crate::model::a::reference::rotor_forces(&u, &pa);
             let f_l = f.sum();
@@ -382,7 +384,7 @@ fn check_aux(
             let tscale = (pa.l * f_l + t.sum()).max(f64::MIN_POSITIVE);
             push("tau", tau.as_slice(), &get("tau", 3)?, tscale);
         }
-        ModelKind::B => {
+        ParamKind::B => {
             use crate::model::b::reference as rb;
             let pb = crate::params::ParamsB::from_array(p);
             let f_s = u.sum();

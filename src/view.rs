@@ -22,9 +22,10 @@ pub struct DroneState {
 }
 
 impl DroneState {
-    /// The view of a state vector of `model` in its own layout (model A `[x, y, z, vx, vy, vz,
-    /// phi, theta, psi, p, q, r]`, Q `[x, y, z, vx, vy, vz, qx, qy, qz, qw, p, q, r]`, B `[X, Y,
-    /// Z, psi, theta, phi, Xdot, Ydot, Zdot, psidot, thetadot, phidot]`, Z up, FLU).
+    /// The view of a state vector of `model` in its own layout ([`ModelKind::state_names`]:
+    /// model A `[x, y, z, vx, vy, vz, phi, theta, psi, p, q, r]`, Q `[x, y, z, vx, vy, vz, qx,
+    /// qy, qz, qw, p, q, r]`, B `[X, Y, Z, psi, theta, phi, Xdot, Ydot, Zdot, psidot, thetadot,
+    /// phidot]`, Z up, FLU), through the model's description.
     pub fn from_state(model: ModelKind, x: &[f64]) -> Result<Self> {
         if x.len() != model.state_dim() {
             return Err(Error::LengthMismatch {
@@ -33,43 +34,7 @@ impl DroneState {
                 got: x.len(),
             });
         }
-        let v3 = |k: usize| DVec3::new(x[k], x[k + 1], x[k + 2]);
-        Ok(match model {
-            ModelKind::A => DroneState {
-                position: v3(0),
-                velocity: v3(3),
-                attitude: DQuat::from_euler(EulerRot::ZYX, x[8], x[7], x[6]),
-                body_rates: v3(9),
-            },
-            ModelKind::Q => DroneState {
-                position: v3(0),
-                velocity: v3(3),
-                attitude: DQuat::from_xyzw(x[6], x[7], x[8], x[9]).normalize(),
-                body_rates: v3(10),
-            },
-            ModelKind::B => {
-                // S = diag(1, -1, -1) takes Z-up / FLU to NED / FRD; the angles become
-                // (phi, theta, psi)_A = (phi, -theta, -psi)_B (the inverse of
-                // `model::b::from_model_a`).
-                let flip = |v: DVec3| DVec3::new(v.x, -v.y, -v.z);
-                let (psi, theta, phi) = (x[3], x[4], x[5]);
-                let (psid, thd, phid) = (x[9], x[10], x[11]);
-                let (sth, cth) = theta.sin_cos();
-                let (sph, cph) = phi.sin_cos();
-                // FLU body rates from the Euler-angle rates: w = W(phi, theta) [psid, thd, phid].
-                let w = DVec3::new(
-                    phid - sth * psid,
-                    cph * thd + sph * cth * psid,
-                    -sph * thd + cph * cth * psid,
-                );
-                DroneState {
-                    position: flip(v3(0)),
-                    velocity: flip(v3(6)),
-                    attitude: DQuat::from_euler(EulerRot::ZYX, -psi, -theta, phi),
-                    body_rates: flip(w),
-                }
-            }
-        })
+        Ok((model.description().drone_state)(x))
     }
 
     /// ZYX Euler angles `(roll, pitch, yaw)` [rad] of the attitude.

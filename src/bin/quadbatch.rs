@@ -608,11 +608,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 plan.per,
                 plan.w_min,
                 plan.w_max,
-                if plan.model == ModelKind::B {
-                    "N"
-                } else {
-                    "rad/s"
-                }
+                plan.model.description().input.unit()
             );
             if let Some(r) = &plan.record {
                 outln!(
@@ -805,34 +801,21 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
         });
     }
     let pa = ParamsA::preset(&args.preset)?;
-    let (params, u): (Vec<f64>, [f64; 4]) = match model {
-        ModelKind::A | ModelKind::Q => (pa.to_array().to_vec(), [pa.hover_speed(); 4]),
-        ModelKind::B => {
-            let pb = pa.to_b();
-            (pb.to_array().to_vec(), [pb.hover_thrust(); 4])
-        }
-    };
+    let desc = model.description();
+    let params = (desc.params.from_a)(&pa);
+    let u = [(desc.params.hover_input)(&params); 4];
     let x0 = vec![0.0; model.state_dim()];
     let mut batch = Batch::<f64>::uniform(model, drones, &params, &x0, &u)?;
     // Deterministic spread of initial attitude: up to 0.3 rad of roll and pitch.
     for i in 0..drones {
         let r = |k: u32| quadbatch::rng::uniform_in(args.seed, i as u64, 0, k, -0.3, 0.3);
         let (phi, theta) = (r(0), r(1));
-        let mut x = vec![0.0; model.state_dim()];
-        match model {
-            ModelKind::A => {
-                x[6] = phi;
-                x[7] = theta;
-            }
-            ModelKind::B => {
-                x[5] = phi;
-                x[4] = theta;
-            }
-            ModelKind::Q => {
-                let q = quadbatch::model::q::quaternion_from_euler(phi, theta, 0.0);
-                x[6..10].copy_from_slice(&q);
-            }
-        }
+        let x = (desc.compose)(&quadbatch::model::description::StateParts {
+            position: [0.0; 3],
+            velocity: [0.0; 3],
+            euler: (phi, theta, 0.0),
+            rates: [0.0; 3],
+        });
         batch.set_state(i, &x)?;
     }
     let cfg = StepConfig::new(integrator, dt);

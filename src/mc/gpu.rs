@@ -488,44 +488,15 @@ pub fn shader_source(model: ModelKind) -> String {
         shaders::wgsl_constants(&mc_constants(model)),
         CtrlUniforms::wgsl()
     );
-    let parts: Vec<&str> = match model {
-        ModelKind::Q => vec![
-            shaders::COMMON,
-            MC,
-            shaders::PARAMS_A,
-            MC_ENV,
-            shaders::MODEL_Q,
-            shaders::INTEGRATE,
-            CONTROL,
-            MC_MODEL_Q,
-            MC_NED,
-            RNG_WGSL,
-        ],
-        ModelKind::B => vec![
-            shaders::COMMON,
-            MC,
-            shaders::STATE12,
-            MC_ENV,
-            shaders::MODEL_B,
-            shaders::INTEGRATE,
-            CONTROL,
-            MC_MODEL_B,
-            RNG_WGSL,
-        ],
-        ModelKind::A => vec![
-            shaders::COMMON,
-            MC,
-            shaders::STATE12,
-            shaders::PARAMS_A,
-            MC_ENV,
-            shaders::MODEL_A,
-            shaders::INTEGRATE,
-            CONTROL,
-            MC_MODEL_A,
-            MC_NED,
-            RNG_WGSL,
-        ],
-    };
+    // The kernel's files around the model's own (its description), in the order they were
+    // always assembled: bindings, state I/O and parameters, environment, derivative,
+    // integrators, controller, the model's view and mixer, RNG.
+    let w = &model.description().wgsl;
+    let mut parts: Vec<&str> = vec![shaders::COMMON, MC];
+    parts.extend(w.support.iter().map(|f| f.source));
+    parts.extend([MC_ENV, w.derivative.source, shaders::INTEGRATE, CONTROL]);
+    parts.extend(w.mc.iter().map(|f| f.source));
+    parts.push(RNG_WGSL);
     let mut s = shaders::prelude();
     s.push_str(&consts);
     for p in parts {
@@ -538,10 +509,6 @@ pub fn shader_source(model: ModelKind) -> String {
 const MC: &str = include_str!("../../shaders/mc.wgsl");
 const MC_ENV: &str = include_str!("../../shaders/mc_env.wgsl");
 const CONTROL: &str = include_str!("../../shaders/control.wgsl");
-const MC_MODEL_A: &str = include_str!("../../shaders/mc_model_a.wgsl");
-const MC_MODEL_Q: &str = include_str!("../../shaders/mc_model_q.wgsl");
-const MC_MODEL_B: &str = include_str!("../../shaders/mc_model_b.wgsl");
-const MC_NED: &str = include_str!("../../shaders/mc_ned.wgsl");
 /// The kernels' RNG (`shaders/rng.wgsl`), needs `SQRT_3` from [`rng_prelude`].
 pub const RNG_WGSL: &str = include_str!("../../shaders/rng.wgsl");
 
@@ -600,10 +567,7 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
             h.state[(nd + DYN_P_REF + k) * n + i] = v as f32;
         }
         h.state[(nd + DYN_MIN_COS) * n + i] = initial_cos_tilt(plan.model, &x);
-        let p = match plan.model {
-            ModelKind::B => d.params.to_b().to_array().to_vec(),
-            _ => d.params.to_array().to_vec(),
-        };
+        let p = (plan.model.description().params.from_a)(&d.params);
         for (c, &v) in p.iter().enumerate() {
             h.params[c * n + i] = v as f32;
         }

@@ -93,14 +93,36 @@ pub struct DroneSetup {
     pub impulse_key: u32,
 }
 
+/// Why a tilt limit of at least `limit` is refused: the registry's models with that bound and
+/// those without one ("models a and b need a tilt limit below 1.5 rad (...); use model q").
+fn tilt_limit_reason(limit: f64) -> String {
+    let names = |f: &dyn Fn(Option<f64>) -> bool| -> Vec<&str> {
+        ModelKind::ALL
+            .iter()
+            .filter(|m| f(m.description().tilt_limit_below))
+            .map(|m| m.name())
+            .collect()
+    };
+    let bound = names(&|l| l == Some(limit));
+    let free = names(&|l| l.is_none());
+    let (models, need) = match bound.len() {
+        1 => ("model", "needs"),
+        _ => ("models", "need"),
+    };
+    let mut s = format!(
+        "{models} {} {need} a tilt limit below {limit} rad (their Euler angles are singular at pi/2)",
+        bound.join(" and ")
+    );
+    if !free.is_empty() {
+        s.push_str(&format!("; use model {}", free.join(" or ")));
+    }
+    s
+}
+
 impl DroneSetup {
     /// The initial state in the plan's model layout.
     pub fn initial_state(&self, model: ModelKind) -> Vec<f64> {
-        match model {
-            ModelKind::Q => crate::model::q::from_model_a(&self.initial).to_vec(),
-            ModelKind::B => crate::model::b::from_model_a(&self.initial).to_vec(),
-            ModelKind::A => self.initial.to_vec(),
-        }
+        (model.description().from_model_a)(&self.initial)
     }
 }
 
@@ -259,18 +281,7 @@ impl ActionKind {
     pub fn fields(self, model: ModelKind) -> [&'static str; ACTION_WIDTH] {
         match self {
             ActionKind::Builtin => ["", "", "", ""],
-            ActionKind::Motors if model == ModelKind::B => [
-                "rotor 1 thrust [N]",
-                "rotor 2 thrust [N]",
-                "rotor 3 thrust [N]",
-                "rotor 4 thrust [N]",
-            ],
-            ActionKind::Motors => [
-                "motor 1 speed [rad/s]",
-                "motor 2 speed [rad/s]",
-                "motor 3 speed [rad/s]",
-                "motor 4 speed [rad/s]",
-            ],
+            ActionKind::Motors => model.description().input.action_fields(),
             ActionKind::ThrustRates => [
                 "collective thrust [N]",
                 "roll rate p [rad/s]",
@@ -517,11 +528,13 @@ impl Plan {
             }
         };
         let o = &s.outcome;
-        if s.sim.model != ModelKind::Q && o.max_tilt >= 1.5 {
+        if let Some(limit) = s.sim.model.description().tilt_limit_below
+            && o.max_tilt >= limit
+        {
             return Err(field(
                 "outcome.max_tilt",
                 &o.max_tilt,
-                "models a and b need a tilt limit below 1.5 rad (their Euler angles are singular at pi/2); use model q",
+                &tilt_limit_reason(limit),
             ));
         }
         Ok(Plan {

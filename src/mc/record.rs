@@ -280,31 +280,13 @@ pub struct Column {
     pub unit: &'static str,
 }
 
-fn state_units(model: ModelKind) -> Vec<&'static str> {
-    let ang = "rad";
-    match model {
-        ModelKind::A => vec![
-            "m", "m", "m", "m/s", "m/s", "m/s", ang, ang, ang, "rad/s", "rad/s", "rad/s",
-        ],
-        ModelKind::Q => vec![
-            "m", "m", "m", "m/s", "m/s", "m/s", "1", "1", "1", "1", "rad/s", "rad/s", "rad/s",
-        ],
-        ModelKind::B => vec![
-            "m", "m", "m", ang, ang, ang, "m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s",
-        ],
-    }
-}
-
 /// The f32 columns of `plan`'s recording, after `step`, `time_s`, `drone` and `status`.
 pub fn columns(plan: &Plan) -> Vec<Column> {
     let Some(r) = &plan.record else {
         return Vec::new();
     };
-    let motor = if plan.model == ModelKind::B {
-        "N"
-    } else {
-        "rad/s"
-    };
+    let desc = plan.model.description();
+    let motor = desc.input.unit();
     let mut out = Vec::new();
     let mut push = |names: &[&str], unit: &'static str| {
         for n in names {
@@ -317,8 +299,7 @@ pub fn columns(plan: &Plan) -> Vec<Column> {
     for g in &r.fields {
         match g {
             FieldGroup::State => {
-                let units = state_units(plan.model);
-                for (n, u) in plan.model.state_names().iter().zip(units) {
+                for (n, u) in desc.state_names.iter().zip(desc.state_units) {
                     push(&[&format!("state_{n}")], u);
                 }
             }
@@ -486,24 +467,6 @@ pub struct DrawColumn {
     pub kind: DrawKind,
 }
 
-/// Units of model A's parameters, in [`crate::model::a::PARAM_NAMES`] order.
-const PARAM_UNITS: [&str; 14] = [
-    "kg",
-    "m/s^2",
-    "kg m^2",
-    "kg m^2",
-    "kg m^2",
-    "m",
-    "N s^2/rad^2",
-    "N m s^2/rad^2",
-    "N s/m",
-    "N s/m",
-    "N s/m",
-    "N m s/rad",
-    "N m s/rad",
-    "N m s/rad",
-];
-
 /// The faults of a drone as the per-drone columns name them.
 const FAULT_NAMES: [&str; 3] = ["rotor_failure", "loss_of_effectiveness", "stuck_motor"];
 
@@ -519,9 +482,13 @@ pub fn draw_columns() -> Vec<DrawColumn> {
         unit,
         kind: DrawKind::Real,
     };
-    let mut out: Vec<DrawColumn> = crate::model::a::PARAM_NAMES
+    // The draws are in model A's set and layout whatever the model.
+    let a = ModelKind::A.description();
+    let mut out: Vec<DrawColumn> = a
+        .params
+        .names
         .iter()
-        .zip(PARAM_UNITS)
+        .zip(a.params.units)
         .map(|(n, u)| real(format!("param_{n}"), u))
         .collect();
     for c in ["T", "Q"] {
@@ -537,8 +504,7 @@ pub fn draw_columns() -> Vec<DrawColumn> {
         }
     }
     out.push(real("loss_of_effectiveness_fraction".into(), "1"));
-    let units = state_units(ModelKind::A);
-    for (n, u) in crate::model::a::STATE_NAMES.iter().zip(units) {
+    for (n, u) in a.state_names.iter().zip(a.state_units) {
         out.push(real(format!("initial_{n}"), u));
     }
     out
@@ -891,13 +857,25 @@ fn npy_strings(items: &[&str], scalar: bool) -> Vec<u8> {
 }
 
 /// Where each output column comes from, and the groups computed row by row (in column
-/// order). Position, velocity and body rates are the state's own values for models A and Q
-/// (and sign flips of them for model B's Z-up position and velocity): the controller's
-/// NED view takes them as they are, so copying them gives the same bits as computing the
-/// view, for a fraction of the work.
+/// order). Position, velocity and body rates are copies or sign flips of state components
+/// where the model's description says so ([`crate::model::description::NedCopies`]: the state's
+/// own values for models A and Q, sign flips for model B's Z-up position and velocity): the
+/// controller's NED view takes them as they are, so copying them gives the same bits as
+/// computing the view, for a fraction of the work.
 fn sources(model: ModelKind, fields: &[FieldGroup]) -> (Vec<Src>, Vec<FieldGroup>) {
     let nd = model.state_dim();
-    let b = model == ModelKind::B;
+    let ned = model.description().ned;
+    let copy = |axes: [crate::model::description::Axis; 3]| -> Vec<Src> {
+        axes.iter()
+            .map(|a| {
+                if a.negate {
+                    Src::Neg(a.index)
+                } else {
+                    Src::Raw(a.index)
+                }
+            })
+            .collect()
+    };
     let mut src = Vec::new();
     let mut derived = Vec::new();
     let mut nder = 0;
@@ -911,11 +889,11 @@ fn sources(model: ModelKind, fields: &[FieldGroup]) -> (Vec<Src>, Vec<FieldGroup
             FieldGroup::Wind => raw(nd + RAW_WIND, 3),
             FieldGroup::Impulse => raw(nd + RAW_FORCE, 6),
             FieldGroup::RotorFactors => raw(nd + RAW_KT, 8),
-            FieldGroup::Position if b => vec![Src::Raw(0), Src::Neg(1), Src::Neg(2)],
-            FieldGroup::Velocity if b => vec![Src::Raw(6), Src::Neg(7), Src::Neg(8)],
-            FieldGroup::Position => raw(0, 3),
-            FieldGroup::Velocity => raw(3, 3),
-            FieldGroup::BodyRates if !b => raw(nd - 3, 3),
+            FieldGroup::Position => copy(ned.position),
+            FieldGroup::Velocity => copy(ned.velocity),
+            FieldGroup::BodyRates if ned.body_rates.is_some() => {
+                copy(ned.body_rates.expect("checked"))
+            }
             // Numbered below, in column order.
             FieldGroup::BodyRates | FieldGroup::Euler => vec![Src::Derived(0); 3],
             FieldGroup::Quaternion => vec![Src::Derived(0); 4],

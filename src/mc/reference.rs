@@ -839,3 +839,64 @@ pub fn run(
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod description_tests {
+    //! The engine's models against their descriptions (`src/model/description.rs`): the NED
+    //! copies the record writers take instead of the view, the altitude of the ground check,
+    //! and the mixer of the rotor layout.
+    use super::*;
+    use crate::model::description::{Axis, Mixer, StateParts};
+
+    fn check<const N: usize, M: McModel<N>>(model: ModelKind) {
+        let d = model.description();
+        assert_eq!(
+            N,
+            model.state_dim(),
+            "model {model}: the engine's state length"
+        );
+        let veh = ControlVehicle {
+            params: ParamsA::f450(),
+            w_min: 0.0,
+            w_max: 1e4,
+        };
+        for i in 0..200 {
+            let r = |c: u32, h: f64| crate::rng::uniform_in(5, i, 0, c, -h, h);
+            let parts = StateParts {
+                position: [r(0, 20.0), r(1, 20.0), r(2, 20.0)],
+                velocity: [r(3, 5.0), r(4, 5.0), r(5, 5.0)],
+                euler: (r(6, 3.0), r(7, 1.2), r(8, 3.0)),
+                rates: [r(9, 4.0), r(10, 4.0), r(11, 4.0)],
+            };
+            let x = (d.compose)(&parts);
+            let xs = SVector::<f64, N>::from_column_slice(&x);
+            let v = M::view(&xs);
+            let read = |a: [Axis; 3]| Vector3::from(a.map(|a| a.read(&x)));
+            assert_eq!(v.p, read(d.ned.position), "model {model}: view position");
+            assert_eq!(M::position(&xs), v.p, "model {model}: position");
+            assert_eq!(v.v, read(d.ned.velocity), "model {model}: view velocity");
+            if let Some(w) = d.ned.body_rates {
+                assert_eq!(v.w, read(w), "model {model}: view body rates");
+            }
+            assert_eq!(
+                M::altitude(&xs),
+                d.altitude.read(&x),
+                "model {model}: altitude"
+            );
+            let thrust = 10.0 + r(12, 5.0);
+            let tau = Vector3::new(r(13, 0.5), r(14, 0.5), r(15, 0.1));
+            let want = match d.mixer {
+                Mixer::Plus => mix(thrust, &tau, &veh),
+                Mixer::X => mix_x(thrust, &tau, &veh),
+            };
+            assert_eq!(M::mix(thrust, &tau, &veh), want, "model {model}: mixer");
+        }
+    }
+
+    #[test]
+    fn engine_models_match_their_descriptions() {
+        check::<12, McA>(ModelKind::A);
+        check::<12, McB>(ModelKind::B);
+        check::<13, McQ>(ModelKind::Q);
+    }
+}

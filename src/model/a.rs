@@ -4,8 +4,14 @@
 //! State `[x, y, z, vx, vy, vz, phi, theta, psi, p, q, r]`: position [m] and velocity [m/s] in
 //! the inertial frame (z down), roll/pitch/yaw [rad], body rates [rad/s].
 
+use super::description::{
+    Axis, BlockKind, Frame, InputKind, Mixer, ModelDescription, ModelWgsl, NedCopies, ParamKind,
+    ParamSet, WGSL_STATE12, WgslFile, axes3, wgsl_file,
+};
 use super::{Reference, Twin};
 use crate::lane::{Lane, sin_cos};
+use crate::view::DroneState;
+use glam::{DQuat, DVec3, EulerRot};
 use nalgebra::{SVector, Vector3, Vector4};
 
 /// State component names (oracle order).
@@ -34,6 +40,100 @@ pub const THETA: usize = 7;
 const CONFIG: [bool; 12] = [
     true, true, true, false, false, false, true, true, true, false, false, false,
 ];
+
+// ---- Description (what the rest of the crate reads about model A) ----
+
+/// Units of [`STATE_NAMES`].
+pub const STATE_UNITS: [&str; 12] = [
+    "m", "m", "m", "m/s", "m/s", "m/s", "rad", "rad", "rad", "rad/s", "rad/s", "rad/s",
+];
+/// Units of [`PARAM_NAMES`] (also model Q's).
+pub const PARAM_UNITS: [&str; 14] = [
+    "kg",
+    "m/s^2",
+    "kg m^2",
+    "kg m^2",
+    "kg m^2",
+    "m",
+    "N s^2/rad^2",
+    "N m s^2/rad^2",
+    "N s/m",
+    "N s/m",
+    "N s/m",
+    "N m s/rad",
+    "N m s/rad",
+    "N m s/rad",
+];
+
+/// Model A's parameter set, [`crate::params::ParamsA`] (also model Q's).
+pub static PARAMS: ParamSet = ParamSet {
+    kind: ParamKind::A,
+    names: &PARAM_NAMES,
+    units: &PARAM_UNITS,
+    from_a: |p| p.to_array().to_vec(),
+    validate: |p, prefix| crate::params::ParamsA::from_array(p).validate(prefix),
+    hover_input: |p| crate::params::ParamsA::from_array(p).hover_speed(),
+};
+
+/// Parameters and force/torque helpers of the models with [`PARAMS`] (A and Q).
+pub const WGSL_PARAMS: WgslFile = wgsl_file!("params_a.wgsl");
+/// The Monte Carlo kernel's view of the NED models (A and Q).
+pub const WGSL_MC_NED: WgslFile = wgsl_file!("mc_ned.wgsl");
+
+/// Model A as the rest of the crate reads it.
+pub static DESCRIPTION: ModelDescription = ModelDescription {
+    name: "a",
+    state_names: &STATE_NAMES,
+    state_units: &STATE_UNITS,
+    blocks: &[0..3, 3..6, 6..9, 9..12],
+    block_kinds: &[
+        BlockKind::Position,
+        BlockKind::Velocity,
+        BlockKind::EulerAngles,
+        BlockKind::BodyRates,
+    ],
+    frame: Frame::NedFrd,
+    params: &PARAMS,
+    input: InputKind::MotorSpeeds,
+    mixer: Mixer::Plus,
+    pitch_index: Some(THETA),
+    tilt_limit_below: Some(1.5),
+    ned: NedCopies {
+        position: axes3(0),
+        velocity: axes3(3),
+        body_rates: Some(axes3(9)),
+    },
+    altitude: Axis::neg(2),
+    from_model_a: |x| x.to_vec(),
+    compose: |s| {
+        let (phi, theta, psi) = s.euler;
+        let mut x = s.position.to_vec();
+        x.extend(s.velocity);
+        x.extend([phi, theta, psi]);
+        x.extend(s.rates);
+        x
+    },
+    drone_state,
+    golden_aux: true,
+    wgsl: ModelWgsl {
+        support: &[WGSL_STATE12, WGSL_PARAMS],
+        derivative: wgsl_file!("model_a.wgsl"),
+        mc: &[wgsl_file!("mc_model_a.wgsl"), WGSL_MC_NED],
+    },
+};
+
+/// The typed view of a model A state.
+fn drone_state(x: &[f64]) -> DroneState {
+    let v3 = |k: usize| DVec3::new(x[k], x[k + 1], x[k + 2]);
+    DroneState {
+        position: v3(0),
+        velocity: v3(3),
+        attitude: DQuat::from_euler(EulerRot::ZYX, x[8], x[7], x[6]),
+        body_rates: v3(9),
+    }
+}
+
+// ---- Equations ----
 
 /// Model A marker type; implements both [`Reference`] and [`Twin`].
 #[derive(Clone, Copy, Debug, Default)]

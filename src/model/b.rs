@@ -9,8 +9,14 @@
 //! 2.5: the Lagrangian solve `M_rot^-1 (Q - h)` is the same mathematics but loses up to 7 digits
 //! near |theta| = pi/2 (SPEC sec. 7). The reference also exposes `M_rot`, `h` and `Q`.
 
+use super::description::{
+    Axis, BlockKind, Frame, InputKind, Mixer, ModelDescription, ModelWgsl, NedCopies, ParamKind,
+    ParamSet, WGSL_STATE12, wgsl_file,
+};
 use super::{Reference, Twin};
 use crate::lane::{Lane, sin_cos};
+use crate::view::DroneState;
+use glam::{DQuat, DVec3, EulerRot};
 use nalgebra::{Matrix3, SVector, Vector3, Vector4, Vector6};
 
 /// State component names (oracle order).
@@ -41,6 +47,94 @@ pub fn from_model_a(x: &[f64]) -> [f64; 12] {
         x[0], -x[1], -x[2], psi, theta, phi, x[3], -x[4], -x[5], psid, thd, phid,
     ]
 }
+
+// ---- Description (what the rest of the crate reads about model B) ----
+
+/// Units of [`STATE_NAMES`].
+pub const STATE_UNITS: [&str; 12] = [
+    "m", "m", "m", "rad", "rad", "rad", "m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s",
+];
+/// Units of [`PARAM_NAMES`] (`k_Q = c_Q / c_T` is a length).
+pub const PARAM_UNITS: [&str; 8] = ["kg", "m/s^2", "kg m^2", "kg m^2", "kg m^2", "m", "m", "m"];
+
+/// Model B's parameter set, [`crate::params::ParamsB`].
+pub static PARAMS: ParamSet = ParamSet {
+    kind: ParamKind::B,
+    names: &PARAM_NAMES,
+    units: &PARAM_UNITS,
+    from_a: |p| p.to_b().to_array().to_vec(),
+    validate: |p, prefix| crate::params::ParamsB::from_array(p).validate(prefix),
+    hover_input: |p| crate::params::ParamsB::from_array(p).hover_thrust(),
+};
+
+/// Model B as the rest of the crate reads it.
+pub static DESCRIPTION: ModelDescription = ModelDescription {
+    name: "b",
+    state_names: &STATE_NAMES,
+    state_units: &STATE_UNITS,
+    blocks: &[0..3, 3..6, 6..9, 9..12],
+    block_kinds: &[
+        BlockKind::Position,
+        BlockKind::EulerAngles,
+        BlockKind::Velocity,
+        BlockKind::EulerRates,
+    ],
+    frame: Frame::ZUpFlu,
+    params: &PARAMS,
+    input: InputKind::RotorThrusts,
+    mixer: Mixer::X,
+    pitch_index: Some(THETA),
+    tilt_limit_below: Some(1.5),
+    // S = diag(1, -1, -1) takes Z up to NED.
+    ned: NedCopies {
+        position: [Axis::of(0), Axis::neg(1), Axis::neg(2)],
+        velocity: [Axis::of(6), Axis::neg(7), Axis::neg(8)],
+        body_rates: None,
+    },
+    altitude: Axis::of(2),
+    from_model_a: |x| from_model_a(x).to_vec(),
+    compose: |s| {
+        let (phi, theta, psi) = s.euler;
+        let mut x = s.position.to_vec();
+        x.extend([psi, theta, phi]);
+        x.extend(s.velocity);
+        x.extend(s.rates);
+        x
+    },
+    drone_state,
+    golden_aux: true,
+    wgsl: ModelWgsl {
+        support: &[WGSL_STATE12],
+        derivative: wgsl_file!("model_b.wgsl"),
+        mc: &[wgsl_file!("mc_model_b.wgsl")],
+    },
+};
+
+/// The typed NED / FRD view of a model B state.
+fn drone_state(x: &[f64]) -> DroneState {
+    let v3 = |k: usize| DVec3::new(x[k], x[k + 1], x[k + 2]);
+    // S = diag(1, -1, -1) takes Z-up / FLU to NED / FRD; the angles become
+    // (phi, theta, psi)_A = (phi, -theta, -psi)_B (the inverse of `from_model_a`).
+    let flip = |v: DVec3| DVec3::new(v.x, -v.y, -v.z);
+    let (psi, theta, phi) = (x[3], x[4], x[5]);
+    let (psid, thd, phid) = (x[9], x[10], x[11]);
+    let (sth, cth) = theta.sin_cos();
+    let (sph, cph) = phi.sin_cos();
+    // FLU body rates from the Euler-angle rates: w = W(phi, theta) [psid, thd, phid].
+    let w = DVec3::new(
+        phid - sth * psid,
+        cph * thd + sph * cth * psid,
+        -sph * thd + cph * cth * psid,
+    );
+    DroneState {
+        position: flip(v3(0)),
+        velocity: flip(v3(6)),
+        attitude: DQuat::from_euler(EulerRot::ZYX, -psi, -theta, phi),
+        body_rates: flip(w),
+    }
+}
+
+// ---- Equations ----
 
 /// Model B marker type; implements both [`Reference`] and [`Twin`].
 #[derive(Clone, Copy, Debug, Default)]

@@ -11,7 +11,10 @@
 
 pub mod a;
 pub mod b;
+pub mod description;
 pub mod q;
+
+pub use description::ModelDescription;
 
 use crate::lane::Lane;
 use nalgebra::{SVector, Vector4};
@@ -31,77 +34,78 @@ pub enum ModelKind {
 }
 
 impl ModelKind {
+    /// Every model, in the order of `--model`'s help and of error messages: the registry.
+    pub const ALL: [ModelKind; 3] = [ModelKind::A, ModelKind::B, ModelKind::Q];
+
+    /// The model of a scenario without `sim.model`: no Euler singularity.
+    pub const DEFAULT: ModelKind = ModelKind::Q;
+
+    /// What the crate reads about the model: written once, in its own module.
+    pub const fn description(self) -> &'static ModelDescription {
+        match self {
+            ModelKind::A => &a::DESCRIPTION,
+            ModelKind::B => &b::DESCRIPTION,
+            ModelKind::Q => &q::DESCRIPTION,
+        }
+    }
+
     /// Length of the state vector.
     pub const fn state_dim(self) -> usize {
-        match self {
-            ModelKind::A | ModelKind::B => 12,
-            ModelKind::Q => 13,
-        }
+        self.description().state_names.len()
     }
 
     /// Number of per-drone parameters.
     pub const fn param_dim(self) -> usize {
-        match self {
-            ModelKind::A | ModelKind::Q => 14,
-            ModelKind::B => 8,
-        }
+        self.description().params.names.len()
     }
 
     /// State component names, in storage order.
     pub fn state_names(self) -> &'static [&'static str] {
-        match self {
-            ModelKind::A => &a::STATE_NAMES,
-            ModelKind::B => &b::STATE_NAMES,
-            ModelKind::Q => &q::STATE_NAMES,
-        }
+        self.description().state_names
     }
 
     /// Parameter names, in storage order.
     pub fn param_names(self) -> &'static [&'static str] {
-        match self {
-            ModelKind::A | ModelKind::Q => &a::PARAM_NAMES,
-            ModelKind::B => &b::PARAM_NAMES,
-        }
+        self.description().params.names
     }
 
     /// Index of the pitch angle, whose cosine the Euler-angle models divide by.
     pub const fn pitch_index(self) -> Option<usize> {
-        match self {
-            ModelKind::A => Some(a::THETA),
-            ModelKind::B => Some(b::THETA),
-            ModelKind::Q => None,
-        }
+        self.description().pitch_index
     }
 
     /// Lower-case name (`a`, `b`, `q`).
     pub const fn name(self) -> &'static str {
-        match self {
-            ModelKind::A => "a",
-            ModelKind::B => "b",
-            ModelKind::Q => "q",
-        }
+        self.description().name
     }
 
-    /// State blocks of 3 used by the spec's metrics (SPEC sec. 6); Q's quaternion is a block of 4.
+    /// State blocks used by the spec's metrics (SPEC sec. 6): blocks of 3, Q's quaternion a
+    /// block of 4.
     pub fn blocks(self) -> &'static [core::ops::Range<usize>] {
-        const B12: [core::ops::Range<usize>; 4] = [0..3, 3..6, 6..9, 9..12];
-        const B13: [core::ops::Range<usize>; 4] = [0..3, 3..6, 6..10, 10..13];
-        match self {
-            ModelKind::A | ModelKind::B => &B12,
-            ModelKind::Q => &B13,
-        }
+        self.description().blocks
+    }
+}
+
+/// `a, b or q`: the registry's names, as the errors list them.
+fn expected_names() -> String {
+    let names: Vec<&str> = ModelKind::ALL.iter().map(|m| m.name()).collect();
+    match names.split_last() {
+        Some((last, [])) => (*last).to_string(),
+        Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
+        None => String::new(),
     }
 }
 
 impl std::str::FromStr for ModelKind {
     type Err = crate::Error;
     fn from_str(s: &str) -> crate::Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "a" => Ok(ModelKind::A),
-            "b" => Ok(ModelKind::B),
-            "q" => Ok(ModelKind::Q),
-            _ => Err(crate::Error::invalid("model", s, "expected a, b or q")),
-        }
+        let lower = s.to_ascii_lowercase();
+        ModelKind::ALL
+            .into_iter()
+            .find(|m| m.name() == lower)
+            .ok_or_else(|| {
+                crate::Error::invalid("model", s, format!("expected {}", expected_names()))
+            })
     }
 }
 

@@ -5,8 +5,15 @@
 //! State `[x, y, z, vx, vy, vz, qx, qy, qz, qw, p, q, r]`. The quaternion is renormalised after
 //! every step (`post_step`), in every integrator and every backend.
 
+use super::a;
+use super::description::{
+    Axis, BlockKind, Frame, InputKind, Mixer, ModelDescription, ModelWgsl, NedCopies, axes3,
+    wgsl_file,
+};
 use super::{Reference, Twin};
 use crate::lane::Lane;
+use crate::view::DroneState;
+use glam::{DQuat, DVec3};
 use nalgebra::{Quaternion, SVector, UnitQuaternion, Vector3, Vector4};
 
 /// State component names.
@@ -16,6 +23,70 @@ pub const STATE_NAMES: [&str; 13] = [
 const CONFIG: [bool; 13] = [
     true, true, true, false, false, false, true, true, true, true, false, false, false,
 ];
+
+// ---- Description (what the rest of the crate reads about model Q) ----
+
+/// Units of [`STATE_NAMES`].
+pub const STATE_UNITS: [&str; 13] = [
+    "m", "m", "m", "m/s", "m/s", "m/s", "1", "1", "1", "1", "rad/s", "rad/s", "rad/s",
+];
+
+/// Model Q as the rest of the crate reads it.
+pub static DESCRIPTION: ModelDescription = ModelDescription {
+    name: "q",
+    state_names: &STATE_NAMES,
+    state_units: &STATE_UNITS,
+    blocks: &[0..3, 3..6, 6..10, 10..13],
+    block_kinds: &[
+        BlockKind::Position,
+        BlockKind::Velocity,
+        BlockKind::Quaternion,
+        BlockKind::BodyRates,
+    ],
+    frame: Frame::NedFrd,
+    params: &a::PARAMS,
+    input: InputKind::MotorSpeeds,
+    mixer: Mixer::Plus,
+    pitch_index: None,
+    tilt_limit_below: None,
+    ned: NedCopies {
+        position: axes3(0),
+        velocity: axes3(3),
+        body_rates: Some(axes3(10)),
+    },
+    altitude: Axis::neg(2),
+    from_model_a: |x| from_model_a(x).to_vec(),
+    compose: |s| {
+        let (phi, theta, psi) = s.euler;
+        let mut x = s.position.to_vec();
+        x.extend(s.velocity);
+        x.extend(quaternion_from_euler(phi, theta, psi));
+        x.extend(s.rates);
+        x
+    },
+    drone_state,
+    // The oracle gives intermediate values for the seed models only.
+    golden_aux: false,
+    wgsl: ModelWgsl {
+        // Q has its own state I/O, in model_q.wgsl.
+        support: &[a::WGSL_PARAMS],
+        derivative: wgsl_file!("model_q.wgsl"),
+        mc: &[wgsl_file!("mc_model_q.wgsl"), a::WGSL_MC_NED],
+    },
+};
+
+/// The typed view of a model Q state (the quaternion normalised).
+fn drone_state(x: &[f64]) -> DroneState {
+    let v3 = |k: usize| DVec3::new(x[k], x[k + 1], x[k + 2]);
+    DroneState {
+        position: v3(0),
+        velocity: v3(3),
+        attitude: DQuat::from_xyzw(x[6], x[7], x[8], x[9]).normalize(),
+        body_rates: v3(10),
+    }
+}
+
+// ---- Equations ----
 
 /// Model Q marker type; implements both [`Reference`] and [`Twin`].
 #[derive(Clone, Copy, Debug, Default)]

@@ -15,6 +15,7 @@ mod golden;
 mod gpu;
 mod invariants;
 mod layout;
+mod model_description;
 mod montecarlo;
 mod plot;
 mod record;

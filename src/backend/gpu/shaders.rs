@@ -10,11 +10,6 @@ use crate::status::Status;
 pub const WORKGROUP_SIZE: u32 = 64;
 
 pub(crate) const COMMON: &str = include_str!("../../../shaders/common.wgsl");
-pub(crate) const PARAMS_A: &str = include_str!("../../../shaders/params_a.wgsl");
-pub(crate) const STATE12: &str = include_str!("../../../shaders/state12.wgsl");
-pub(crate) const MODEL_A: &str = include_str!("../../../shaders/model_a.wgsl");
-pub(crate) const MODEL_B: &str = include_str!("../../../shaders/model_b.wgsl");
-pub(crate) const MODEL_Q: &str = include_str!("../../../shaders/model_q.wgsl");
 pub(crate) const INTEGRATE: &str = include_str!("../../../shaders/integrate.wgsl");
 const STEP: &str = include_str!("../../../shaders/step.wgsl");
 const ENV_STILL: &str = include_str!("../../../shaders/env_still.wgsl");
@@ -80,13 +75,11 @@ pub fn prelude() -> String {
 
 /// The complete WGSL module of `model` (entry points `step` and `derivatives`).
 pub fn shader_source(model: ModelKind) -> String {
-    let parts: &[&str] = match model {
-        ModelKind::A => &[
-            COMMON, STEP, STATE12, PARAMS_A, ENV_STILL, MODEL_A, INTEGRATE,
-        ],
-        ModelKind::B => &[COMMON, STEP, STATE12, ENV_STILL, MODEL_B, INTEGRATE],
-        ModelKind::Q => &[COMMON, STEP, PARAMS_A, ENV_STILL, MODEL_Q, INTEGRATE],
-    };
+    // The model's files (its description) between the kernel's bindings and the integrators.
+    let w = &model.description().wgsl;
+    let mut parts: Vec<&str> = vec![COMMON, STEP];
+    parts.extend(w.support.iter().map(|f| f.source));
+    parts.extend([ENV_STILL, w.derivative.source, INTEGRATE]);
     let mut s = prelude();
     for p in parts {
         s.push('\n');
