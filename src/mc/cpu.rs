@@ -1433,4 +1433,64 @@ mod tests {
             }
         }
     }
+
+    /// The f32 twin of each model against its description, as `mc::reference`'s test does for
+    /// the f64 engine: the view's NED copies, position and altitude bit for bit (copies and
+    /// sign flips are exact in f32 too), and the mixer of the rotor layout.
+    fn check_description<const N: usize, M: McTwin<N>>(model: ModelKind) {
+        use crate::model::description::{Axis, Mixer, StateParts};
+        let d = model.description();
+        assert_eq!(
+            N,
+            model.state_dim(),
+            "model {model}: the twin's state length"
+        );
+        let veh = crate::control::ControlVehicle {
+            params: crate::params::ParamsA::f450(),
+            w_min: 0.0,
+            w_max: 1e4,
+        };
+        let c = ControlParams::<f32>::new(&veh, &crate::scenario::Gains::default());
+        for i in 0..200 {
+            let r = |k: u32, h: f64| rng::uniform_in(6, i, 0, k, -h, h);
+            let parts = StateParts {
+                position: [r(0, 20.0), r(1, 20.0), r(2, 20.0)],
+                velocity: [r(3, 5.0), r(4, 5.0), r(5, 5.0)],
+                euler: (r(6, 3.0), r(7, 1.2), r(8, 3.0)),
+                rates: [r(9, 4.0), r(10, 4.0), r(11, 4.0)],
+            };
+            let x64: Vec<f64> = (d.compose)(&parts)
+                .iter()
+                .map(|&v| v as f32 as f64)
+                .collect();
+            let x: [f32; N] = core::array::from_fn(|k| x64[k] as f32);
+            let v = M::view(&x);
+            let read = |a: [Axis; 3]| a.map(|a| a.read(&x64) as f32);
+            assert_eq!(v.p, read(d.ned.position), "model {model}: view position");
+            assert_eq!(M::position(&x), v.p, "model {model}: position");
+            assert_eq!(v.v, read(d.ned.velocity), "model {model}: view velocity");
+            if let Some(w) = d.ned.body_rates {
+                assert_eq!(v.w, read(w), "model {model}: view body rates");
+            }
+            assert_eq!(
+                M::altitude(&x),
+                d.altitude.read(&x64) as f32,
+                "model {model}: altitude"
+            );
+            let thrust = (10.0 + r(12, 5.0)) as f32;
+            let tau = [r(13, 0.5) as f32, r(14, 0.5) as f32, r(15, 0.1) as f32];
+            let want = match d.mixer {
+                Mixer::Plus => mix(thrust, tau, &c),
+                Mixer::X => mix_x(thrust, tau, &c),
+            };
+            assert_eq!(M::mix(thrust, tau, &c), want, "model {model}: mixer");
+        }
+    }
+
+    #[test]
+    fn twin_models_match_their_descriptions() {
+        check_description::<12, McA>(ModelKind::A);
+        check_description::<12, McB>(ModelKind::B);
+        check_description::<13, McQ>(ModelKind::Q);
+    }
 }

@@ -8,6 +8,11 @@
 //! Frames: model A and Q use an inertial frame with z **down** (NED-like) and a body frame x
 //! forward, y right, z down (FRD); model B uses Z **up** and a body frame x forward, y left, z up
 //! (FLU). All angles in rad, never wrapped.
+//!
+//! What the rest of the crate reads about a model besides its equations (names, units, blocks,
+//! parameters, input, mixer, NED view, altitude, WGSL files) is its `DESCRIPTION`, a
+//! [`ModelDescription`] in the model's own file, reached through [`ModelKind::description`]:
+//! [`ModelKind::ALL`] and that function are the registry a new model joins.
 
 pub mod a;
 pub mod b;
