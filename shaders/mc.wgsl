@@ -1,13 +1,15 @@
 // Bindings and entry point of the Monte Carlo kernel: transcription of the lane-group loop of
 // `mc::cpu` (src/mc/cpu.rs), step for step (see the module documentation of src/mc/mod.rs).
-// Assembled after common.wgsl and before the model, mc_env.wgsl, integrate.wgsl, control.wgsl
-// and mc_model_*.wgsl, which provides ctrl_pos, ctrl_vel, ctrl_rates, rotation (the
-// controller's NED / FRD view), altitude, cos_tilt and mixer.
+// Assembled after common.wgsl and before the model, mc_env.wgsl, integrate.wgsl, control.wgsl,
+// the plan's law (law_<name>.wgsl, from the registry of src/laws/mod.rs: LawState, law_load,
+// law_store, law_tick) and mc_model_*.wgsl, which provides ctrl_pos, ctrl_vel, ctrl_rates,
+// rotation (the controller's NED / FRD view), altitude, cos_tilt and mixer.
 
 // Must stay in sync with `McUniforms` in src/mc/gpu.rs (checked by a naga reflection test). The
 // controller's constants are the uniform `ctrl` (binding 6), whose struct `CtrlUniforms` is
 // generated into the prelude from the field list of `control::twin::ControlParams`
-// (`control_params!` in src/control.rs).
+// (`control_params!` in src/control.rs), followed by the law's own block `law` when it has one
+// (`LawUniforms`, from its `law_uniforms!` list).
 struct McUniforms {
     count: u32,
     stride: u32,
@@ -21,7 +23,7 @@ struct McUniforms {
     switch_step: u32,
     // Recording: slot of this dispatch's sample in `rec`, and recorded drones in the chunk.
     rec_slot: u32,
-    n_segments: u32,
+    _pad0: u32,
     rec_count: u32,
     // An impulse starts when the draw is below this.
     impulse_threshold: u32,
@@ -45,8 +47,6 @@ struct McUniforms {
     _pad1: u32,
     wind: vec4<f32>,
     points: array<vec4<f32>, MAX_TABLE>,
-    segments: array<vec4<f32>, MAX_TABLE>,
-    segment_steps: array<vec4<u32>, SEGMENT_STEP_ROWS>,
     // Impulse magnitudes at the quantiles k / IMPULSE_TABLE, k = 0..=IMPULSE_TABLE.
     force_q: array<vec4<f32>, IMPULSE_ROWS>,
     torque_q: array<vec4<f32>, IMPULSE_ROWS>,
@@ -56,7 +56,9 @@ struct McUniforms {
 // compiles away what the scenario does not use (`mc::gpu::Engine::new` sets them).
 override HAS_GUST: bool = false;
 override HAS_IMPULSE: bool = false;
-override OPEN_LOOP: bool = false;
+// The plan has a task (its law's `Law::TASK`): without one the setpoint stays at the initial
+// position.
+override HAS_TASK: bool = true;
 // Recording dispatches cover one sample's `every` steps and write its row at the first.
 override RECORD: bool = false;
 // Recording writes the environment of the step too (wind plus gust, impulse, rotor factors):
@@ -201,14 +203,25 @@ fn clamp_command(sw: vec4<f32>) -> vec4<f32> {
     );
 }
 
-fn schedule_at(s: u32) -> vec4<f32> {
-    var w = vec4<f32>(0.0);
-    for (var k = 0u; k < u.n_segments; k++) {
-        if (u.segment_steps[k / 4u][k % 4u] <= s) {
-            w = u.segments[k];
-        }
-    }
-    return w;
+// What the plan's law (shaders/law_<name>.wgsl, the one assembled into this kernel from the
+// registry of src/laws/mod.rs) gets at a control tick: twin of `laws::TwinTick` and the
+// `TwinPlant` of `mc::cpu` (the law calls ctrl_pos, ctrl_vel, rotation, ctrl_rates on `x`, and
+// mixer or clamp_command).
+struct LawIn {
+    x: State,
+    p_ref: vec3<f32>,
+    heading: vec2<f32>,
+    h: f32,
+    // Physics step of the tick since the drone's episode began.
+    step: u32,
+    // First fault step of the episode (0xffffffff: none).
+    fault_step: u32,
+}
+
+// The law's commands and its new state.
+struct LawOut {
+    w: vec4<f32>,
+    st: LawState,
 }
 
 @compute @workgroup_size(WORKGROUP_SIZE)
@@ -243,10 +256,18 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let o = N_STATE;
     var w_act = load4(o + DYN_W_ACT, i);
     var w_cmd = load4(o + DYN_W_CMD, i);
-    var cst = ControlState(
-        vec3<f32>(col(o + DYN_VEL_INT, i), col(o + DYN_VEL_INT + 1u, i), col(o + DYN_VEL_INT + 2u, i)),
-        vec3<f32>(col(o + DYN_RATE_INT, i), col(o + DYN_RATE_INT + 1u, i), col(o + DYN_RATE_INT + 2u, i)),
-    );
+    // The law's state columns: the law's own (built-in commands), or the built-in loops' of
+    // caller actions (the PID's integrators), never both in one pipeline.
+    var lst: LawState;
+    var cst: ControlState;
+    if (ACTIONS == ACTION_BUILTIN) {
+        lst = law_load(o, i);
+    } else {
+        cst = ControlState(
+            vec3<f32>(col(o + DYN_LAW, i), col(o + DYN_LAW + 1u, i), col(o + DYN_LAW + 2u, i)),
+            vec3<f32>(col(o + DYN_LAW + 3u, i), col(o + DYN_LAW + 4u, i), col(o + DYN_LAW + 5u, i)),
+        );
+    }
     var gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
     var p_ref = vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i));
     var sum_sq = col(o + DYN_SUM_SQ, i);
@@ -273,6 +294,9 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let origin = flags[FLAG_ORIGIN * n + i];
     let ep_end = select(origin + u.episode_steps, 0xffffffffu, origin + u.episode_steps < origin);
     let tick0 = origin / u.per;
+    // The episode's first fault step (the host shifts the fault steps by the origin).
+    let first_fault = min(min(fail_step, loss_step), stuck_step);
+    let fault_step = select(first_fault - origin, first_fault, first_fault == 0xffffffffu);
     var status = STATUS_ACTIVE;
     var ev_step = 0u;
     // A countdown rather than `s % per` per step: integer division has no SIMD form on CPU
@@ -325,7 +349,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             }
             let pos = ctrl_pos(x);
             // The task's setpoint: what the outcome checks measure, whoever commands.
-            if (!OPEN_LOOP) {
+            if (HAS_TASK) {
                 if (u.task == TASK_WAYPOINTS) {
                     let q = u.points[wp].xyz;
                     let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
@@ -339,12 +363,10 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     p_ref = u.points[k].xyz;
                 }
             }
-            if (ACTIONS == ACTION_BUILTIN && OPEN_LOOP) {
-                w_cmd = clamp_command(schedule_at(s - origin));
-            } else if (ACTIONS == ACTION_BUILTIN) {
-                let po = pid_control(pos, ctrl_vel(x), rotation(x), ctrl_rates(x), p_ref, heading, cst, u.h);
-                cst = po.st;
-                w_cmd = po.w;
+            if (ACTIONS == ACTION_BUILTIN) {
+                let lo = law_tick(LawIn(x, p_ref, heading, u.h, s - origin, fault_step), lst);
+                lst = lo.st;
+                w_cmd = lo.w;
             } else if (ACTIONS == ACTION_MOTORS) {
                 w_cmd = clamp_command(actions[i]);
             } else if (ACTIONS == ACTION_THRUST_RATES) {
@@ -432,8 +454,12 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     store_state(i, x);
     store4(o + DYN_W_ACT, i, w_act);
     store4(o + DYN_W_CMD, i, w_cmd);
-    store3(o + DYN_VEL_INT, i, cst.vel_int);
-    store3(o + DYN_RATE_INT, i, cst.rate_int);
+    if (ACTIONS == ACTION_BUILTIN) {
+        law_store(o, i, lst);
+    } else {
+        store3(o + DYN_LAW, i, cst.vel_int);
+        store3(o + DYN_LAW + 3u, i, cst.rate_int);
+    }
     store3(o + DYN_GUST, i, gust);
     store3(o + DYN_P_REF, i, p_ref);
     state[(o + DYN_SUM_SQ) * n + i] = sum_sq;

@@ -386,11 +386,9 @@ pub fn measure_loop(
     let periods = plan.steps.div_ceil(plan.per);
     let (vehicle, _) = plan.control();
     let hover_thrust = (vehicle.params.m * vehicle.params.g) as f32;
-    let setpoint = match &plan.law {
-        mc::ControlLaw::Pid { points, yaw, .. } => {
-            [points[0][0], points[0][1], points[0][2], *yaw].map(|v| v as f32)
-        }
-        mc::ControlLaw::OpenLoop { .. } => [0.0, 0.0, -10.0, 0.0],
+    let setpoint = match &plan.task {
+        Some(t) => [t.points[0][0], t.points[0][1], t.points[0][2], t.yaw].map(|v| v as f32),
+        None => [0.0, 0.0, -10.0, 0.0],
     };
     let mut out = Vec::new();
     let record = |variant: &str, times: &mut Vec<f64>| {

@@ -29,6 +29,7 @@ pub mod crosscheck;
 pub mod error;
 pub mod integrator;
 pub mod lane;
+pub mod laws;
 pub mod mc;
 pub mod model;
 pub mod oracle;

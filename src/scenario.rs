@@ -136,7 +136,7 @@ impl<'de> Deserialize<'de> for Dist {
     }
 }
 
-fn bad(field: &str, value: impl std::fmt::Display, reason: &str) -> Error {
+pub(crate) fn bad(field: &str, value: impl std::fmt::Display, reason: &str) -> Error {
     Error::invalid(field, value, reason)
 }
 
@@ -307,7 +307,7 @@ impl Dist {
 /// Fixed-length arrays of the schema (`wind`, `D_v`, `initial.*`, setpoints, schedule `u`):
 /// exactly `N` entries. serde's own `[T; N]` stops reading after `N` entries, and the TOML
 /// deserializer does not check for more, so a longer array would be cut silently.
-mod exact {
+pub(crate) mod exact {
     use serde::Deserialize;
     use serde::de::{self, Deserializer, IgnoredAny, SeqAccess, Visitor};
     use std::marker::PhantomData;
@@ -350,7 +350,7 @@ mod exact {
     }
 
     /// A required (or defaulted) `[T; N]`.
-    pub(super) fn array<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
+    pub(crate) fn array<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
         d: D,
     ) -> Result<[T; N], D::Error> {
         Exact::deserialize(d).map(|e| e.0)
@@ -555,83 +555,50 @@ impl Task {
     }
 }
 
-/// One segment of an open-loop motor schedule: `u` from time `t` [s] on.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ScheduleEntry {
-    /// Start [s].
-    pub t: f64,
-    /// Motor speeds [rad/s] (A, Q) or thrusts [N] (B).
-    #[serde(deserialize_with = "exact::array")]
-    pub u: [f64; 4],
+pub use crate::laws::open_loop::ScheduleEntry;
+pub use crate::laws::pid::Gains;
+
+/// `[controller]`: `kind` names a registered law (`crate::laws`: `pid`, `open_loop`); `task` is
+/// what a closed-loop law tracks; every other key is the law's own ([`crate::laws::Law::Config`],
+/// parsed and checked by the law with its field path: `gains` for `pid`, `schedule` for
+/// `open_loop`).
+#[derive(Clone, PartialEq, Deserialize)]
+pub struct Controller {
+    /// The law's name (`pid`, `open_loop`).
+    pub kind: String,
+    /// What a law with a task tracks ([`crate::laws::Law::TASK`]).
+    pub task: Option<Task>,
+    /// The law's own keys, as written.
+    #[serde(flatten)]
+    pub keys: toml::Table,
 }
 
-/// Gains of the cascaded PID (position -> velocity -> attitude -> body rate -> mixer).
-#[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Gains {
-    /// Position error to velocity setpoint [1/s].
-    pub position_p: f64,
-    /// Velocity error to acceleration [1/s].
-    pub velocity_p: f64,
-    /// Velocity integral [1/s^2].
-    pub velocity_i: f64,
-    /// Attitude error to rate setpoint [1/s].
-    pub attitude_p: f64,
-    /// Rate error to angular acceleration [1/s].
-    pub rate_p: f64,
-    /// Rate integral [1/s^2].
-    pub rate_i: f64,
-    /// Velocity setpoint limit [m/s].
-    pub max_velocity: f64,
-    /// Tilt setpoint limit [rad].
-    pub max_tilt: f64,
-    /// Body-rate setpoint limit [rad/s].
-    pub max_rate: f64,
-    /// Integrator clamp (anti-windup), in the integral's units.
-    pub integral_limit: f64,
-}
-
-impl Default for Gains {
-    fn default() -> Self {
-        Gains {
-            position_p: 1.0,
-            velocity_p: 3.0,
-            velocity_i: 0.5,
-            attitude_p: 8.0,
-            rate_p: 20.0,
-            rate_i: 1.0,
-            max_velocity: 5.0,
-            max_tilt: 0.6,
-            max_rate: 6.0,
-            integral_limit: 2.0,
+impl std::fmt::Debug for Controller {
+    /// `Controller { kind: <registry variant>, task, <the law's keys> }`: the input of the
+    /// scenario hash of `summary.json` ([`crate::laws::Law::debug_keys`]).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut d = f.debug_struct("Controller");
+        match self.law() {
+            Ok(law) => {
+                d.field("kind", &format_args!("{}", law.variant()))
+                    .field("task", &self.task);
+                law.debug_keys(&mut d);
+            }
+            Err(_) => {
+                d.field("kind", &self.kind)
+                    .field("task", &self.task)
+                    .field("keys", &self.keys);
+            }
         }
+        d.finish()
     }
 }
 
-/// Kind of controller.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ControllerKind {
-    /// Cascaded PID tracking `task`.
-    Pid,
-    /// Piecewise-constant motor `schedule`.
-    OpenLoop,
-}
-
-/// `[controller]`: closed-loop PID with a task, or an open-loop schedule.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Controller {
-    /// `pid` or `open_loop`.
-    pub kind: ControllerKind,
-    /// PID: what to track.
-    pub task: Option<Task>,
-    /// PID gains (defaults suit both presets).
-    #[serde(default)]
-    pub gains: Gains,
-    /// Open loop: segments sorted by `t`, the first at t = 0.
-    pub schedule: Option<Vec<ScheduleEntry>>,
+impl Controller {
+    /// The law's own keys parsed by the law `kind` names; a failure is `(field path, reason)`.
+    pub fn law(&self) -> std::result::Result<crate::laws::LawConfig, (String, String)> {
+        crate::laws::LawConfig::parse(&self.kind, &self.keys)
+    }
 }
 
 /// Which rotor a fault hits.
@@ -955,6 +922,10 @@ impl Scenario {
             let field = e.path().to_string();
             Error::scenario(origin, field, e.into_inner().message())
         })?;
+        if let Some(c) = &s.controller {
+            // The law's own keys, with the same field paths as the rest of the file.
+            c.law().map_err(|e| Error::law_keys(origin, e))?;
+        }
         let mut s = s;
         s.source = text.to_string();
         s.validate().map_err(|e| match e {
@@ -1360,94 +1331,28 @@ fn check_f32_range(field: &str, d: &Dist, nominal: f64) -> Result<()> {
 
 impl Scenario {
     fn validate_controller(&self, c: &Controller) -> Result<()> {
-        let absent = |key: &str, present: bool| -> Result<()> {
-            if present {
-                Err(bad(
-                    &format!("controller.{key}"),
-                    "given",
-                    "not used by this controller kind",
-                ))
-            } else {
-                Ok(())
-            }
-        };
-        match c.kind {
-            ControllerKind::Pid => {
-                absent("schedule", c.schedule.is_some())?;
-                let task = c.task.as_ref().ok_or_else(|| {
-                    bad("controller.task", "missing", "required for kind = \"pid\"")
-                })?;
-                validate_task(task)?;
-                let g = &c.gains;
-                for (name, val) in [
-                    ("position_p", g.position_p),
-                    ("velocity_p", g.velocity_p),
-                    ("velocity_i", g.velocity_i),
-                    ("attitude_p", g.attitude_p),
-                    ("rate_p", g.rate_p),
-                    ("rate_i", g.rate_i),
-                    ("integral_limit", g.integral_limit),
-                ] {
-                    nonneg(&format!("controller.gains.{name}"), val)?;
-                }
-                positive("controller.gains.max_velocity", g.max_velocity)?;
-                positive("controller.gains.max_rate", g.max_rate)?;
-                positive("controller.gains.max_tilt", g.max_tilt)?;
-                if g.max_tilt >= std::f64::consts::FRAC_PI_2 {
-                    return Err(bad(
-                        "controller.gains.max_tilt",
-                        g.max_tilt,
-                        "must be < pi/2 rad",
-                    ));
-                }
-                // The controller divides by the nominal g, c_T, c_Q/c_T and l.
-                let n = self.nominal()?;
-                for (name, val) in [("g", n.g), ("c_T", n.c_t), ("c_Q", n.c_q), ("l", n.l)] {
-                    positive(
-                        &format!("vehicle.{name} (nominal, used by the pid controller)"),
-                        val,
-                    )?;
-                }
-                if self.actuator_max().is_none() {
-                    return Err(bad(
-                        "actuators.max",
-                        "missing",
-                        "required by the pid controller without a preset",
-                    ));
-                }
-            }
-            ControllerKind::OpenLoop => {
-                absent("task", c.task.is_some())?;
-                let schedule = c.schedule.as_ref().ok_or_else(|| {
-                    bad(
-                        "controller.schedule",
-                        "missing",
-                        "required for kind = \"open_loop\"",
-                    )
-                })?;
-                if schedule.first().map(|e| e.t) != Some(0.0) {
-                    return Err(bad(
-                        "controller.schedule[0].t",
-                        "missing",
-                        "the first entry must start at t = 0",
-                    ));
-                }
-                for (k, e) in schedule.iter().enumerate() {
-                    nonneg_f64(&format!("controller.schedule[{k}].t"), e.t)?;
-                    if k > 0 && e.t <= schedule[k - 1].t {
-                        return Err(bad(
-                            &format!("controller.schedule[{k}].t"),
-                            e.t,
-                            "times must increase",
-                        ));
-                    }
-                    for (j, u) in e.u.iter().enumerate() {
-                        nonneg(&format!("controller.schedule[{k}].u[{j}]"), *u)?;
-                    }
-                }
-            }
+        // `from_toml` has reported a parse failure with the file's name; a `Scenario` built
+        // otherwise gets it here.
+        let law = c
+            .law()
+            .map_err(|(field, reason)| bad(&field, "given", &reason))?;
+        if law.takes_task() {
+            let task = c.task.as_ref().ok_or_else(|| {
+                bad(
+                    "controller.task",
+                    "missing",
+                    &format!("required for kind = \"{}\"", law.name()),
+                )
+            })?;
+            validate_task(task)?;
+        } else if c.task.is_some() {
+            return Err(bad(
+                "controller.task",
+                "given",
+                "not used by this controller kind",
+            ));
         }
-        Ok(())
+        law.validate(self)
     }
 }
 
@@ -1557,7 +1462,7 @@ const F32_TINY: f64 = 1.401298464324817e-45;
 /// `v` survives the rounding to f32 of the cpu and gpu engines: no overflow to infinity, and
 /// a nonzero value does not become 0 (a mass of 1e39 kg or an inertia of 1e-46 kg m^2 would
 /// otherwise run as infinite or zero). Checked for every value the engines take in f32.
-fn in_f32(field: &str, v: f64) -> Result<()> {
+pub(crate) fn in_f32(field: &str, v: f64) -> Result<()> {
     let r = v as f32;
     if !r.is_finite() {
         Err(bad(
@@ -1582,7 +1487,7 @@ fn in_f32(field: &str, v: f64) -> Result<()> {
 }
 
 /// Finite, and representable in f32 ([`in_f32`]).
-fn finite(field: &str, v: f64) -> Result<()> {
+pub(crate) fn finite(field: &str, v: f64) -> Result<()> {
     if v.is_finite() {
         in_f32(field, v)
     } else {
@@ -1591,19 +1496,19 @@ fn finite(field: &str, v: f64) -> Result<()> {
 }
 
 /// Finite and > 0, and representable in f32 ([`in_f32`]).
-fn positive(field: &str, v: f64) -> Result<()> {
+pub(crate) fn positive(field: &str, v: f64) -> Result<()> {
     positive_f64(field, v)?;
     in_f32(field, v)
 }
 
 /// Finite and >= 0, and representable in f32 ([`in_f32`]).
-fn nonneg(field: &str, v: f64) -> Result<()> {
+pub(crate) fn nonneg(field: &str, v: f64) -> Result<()> {
     nonneg_f64(field, v)?;
     in_f32(field, v)
 }
 
 /// Finite and > 0, for values used only in f64 on the host (times, rates turned into steps).
-fn positive_f64(field: &str, v: f64) -> Result<()> {
+pub(crate) fn positive_f64(field: &str, v: f64) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
@@ -1612,7 +1517,7 @@ fn positive_f64(field: &str, v: f64) -> Result<()> {
 }
 
 /// Finite and >= 0, for values used only in f64 on the host.
-fn nonneg_f64(field: &str, v: f64) -> Result<()> {
+pub(crate) fn nonneg_f64(field: &str, v: f64) -> Result<()> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
     } else {

@@ -4,16 +4,18 @@
 //! `shaders/mc.wgsl` transcribes it.
 
 use super::record::{RAW_CMD, RAW_EXTRA};
-use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, NEVER, Plan, Status};
+use super::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, NEVER, Plan, Status};
 use crate::backend::cpu::Wide;
 use crate::control::twin::{
-    ControlParams, ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop,
-    rate_setpoint, rotation_from_quaternion, velocity_setpoint,
+    ControlParams, attitude_loop, mix, mix_x, position_loop, rate_loop, rate_setpoint,
+    rotation_from_quaternion, velocity_setpoint,
 };
 use crate::error::Result;
 use crate::integrator::Integrator;
 use crate::integrator::twin::{Euler, Rk4, Scheme, SemiImplicitEuler};
 use crate::lane::{Lane, sin_cos};
+use crate::laws::pid::{load_twin, store_twin};
+use crate::laws::{LAW_STATE, LawTwin, TwinPlant, TwinTick};
 use crate::model::ModelKind;
 use crate::model::Twin;
 use crate::model::a::twin::{Env, ParamsA, params};
@@ -418,6 +420,53 @@ fn faults_at(plan: &Plan, d: &[&DroneSetup; W], s: u32) -> ([Wide; 4], [Wide; 4]
     )
 }
 
+/// The constants of a run's control ticks, built once: the built-in loops' (caller actions, and
+/// the mixers of every law) and the law's own.
+pub(crate) struct Controls {
+    loops: ControlParams<Wide>,
+    law: LawTwin<Wide>,
+}
+
+impl Controls {
+    pub(crate) fn new(plan: &Plan) -> Self {
+        let (vehicle, gains) = plan.control();
+        Controls {
+            loops: ControlParams::new(&vehicle, &gains),
+            law: plan.law.twin_params(),
+        }
+    }
+}
+
+/// A lane group's state and the model's actuators as a control law sees them at a tick.
+struct Plant<'a, const N: usize, M> {
+    x: &'a [Wide; N],
+    c: &'a ControlParams<Wide>,
+    w_min: Wide,
+    w_max: Wide,
+    model: core::marker::PhantomData<M>,
+}
+
+impl<const N: usize, M: McTwin<N>> TwinPlant<Wide> for Plant<'_, N, M> {
+    #[inline(always)]
+    fn view(&self) -> CtrlView<Wide> {
+        M::view(self.x)
+    }
+    #[inline(always)]
+    fn mix(&self, thrust: Wide, tau: [Wide; 3]) -> [Wide; 4] {
+        M::mix(thrust, tau, self.c)
+    }
+    #[inline(always)]
+    fn clamp(&self, u: [Wide; 4]) -> [Wide; 4] {
+        let (lo, hi) = (self.w_min, self.w_max);
+        u.map(|u| Wide::select(u.ge(hi), hi, Wide::select(u.ge(lo), u, lo)))
+    }
+}
+
+/// First fault step of each lane's episode ([`crate::laws::TwinTick::fault_steps`]).
+fn first_faults(d: &[&DroneSetup; W]) -> [u32; W] {
+    d.map(|d| d.failure.step.min(d.loss.step).min(d.stuck.step))
+}
+
 /// First fault step after `s` over the lanes.
 fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
     d.iter()
@@ -450,7 +499,10 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     rec_extras: [bool; 6],
     x: [Wide; N],
     p: M::P<Wide>,
-    ctrl: ControlState<Wide>,
+    /// The law's state ([`crate::laws::Law::STATE`]), or the built-in loops' of caller actions.
+    law_st: [Wide; LAW_STATE],
+    /// Each lane's first fault step of its episode.
+    first_fault: [u32; W],
     gust: [Wide; 3],
     heading: (Wide, Wide),
     gust_keys: WideU,
@@ -500,10 +552,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             .map(|c| gather(|l| pa[l][c] as f32))
             .collect();
         let splat = |v: f64| Wide::splat(v as f32);
-        let heading = match &plan.law {
-            ControlLaw::Pid { yaw, .. } => sin_cos(splat(*yaw)),
-            ControlLaw::OpenLoop { .. } => (zero_f(), zero_f()),
-        };
+        let heading = sin_cos(splat(plan.task.as_ref().map_or(0.0, |t| t.yaw)));
         let (kt, kq, lag) = faults_at(plan, &d, 0);
         let rec_lanes = (0..live)
             .filter(|&l| plan.is_recorded(setups[l].index))
@@ -521,7 +570,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 .map_or([false; 6], |r| r.reads_extras()),
             x,
             p: M::load(&pcols),
-            ctrl: ControlState::<Wide>::default(),
+            law_st: [zero_f(); LAW_STATE],
+            first_fault: first_faults(&d),
             gust: [zero_f(); 3],
             heading,
             gust_keys: WideU::new(core::array::from_fn(|l| d[l].gust_key)),
@@ -642,11 +692,11 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
 
     /// Advances every lane to step `until`; with `rec` records the samples on the way. `act`
     /// holds each lane's action for the ticks on the way (caller-driven groups advance one
-    /// control period per call); `ctrl_params` the built-in loops' constants.
+    /// control period per call); `ctrl` the constants of the law and the built-in loops.
     pub(crate) fn advance<S: Scheme>(
         &mut self,
         plan: &Plan,
-        ctrl_params: Option<&ControlParams<Wide>>,
+        ctrl: &Controls,
         until: u32,
         rec: Option<&super::record::BlockOut>,
         act: Option<&[[f32; ACTION_WIDTH]; W]>,
@@ -758,74 +808,61 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     }
                 }
                 // The task's setpoint: what the outcome checks measure, whoever commands.
-                if let ControlLaw::Pid {
-                    task,
-                    points,
-                    switch_step,
-                    radius,
-                    ..
-                } = &plan.law
-                {
-                    self.p_ref = if *task == TaskKind::Waypoints {
+                if let Some(t) = &plan.task {
+                    let points = &t.points;
+                    self.p_ref = if t.kind == TaskKind::Waypoints {
                         let px = M::position(&x).map(lanes);
                         for (l, k) in self.wp.iter_mut().enumerate() {
                             let q = points[*k];
                             let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
                             let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
-                            if *k + 1 < points.len() && dist < *radius as f32 {
+                            if *k + 1 < points.len() && dist < t.radius as f32 {
                                 *k += 1;
                             }
                         }
                         core::array::from_fn(|j| gather(|l| points[self.wp[l]][j] as f32))
                     } else if self.aligned {
-                        let k = usize::from(*task == TaskKind::Step && s >= *switch_step);
+                        let k = usize::from(t.kind == TaskKind::Step && s >= t.switch_step);
                         points[k].map(splat)
                     } else {
                         let k: [usize; W] = core::array::from_fn(|l| {
-                            usize::from(*task == TaskKind::Step && ls[l] >= *switch_step)
+                            usize::from(t.kind == TaskKind::Step && ls[l] >= t.switch_step)
                         });
                         core::array::from_fn(|j| gather(|l| points[k[l]][j] as f32))
                     };
                 }
                 let clamp_cmd =
                     |u: Wide| Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min));
-                self.w_cmd = match (self.acts, &plan.law) {
-                    (ActionKind::Builtin, ControlLaw::Pid { .. }) => {
-                        let c = ctrl_params.expect("built for a pid law");
-                        let cv = M::view(&x);
-                        let (thrust, tau) = pid_wrench(
-                            cv.p,
-                            cv.v,
-                            cv.r,
-                            cv.w,
-                            self.p_ref,
-                            self.heading,
-                            c,
-                            &mut self.ctrl,
+                self.w_cmd = match self.acts {
+                    ActionKind::Builtin => {
+                        let tick = TwinTick {
+                            p_ref: self.p_ref,
+                            heading: self.heading,
                             h,
-                        );
-                        M::mix(thrust, tau, c)
+                            step: self.aligned.then_some(s),
+                            steps: &ls,
+                            fault_steps: &self.first_fault,
+                        };
+                        let plant = Plant::<N, M> {
+                            x: &x,
+                            c: &ctrl.loops,
+                            w_min,
+                            w_max,
+                            model: core::marker::PhantomData,
+                        };
+                        ctrl.law.command(&tick, &mut self.law_st, &plant)
                     }
-                    (ActionKind::Builtin, ControlLaw::OpenLoop { segments }) => {
-                        if self.aligned {
-                            super::reference::schedule_at(segments, s).map(|u| clamp_cmd(splat(u)))
-                        } else {
-                            let w: [[f64; 4]; W] = core::array::from_fn(|l| {
-                                super::reference::schedule_at(segments, ls[l])
-                            });
-                            core::array::from_fn(|r| clamp_cmd(gather(|l| w[l][r] as f32)))
-                        }
-                    }
-                    (kind, _) => {
+                    kind => {
                         let a = act.expect("actions for a caller-driven group");
                         let col = |k: usize| gather(|l| a[l][k]);
-                        let c = || ctrl_params.expect("built for the built-in loops");
+                        let c = || &ctrl.loops;
                         let cv = M::view(&x);
-                        match kind {
+                        let mut cs = load_twin(&self.law_st);
+                        let cmd = match kind {
                             ActionKind::Motors => core::array::from_fn(|r| clamp_cmd(col(r))),
                             ActionKind::ThrustRates => {
                                 let w_sp = rate_setpoint([col(1), col(2), col(3)], c());
-                                let tau = rate_loop(w_sp, cv.w, c(), &mut self.ctrl, h);
+                                let tau = rate_loop(w_sp, cv.w, c(), &mut cs, h);
                                 M::mix(col(0), tau, c())
                             }
                             ActionKind::Velocity | ActionKind::Position => {
@@ -841,14 +878,16 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                                     cv.r,
                                     sin_cos(col(3)),
                                     c(),
-                                    &mut self.ctrl,
+                                    &mut cs,
                                     h,
                                 );
-                                let tau = rate_loop(w_sp, cv.w, c(), &mut self.ctrl, h);
+                                let tau = rate_loop(w_sp, cv.w, c(), &mut cs, h);
                                 M::mix(thrust, tau, c())
                             }
                             ActionKind::Builtin => unreachable!("matched above"),
-                        }
+                        };
+                        store_twin(&cs, &mut self.law_st);
+                        cmd
                     }
                 };
                 if self.aligned {
@@ -959,6 +998,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
     /// start of a study; the other lanes are untouched.
     pub(crate) fn reset_lane(&mut self, plan: &Plan, l: usize, mut d: DroneSetup) {
         let s = self.s;
+        self.first_fault[l] = d.failure.step.min(d.loss.step).min(d.stuck.step);
         // Fault steps move onto the group's clock.
         for f in [&mut d.failure, &mut d.loss, &mut d.stuck] {
             if f.step != NEVER {
@@ -991,9 +1031,10 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         self.p = M::load(&pcols);
         (self.kt, self.kq, self.lag) = faults_at(plan, &dd, s);
         self.next = next_fault(&dd, s);
+        for v in self.law_st.iter_mut() {
+            set(v, 0.0);
+        }
         for k in 0..3 {
-            set(&mut self.ctrl.vel_int[k], 0.0);
-            set(&mut self.ctrl.rate_int[k], 0.0);
             set(&mut self.gust[k], 0.0);
         }
         let pos = M::position(&xl);
@@ -1100,12 +1141,9 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
     progress: &(dyn Fn(u64) + Sync),
     sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    let ctrl = match &plan.law {
-        ControlLaw::Pid { vehicle, gains, .. } => Some(ControlParams::new(vehicle, gains)),
-        ControlLaw::OpenLoop { .. } => None,
-    };
+    let ctrl = Controls::new(plan);
     if let Some(sink) = sink {
-        return run_recorded::<N, M, S>(plan, range, ctrl.as_ref(), progress, sink);
+        return run_recorded::<N, M, S>(plan, range, &ctrl, progress, sink);
     }
     // A lane group runs until its last drone stops. Drones whose first fault comes at about
     // the same time crash at about the same time, so grouping them by it keeps the lanes busy
@@ -1134,7 +1172,7 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
             let setups: Vec<DroneSetup> =
                 ids.iter().map(|&i| plan.setup(i)).collect::<Result<_>>()?;
             let mut g = LaneGroup::<N, M>::new(plan, ActionKind::Builtin, setups);
-            g.advance::<S>(plan, ctrl.as_ref(), plan.steps, None, None);
+            g.advance::<S>(plan, &ctrl, plan.steps, None, None);
             progress(done.fetch_add(live as u64, Ordering::Relaxed) + live as u64);
             Ok(g.outcomes())
         })
@@ -1151,7 +1189,7 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
 fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
     plan: &Plan,
     range: core::ops::Range<u64>,
-    ctrl: Option<&ControlParams<Wide>>,
+    ctrl: &Controls,
     progress: &(dyn Fn(u64) + Sync),
     sink: &mut super::record::Sink,
 ) -> Result<Vec<DroneOutcome>> {
@@ -1254,7 +1292,7 @@ fn prefetch<T>(v: &T) {
 /// one control period per call in parallel, drones in index order.
 struct Resident<const N: usize, M: McTwin<N>, S: Scheme> {
     plan: Plan,
-    ctrl: Option<ControlParams<Wide>>,
+    ctrl: Controls,
     groups: Vec<LaneGroup<N, M>>,
     scheme: core::marker::PhantomData<S>,
 }
@@ -1279,7 +1317,7 @@ where
 {
     fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
         let plan = &self.plan;
-        let ctrl = self.ctrl.as_ref();
+        let ctrl = &self.ctrl;
         let wa = ACTION_WIDTH;
         let kind_reads = self
             .groups
@@ -1351,13 +1389,7 @@ where
 {
     let mut plan = plan.clone();
     plan.record = None;
-    let ctrl = match (&plan.law, acts) {
-        (_, ActionKind::Motors) | (ControlLaw::OpenLoop { .. }, ActionKind::Builtin) => None,
-        _ => {
-            let (vehicle, gains) = plan.control();
-            Some(ControlParams::new(&vehicle, &gains))
-        }
-    };
+    let ctrl = Controls::new(&plan);
     let groups: Vec<LaneGroup<N, M>> = setups
         .chunks(W)
         .map(|c| LaneGroup::<N, M>::new(&plan, acts, c.to_vec()))

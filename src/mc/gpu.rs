@@ -7,13 +7,12 @@ use super::cpu::{McA, McB, McQ, McTwin};
 use super::record::{
     RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
 };
-use super::{
-    ActionKind, ControlLaw, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, Plan, Status,
-};
+use super::{ActionKind, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, Plan, Status};
 use crate::backend::gpu::GpuContext;
 use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE, WgslConst, WgslValue, wgsl_u32};
 use crate::control::twin::{ControlParams, CtrlUniforms};
 use crate::error::{Error, Result};
+use crate::laws::{LAW_STATE, LawKernel};
 use crate::model::ModelKind;
 use crate::scenario::TaskKind;
 use bytemuck::{Pod, Zeroable};
@@ -26,24 +25,23 @@ use std::num::NonZeroU64;
 pub const DYN_W_ACT: usize = 0;
 /// Motor commands [rad/s] (4).
 pub const DYN_W_CMD: usize = 4;
-/// Velocity-error integral [m] (3).
-pub const DYN_VEL_INT: usize = 8;
-/// Rate-error integral [rad] (3).
-pub const DYN_RATE_INT: usize = 11;
+/// First of the control law's [`LAW_STATE`] state columns ([`crate::laws::Law::STATE`]; the
+/// built-in loops of caller actions keep the PID's integrators in the first 6).
+pub const DYN_LAW: usize = 8;
 /// Gust velocity [m/s] (3).
-pub const DYN_GUST: usize = 14;
+pub const DYN_GUST: usize = DYN_LAW + LAW_STATE;
 /// Setpoint [m], NED (3).
-pub const DYN_P_REF: usize = 17;
+pub const DYN_P_REF: usize = DYN_GUST + 3;
 /// Sum of squared position errors [m^2].
-pub const DYN_SUM_SQ: usize = 20;
+pub const DYN_SUM_SQ: usize = DYN_P_REF + 3;
 /// Largest squared position error [m^2].
-pub const DYN_MAX_E2: usize = 21;
+pub const DYN_MAX_E2: usize = DYN_SUM_SQ + 1;
 /// Smallest cosine of the tilt.
-pub const DYN_MIN_COS: usize = 22;
+pub const DYN_MIN_COS: usize = DYN_MAX_E2 + 1;
 /// Impulse force in effect [N] (3).
-pub const DYN_IMP_F: usize = 23;
+pub const DYN_IMP_F: usize = DYN_MIN_COS + 1;
 /// Impulse torque in effect [N m] (3).
-pub const DYN_IMP_T: usize = 26;
+pub const DYN_IMP_T: usize = DYN_IMP_F + 3;
 /// Engine columns after the model state in the `state` buffer (`DYN_*`).
 pub const DYN_COLUMNS: usize = DYN_IMP_T + 3;
 
@@ -100,18 +98,8 @@ pub const TASK_HOVER: u32 = 0;
 pub const TASK_WAYPOINTS: u32 = 1;
 /// `task`: first setpoint, the second from `switch_step` on.
 pub const TASK_STEP: u32 = 2;
-/// `task`: open-loop motor schedule.
-pub const TASK_OPEN_LOOP: u32 = 3;
-
-/// `vec4<u32>` rows of the segment step table of [`McUniforms`].
-pub const SEGMENT_STEP_ROWS: usize = MAX_TABLE / 4;
 /// `vec4<f32>` rows of each impulse quantile table of [`McUniforms`] (65 values, padded).
 pub const IMPULSE_ROWS: usize = (IMPULSE_TABLE + 1).div_ceil(4);
-
-const _: () = assert!(
-    MAX_TABLE.is_multiple_of(4),
-    "segment steps fill whole vec4 rows"
-);
 
 /// Binding numbers of mc.wgsl, checked by a naga test.
 pub const MC_BINDINGS: [(&str, u32); 8] = [
@@ -199,7 +187,7 @@ pub struct McUniforms {
     pub step_end: u32,
     /// Physics steps per control period.
     pub per: u32,
-    /// `TASK_*`: hover, waypoints, step, open loop.
+    /// `TASK_*`: hover, waypoints, step (unused without a task).
     pub task: u32,
     /// Setpoints in `points`.
     pub n_points: u32,
@@ -207,8 +195,8 @@ pub struct McUniforms {
     pub switch_step: u32,
     /// Recording: slot of this dispatch's sample in the `rec` buffer.
     pub rec_slot: u32,
-    /// Segments in `segments`.
-    pub n_segments: u32,
+    /// Padding.
+    pub _pad0: u32,
     /// Recording: recorded drones in the chunk (the `rec` column stride).
     pub rec_count: u32,
     /// An impulse starts when its draw is below this.
@@ -249,10 +237,6 @@ pub struct McUniforms {
     pub wind: [f32; 4],
     /// Setpoints [m], w unused.
     pub points: [[f32; 4]; MAX_TABLE],
-    /// Open-loop motor speeds [rad/s].
-    pub segments: [[f32; 4]; MAX_TABLE],
-    /// First step of each segment.
-    pub segment_steps: [[u32; 4]; SEGMENT_STEP_ROWS],
     /// Impulse force magnitudes [N] at the quantiles `k / IMPULSE_TABLE`, padded.
     pub force_q: [[f32; 4]; IMPULSE_ROWS],
     /// Impulse torque magnitudes [N m].
@@ -261,7 +245,7 @@ pub struct McUniforms {
 
 /// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
 /// struct by a naga test).
-pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
+pub const MC_UNIFORMS_FIELDS: [(&str, usize); 32] = [
     ("count", core::mem::offset_of!(McUniforms, count)),
     ("stride", core::mem::offset_of!(McUniforms, stride)),
     ("step_begin", core::mem::offset_of!(McUniforms, step_begin)),
@@ -274,7 +258,7 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
         core::mem::offset_of!(McUniforms, switch_step),
     ),
     ("rec_slot", core::mem::offset_of!(McUniforms, rec_slot)),
-    ("n_segments", core::mem::offset_of!(McUniforms, n_segments)),
+    ("_pad0", core::mem::offset_of!(McUniforms, _pad0)),
     ("rec_count", core::mem::offset_of!(McUniforms, rec_count)),
     (
         "impulse_threshold",
@@ -316,16 +300,11 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
     ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
     ("points", core::mem::offset_of!(McUniforms, points)),
-    ("segments", core::mem::offset_of!(McUniforms, segments)),
-    (
-        "segment_steps",
-        core::mem::offset_of!(McUniforms, segment_steps),
-    ),
     ("force_q", core::mem::offset_of!(McUniforms, force_q)),
     ("torque_q", core::mem::offset_of!(McUniforms, torque_q)),
 ];
 
-const _: () = assert!(size_of::<McUniforms>() == 1248, "McUniforms size");
+const _: () = assert!(size_of::<McUniforms>() == 928, "McUniforms size");
 const _: () = assert!(
     core::mem::offset_of!(McUniforms, wind) == 112,
     "vec4 members start on 16 bytes"
@@ -335,7 +314,7 @@ const _: () = assert!(
     "uniform arrays start on 16 bytes"
 );
 const _: () = assert!(
-    core::mem::offset_of!(McUniforms, segment_steps) == 640,
+    core::mem::offset_of!(McUniforms, force_q) == 384,
     "uniform arrays start on 16 bytes"
 );
 
@@ -366,46 +345,44 @@ fn uniforms(plan: &Plan) -> McUniforms {
             u.torque_q[k / 4][k % 4] = f(ip.torque_q[k]);
         }
     }
-    match &plan.law {
-        ControlLaw::Pid {
-            task,
-            points,
-            switch_step,
-            radius,
-            yaw,
-            ..
-        } => {
-            u.task = match task {
-                TaskKind::Hover => TASK_HOVER,
-                TaskKind::Waypoints => TASK_WAYPOINTS,
-                TaskKind::Step => TASK_STEP,
-            };
-            u.n_points = points.len() as u32;
-            for (d, p) in u.points.iter_mut().zip(points) {
-                *d = [f(p[0]), f(p[1]), f(p[2]), 0.0];
-            }
-            u.switch_step = *switch_step;
-            u.radius = f(*radius);
-            u.yaw = f(*yaw);
+    if let Some(t) = &plan.task {
+        u.task = match t.kind {
+            TaskKind::Hover => TASK_HOVER,
+            TaskKind::Waypoints => TASK_WAYPOINTS,
+            TaskKind::Step => TASK_STEP,
+        };
+        u.n_points = t.points.len() as u32;
+        for (d, p) in u.points.iter_mut().zip(&t.points) {
+            *d = [f(p[0]), f(p[1]), f(p[2]), 0.0];
         }
-        ControlLaw::OpenLoop { segments } => {
-            u.task = TASK_OPEN_LOOP;
-            u.n_segments = segments.len() as u32;
-            for (k, (s, w)) in segments.iter().enumerate() {
-                u.segments[k] = w.map(f);
-                u.segment_steps[k / 4][k % 4] = *s;
-            }
-        }
+        u.switch_step = t.switch_step;
+        u.radius = f(t.radius);
+        u.yaw = f(t.yaw);
     }
     u
 }
 
 /// The controller's uniform (`ctrl`, binding 6) for `plan`: the built-in loops' constants, also
-/// for caller actions on an open-loop scenario; the CPU twin's constants themselves
-/// ([`ControlParams::<f32>::new`]), so that the roundings cannot drift apart.
-fn ctrl_uniforms(plan: &Plan) -> CtrlUniforms {
+/// for caller actions on an open-loop scenario, the CPU twin's constants themselves
+/// ([`ControlParams::<f32>::new`]), so that the roundings cannot drift apart; then the law's
+/// uniform block (`ctrl.law`, [`crate::laws::Law::uniforms`]).
+fn ctrl_uniforms(plan: &Plan) -> Vec<u8> {
     let (vehicle, k) = plan.control();
-    CtrlUniforms::from(&ControlParams::<f32>::new(&vehicle, &k))
+    let loops = CtrlUniforms::from(&ControlParams::<f32>::new(&vehicle, &k));
+    let mut b = bytemuck::bytes_of(&loops).to_vec();
+    b.extend(plan.law.uniform_bytes());
+    b
+}
+
+/// The WGSL struct `CtrlUniforms` of a kernel with law `law`: the built-in loops' constants
+/// (`control_params!`), then the law's block as member `law` when it has one.
+pub fn ctrl_uniforms_wgsl(law: &LawKernel) -> String {
+    let loops = CtrlUniforms::wgsl();
+    if law.members.is_empty() {
+        return loops;
+    }
+    let body = loops.trim_end().strip_suffix('}').expect("a WGSL struct");
+    format!("{body}    law: LawUniforms,\n}}\n{}", law.uniforms_wgsl)
 }
 
 /// The constants the Monte Carlo kernel of `model` adds to [`shaders::prelude`]: the RNG's,
@@ -420,11 +397,10 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("TASK_HOVER", u(TASK_HOVER)),
         ("TASK_WAYPOINTS", u(TASK_WAYPOINTS)),
         ("TASK_STEP", u(TASK_STEP)),
-        ("TASK_OPEN_LOOP", u(TASK_OPEN_LOOP)),
         ("DYN_W_ACT", c(DYN_W_ACT)),
         ("DYN_W_CMD", c(DYN_W_CMD)),
-        ("DYN_VEL_INT", c(DYN_VEL_INT)),
-        ("DYN_RATE_INT", c(DYN_RATE_INT)),
+        ("DYN_LAW", c(DYN_LAW)),
+        ("LAW_STATE", c(LAW_STATE)),
         ("DYN_GUST", c(DYN_GUST)),
         ("DYN_P_REF", c(DYN_P_REF)),
         ("DYN_SUM_SQ", c(DYN_SUM_SQ)),
@@ -467,7 +443,6 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("RAW_KT", c(RAW_KT)),
         ("RAW_KQ", c(RAW_KQ)),
         ("MAX_TABLE", c(MAX_TABLE)),
-        ("SEGMENT_STEP_ROWS", c(SEGMENT_STEP_ROWS)),
         ("IMPULSE_TABLE", c(IMPULSE_TABLE)),
         ("IMPULSE_ROWS", c(IMPULSE_ROWS)),
     ]
@@ -481,12 +456,23 @@ pub fn generated_constants(model: ModelKind) -> Vec<WgslConst> {
     v
 }
 
-/// The complete WGSL module of the Monte Carlo kernel for `model` (entry point `mc_step`).
+/// The complete WGSL module of the Monte Carlo kernel for `model` with the default law (the
+/// PID; entry point `mc_step`).
 pub fn shader_source(model: ModelKind) -> String {
+    let pid = crate::laws::kernels()
+        .into_iter()
+        .find(|k| k.name == "pid")
+        .expect("the pid law is registered");
+    shader_source_for(model, &pid)
+}
+
+/// The complete WGSL module of the Monte Carlo kernel for `model` flying law `law`: the law's
+/// file from the registry (`crate::laws::kernels`) and its uniform block in `ctrl`.
+pub fn shader_source_for(model: ModelKind, law: &LawKernel) -> String {
     let consts = format!(
         "// Generated by src/mc/gpu.rs: do not edit.\n{}{}",
         shaders::wgsl_constants(&mc_constants(model)),
-        CtrlUniforms::wgsl()
+        ctrl_uniforms_wgsl(law)
     );
     let parts: Vec<&str> = match model {
         ModelKind::Q => vec![
@@ -497,6 +483,7 @@ pub fn shader_source(model: ModelKind) -> String {
             shaders::MODEL_Q,
             shaders::INTEGRATE,
             CONTROL,
+            law.wgsl,
             MC_MODEL_Q,
             MC_NED,
             RNG_WGSL,
@@ -509,6 +496,7 @@ pub fn shader_source(model: ModelKind) -> String {
             shaders::MODEL_B,
             shaders::INTEGRATE,
             CONTROL,
+            law.wgsl,
             MC_MODEL_B,
             RNG_WGSL,
         ],
@@ -521,6 +509,7 @@ pub fn shader_source(model: ModelKind) -> String {
             shaders::MODEL_A,
             shaders::INTEGRATE,
             CONTROL,
+            law.wgsl,
             MC_MODEL_A,
             MC_NED,
             RNG_WGSL,
@@ -698,7 +687,7 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: if let Some(size) = match name {
                     "u" => Some(size_of::<McUniforms>()),
-                    "ctrl" => Some(size_of::<CtrlUniforms>()),
+                    "ctrl" => Some(size_of::<CtrlUniforms>() + plan.law.kernel().uniforms_size),
                     _ => None,
                 } {
                     wgpu::BindingType::Buffer {
@@ -731,17 +720,16 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         });
         let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("quadbatch:mc"),
-            source: wgpu::ShaderSource::Wgsl(shader_source(plan.model).into()),
+            source: wgpu::ShaderSource::Wgsl(
+                shader_source_for(plan.model, &plan.law.kernel()).into(),
+            ),
         });
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let constants = [
             ("INTEGRATOR", plan.integrator.code() as f64),
             ("HAS_GUST", flag(plan.gust.is_some())),
             ("HAS_IMPULSE", flag(plan.impulse.is_some())),
-            (
-                "OPEN_LOOP",
-                flag(matches!(plan.law, ControlLaw::OpenLoop { .. })),
-            ),
+            ("HAS_TASK", flag(plan.task.is_some())),
             ("RECORD", flag(record)),
             ("ACTIONS", acts.code() as f64),
             (
@@ -773,7 +761,7 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         // Constant over the plan: one buffer bound by every chunk.
         let cbuf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("quadbatch:mc_ctrl"),
-            contents: bytemuck::bytes_of(&ctrl_uniforms(plan)),
+            contents: &ctrl_uniforms(plan),
             usage: wgpu::BufferUsages::UNIFORM,
         });
         ctx.take_errors()?;

@@ -37,7 +37,7 @@ use crate::integrator::Integrator;
 use crate::model::ModelKind;
 use crate::params::ParamsA;
 use crate::rng;
-use crate::scenario::{ControllerKind, Gains, RotorChoice, RotorFault, Scenario, TaskKind};
+use crate::scenario::{Gains, RotorChoice, RotorFault, Scenario, TaskKind};
 
 pub use crate::status::Status;
 
@@ -104,35 +104,22 @@ impl DroneSetup {
     }
 }
 
-/// What the drones track.
+pub use crate::laws::ControlLaw;
+
+/// The task of a law that tracks one ([`crate::laws::Law::TASK`]): the setpoints the engines
+/// choose at each control tick, and what the outcome checks measure against.
 #[derive(Clone, Debug, PartialEq)]
-#[allow(
-    clippy::large_enum_variant,
-    reason = "one per plan, never in a collection"
-)]
-pub enum ControlLaw {
-    /// Cascaded PID: nominal vehicle, gains, task.
-    Pid {
-        /// What the controller assumes.
-        vehicle: ControlVehicle,
-        /// Gains.
-        gains: Gains,
-        /// Task kind.
-        task: TaskKind,
-        /// Setpoints [m] (NED): hover 1, step 2 (from, to), waypoints n.
-        points: Vec<[f64; 3]>,
-        /// Step task: first physics step with the second setpoint.
-        switch_step: u32,
-        /// Waypoints: acceptance radius [m].
-        radius: f64,
-        /// Yaw setpoint [rad].
-        yaw: f64,
-    },
-    /// Piecewise-constant motor commands: (first physics step, speeds [rad/s]).
-    OpenLoop {
-        /// Segments sorted by step, the first at 0.
-        segments: Vec<(u32, [f64; 4])>,
-    },
+pub struct TaskPlan {
+    /// Task kind.
+    pub kind: TaskKind,
+    /// Setpoints [m] (NED): hover 1, step 2 (from, to), waypoints n.
+    pub points: Vec<[f64; 3]>,
+    /// Step task: first physics step with the second setpoint.
+    pub switch_step: u32,
+    /// Waypoints: acceptance radius [m].
+    pub radius: f64,
+    /// Yaw setpoint [rad].
+    pub yaw: f64,
 }
 
 /// Most waypoints / schedule segments (fixed-size tables in the kernel's uniforms).
@@ -156,8 +143,11 @@ pub struct Plan {
     pub per: u32,
     /// Control period [s].
     pub h: f64,
-    /// Controller.
+    /// The scenario's built-in controller.
     pub law: ControlLaw,
+    /// What the law tracks; `None` for a law without a task, whose setpoint stays at each
+    /// drone's initial position.
+    pub task: Option<TaskPlan>,
     /// Lowest motor speed [rad/s].
     pub w_min: f64,
     /// Highest motor speed [rad/s].
@@ -386,7 +376,7 @@ mod stream {
 }
 
 /// First physics step at or after time `t` [s].
-fn step_at(t: f64, dt: f64) -> u32 {
+pub(crate) fn step_at(t: f64, dt: f64) -> u32 {
     let s = (t / dt - 1e-9).ceil().max(0.0);
     if s >= NEVER as f64 {
         NEVER - 1
@@ -419,69 +409,71 @@ impl Plan {
             .actuator_max()
             .ok_or_else(|| field("actuators.max", &"missing", "needed without a preset"))?;
         let w_min = s.actuators.min;
-        let law = match &s.controller {
-            None => ControlLaw::Pid {
-                vehicle: ControlVehicle {
-                    params: nominal,
-                    w_min,
-                    w_max,
-                },
-                gains: Gains::default(),
-                task: TaskKind::Hover,
-                points: vec![core::array::from_fn(|k| s.initial.position[k].center(0.0))],
-                switch_step: NEVER,
-                radius: 0.2,
-                yaw: 0.0,
-            },
-            Some(c) => match c.kind {
-                ControllerKind::Pid => {
-                    let t = c.task.as_ref().expect("validated: pid has a task");
-                    let (points, switch_step) = match t.kind {
-                        TaskKind::Hover => (vec![t.position.expect("validated")], NEVER),
-                        TaskKind::Step => (
-                            vec![t.from.expect("validated"), t.to.expect("validated")],
-                            step_at(t.at.expect("validated"), dt),
-                        ),
-                        TaskKind::Waypoints => (t.points.clone().expect("validated"), NEVER),
-                    };
-                    if points.len() > MAX_TABLE {
+        let vehicle = ControlVehicle {
+            params: nominal,
+            w_min,
+            w_max,
+        };
+        let ctx = crate::laws::LawContext {
+            dt,
+            nominal: vehicle,
+        };
+        let (law, task) = match &s.controller {
+            // Without [controller]: the PID with default gains holding the initial mean
+            // position.
+            None => (
+                ControlLaw::Pid(crate::laws::pid::PidPlan {
+                    vehicle,
+                    gains: Gains::default(),
+                }),
+                Some(TaskPlan {
+                    kind: TaskKind::Hover,
+                    points: vec![core::array::from_fn(|k| s.initial.position[k].center(0.0))],
+                    switch_step: NEVER,
+                    radius: 0.2,
+                    yaw: 0.0,
+                }),
+            ),
+            Some(c) => {
+                let cfg = c
+                    .law()
+                    .map_err(|(f, reason)| field(&f, &"given", &reason))?;
+                let task = match (&c.task, cfg.takes_task()) {
+                    (Some(t), true) => {
+                        let (points, switch_step) = match t.kind {
+                            TaskKind::Hover => (vec![t.position.expect("validated")], NEVER),
+                            TaskKind::Step => (
+                                vec![t.from.expect("validated"), t.to.expect("validated")],
+                                step_at(t.at.expect("validated"), dt),
+                            ),
+                            TaskKind::Waypoints => (t.points.clone().expect("validated"), NEVER),
+                        };
+                        if points.len() > MAX_TABLE {
+                            return Err(field(
+                                "controller.task.points",
+                                &points.len(),
+                                &format!("at most {MAX_TABLE} waypoints"),
+                            ));
+                        }
+                        Some(TaskPlan {
+                            kind: t.kind,
+                            points,
+                            switch_step,
+                            radius: t.radius_or_default(),
+                            yaw: t.yaw,
+                        })
+                    }
+                    (None, true) => {
                         return Err(field(
-                            "controller.task.points",
-                            &points.len(),
-                            &format!("at most {MAX_TABLE} waypoints"),
+                            "controller.task",
+                            &"missing",
+                            &format!("required for kind = \"{}\"", cfg.name()),
                         ));
                     }
-                    ControlLaw::Pid {
-                        vehicle: ControlVehicle {
-                            params: nominal,
-                            w_min,
-                            w_max,
-                        },
-                        gains: c.gains.clone(),
-                        task: t.kind,
-                        points,
-                        switch_step,
-                        radius: t.radius_or_default(),
-                        yaw: t.yaw,
-                    }
-                }
-                ControllerKind::OpenLoop => {
-                    let sched = c
-                        .schedule
-                        .as_ref()
-                        .expect("validated: open loop has a schedule");
-                    if sched.len() > MAX_TABLE {
-                        return Err(field(
-                            "controller.schedule",
-                            &sched.len(),
-                            &format!("at most {MAX_TABLE} segments"),
-                        ));
-                    }
-                    ControlLaw::OpenLoop {
-                        segments: sched.iter().map(|e| (step_at(e.t, dt), e.u)).collect(),
-                    }
-                }
-            },
+                    (_, false) => None,
+                };
+                (cfg.compile(&ctx)?, task)
+            }
         };
         let tau = s.actuators.motor_time_constant;
         let motor_alpha = if tau > 0.0 {
@@ -533,6 +525,7 @@ impl Plan {
             per,
             h,
             law,
+            task,
             w_min,
             w_max,
             motor_alpha,
@@ -548,11 +541,7 @@ impl Plan {
                 Some(r) => Some(record::RecordPlan::new(r, steps)?),
                 None => None,
             },
-            nominal: ControlVehicle {
-                params: nominal,
-                w_min,
-                w_max,
-            },
+            nominal: vehicle,
         })
     }
 
@@ -578,10 +567,10 @@ impl Plan {
     /// The vehicle and gains of the built-in loops: the PID's, or for an open-loop scenario the
     /// nominal vehicle with default gains (what caller actions other than motor commands use).
     pub fn control(&self) -> (ControlVehicle, Gains) {
-        match &self.law {
-            ControlLaw::Pid { vehicle, gains, .. } => (*vehicle, gains.clone()),
-            ControlLaw::OpenLoop { .. } => (self.nominal, Gains::default()),
-        }
+        (
+            self.nominal,
+            self.law.loop_gains().cloned().unwrap_or_default(),
+        )
     }
 
     /// First physics step at which drone `i` has any fault ([`NEVER`] without one).

@@ -3,14 +3,16 @@
 //! `shaders/mc.wgsl` are its f32 twins.
 
 use super::record::BlockOut;
-use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, Plan, Status};
+use super::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, Plan, Status};
 use crate::control::ControlVehicle;
 use crate::control::reference::{
-    ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop, rate_setpoint,
+    ControlState, attitude_loop, mix, mix_x, position_loop, rate_loop, rate_setpoint,
     velocity_setpoint,
 };
 use crate::error::{Error, Result};
 use crate::integrator;
+use crate::laws::LAW_STATE;
+use crate::laws::pid::{loops_state, store_loops_state};
 use crate::model::a::reference::Env;
 use crate::model::{ModelKind, Reference};
 use crate::params::{ParamsA, ParamsB};
@@ -22,11 +24,36 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 /// What the controller sees of a state, in model A's frames: NED position [m] and velocity
 /// [m/s], the body (FRD) -> NED rotation and the FRD body rates [rad/s].
-pub(crate) struct CtrlView {
-    pub(crate) p: Vector3<f64>,
-    pub(crate) v: Vector3<f64>,
-    pub(crate) r: Matrix3<f64>,
-    pub(crate) w: Vector3<f64>,
+pub struct CtrlView {
+    /// Position [m].
+    pub p: Vector3<f64>,
+    /// Velocity [m/s].
+    pub v: Vector3<f64>,
+    /// Body -> NED rotation.
+    pub r: Matrix3<f64>,
+    /// Body rates [rad/s].
+    pub w: Vector3<f64>,
+}
+
+/// A drone's state and the model's actuators as a control law sees them at a tick.
+struct Plant<'a, const N: usize, M> {
+    x: &'a SVector<f64, N>,
+    vehicle: &'a ControlVehicle,
+    w_min: f64,
+    w_max: f64,
+    model: core::marker::PhantomData<M>,
+}
+
+impl<const N: usize, M: McModel<N>> crate::laws::RefPlant for Plant<'_, N, M> {
+    fn view(&self) -> CtrlView {
+        M::view(self.x)
+    }
+    fn mix(&self, thrust: f64, tau: &Vector3<f64>) -> Vector4<f64> {
+        M::mix(thrust, tau, self.vehicle)
+    }
+    fn clamp(&self, u: Vector4<f64>) -> Vector4<f64> {
+        u.map(|u| u.clamp(self.w_min, self.w_max))
+    }
 }
 
 /// A model as the engine needs it: derivative with an environment, the controller's view,
@@ -215,15 +242,6 @@ pub(crate) fn fault_factors_f32(d: &DroneSetup, s: u32) -> ([f32; 4], [f32; 4], 
     (kt, kq, stuck)
 }
 
-/// Open-loop command at step `s`: the last segment that has started.
-pub(crate) fn schedule_at(segments: &[(u32, [f64; 4])], s: u32) -> [f64; 4] {
-    segments
-        .iter()
-        .rev()
-        .find(|(start, _)| *start <= s)
-        .map_or([0.0; 4], |(_, u)| *u)
-}
-
 /// The controller's view of state `x` of `model` (NED / FRD for every model).
 pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
     match model {
@@ -362,7 +380,10 @@ fn record_row<const N: usize>(
 pub(crate) struct RefDrone<const N: usize> {
     d: DroneSetup,
     x: SVector<f64, N>,
-    ctrl: ControlState,
+    /// The law's state ([`crate::laws::Law::STATE`]), or the built-in loops' of caller actions.
+    law_st: [f64; LAW_STATE],
+    /// First fault step of the episode ([`crate::laws::Tick::fault_step`]).
+    fault_step: u32,
     gust: Vector3<f64>,
     imp_end: u32,
     imp_force: Vector3<f64>,
@@ -388,7 +409,8 @@ impl<const N: usize> RefDrone<N> {
     fn new<M: McModel<N>>(plan: &Plan, d: DroneSetup) -> Self {
         let x = SVector::<f64, N>::from_iterator(d.initial_state(plan.model));
         RefDrone {
-            ctrl: ControlState::default(),
+            law_st: [0.0; LAW_STATE],
+            fault_step: d.failure.step.min(d.loss.step).min(d.stuck.step),
             gust: Vector3::zeros(),
             imp_end: 0,
             imp_force: Vector3::zeros(),
@@ -445,72 +467,56 @@ impl<const N: usize> RefDrone<N> {
                     self.imp_torque = Vector3::from(t);
                 }
                 // The task's setpoint: what the outcome checks measure, whoever commands.
-                if let ControlLaw::Pid {
-                    task,
-                    points,
-                    switch_step,
-                    radius,
-                    ..
-                } = &plan.law
-                {
-                    if *task == TaskKind::Waypoints
-                        && self.wp + 1 < points.len()
-                        && (M::position(&self.x) - Vector3::from(points[self.wp])).norm() < *radius
+                if let Some(t) = &plan.task {
+                    if t.kind == TaskKind::Waypoints
+                        && self.wp + 1 < t.points.len()
+                        && (M::position(&self.x) - Vector3::from(t.points[self.wp])).norm()
+                            < t.radius
                     {
                         self.wp += 1;
                     }
-                    let k = if *task == TaskKind::Step && s >= *switch_step {
+                    let k = if t.kind == TaskKind::Step && s >= t.switch_step {
                         1
                     } else {
                         self.wp
                     };
-                    self.p_ref = Vector3::from(points[k]);
+                    self.p_ref = Vector3::from(t.points[k]);
                 }
-                let cmd = match (acts, &plan.law) {
-                    (
-                        ActionKind::Builtin,
-                        ControlLaw::Pid {
-                            vehicle,
-                            gains,
-                            yaw,
-                            ..
-                        },
-                    ) => {
-                        let cv = M::view(&self.x);
-                        let (thrust, tau) = pid_wrench(
-                            &cv.p,
-                            &cv.v,
-                            &cv.r,
-                            &cv.w,
-                            &self.p_ref,
-                            *yaw,
-                            vehicle,
-                            gains,
-                            &mut self.ctrl,
-                            plan.h,
-                        );
-                        M::mix(thrust, &tau, vehicle)
+                let cmd = match acts {
+                    ActionKind::Builtin => {
+                        let tick = crate::laws::Tick {
+                            p_ref: self.p_ref,
+                            yaw: plan.task.as_ref().map_or(0.0, |t| t.yaw),
+                            h: plan.h,
+                            step: s,
+                            fault_step: self.fault_step,
+                        };
+                        let plant = Plant::<N, M> {
+                            x: &self.x,
+                            vehicle: &plan.nominal,
+                            w_min: plan.w_min,
+                            w_max: plan.w_max,
+                            model: core::marker::PhantomData,
+                        };
+                        plan.law.reference(&tick, &mut self.law_st, &plant)
                     }
-                    (ActionKind::Builtin, ControlLaw::OpenLoop { segments }) => {
-                        Vector4::from(schedule_at(segments, s))
-                            .map(|u| u.clamp(plan.w_min, plan.w_max))
-                    }
-                    (kind, _) => {
+                    kind => {
                         let a = act.expect("actions for a caller-driven drone");
+                        let mut ctrl = loops_state(&self.law_st);
                         let (vehicle, gains) = plan.control();
                         let cv = M::view(&self.x);
                         let rate_loop = |w_sp: &Vector3<f64>, st: &mut ControlState| {
                             rate_loop(w_sp, &cv.w, &vehicle, &gains, st, plan.h)
                         };
                         let target = Vector3::new(a[0], a[1], a[2]);
-                        match kind {
+                        let cmd = match kind {
                             ActionKind::Motors => {
                                 Vector4::from(*a).map(|u| u.clamp(plan.w_min, plan.w_max))
                             }
                             ActionKind::ThrustRates => {
                                 let rates = Vector3::new(a[1], a[2], a[3]);
                                 let w_sp = rate_setpoint(&rates, &gains);
-                                let tau = rate_loop(&w_sp, &mut self.ctrl);
+                                let tau = rate_loop(&w_sp, &mut ctrl);
                                 M::mix(a[0], &tau, &vehicle)
                             }
                             ActionKind::Velocity | ActionKind::Position => {
@@ -520,20 +526,15 @@ impl<const N: usize> RefDrone<N> {
                                     velocity_setpoint(&target, &gains)
                                 };
                                 let (thrust, w_sp) = attitude_loop(
-                                    &v_sp,
-                                    &cv.v,
-                                    &cv.r,
-                                    a[3],
-                                    &vehicle,
-                                    &gains,
-                                    &mut self.ctrl,
-                                    plan.h,
+                                    &v_sp, &cv.v, &cv.r, a[3], &vehicle, &gains, &mut ctrl, plan.h,
                                 );
-                                let tau = rate_loop(&w_sp, &mut self.ctrl);
+                                let tau = rate_loop(&w_sp, &mut ctrl);
                                 M::mix(thrust, &tau, &vehicle)
                             }
                             ActionKind::Builtin => unreachable!("matched above"),
-                        }
+                        };
+                        store_loops_state(&ctrl, &mut self.law_st);
+                        cmd
                     }
                 };
                 self.w_cmd = cmd;

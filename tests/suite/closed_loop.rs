@@ -369,11 +369,13 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
         }
     }
     let (att, pitch) = attitude(model);
-    let p_ref = match &base_plan.law {
-        mc::ControlLaw::Pid { points, .. } => {
-            points.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()))
-        }
-        mc::ControlLaw::OpenLoop { .. } => unreachable!("pid cases"),
+    let p_ref = match &base_plan.task {
+        Some(t) => t
+            .points
+            .iter()
+            .flatten()
+            .fold(0.0f64, |m, v| m.max(v.abs())),
+        None => unreachable!("pid cases"),
     };
     (0..n)
         .map(|j| {

@@ -55,6 +55,11 @@ fn every_wgsl_file_is_part_of_a_module() {
                 .map(|&m| quadbatch::mc::gpu::shader_source(m)),
         )
         .chain([quadbatch::mc::gpu::reset_shader_source()])
+        .chain(
+            quadbatch::laws::kernels()
+                .iter()
+                .flat_map(|law| MC_MODELS.map(|m| quadbatch::mc::gpu::shader_source_for(m, law))),
+        )
         .collect();
     let mut n = 0;
     for e in std::fs::read_dir(&dir).expect("shaders/") {
@@ -343,6 +348,85 @@ fn controller_uniform_layout_matches_host() {
                 "model {m}: member order"
             );
             assert_eq!(mem.offset as usize, *off, "model {m}: offset of {name}");
+        }
+    }
+}
+
+/// The kernel of every registered law (the registry of src/laws/mod.rs) assembles and validates
+/// for every model, defines the law's interface, and its uniform block (`ctrl.law`) reflects as
+/// the host lays it out after the built-in loops' constants.
+#[test]
+fn every_registered_law_assembles_with_its_uniform_block() {
+    let laws = quadbatch::laws::kernels();
+    let names: Vec<&str> = laws.iter().map(|k| k.name).collect();
+    assert_eq!(
+        names,
+        quadbatch::laws::LAW_NAMES,
+        "one kernel per registered law"
+    );
+    assert!(
+        names.contains(&"pid") && names.contains(&"open_loop"),
+        "{names:?}"
+    );
+    let loops = CtrlUniforms::fields();
+    for law in &laws {
+        for m in MC_MODELS {
+            let src = quadbatch::mc::gpu::shader_source_for(m, law);
+            let module = parse(m, src);
+            for f in ["law_load", "law_store", "law_tick"] {
+                assert!(
+                    module
+                        .functions
+                        .iter()
+                        .any(|(_, g)| g.name.as_deref() == Some(f)),
+                    "law {}, model {m}: {f}",
+                    law.name
+                );
+            }
+            let (span, members) = struct_members(&module, "CtrlUniforms");
+            let host = size_of::<CtrlUniforms>() + law.uniforms_size;
+            assert_eq!(
+                span as usize, host,
+                "law {}, model {m}: ctrl size",
+                law.name
+            );
+            let block = usize::from(!law.members.is_empty());
+            assert_eq!(
+                members.len(),
+                loops.len() + block,
+                "law {}: members",
+                law.name
+            );
+            for (mem, (name, off)) in members.iter().zip(&loops) {
+                assert_eq!(mem.name.as_deref(), Some(name.as_str()), "law {}", law.name);
+                assert_eq!(mem.offset as usize, *off, "law {}: {name}", law.name);
+            }
+            if block == 1 {
+                let last = members.last().expect("the law's block");
+                assert_eq!(last.name.as_deref(), Some("law"), "law {}", law.name);
+                assert_eq!(
+                    last.offset as usize,
+                    size_of::<CtrlUniforms>(),
+                    "law {}",
+                    law.name
+                );
+                let (span, inner) = struct_members(&module, "LawUniforms");
+                assert_eq!(
+                    span as usize, law.uniforms_size,
+                    "law {}: block size",
+                    law.name
+                );
+                assert_eq!(
+                    inner.len(),
+                    law.members.len(),
+                    "law {}: block members",
+                    law.name
+                );
+                for (mem, (name, _, off)) in inner.iter().zip(&law.members) {
+                    assert_eq!(mem.name.as_deref(), Some(*name), "law {}", law.name);
+                    assert_eq!(mem.offset as usize, *off, "law {}: {name}", law.name);
+                }
+            }
         }
     }
 }

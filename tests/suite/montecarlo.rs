@@ -615,3 +615,73 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>) {{
         assert_eq!(got[2 * i + 1], z.to_bits(), "normal {i}: {z}");
     }
 }
+
+/// An open-loop f450 at rest 10 m up on `model` for `duration` s with `schedule` (TOML).
+fn open_loop(model: ModelKind, duration: f64, schedule: &str) -> Plan {
+    let text = format!(
+        "[sim]\nmodel = \"{model}\"\nintegrator = \"rk4\"\ndt = 0.001\nduration = {duration}\n\
+         control_rate = 500.0\ndrones = 3\nseed = 1\n\n[vehicle]\npreset = \"f450\"\n\n\
+         [initial]\nposition = [0.0, 0.0, -10.0]\n\n[controller]\nkind = \"open_loop\"\n\
+         schedule = {schedule}\n\n[outcome]\nground_altitude = 0.0\nmax_tilt = 1.2\n\
+         max_position_error = 1000.0\n"
+    );
+    let s = Scenario::from_toml(&text, "open loop").unwrap_or_else(|e| panic!("{e}"));
+    plan(&s, 3)
+}
+
+#[test]
+fn open_loop_schedule_flies_through_the_law_registry_on_every_backend_and_model() {
+    for model in MODELS {
+        // Motors off: a fall from rest, never faster than free fall (drag only slows it), so
+        // the ground comes no sooner than sqrt(2 h / g); every engine sees the same crossing
+        // up to the step in which the f32 and f64 trajectories cross z = 0.
+        let p = open_loop(model, 3.0, "[{ t = 0.0, u = [0.0, 0.0, 0.0, 0.0] }]");
+        let free_fall = (2.0 * 10.0 / p.nominal.params.g).sqrt();
+        let mut steps = Vec::new();
+        for (engine, ctx) in engines() {
+            for o in sim(&p, engine, ctx.as_deref()) {
+                let name = format!("model {model}, on {}", engine.name());
+                assert_eq!(o.status, Status::Ground, "{name}");
+                let t = o.event_step as f64 * p.dt;
+                assert!(t >= free_fall, "{name}: ground at {t} s < {free_fall} s");
+                steps.push((name, o.event_step));
+            }
+        }
+        let first = steps[0].1;
+        for (name, s) in &steps {
+            assert!(
+                s.abs_diff(first) <= 1,
+                "{name}: ground at step {s}, reference {first}"
+            );
+        }
+        // A second segment from 0.1 s asking far beyond the actuators: clamped to their
+        // maximum, whose thrust exceeds the weight, so the drone climbs back above its
+        // start within the second (unclamped, 1e9 rad/s would fly it past the 1 km limit
+        // in the first step).
+        let v = p.nominal;
+        let t_max = 4.0 * v.params.c_t * v.w_max * v.w_max;
+        let weight = v.params.m * v.params.g;
+        let thrust_max = if model == ModelKind::B {
+            4.0 * v.w_max
+        } else {
+            t_max
+        };
+        assert!(
+            thrust_max > 1.5 * weight,
+            "model {model}: the preset lifts its weight"
+        );
+        let p = open_loop(
+            model,
+            1.0,
+            "[{ t = 0.0, u = [0.0, 0.0, 0.0, 0.0] }, { t = 0.1, u = [1e9, 1e9, 1e9, 1e9] }]",
+        );
+        for (engine, ctx) in engines() {
+            for o in sim(&p, engine, ctx.as_deref()) {
+                let name = format!("model {model}, on {}", engine.name());
+                assert_eq!(o.status, Status::Success, "{name}");
+                let z = ned(model, &o.state)[2];
+                assert!(z < -10.0, "{name}: ended at z = {z} m, below its start");
+            }
+        }
+    }
+}

@@ -127,11 +127,9 @@ fn a_position_action_at_the_task_setpoint_is_the_builtin_pid() {
         let n = 24;
         let mut a = build(&s, n, ActionKind::Builtin, engine, &ctx);
         let mut b = build(&s, n, ActionKind::Position, engine, &ctx);
-        let p_ref = match &b.plan().law {
-            mc::ControlLaw::Pid { points, yaw, .. } => {
-                [points[0][0], points[0][1], points[0][2], *yaw].map(|v| v as f32)
-            }
-            _ => unreachable!("hover is a pid task"),
+        let p_ref = match &b.plan().task {
+            Some(t) => [t.points[0][0], t.points[0][1], t.points[0][2], t.yaw].map(|v| v as f32),
+            None => unreachable!("hover is a pid task"),
         };
         assert_eq!(p_ref.map(|v| v as f64), [0.0, 0.0, -10.0, 0.0]);
         let act: Vec<f32> = (0..n).flat_map(|_| p_ref).collect();
