@@ -76,6 +76,10 @@ pub enum Error {
     /// The GPU reported an error (validation, out of memory, internal, device lost, mapping).
     #[error("GPU error: {0}")]
     Gpu(String),
+    /// The caller stopped the run (its cancel flag, e.g. Ctrl-C in Python); nothing was
+    /// published.
+    #[error("interrupted: the run was stopped before it completed; nothing was written")]
+    Interrupted,
 }
 
 /// `Result` with [`Error`].

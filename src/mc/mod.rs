@@ -979,6 +979,109 @@ pub fn run_to_dir_with(
     progress: &(dyn Fn(u64) + Sync),
     extra: &serde_json::Value,
 ) -> Result<RunReport> {
+    run_to_dir_impl(
+        plan, range, engine, gpu, out, overwrite, progress, extra, None,
+    )
+}
+
+/// [`run_to_dir_with`] that a caller can stop: when `cancel` becomes true (from a signal
+/// handler, another thread) the run stops within one slice of drones and returns
+/// [`Error::Interrupted`], leaving the folder as an error does (earlier results untouched, no
+/// temporary file). Without a `[record]` section the drones run in slices of the range, each
+/// drone's outcome being a function of its own draws only, so the files are the same bits as
+/// [`run_to_dir_with`]'s; a recording run checks the flag at each block of rows.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "run_to_dir_with's arguments and the flag"
+)]
+pub fn run_to_dir_cancellable(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: EngineKind,
+    gpu: Option<&crate::backend::gpu::GpuContext>,
+    out: &std::path::Path,
+    overwrite: bool,
+    progress: &(dyn Fn(u64) + Sync),
+    extra: &serde_json::Value,
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<RunReport> {
+    run_to_dir_impl(
+        plan,
+        range,
+        engine,
+        gpu,
+        out,
+        overwrite,
+        progress,
+        extra,
+        Some(cancel),
+    )
+}
+
+/// Drones of one slice of a cancellable run: enough to keep every engine's workers busy
+/// (the GPU's chunks hold up to about a million drones), and at most 1/32 of the range so that
+/// a stop waits for about 3 % of the run.
+fn cancel_slice(engine: EngineKind, n: u64) -> u64 {
+    let floor = match engine {
+        EngineKind::Reference => 256,
+        EngineKind::Cpu => 16_384,
+        EngineKind::Gpu => 1 << 20,
+    };
+    n.div_ceil(32).max(floor)
+}
+
+/// `simulate` over `range`, in slices that check `cancel` between them when there is one.
+fn simulate_cancellable(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: EngineKind,
+    gpu: Option<&crate::backend::gpu::GpuContext>,
+    progress: &(dyn Fn(u64) + Sync),
+    cancel: Option<&std::sync::atomic::AtomicBool>,
+) -> Result<Vec<DroneOutcome>> {
+    let Some(cancel) = cancel else {
+        return simulate(plan, range, engine, gpu, progress, None);
+    };
+    let slice = cancel_slice(engine, range.end - range.start);
+    let mut outcomes = Vec::with_capacity((range.end - range.start) as usize);
+    let mut start = range.start;
+    while start < range.end {
+        if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(Error::Interrupted);
+        }
+        let end = (start + slice).min(range.end);
+        let done = start - range.start;
+        outcomes.extend(simulate(
+            plan,
+            start..end,
+            engine,
+            gpu,
+            &|d| progress(done + d),
+            None,
+        )?);
+        start = end;
+    }
+    if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(Error::Interrupted);
+    }
+    Ok(outcomes)
+}
+
+#[allow(
+    clippy::too_many_arguments,
+    reason = "run_to_dir_with's arguments and the flag"
+)]
+fn run_to_dir_impl(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: EngineKind,
+    gpu: Option<&crate::backend::gpu::GpuContext>,
+    out: &std::path::Path,
+    overwrite: bool,
+    progress: &(dyn Fn(u64) + Sync),
+    extra: &serde_json::Value,
+    cancel: Option<&std::sync::atomic::AtomicBool>,
+) -> Result<RunReport> {
     // A plan the machine cannot hold fails before any folder is created or taken.
     check_memory(plan, &range, engine)?;
     let target = output::StudyDir::open(out, overwrite, "run")?;
@@ -987,7 +1090,7 @@ pub fn run_to_dir_with(
     let t0 = std::time::Instant::now();
     let (outcomes, dataset) = match &plan.record {
         None => (
-            simulate(plan, range.clone(), engine, gpu, progress, None)?,
+            simulate_cancellable(plan, range.clone(), engine, gpu, progress, cancel)?,
             None,
         ),
         Some(_) => {
@@ -1016,6 +1119,9 @@ pub fn run_to_dir_with(
                 .map_err(|e| Error::io(out, e))?;
             let stopped = std::cell::Cell::new(false);
             let mut sink = |b: record::RawBlock| -> Result<Option<Vec<f32>>> {
+                if cancel.is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
+                    return Err(Error::Interrupted);
+                }
                 // A closed channel means the writer failed; its error comes from join below.
                 tx.send(b).map_err(|_| {
                     stopped.set(true);

@@ -615,3 +615,63 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>) {{
         assert_eq!(got[2 * i + 1], z.to_bits(), "normal {i}: {z}");
     }
 }
+
+#[test]
+fn cancellable_run_writes_the_same_bytes_and_stops_when_asked() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    // 40 000 drones: three slices of the CPU engine (16 384 each), so the sliced path runs.
+    let mut s = scenario("robustness_f450.toml");
+    s.sim.duration = 0.05;
+    let p = plan(&s, 40_000);
+    let tmp = TempDir::new("cancel");
+    let a = run_dir(&p, 0..40_000, EngineKind::Cpu, &tmp.path().join("a"));
+    let never = AtomicBool::new(false);
+    let b = tmp.path().join("b");
+    mc::run_to_dir_cancellable(
+        &p,
+        0..40_000,
+        EngineKind::Cpu,
+        None,
+        &b,
+        true,
+        &|_| {},
+        &serde_json::Value::Null,
+        &never,
+    )
+    .expect("run");
+    for f in [output::SUMMARY, output::OUTCOMES] {
+        assert_eq!(
+            std::fs::read(a.with_file_name(f)).expect("read"),
+            std::fs::read(b.join(f)).expect("read"),
+            "{f}: slices give the bytes of one run"
+        );
+    }
+    // Stopped from the progress callback during the first slice: an error, nothing published,
+    // the earlier results kept.
+    let stop = AtomicBool::new(false);
+    let e = mc::run_to_dir_cancellable(
+        &p,
+        0..40_000,
+        EngineKind::Cpu,
+        None,
+        &b,
+        true,
+        &|_| stop.store(true, Ordering::Relaxed),
+        &serde_json::Value::Null,
+        &stop,
+    )
+    .expect_err("stopped");
+    assert!(matches!(e, quadbatch::Error::Interrupted), "{e}");
+    assert_eq!(
+        std::fs::read(a).expect("read"),
+        std::fs::read(b.join(output::SUMMARY)).expect("read"),
+        "the earlier summary stays"
+    );
+    let left: Vec<_> = std::fs::read_dir(&b)
+        .expect("dir")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.starts_with(".quadbatch.lock"))
+        .collect();
+    assert_eq!(left.len(), 3, "no staging folder left: {left:?}");
+}
