@@ -487,7 +487,13 @@ pub fn shader_source_for(model: ModelKind, law: &LawKernel) -> String {
     let w = &model.description().wgsl;
     let mut parts: Vec<&str> = vec![shaders::COMMON, MC];
     parts.extend(w.support.iter().map(|f| f.source));
-    parts.extend([MC_ENV, w.derivative.source, shaders::INTEGRATE, CONTROL, law.wgsl]);
+    parts.extend([
+        MC_ENV,
+        w.derivative.source,
+        shaders::INTEGRATE,
+        CONTROL,
+        law.wgsl,
+    ]);
     parts.extend(w.mc.iter().map(|f| f.source));
     parts.push(RNG_WGSL);
     let mut s = shaders::prelude();
