@@ -1,6 +1,6 @@
-// Integrators: transcription of `integrator::twin` (src/integrator.rs). Assembled after a model
-// file, which provides CONFIG_0..3, Params, load_params, load_state, store_state, derivative,
-// post_step and pitch_guard; the kernel's entry points (step.wgsl, mc.wgsl) come after.
+// Integrators: transcription of `integrator::twin` (src/integrator.rs), input `w` and environment
+// `e` (mc_env.wgsl) held over the step. Assembled after a model file, which provides CONFIG_0..3,
+// Params, load_params, load_state, store_state, derivative, post_step and pitch_guard.
 
 // 0 = euler, 1 = semi_implicit_euler, 2 = rk4 (`Integrator::code`), fixed per pipeline.
 override INTEGRATOR: u32 = 2u;
@@ -9,20 +9,20 @@ fn axpy(x: State, h: f32, k: State) -> State {
     return State(x.b0 + h * k.b0, x.b1 + h * k.b1, x.b2 + h * k.b2, x.b3 + h * k.b3);
 }
 
-fn euler_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
-    let k1 = derivative(x, w, p);
+fn euler_step(x: State, w: vec4<f32>, p: Params, e: McEnv, dt: f32) -> State {
+    let k1 = derivative(x, w, p, e);
     return post_step(axpy(x, dt, k1));
 }
 
-fn semi_implicit_euler_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
-    let k1 = derivative(x, w, p);
+fn semi_implicit_euler_step(x: State, w: vec4<f32>, p: Params, e: McEnv, dt: f32) -> State {
+    let k1 = derivative(x, w, p, e);
     let xv = State(
         select(x.b0 + dt * k1.b0, x.b0, CONFIG_0),
         select(x.b1 + dt * k1.b1, x.b1, CONFIG_1),
         select(x.b2 + dt * k1.b2, x.b2, CONFIG_2),
         select(x.b3 + dt * k1.b3, x.b3, CONFIG_3),
     );
-    let k2 = derivative(xv, w, p);
+    let k2 = derivative(xv, w, p, e);
     return post_step(State(
         select(xv.b0, x.b0 + dt * k2.b0, CONFIG_0),
         select(xv.b1, x.b1 + dt * k2.b1, CONFIG_1),
@@ -31,14 +31,14 @@ fn semi_implicit_euler_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State
     ));
 }
 
-fn rk4_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
+fn rk4_step(x: State, w: vec4<f32>, p: Params, e: McEnv, dt: f32) -> State {
     let h2 = dt * 0.5;
     let h6 = dt / 6.0;
     let two = 2.0;
-    let k1 = derivative(x, w, p);
-    let k2 = derivative(axpy(x, h2, k1), w, p);
-    let k3 = derivative(axpy(x, h2, k2), w, p);
-    let k4 = derivative(axpy(x, dt, k3), w, p);
+    let k1 = derivative(x, w, p, e);
+    let k2 = derivative(axpy(x, h2, k1), w, p, e);
+    let k3 = derivative(axpy(x, h2, k2), w, p, e);
+    let k4 = derivative(axpy(x, dt, k3), w, p, e);
     return post_step(State(
         x.b0 + h6 * (k1.b0 + two * k2.b0 + two * k3.b0 + k4.b0),
         x.b1 + h6 * (k1.b1 + two * k2.b1 + two * k3.b1 + k4.b1),
@@ -47,13 +47,13 @@ fn rk4_step(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
     ));
 }
 
-fn integrate(x: State, w: vec4<f32>, p: Params, dt: f32) -> State {
+fn integrate(x: State, w: vec4<f32>, p: Params, e: McEnv, dt: f32) -> State {
     if (INTEGRATOR == 0u) {
-        return euler_step(x, w, p, dt);
+        return euler_step(x, w, p, e, dt);
     } else if (INTEGRATOR == 1u) {
-        return semi_implicit_euler_step(x, w, p, dt);
+        return semi_implicit_euler_step(x, w, p, e, dt);
     }
-    return rk4_step(x, w, p, dt);
+    return rk4_step(x, w, p, e, dt);
 }
 
 // WGSL has no isnan/isinf, and compilers may assume finite floats: test the bits. Finite iff

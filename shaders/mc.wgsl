@@ -42,7 +42,8 @@ struct McUniforms {
     impulse_steps: u32,
     // Physics steps of an episode (the scenario's duration).
     episode_steps: u32,
-    _pad1: u32,
+    // |theta| guard [rad] of the plain plan (HELD; models A and B).
+    pitch_limit: f32,
     wind: vec4<f32>,
     points: array<vec4<f32>, MAX_TABLE>,
     segments: array<vec4<f32>, MAX_TABLE>,
@@ -64,6 +65,9 @@ override RECORD: bool = false;
 override RECORD_ENV: bool = false;
 // Where the commands come from: ACTION_* (`mc::ActionKind::code`).
 override ACTIONS: u32 = 0u;
+// The plain plan (`Backend::step`): the caller's states, parameters and inputs held, still air,
+// no controller; only the non-finite and pitch checks (`held_steps`).
+override HELD: bool = false;
 
 // Binding numbers: MC_BINDINGS in src/mc/gpu.rs. Column numbers of every buffer (DYN_*,
 // PARAM_*, FLAG_*, FAULT_*, RAW_*) are generated from the Rust constants of src/mc/gpu.rs and
@@ -211,10 +215,57 @@ fn schedule_at(s: u32) -> vec4<f32> {
     return w;
 }
 
+// The plain plan: drone `i`'s state, parameters and input (`actions`, held) over steps
+// `step_begin..step_end` in still air, no controller, no motor lag. Checks after each step:
+// non-finite (the drone keeps the state before the step) and the pitch guard (it keeps the
+// state at the guard). Twin of `held_group` in src/mc/cpu.rs. Only `state` (the model's
+// columns), `params` (the model's), the status and event columns of `flags` and `actions` are
+// bound with data.
+fn held_steps(i: u32) {
+    let n = u.stride;
+    if (flags[FLAG_STATUS * n + i] != STATUS_ACTIVE) {
+        return;
+    }
+    var x = load_state(i);
+    let w = actions[i];
+    let p = load_params(i);
+    let e = still_env();
+    for (var s = u.step_begin; s < u.step_end; s++) {
+        let nx = integrate(x, w, p, e, u.dt);
+        if (!all_finite(nx)) {
+            flags[FLAG_STATUS * n + i] = STATUS_DIVERGED;
+            flags[FLAG_EVENT_STEP * n + i] = s + 1u;
+            break;
+        }
+        x = nx;
+        if (pitch_guard(x, u.pitch_limit)) {
+            flags[FLAG_STATUS * n + i] = STATUS_PITCH_GUARD;
+            flags[FLAG_EVENT_STEP * n + i] = s + 1u;
+            break;
+        }
+    }
+    store_state(i, x);
+}
+
+// Overwrites each drone's state with its derivative in still air, input from `actions`
+// (`Backend::derivatives`, validation only).
+@compute @workgroup_size(WORKGROUP_SIZE)
+fn mc_derivatives(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = drone_index(gid, nwg);
+    if (i >= u.count) {
+        return;
+    }
+    store_state(i, derivative(load_state(i), actions[i], load_params(i), still_env()));
+}
+
 @compute @workgroup_size(WORKGROUP_SIZE)
 fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = drone_index(gid, nwg);
     if (i >= u.count) {
+        return;
+    }
+    if (HELD) {
+        held_steps(i);
         return;
     }
     let n = u.stride;
@@ -386,8 +437,8 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
         w_act = w_act + lag * (w_cmd - w_act);
         let on = s < imp_end;
-        env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
-        let nx = integrate(x, w_act, p, u.dt);
+        let env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+        let nx = integrate(x, w_act, p, env, u.dt);
         if (!all_finite(nx)) {
             status = STATUS_DIVERGED;
             ev_step = s + 1u - origin;

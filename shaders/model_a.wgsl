@@ -12,7 +12,7 @@ const CONFIG_3: bool = false;
 
 // ParamsA, load_params, rotor_forces, body_torque, body_rate_dot, linear_accel: params_a.wgsl.
 
-fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
+fn derivative(x: State, w_in: vec4<f32>, p: Params, env: McEnv) -> State {
     let v = x.b1;
     let w = x.b3;
     let ph = sin_cos(x.b2.x);
@@ -27,11 +27,11 @@ fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
     let inv_cth = 1.0 / cth;
     let tth = sth * inv_cth;
 
-    let rf = env_rotors(rotor_forces(w_in, p));
+    let rf = env_rotors(env, rotor_forces(w_in, p));
     let f_l = rf.f.x + rf.f.y + rf.f.z + rf.f.w;
-    let tau = env_torque(body_torque(rf.f, rf.t, p));
+    let tau = env_torque(env, body_torque(rf.f, rf.t, p));
     let re3 = vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth);
-    let v_dot = env_accel(linear_accel(env_airspeed(v), re3, f_l, p), p.inv_m);
+    let v_dot = env_accel(env, linear_accel(env_airspeed(env, v), re3, f_l, p), p.inv_m);
     let eta_dot = vec3<f32>(
         w.x + sph * tth * w.y + cph * tth * w.z,
         cph * w.y - sph * w.z,

@@ -43,7 +43,7 @@ fn body_torque_ft(f: vec4<f32>, t: vec4<f32>, p: Params) -> vec3<f32> {
     );
 }
 
-fn derivative(x: State, u_in: vec4<f32>, p: Params) -> State {
+fn derivative(x: State, u_in: vec4<f32>, p: Params, env: McEnv) -> State {
     let psid = x.b3.x;
     let thd = x.b3.y;
     let phid = x.b3.z;
@@ -59,13 +59,13 @@ fn derivative(x: State, u_in: vec4<f32>, p: Params) -> State {
     let inv_cth = 1.0 / cth;
     let tth = sth * inv_cth;
 
-    let rf = env_rotors(RotorForces(u_in, u_in));
+    let rf = env_rotors(env, RotorForces(u_in, u_in));
     let f = rf.f;
     let f_s = f.x + f.y + f.z + f.w;
-    let tau = env_torque(body_torque_ft(f, rf.t, p));
+    let tau = env_torque(env, body_torque_ft(f, rf.t, p));
     let re3 = vec3<f32>(cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth);
     let a = f_s * p.inv_m;
-    let r_ddot = env_accel(vec3<f32>(re3.x * a, re3.y * a, re3.z * a - p.g), p.inv_m);
+    let r_ddot = env_accel(env, vec3<f32>(re3.x * a, re3.y * a, re3.z * a - p.g), p.inv_m);
 
     let w = vec3<f32>(-sth * psid + phid, cth * sph * psid + cph * thd, cth * cph * psid - sph * thd);
     let w_dot = vec3<f32>(

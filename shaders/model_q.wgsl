@@ -22,19 +22,19 @@ fn store_state(i: u32, x: State) {
     store3(10u, i, x.b3);
 }
 
-fn derivative(x: State, w_in: vec4<f32>, p: Params) -> State {
+fn derivative(x: State, w_in: vec4<f32>, p: Params, env: McEnv) -> State {
     let v = x.b1;
     let qx = x.b2.x;
     let qy = x.b2.y;
     let qz = x.b2.z;
     let qw = x.b2.w;
     let w = x.b3;
-    let rf = env_rotors(rotor_forces(w_in, p));
+    let rf = env_rotors(env, rotor_forces(w_in, p));
     let f_l = rf.f.x + rf.f.y + rf.f.z + rf.f.w;
-    let tau = env_torque(body_torque(rf.f, rf.t, p));
+    let tau = env_torque(env, body_torque(rf.f, rf.t, p));
     let two = 2.0;
     let re3 = vec3<f32>(two * (qx * qz + qw * qy), two * (qy * qz - qw * qx), 1.0 - two * (qx * qx + qy * qy));
-    let v_dot = env_accel(linear_accel(env_airspeed(v), re3, f_l, p), p.inv_m);
+    let v_dot = env_accel(env, linear_accel(env_airspeed(env, v), re3, f_l, p), p.inv_m);
     let half = 0.5;
     let q_dot = vec4<f32>(
         (qw * w.x + (qy * w.z - qz * w.y)) * half,

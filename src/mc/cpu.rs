@@ -5,7 +5,7 @@
 
 use super::record::{RAW_CMD, RAW_EXTRA};
 use super::{ACTION_WIDTH, ActionKind, ControlLaw, DroneOutcome, DroneSetup, NEVER, Plan, Status};
-use crate::backend::cpu::Wide;
+use crate::batch::{Batch, StepConfig};
 use crate::control::twin::{
     ControlParams, ControlState, attitude_loop, mix, mix_x, pid_wrench, position_loop, rate_loop,
     rate_setpoint, rotation_from_quaternion, velocity_setpoint,
@@ -15,13 +15,48 @@ use crate::integrator::Integrator;
 use crate::integrator::twin::{Euler, Rk4, Scheme, SemiImplicitEuler};
 use crate::lane::{Lane, sin_cos};
 use crate::model::ModelKind;
+use crate::model::Still;
 use crate::model::Twin;
-use crate::model::a::twin::{Env, ParamsA, params};
-use crate::model::b::twin::ParamsB;
+use crate::model::a::ModelA;
+use crate::model::a::twin::Env;
+use crate::model::b::ModelB;
+use crate::model::q::ModelQ;
 use crate::rng;
 use crate::scenario::TaskKind;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Wide lane type of the CPU engine: 16 drones per instruction on AVX-512, 8 elsewhere
+/// (where `wide::f32x16` would be emulated with two or four narrower registers).
+#[cfg(target_feature = "avx512f")]
+pub(crate) type Wide = wide::f32x16;
+#[cfg(not(target_feature = "avx512f"))]
+pub(crate) type Wide = wide::f32x8;
+
+/// The one model x integrator dispatch of the CPU engine: `$f::<N, M, S>(args...)` with the
+/// state length `N`, model `M` and scheme `S` of `($model, $integrator)`. Studies, the stepping
+/// API and the plain plan all enter through it.
+macro_rules! dispatch {
+    ($model:expr, $integrator:expr, $f:ident ( $($arg:expr),* $(,)? )) => {
+        match ($model, $integrator) {
+            (ModelKind::Q, Integrator::Rk4) => $f::<13, ModelQ, Rk4>($($arg),*),
+            (ModelKind::Q, Integrator::Euler) => $f::<13, ModelQ, Euler>($($arg),*),
+            (ModelKind::Q, Integrator::SemiImplicitEuler) => {
+                $f::<13, ModelQ, SemiImplicitEuler>($($arg),*)
+            }
+            (ModelKind::B, Integrator::Rk4) => $f::<12, ModelB, Rk4>($($arg),*),
+            (ModelKind::B, Integrator::Euler) => $f::<12, ModelB, Euler>($($arg),*),
+            (ModelKind::B, Integrator::SemiImplicitEuler) => {
+                $f::<12, ModelB, SemiImplicitEuler>($($arg),*)
+            }
+            (ModelKind::A, Integrator::Rk4) => $f::<12, ModelA, Rk4>($($arg),*),
+            (ModelKind::A, Integrator::Euler) => $f::<12, ModelA, Euler>($($arg),*),
+            (ModelKind::A, Integrator::SemiImplicitEuler) => {
+                $f::<12, ModelA, SemiImplicitEuler>($($arg),*)
+            }
+        }
+    };
+}
 
 type V3<R> = [R; 3];
 
@@ -87,16 +122,11 @@ pub struct CtrlView<R> {
     pub w: V3<R>,
 }
 
-/// A model as the engine needs it: twin of `McModel` in [`super::reference`].
+/// A model as the engine needs it besides its derivative: twin of `McModel` in
+/// [`super::reference`].
 pub trait McTwin<const N: usize>: Twin<N> {
-    /// The model's parameters, one value per lane.
-    type P<R: Lane>: Copy + Send + Sync;
     /// The model's parameter columns of a drone's vehicle (model B converts model A's).
     fn columns(p: &crate::params::ParamsA) -> Vec<f64>;
-    /// Parameters from those columns, one value per lane.
-    fn load<R: Lane>(cols: &[R]) -> Self::P<R>;
-    /// The integrator's parameters in environment `e`.
-    fn pack<R: Lane>(p: Self::P<R>, e: McEnv<R>) -> Self::Params<R>;
     /// The controller's view of `x`.
     fn view<R: Lane>(x: &[R; N]) -> CtrlView<R>;
     /// NED position [m] (the controller's `p`, without the rest of the view).
@@ -107,53 +137,6 @@ pub trait McTwin<const N: usize>: Twin<N> {
     fn cos_tilt<R: Lane>(x: &[R; N]) -> R;
     /// Actuator commands from the controller's thrust [N] and FRD torque [N m].
     fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4];
-}
-
-/// Model A in the engine.
-pub struct McA;
-/// Model Q in the engine.
-pub struct McQ;
-/// Model B in the engine.
-pub struct McB;
-
-impl Twin<12> for McA {
-    type Params<R: Lane> = (ParamsA<R>, McEnv<R>);
-    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
-        (params(p), McEnv::still())
-    }
-    #[inline(always)]
-    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
-        crate::model::a::twin::derivative_env(x, u, &p.0, &p.1)
-    }
-    const CONFIG: [bool; 12] = <crate::model::a::ModelA as Twin<12>>::CONFIG;
-}
-
-impl Twin<13> for McQ {
-    type Params<R: Lane> = (ParamsA<R>, McEnv<R>);
-    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
-        (params(p), McEnv::still())
-    }
-    #[inline(always)]
-    fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &Self::Params<R>) -> [R; 13] {
-        crate::model::q::twin::derivative_env(x, u, &p.0, &p.1)
-    }
-    #[inline(always)]
-    fn post_step<R: Lane>(x: &mut [R; 13]) {
-        crate::model::q::twin::normalize_attitude(x);
-    }
-    const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Twin<13>>::CONFIG;
-}
-
-impl Twin<12> for McB {
-    type Params<R: Lane> = (ParamsB<R>, McEnv<R>);
-    fn params<R: Lane>(p: &[R]) -> Self::Params<R> {
-        (crate::model::b::twin::params(p), McEnv::still())
-    }
-    #[inline(always)]
-    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
-        crate::model::b::twin::derivative_env(x, u, &p.0, &p.1)
-    }
-    const CONFIG: [bool; 12] = <crate::model::b::ModelB as Twin<12>>::CONFIG;
 }
 
 impl<R: Lane> McEnv<R> {
@@ -190,18 +173,9 @@ pub fn rotation_from_euler<R: Lane>(phi: R, theta: R, psi: R) -> [V3<R>; 3] {
     ]
 }
 
-impl McTwin<12> for McA {
-    type P<R: Lane> = ParamsA<R>;
+impl McTwin<12> for ModelA {
     fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
         p.to_array().to_vec()
-    }
-    #[inline(always)]
-    fn load<R: Lane>(cols: &[R]) -> ParamsA<R> {
-        params(cols)
-    }
-    #[inline(always)]
-    fn pack<R: Lane>(p: ParamsA<R>, e: McEnv<R>) -> Self::Params<R> {
-        (p, e)
     }
     #[inline(always)]
     fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
@@ -232,18 +206,9 @@ impl McTwin<12> for McA {
     }
 }
 
-impl McTwin<13> for McQ {
-    type P<R: Lane> = ParamsA<R>;
+impl McTwin<13> for ModelQ {
     fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
-        McA::columns(p)
-    }
-    #[inline(always)]
-    fn load<R: Lane>(cols: &[R]) -> ParamsA<R> {
-        McA::load(cols)
-    }
-    #[inline(always)]
-    fn pack<R: Lane>(p: ParamsA<R>, e: McEnv<R>) -> Self::Params<R> {
-        (p, e)
+        <ModelA as McTwin<12>>::columns(p)
     }
     #[inline(always)]
     fn view<R: Lane>(x: &[R; 13]) -> CtrlView<R> {
@@ -272,18 +237,9 @@ impl McTwin<13> for McQ {
     }
 }
 
-impl McTwin<12> for McB {
-    type P<R: Lane> = ParamsB<R>;
+impl McTwin<12> for ModelB {
     fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
         p.to_b().to_array().to_vec()
-    }
-    #[inline(always)]
-    fn load<R: Lane>(cols: &[R]) -> ParamsB<R> {
-        crate::model::b::twin::params(cols)
-    }
-    #[inline(always)]
-    fn pack<R: Lane>(p: ParamsB<R>, e: McEnv<R>) -> Self::Params<R> {
-        (p, e)
     }
     /// Twin of the reference's view: Z up / FLU to NED / FRD.
     #[inline(always)]
@@ -449,7 +405,7 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     /// (`RecordPlan::reads_extras`).
     rec_extras: [bool; 6],
     x: [Wide; N],
-    p: M::P<Wide>,
+    p: M::Params<Wide>,
     ctrl: ControlState<Wide>,
     gust: [Wide; 3],
     heading: (Wide, Wide),
@@ -520,7 +476,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 .as_ref()
                 .map_or([false; 6], |r| r.reads_extras()),
             x,
-            p: M::load(&pcols),
+            p: M::params(&pcols),
             ctrl: ControlState::<Wide>::default(),
             gust: [zero_f(); 3],
             heading,
@@ -903,7 +859,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 }
             }
             until_rec -= 1;
-            let nx = S::step::<Wide, N, M>(&x, &self.w_act, &M::pack(self.p, env), dt);
+            let nx = S::step::<Wide, N, M, McEnv<Wide>>(&x, &self.w_act, &self.p, &env, dt);
             let fin = nx
                 .iter()
                 .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
@@ -988,7 +944,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         let pcols: Vec<Wide> = (0..pa[0].len())
             .map(|c| gather(|k| pa[k][c] as f32))
             .collect();
-        self.p = M::load(&pcols);
+        self.p = M::params(&pcols);
         (self.kt, self.kq, self.lag) = faults_at(plan, &dd, s);
         self.next = next_fault(&dd, s);
         for k in 0..3 {
@@ -1206,29 +1162,11 @@ pub fn run(
     progress: &(dyn Fn(u64) + Sync),
     sink: Option<&mut super::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    match (plan.model, plan.integrator) {
-        (ModelKind::Q, Integrator::Rk4) => run_with::<13, McQ, Rk4>(plan, range, progress, sink),
-        (ModelKind::Q, Integrator::Euler) => {
-            run_with::<13, McQ, Euler>(plan, range, progress, sink)
-        }
-        (ModelKind::Q, Integrator::SemiImplicitEuler) => {
-            run_with::<13, McQ, SemiImplicitEuler>(plan, range, progress, sink)
-        }
-        (ModelKind::B, Integrator::Rk4) => run_with::<12, McB, Rk4>(plan, range, progress, sink),
-        (ModelKind::B, Integrator::Euler) => {
-            run_with::<12, McB, Euler>(plan, range, progress, sink)
-        }
-        (ModelKind::B, Integrator::SemiImplicitEuler) => {
-            run_with::<12, McB, SemiImplicitEuler>(plan, range, progress, sink)
-        }
-        (ModelKind::A, Integrator::Rk4) => run_with::<12, McA, Rk4>(plan, range, progress, sink),
-        (ModelKind::A, Integrator::Euler) => {
-            run_with::<12, McA, Euler>(plan, range, progress, sink)
-        }
-        (ModelKind::A, Integrator::SemiImplicitEuler) => {
-            run_with::<12, McA, SemiImplicitEuler>(plan, range, progress, sink)
-        }
-    }
+    dispatch!(
+        plan.model,
+        plan.integrator,
+        run_with(plan, range, progress, sink)
+    )
 }
 
 /// Asks the CPU to bring `v`'s bytes into the cache (a hint; nothing on other targets).
@@ -1382,40 +1320,210 @@ pub(crate) fn resident(
     setups: Vec<DroneSetup>,
     out: &mut super::SimBuffers,
 ) -> Result<Box<dyn super::SimCore>> {
-    match (plan.model, plan.integrator) {
-        (ModelKind::Q, Integrator::Rk4) => resident_with::<13, McQ, Rk4>(plan, acts, setups, out),
-        (ModelKind::Q, Integrator::Euler) => {
-            resident_with::<13, McQ, Euler>(plan, acts, setups, out)
-        }
-        (ModelKind::Q, Integrator::SemiImplicitEuler) => {
-            resident_with::<13, McQ, SemiImplicitEuler>(plan, acts, setups, out)
-        }
-        (ModelKind::B, Integrator::Rk4) => resident_with::<12, McB, Rk4>(plan, acts, setups, out),
-        (ModelKind::B, Integrator::Euler) => {
-            resident_with::<12, McB, Euler>(plan, acts, setups, out)
-        }
-        (ModelKind::B, Integrator::SemiImplicitEuler) => {
-            resident_with::<12, McB, SemiImplicitEuler>(plan, acts, setups, out)
-        }
-        (ModelKind::A, Integrator::Rk4) => resident_with::<12, McA, Rk4>(plan, acts, setups, out),
-        (ModelKind::A, Integrator::Euler) => {
-            resident_with::<12, McA, Euler>(plan, acts, setups, out)
-        }
-        (ModelKind::A, Integrator::SemiImplicitEuler) => {
-            resident_with::<12, McA, SemiImplicitEuler>(plan, acts, setups, out)
-        }
-    }
+    dispatch!(
+        plan.model,
+        plan.integrator,
+        resident_with(plan, acts, setups, out)
+    )
 }
 
 /// Host memory [B] per drone of the lane groups a recording run keeps alive all at once: the
 /// group's lanes (a share of the group) and the drone's draws.
 pub(crate) fn lane_bytes_per_drone(plan: &Plan) -> u64 {
     let group = match plan.model {
-        ModelKind::Q => std::mem::size_of::<LaneGroup<13, McQ>>(),
-        ModelKind::B => std::mem::size_of::<LaneGroup<12, McB>>(),
-        ModelKind::A => std::mem::size_of::<LaneGroup<12, McA>>(),
+        ModelKind::Q => std::mem::size_of::<LaneGroup<13, ModelQ>>(),
+        ModelKind::B => std::mem::size_of::<LaneGroup<12, ModelB>>(),
+        ModelKind::A => std::mem::size_of::<LaneGroup<12, ModelA>>(),
     };
     (group as u64).div_ceil(W as u64) + std::mem::size_of::<DroneSetup>() as u64 + 8
+}
+
+/// Most parameter columns of any model.
+const MAX_PARAMS: usize = 14;
+
+/// The plain plan on the CPU engine ([`crate::backend::Backend::step`]): every active drone of
+/// `batch` advanced by `steps` steps of `cfg` with its own state, parameters and input held, in
+/// still air ([`Still`]), no controller; rayon over chunks of `chunk` drones (whole lane
+/// groups). Checks after each step, as in [`super::reference::held`]: non-finite (the drone
+/// keeps its last finite state) and the pitch guard (it keeps that state).
+///
+/// A lean loop of its own rather than [`LaneGroup::advance`]: the bare dynamics with nothing
+/// of the study's per-step work (faults, motor lag, impulses, error statistics), so that
+/// `quadbatch bench` measures the integrator alone.
+pub(crate) fn held(batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32, chunk: usize) {
+    dispatch!(
+        batch.model(),
+        cfg.integrator,
+        held_with(batch, cfg, steps, chunk)
+    )
+}
+
+/// `xdot` of every drone of `batch` in still air, SoA (`c * len + i`), widened to f64.
+pub(crate) fn held_derivatives(batch: &Batch<f32>) -> Vec<f64> {
+    match batch.model() {
+        ModelKind::Q => held_derivatives_with::<13, ModelQ>(batch),
+        ModelKind::B => held_derivatives_with::<12, ModelB>(batch),
+        ModelKind::A => held_derivatives_with::<12, ModelA>(batch),
+    }
+}
+
+fn held_derivatives_with<const N: usize, M: Twin<N>>(batch: &Batch<f32>) -> Vec<f64> {
+    let len = batch.len();
+    let pd = batch.model().param_dim();
+    let cols = batch.columns();
+    let (state, input, params) = (cols.state, cols.input, cols.params);
+    let mut out = vec![0.0; N * len];
+    for i in 0..len {
+        let x: [f32; N] = core::array::from_fn(|c| state[c * len + i]);
+        let u: [f32; 4] = core::array::from_fn(|c| input[c * len + i]);
+        let pr: [f32; MAX_PARAMS] =
+            core::array::from_fn(|k| if k < pd { params[k * len + i] } else { 0.0 });
+        let d = M::derivative(&x, &u, &M::params(&pr[..pd]), &Still);
+        for c in 0..N {
+            out[c * len + i] = d[c] as f64;
+        }
+    }
+    out
+}
+
+/// Read-only inputs shared by every lane group of one call of the plain plan.
+struct Held<'a> {
+    len: usize,
+    input: &'a [f32],
+    params: &'a [f32],
+    param_dim: usize,
+    pitch: Option<usize>,
+    dt: f32,
+    pitch_limit: f32,
+    steps: u32,
+    base_step: u32,
+}
+
+fn held_with<const N: usize, M: Twin<N>, S: Scheme>(
+    batch: &mut Batch<f32>,
+    cfg: &StepConfig,
+    steps: u32,
+    chunk: usize,
+) {
+    let len = batch.len();
+    if len == 0 || steps == 0 {
+        return;
+    }
+    let model = batch.model();
+    let base_step = batch.steps() as u32;
+    let cols = batch.columns_mut();
+    let shared = Held {
+        len,
+        input: cols.input,
+        params: cols.params,
+        param_dim: model.param_dim(),
+        pitch: model.pitch_index(),
+        dt: cfg.dt as f32,
+        pitch_limit: cfg.pitch_limit as f32,
+        steps,
+        base_step,
+    };
+    // Per chunk, one mutable slice of each state column.
+    let n_chunks = len.div_ceil(chunk);
+    let mut per_chunk: Vec<Vec<&mut [f32]>> =
+        (0..n_chunks).map(|_| Vec::with_capacity(N)).collect();
+    for column in cols.state.chunks_mut(len) {
+        for (k, part) in column.chunks_mut(chunk).enumerate() {
+            per_chunk[k].push(part);
+        }
+    }
+    per_chunk
+        .into_par_iter()
+        .zip(cols.status.par_chunks_mut(chunk))
+        .zip(cols.event_step.par_chunks_mut(chunk))
+        .enumerate()
+        .for_each(|(k, ((mut xs, st), ev))| {
+            let start = k * chunk;
+            let n = st.len();
+            let mut j = 0;
+            while j + W <= n {
+                held_group::<Wide, N, M, S>(&mut xs, j, start + j, st, ev, &shared);
+                j += W;
+            }
+            while j < n {
+                held_group::<f32, N, M, S>(&mut xs, j, start + j, st, ev, &shared);
+                j += 1;
+            }
+        });
+}
+
+/// Integrates `R::WIDTH` drones of the plain plan (local index `j` in the chunk, global index
+/// `g`) for all steps, holding their state in registers.
+#[inline(always)]
+fn held_group<R: Lane, const N: usize, M: Twin<N>, S: Scheme>(
+    xs: &mut [&mut [f32]],
+    j: usize,
+    g: usize,
+    st: &mut [u32],
+    ev: &mut [u32],
+    sh: &Held<'_>,
+) {
+    let mut active = [0.0f32; 16];
+    for l in 0..R::WIDTH {
+        active[l] = if st[j + l] == Status::Active.code() {
+            1.0
+        } else {
+            0.0
+        };
+    }
+    let mut alive = R::load(&active).eq(R::splat(1.0));
+    if !R::any(alive) {
+        return;
+    }
+    let len = sh.len;
+    let mut x: [R; N] = core::array::from_fn(|c| R::load(&xs[c][j..]));
+    let u: [R; 4] = core::array::from_fn(|c| R::load(&sh.input[c * len + g..]));
+    let pr: [R; MAX_PARAMS] = core::array::from_fn(|k| {
+        if k < sh.param_dim {
+            R::load(&sh.params[k * len + g..])
+        } else {
+            R::splat(0.0)
+        }
+    });
+    let p = M::params(&pr[..sh.param_dim]);
+    let dt = R::splat(sh.dt);
+    let limit = R::splat(sh.pitch_limit);
+    let never = R::splat(0.0).eq(R::splat(1.0));
+    for s in 0..sh.steps {
+        let nx = S::step::<R, N, M, Still>(&x, &u, &p, &Still, dt);
+        let mut finite = nx[0].finite();
+        for v in &nx[1..] {
+            finite = R::and(finite, v.finite());
+        }
+        let commit = R::and(alive, finite);
+        for c in 0..N {
+            x[c] = R::select(commit, nx[c], x[c]);
+        }
+        let guard = match sh.pitch {
+            Some(t) => nx[t].abs().ge(limit),
+            None => never,
+        };
+        let event = R::and(alive, R::or(R::not(finite), guard));
+        if R::any(event) {
+            for l in 0..R::WIDTH {
+                if R::mask_lane(event, l) {
+                    st[j + l] = if R::mask_lane(finite, l) {
+                        Status::PitchGuard.code()
+                    } else {
+                        Status::Diverged.code()
+                    };
+                    ev[j + l] = sh.base_step + s + 1;
+                }
+            }
+            alive = R::and(alive, R::not(event));
+            if !R::any(alive) {
+                break;
+            }
+        }
+    }
+    for c in 0..N {
+        x[c].store(&mut xs[c][j..]);
+    }
 }
 
 #[cfg(test)]

@@ -3,7 +3,7 @@
 //! block of steps per dispatch; drones are streamed through the device in chunks that fit its
 //! binding limits, and each chunk is read back once at the end.
 
-use super::cpu::{McA, McB, McQ, McTwin};
+use super::cpu::McTwin;
 use super::record::{
     RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
 };
@@ -15,6 +15,9 @@ use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE, WgslConst, WgslValue, w
 use crate::control::twin::{ControlParams, CtrlUniforms};
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
+use crate::model::a::ModelA;
+use crate::model::b::ModelB;
+use crate::model::q::ModelQ;
 use crate::scenario::TaskKind;
 use bytemuck::{Pod, Zeroable};
 use rayon::prelude::*;
@@ -243,8 +246,8 @@ pub struct McUniforms {
     pub impulse_steps: u32,
     /// Physics steps of an episode (the scenario's duration).
     pub episode_steps: u32,
-    /// Padding.
-    pub _pad1: u32,
+    /// |theta| guard [rad] of the plain plan (`HELD`; models A and B).
+    pub pitch_limit: f32,
     /// Wind [m/s], w unused.
     pub wind: [f32; 4],
     /// Setpoints [m], w unused.
@@ -313,7 +316,10 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
         "episode_steps",
         core::mem::offset_of!(McUniforms, episode_steps),
     ),
-    ("_pad1", core::mem::offset_of!(McUniforms, _pad1)),
+    (
+        "pitch_limit",
+        core::mem::offset_of!(McUniforms, pitch_limit),
+    ),
     ("wind", core::mem::offset_of!(McUniforms, wind)),
     ("points", core::mem::offset_of!(McUniforms, points)),
     ("segments", core::mem::offset_of!(McUniforms, segments)),
@@ -564,9 +570,9 @@ pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
 
 fn initial_cos_tilt(model: ModelKind, x: &[f32]) -> f32 {
     match model {
-        ModelKind::Q => McQ::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
-        ModelKind::B => McB::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
-        ModelKind::A => McA::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+        ModelKind::Q => ModelQ::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+        ModelKind::B => ModelB::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
+        ModelKind::A => ModelA::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
     }
 }
 
@@ -630,8 +636,55 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
     h
 }
 
+/// The bind group layout of every Monte Carlo pipeline (the [`MC_BINDINGS`] table): one for
+/// studies, the stepping API and the plain plan.
+pub(crate) fn bind_group_layout(ctx: &GpuContext) -> wgpu::BindGroupLayout {
+    let dev = &ctx.device;
+    let entries: Vec<wgpu::BindGroupLayoutEntry> = MC_BINDINGS
+        .iter()
+        .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: if let Some(size) = match name {
+                "u" => Some(size_of::<McUniforms>()),
+                "ctrl" => Some(size_of::<CtrlUniforms>()),
+                _ => None,
+            } {
+                wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: NonZeroU64::new(size as u64),
+                }
+            } else {
+                wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage {
+                        read_only: matches!(name, "params" | "faults" | "actions"),
+                    },
+                    has_dynamic_offset: false,
+                    // `actions` holds vec4 elements.
+                    min_binding_size: NonZeroU64::new(if name == "actions" { 16 } else { 4 }),
+                }
+            },
+            count: None,
+        })
+        .collect();
+    dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("quadbatch:mc_bgl"),
+        entries: &entries,
+    })
+}
+
+/// Which entry point of the plain plan's kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub(crate) enum HeldEntry {
+    /// `mc_step` with `HELD`: steps of the integrator.
+    Step(crate::integrator::Integrator),
+    /// `mc_derivatives`: the state columns overwritten with `xdot`.
+    Derivatives,
+}
+
 /// The Monte Carlo kernel on one device: pipeline and bind group layout for one plan.
-struct Engine<C: std::ops::Deref<Target = GpuContext>> {
+pub(crate) struct Engine<C: std::ops::Deref<Target = GpuContext>> {
     ctx: C,
     pipeline: wgpu::ComputePipeline,
     bgl: wgpu::BindGroupLayout,
@@ -646,7 +699,7 @@ struct Engine<C: std::ops::Deref<Target = GpuContext>> {
 pub const REC_NONE: u32 = u32::MAX;
 
 /// One chunk of drones resident on the device.
-struct Chunk {
+pub(crate) struct Chunk {
     setups: Vec<DroneSetup>,
     state: wgpu::Buffer,
     params: wgpu::Buffer,
@@ -664,6 +717,14 @@ struct Chunk {
     rec_staging: Vec<wgpu::Buffer>,
     /// The stepping API's current step (`None` in a study).
     clock: Option<u32>,
+}
+
+impl Chunk {
+    /// The plain plan's step [s] and pitch guard [rad] for the next dispatches.
+    pub(crate) fn set_held_step(&mut self, dt: f32, pitch_limit: f32) {
+        self.u.dt = dt;
+        self.u.pitch_limit = pitch_limit;
+    }
 }
 
 /// Where a `map_async` callback reports.
@@ -690,49 +751,7 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
 
     /// The kernel with commands from `acts`.
     fn with_actions(ctx: C, plan: &Plan, record: bool, acts: ActionKind) -> Result<Self> {
-        let dev = &ctx.device;
-        let entries: Vec<wgpu::BindGroupLayoutEntry> = MC_BINDINGS
-            .iter()
-            .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: if let Some(size) = match name {
-                    "u" => Some(size_of::<McUniforms>()),
-                    "ctrl" => Some(size_of::<CtrlUniforms>()),
-                    _ => None,
-                } {
-                    wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: NonZeroU64::new(size as u64),
-                    }
-                } else {
-                    wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage {
-                            read_only: matches!(name, "params" | "faults" | "actions"),
-                        },
-                        has_dynamic_offset: false,
-                        // `actions` holds vec4 elements.
-                        min_binding_size: NonZeroU64::new(if name == "actions" { 16 } else { 4 }),
-                    }
-                },
-                count: None,
-            })
-            .collect();
-        let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
-        let bgl = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("quadbatch:mc_bgl"),
-            entries: &entries,
-        });
-        let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("quadbatch:mc_layout"),
-            bind_group_layouts: &[Some(&bgl)],
-            immediate_size: 0,
-        });
-        let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("quadbatch:mc"),
-            source: wgpu::ShaderSource::Wgsl(shader_source(plan.model).into()),
-        });
+        let bgl = bind_group_layout(&ctx);
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let constants = [
             ("INTEGRATOR", plan.integrator.code() as f64),
@@ -755,25 +774,75 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
                 ),
             ),
         ];
+        Self::build(
+            ctx,
+            bgl,
+            plan.model,
+            "mc_step",
+            &constants,
+            &ctrl_uniforms(plan),
+        )
+    }
+
+    /// The plain plan's kernel ([`HeldEntry`]) of `model` with `integrator`, on bind group
+    /// layout `bgl` (the one of [`bind_group_layout`], so that one resident batch serves every
+    /// integrator).
+    pub(crate) fn held(
+        ctx: C,
+        bgl: wgpu::BindGroupLayout,
+        model: ModelKind,
+        entry: HeldEntry,
+    ) -> Result<Self> {
+        let (name, integrator) = match entry {
+            HeldEntry::Step(i) => ("mc_step", i),
+            HeldEntry::Derivatives => ("mc_derivatives", crate::integrator::Integrator::Rk4),
+        };
+        let constants = [("INTEGRATOR", integrator.code() as f64), ("HELD", 1.0)];
+        Self::build(ctx, bgl, model, name, &constants, &CtrlUniforms::zeroed())
+    }
+
+    /// The pipeline of entry point `entry` of `model`'s kernel with the override `constants`
+    /// and the controller's uniform `ctrl`.
+    fn build(
+        ctx: C,
+        bgl: wgpu::BindGroupLayout,
+        model: ModelKind,
+        entry: &str,
+        constants: &[(&str, f64)],
+        ctrl: &CtrlUniforms,
+    ) -> Result<Self> {
+        let dev = &ctx.device;
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
+        let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("quadbatch:mc_layout"),
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
+        let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("quadbatch:mc"),
+            source: wgpu::ShaderSource::Wgsl(shader_source(model).into()),
+        });
         let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("quadbatch:mc_step"),
+            label: Some(&format!("quadbatch:{entry}_{}", model.name())),
             layout: Some(&layout),
             module: &module,
-            entry_point: Some("mc_step"),
+            entry_point: Some(entry),
             compilation_options: wgpu::PipelineCompilationOptions {
-                constants: &constants,
+                constants,
                 ..Default::default()
             },
             cache: None,
         });
         if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(Error::Gpu(format!("Monte Carlo pipeline: {e}")));
+            return Err(Error::Gpu(format!(
+                "Monte Carlo pipeline {entry} for model {model}: {e}"
+            )));
         }
         use wgpu::util::DeviceExt;
         // Constant over the plan: one buffer bound by every chunk.
         let cbuf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("quadbatch:mc_ctrl"),
-            contents: bytemuck::bytes_of(&ctrl_uniforms(plan)),
+            contents: bytemuck::bytes_of(ctrl),
             usage: wgpu::BufferUsages::UNIFORM,
         });
         ctx.take_errors()?;
@@ -795,11 +864,93 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         rec_index: &[u32],
         rec_slots: u32,
     ) -> Result<Chunk> {
-        use wgpu::util::DeviceExt;
-        let dev = &self.ctx.device;
         let n = setups.len();
         let host = host_columns(plan, &setups, rec_index);
         let rec_count = rec_index.iter().filter(|&&j| j != REC_NONE).count();
+        let rec_bytes = (rec_slots as usize * super::record::raw_width(plan.model) * rec_count * 4)
+            .max(4) as u64;
+        let mut u = uniforms(plan);
+        u.rec_count = rec_count as u32;
+        self.chunk_from(
+            n,
+            [
+                bytemuck::cast_slice(&host.state),
+                bytemuck::cast_slice(&host.params),
+                bytemuck::cast_slice(&host.flags),
+                bytemuck::cast_slice(&host.faults),
+            ],
+            None,
+            (rec_bytes, rec_slots > 0, rec_count),
+            u,
+            setups,
+            None,
+        )
+    }
+
+    /// Uploads `n` drones of the plain plan: `state` and `params` the model's own columns (SoA,
+    /// stride `n`), `input` drone-major (4 per drone: the `actions` binding), `status` and
+    /// `event` codes; the steps are of `dt` [s] with the pitch guard `pitch_limit` [rad].
+    /// `max_groups_x` caps the workgroups along x of its dispatches below the device limit.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the plain plan's columns and constants"
+    )]
+    pub(crate) fn load_held(
+        &self,
+        n: usize,
+        state: &[f32],
+        params: &[f32],
+        input: &[f32],
+        status: &[u32],
+        event: &[u32],
+        dt: f32,
+        pitch_limit: f32,
+        max_groups_x: Option<u32>,
+    ) -> Result<Chunk> {
+        // Status then event step: columns FLAG_STATUS and FLAG_EVENT_STEP, the only flags the
+        // plain plan reads.
+        const _: () = assert!(
+            FLAG_STATUS == 0 && FLAG_EVENT_STEP == 1,
+            "the plain plan uploads status then event step"
+        );
+        let flags: Vec<u32> = status.iter().chain(event).copied().collect();
+        let mut u = McUniforms::zeroed();
+        u.dt = dt;
+        u.pitch_limit = pitch_limit;
+        self.chunk_from(
+            n,
+            [
+                bytemuck::cast_slice(state),
+                bytemuck::cast_slice(params),
+                bytemuck::cast_slice(&flags),
+                // Not read by the plain plan; bound for the layout.
+                bytemuck::cast_slice(&[0u32]),
+            ],
+            Some(bytemuck::cast_slice(input)),
+            (4, false, 0),
+            u,
+            Vec::new(),
+            max_groups_x,
+        )
+    }
+
+    /// A chunk of `n` drones from the bytes of its `state`, `params`, `flags` and `faults`
+    /// buffers, `actions` (or a zeroed buffer of one action per drone), a recording buffer of
+    /// `rec.0` bytes (`rec.1`: with two staging buffers; `rec.2` drones recorded), uniforms
+    /// `u`; one implementation of the device allocation and its out-of-memory check.
+    #[allow(clippy::too_many_arguments, reason = "one chunk's buffers")]
+    fn chunk_from(
+        &self,
+        n: usize,
+        [state, params, flags, faults]: [&[u8]; 4],
+        actions: Option<&[u8]>,
+        (rec_bytes, rec_staged, rec_count): (u64, bool, usize),
+        mut u: McUniforms,
+        setups: Vec<DroneSetup>,
+        max_groups_x: Option<u32>,
+    ) -> Result<Chunk> {
+        use wgpu::util::DeviceExt;
+        let dev = &self.ctx.device;
         let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let storage = |label: &str, bytes: &[u8], extra: wgpu::BufferUsages| {
             dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -809,35 +960,28 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
             })
         };
         let src = wgpu::BufferUsages::COPY_SRC;
-        let state = storage("quadbatch:mc_state", bytemuck::cast_slice(&host.state), src);
-        let params = storage(
-            "quadbatch:mc_params",
-            bytemuck::cast_slice(&host.params),
-            wgpu::BufferUsages::empty(),
-        );
-        let flags = storage("quadbatch:mc_flags", bytemuck::cast_slice(&host.flags), src);
-        let faults = storage(
-            "quadbatch:mc_faults",
-            bytemuck::cast_slice(&host.faults),
-            wgpu::BufferUsages::empty(),
-        );
-        // One action per drone (the stepping API writes them before each dispatch).
-        let actions = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("quadbatch:mc_actions"),
-            size: (n * super::ACTION_WIDTH * 4).max(16) as u64,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        drop(host);
-        let rec_bytes = (rec_slots as usize * super::record::raw_width(plan.model) * rec_count * 4)
-            .max(4) as u64;
+        let state = storage("quadbatch:mc_state", state, src);
+        let params = storage("quadbatch:mc_params", params, wgpu::BufferUsages::empty());
+        let flags = storage("quadbatch:mc_flags", flags, src);
+        let faults = storage("quadbatch:mc_faults", faults, wgpu::BufferUsages::empty());
+        // One action per drone (the stepping API writes them before each dispatch; the plain
+        // plan's inputs).
+        let actions = match actions {
+            Some(a) => storage("quadbatch:mc_actions", a, wgpu::BufferUsages::COPY_DST),
+            None => dev.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("quadbatch:mc_actions"),
+                size: (n * super::ACTION_WIDTH * 4).max(16) as u64,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }),
+        };
         let rec = dev.create_buffer(&wgpu::BufferDescriptor {
             label: Some("quadbatch:mc_rec"),
             size: rec_bytes,
             usage: wgpu::BufferUsages::STORAGE | src,
             mapped_at_creation: false,
         });
-        let rec_staging = if rec_slots > 0 {
+        let rec_staging = if rec_staged {
             (0..2)
                 .map(|_| {
                     dev.create_buffer(&wgpu::BufferDescriptor {
@@ -871,13 +1015,12 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
                 reason: format!("device allocation failed: {e}"),
             });
         }
-        let mut u = uniforms(plan);
         u.count = n as u32;
         u.stride = n as u32;
-        u.rec_count = rec_count as u32;
-        let limit = self.ctx.limits.max_compute_workgroups_per_dimension;
+        let device_limit = self.ctx.limits.max_compute_workgroups_per_dimension;
+        let limit = max_groups_x.map_or(device_limit, |m| m.clamp(1, device_limit));
         let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
-        let gx = wg.min(limit);
+        let gx = wg.min(limit).max(1);
         Ok(Chunk {
             setups,
             state,
@@ -896,9 +1039,88 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         })
     }
 
+    /// Copies the first `nd` state columns and the status and event columns of the `n` drones
+    /// of `c` back through a staging buffer of at most `round` bytes (several rounds for a
+    /// larger chunk, so that device memory stays close to the chunk's own).
+    pub(crate) fn read_held(
+        &self,
+        c: &Chunk,
+        n: usize,
+        nd: usize,
+        round: usize,
+    ) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
+        let dev = &self.ctx.device;
+        let sb = n * nd * 4;
+        let wb = n * 4;
+        // The three columns as one virtual byte range: [state | status | event].
+        let parts = [(&c.state, 0, 0, sb), (&c.flags, 0, sb, 2 * wb)];
+        let total = sb + 2 * wb;
+        let round = round.clamp(4, total.max(4)) / 4 * 4;
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let staging = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("quadbatch:mc_held_staging"),
+            size: round as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::BatchTooLarge {
+                requested: n as u64,
+                reason: format!("device allocation failed: {e}"),
+            });
+        }
+        let mut bytes = Vec::with_capacity(total);
+        let mut start = 0;
+        while start < total {
+            let len = round.min(total - start);
+            let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("quadbatch:mc_held_readback"),
+            });
+            for &(buf, from, at, size) in &parts {
+                let lo = at.max(start);
+                let hi = (at + size).min(start + len);
+                if lo < hi {
+                    enc.copy_buffer_to_buffer(
+                        buf,
+                        (from + lo - at) as u64,
+                        &staging,
+                        (lo - start) as u64,
+                        (hi - lo) as u64,
+                    );
+                }
+            }
+            let idx = self.ctx.queue.submit([enc.finish()]);
+            let (tx, rx) = std::sync::mpsc::channel();
+            staging.map_async(wgpu::MapMode::Read, 0..len as u64, move |r| {
+                let _ = tx.send(r);
+            });
+            self.ctx.wait(idx)?;
+            mapped(&rx)?;
+            {
+                let view = staging
+                    .get_mapped_range(0..len as u64)
+                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+                bytes.extend_from_slice(&view);
+            }
+            staging.unmap();
+            start += len;
+        }
+        self.ctx.take_errors()?;
+        Ok((
+            bytemuck::allocation::pod_collect_to_vec(&bytes[..sb]),
+            bytemuck::allocation::pod_collect_to_vec(&bytes[sb..sb + wb]),
+            bytemuck::allocation::pod_collect_to_vec(&bytes[sb + wb..]),
+        ))
+    }
+
+    /// Steps per dispatch of the plain plan for a chunk of `n` drones (the bound of studies).
+    pub(crate) fn held_block(&self, n: usize) -> u32 {
+        (self.dispatch_steps / n.max(1) as u64).clamp(1, u32::MAX as u64) as u32
+    }
+
     /// Submits steps `s0..s1` of chunk `c`, recording the row of step `s0` in `slot`
     /// ([`REC_NONE`]: none). `copy_rec` appends a copy of the recording to staging buffer `k`.
-    fn dispatch(
+    pub(crate) fn dispatch(
         &self,
         c: &mut Chunk,
         s0: u32,
@@ -1597,4 +1819,18 @@ pub(crate) fn resident(
         reset_bgl,
         clock: 0,
     }))
+}
+
+/// Drones of `model` one chunk of the plain plan holds on this device: every buffer (the
+/// model's state and parameter columns, one input of 4 per drone) within
+/// `max_storage_buffer_binding_size` and `max_buffer_size`.
+pub(crate) fn held_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
+    let l = &ctx.limits;
+    let limit = l.max_storage_buffer_binding_size.min(l.max_buffer_size);
+    let widest = model
+        .state_dim()
+        .max(model.param_dim())
+        .max(super::ACTION_WIDTH) as u64
+        * 4;
+    (limit / widest).min(u32::MAX as u64) as usize
 }

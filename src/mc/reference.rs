@@ -11,7 +11,10 @@ use crate::control::reference::{
 };
 use crate::error::{Error, Result};
 use crate::integrator;
+use crate::model::a::ModelA;
 use crate::model::a::reference::Env;
+use crate::model::b::ModelB;
+use crate::model::q::ModelQ;
 use crate::model::{ModelKind, Reference};
 use crate::params::{ParamsA, ParamsB};
 use crate::rng;
@@ -29,12 +32,11 @@ pub(crate) struct CtrlView {
     pub(crate) w: Vector3<f64>,
 }
 
-/// A model as the engine needs it: derivative with an environment, the controller's view,
-/// altitude, tilt and mixer.
-trait McModel<const N: usize>: Reference<N> {
-    /// The integrator's parameters of a drone with vehicle `p` (model A's set) in environment
-    /// `env`.
-    fn make(p: &ParamsA, env: Env) -> Self::Params;
+/// A model as the engine needs it besides its derivative: its parameters from a drone's
+/// vehicle, the controller's view, altitude, tilt and mixer.
+pub(crate) trait McModel<const N: usize>: Reference<N> {
+    /// The model's parameters of a drone with vehicle `p` (model A's set).
+    fn make(p: &ParamsA) -> Self::Params;
     /// The controller's view of `x`.
     fn view(x: &SVector<f64, N>) -> CtrlView;
     /// NED position [m] (the view's `p`, without the rest).
@@ -57,20 +59,9 @@ fn view_ned<const N: usize>(x: &SVector<f64, N>, r: Matrix3<f64>) -> CtrlView {
     }
 }
 
-struct McA;
-impl Reference<12> for McA {
-    type Params = (ParamsA, Env);
-    fn params(_p: &[f64]) -> Self::Params {
-        unreachable!("built by the engine")
-    }
-    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
-        crate::model::a::reference::derivative_env(x, u, &p.0, &p.1)
-    }
-    const CONFIG: [bool; 12] = crate::model::a::ModelA::CONFIG;
-}
-impl McModel<12> for McA {
-    fn make(p: &ParamsA, env: Env) -> Self::Params {
-        (*p, env)
+impl McModel<12> for ModelA {
+    fn make(p: &ParamsA) -> Self::Params {
+        *p
     }
     fn view(x: &SVector<f64, 12>) -> CtrlView {
         view_ned(
@@ -92,23 +83,9 @@ impl McModel<12> for McA {
     }
 }
 
-struct McQ;
-impl Reference<13> for McQ {
-    type Params = (ParamsA, Env);
-    fn params(_p: &[f64]) -> Self::Params {
-        unreachable!("built by the engine")
-    }
-    fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 13> {
-        crate::model::q::reference::derivative_env(x, u, &p.0, &p.1)
-    }
-    fn post_step(x: &mut SVector<f64, 13>) {
-        crate::model::q::reference::normalize_attitude(x);
-    }
-    const CONFIG: [bool; 13] = <crate::model::q::ModelQ as Reference<13>>::CONFIG;
-}
-impl McModel<13> for McQ {
-    fn make(p: &ParamsA, env: Env) -> Self::Params {
-        (*p, env)
+impl McModel<13> for ModelQ {
+    fn make(p: &ParamsA) -> Self::Params {
+        *p
     }
     fn view(x: &SVector<f64, 13>) -> CtrlView {
         let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
@@ -139,20 +116,9 @@ impl McModel<13> for McQ {
     }
 }
 
-struct McB;
-impl Reference<12> for McB {
-    type Params = (ParamsB, Env);
-    fn params(_p: &[f64]) -> Self::Params {
-        unreachable!("built by the engine")
-    }
-    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
-        crate::model::b::reference::derivative_env(x, u, &p.0, &p.1)
-    }
-    const CONFIG: [bool; 12] = <crate::model::b::ModelB as Reference<12>>::CONFIG;
-}
-impl McModel<12> for McB {
-    fn make(p: &ParamsA, env: Env) -> Self::Params {
-        (p.to_b(), env)
+impl McModel<12> for ModelB {
+    fn make(p: &ParamsA) -> ParamsB {
+        p.to_b()
     }
     /// Z up / FLU to NED / FRD: `S = diag(1, -1, -1)` on positions, velocities and rates,
     /// `R_NED = S R_B S = Rz(-psi) Ry(-theta) Rx(phi)`.
@@ -227,9 +193,9 @@ pub(crate) fn schedule_at(segments: &[(u32, [f64; 4])], s: u32) -> [f64; 4] {
 /// The controller's view of state `x` of `model` (NED / FRD for every model).
 pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
     match model {
-        ModelKind::Q => McQ::view(&SVector::<f64, 13>::from_column_slice(x)),
-        ModelKind::B => McB::view(&SVector::<f64, 12>::from_column_slice(x)),
-        ModelKind::A => McA::view(&SVector::<f64, 12>::from_column_slice(x)),
+        ModelKind::Q => ModelQ::view(&SVector::<f64, 13>::from_column_slice(x)),
+        ModelKind::B => ModelB::view(&SVector::<f64, 12>::from_column_slice(x)),
+        ModelKind::A => ModelA::view(&SVector::<f64, 12>::from_column_slice(x)),
     }
 }
 
@@ -246,7 +212,8 @@ fn step_as<const N: usize, M: McModel<N>>(
         integrator,
         &x,
         &Vector4::from(*u),
-        &M::make(p, *env),
+        &M::make(p),
+        env,
         dt,
     );
     nx.as_slice().to_vec()
@@ -276,9 +243,9 @@ pub fn step(
         model.name()
     );
     match model {
-        ModelKind::Q => step_as::<13, McQ>(integrator, p, env, x, u, dt),
-        ModelKind::B => step_as::<12, McB>(integrator, p, env, x, u, dt),
-        ModelKind::A => step_as::<12, McA>(integrator, p, env, x, u, dt),
+        ModelKind::Q => step_as::<13, ModelQ>(integrator, p, env, x, u, dt),
+        ModelKind::B => step_as::<12, ModelB>(integrator, p, env, x, u, dt),
+        ModelKind::A => step_as::<12, ModelA>(integrator, p, env, x, u, dt),
     }
 }
 
@@ -294,7 +261,7 @@ pub fn derivative(model: ModelKind, p: &ParamsA, env: &Env, x: &[f64], u: &[f64;
         u: &[f64; 4],
     ) -> Vec<f64> {
         let x = SVector::<f64, N>::from_column_slice(x);
-        M::derivative(&x, &Vector4::from(*u), &M::make(p, *env))
+        M::derivative(&x, &Vector4::from(*u), &M::make(p), env)
             .as_slice()
             .to_vec()
     }
@@ -305,9 +272,9 @@ pub fn derivative(model: ModelKind, p: &ParamsA, env: &Env, x: &[f64], u: &[f64;
         model.name()
     );
     match model {
-        ModelKind::Q => of::<13, McQ>(p, env, x, u),
-        ModelKind::B => of::<12, McB>(p, env, x, u),
-        ModelKind::A => of::<12, McA>(p, env, x, u),
+        ModelKind::Q => of::<13, ModelQ>(p, env, x, u),
+        ModelKind::B => of::<12, ModelB>(p, env, x, u),
+        ModelKind::A => of::<12, ModelA>(p, env, x, u),
     }
 }
 
@@ -582,7 +549,8 @@ impl<const N: usize> RefDrone<N> {
                 plan.integrator,
                 &self.x,
                 &self.w_act,
-                &M::make(&d.params, self.env),
+                &M::make(&d.params),
+                &self.env,
                 plan.dt,
             );
             if !nx.iter().all(|v| v.is_finite()) {
@@ -761,9 +729,9 @@ pub(crate) fn resident(
     out: &mut super::SimBuffers,
 ) -> Result<Box<dyn super::SimCore>> {
     match plan.model {
-        ModelKind::Q => resident_with::<13, McQ>(plan, acts, setups, out),
-        ModelKind::B => resident_with::<12, McB>(plan, acts, setups, out),
-        ModelKind::A => resident_with::<12, McA>(plan, acts, setups, out),
+        ModelKind::Q => resident_with::<13, ModelQ>(plan, acts, setups, out),
+        ModelKind::B => resident_with::<12, ModelB>(plan, acts, setups, out),
+        ModelKind::A => resident_with::<12, ModelA>(plan, acts, setups, out),
     }
 }
 
@@ -775,9 +743,9 @@ pub fn simulate_drone(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
 /// Simulates one drone, recording it as drone `j` of `block` when given.
 fn simulate_recorded(plan: &Plan, d: &DroneSetup, rec: Option<(&BlockOut, usize)>) -> DroneOutcome {
     match plan.model {
-        ModelKind::Q => drone::<13, McQ>(plan, d, rec),
-        ModelKind::B => drone::<12, McB>(plan, d, rec),
-        ModelKind::A => drone::<12, McA>(plan, d, rec),
+        ModelKind::Q => drone::<13, ModelQ>(plan, d, rec),
+        ModelKind::B => drone::<12, ModelB>(plan, d, rec),
+        ModelKind::A => drone::<12, ModelA>(plan, d, rec),
     }
 }
 
@@ -838,4 +806,114 @@ pub fn run(
         })?;
     }
     Ok(out)
+}
+
+/// The plain plan on the f64 engine ([`crate::backend::Backend::step`]): every active drone of
+/// `batch` advanced by `steps` steps of `cfg` with its own state, parameters and input held, in
+/// still air, no controller. Checks after each step: non-finite ([`Status::Diverged`], the
+/// drone keeps its last finite state) and, for the Euler-angle models, `|theta|` at the guard
+/// ([`Status::PitchGuard`], the drone keeps that state). Event steps count from the batch's
+/// step count.
+pub(crate) fn held(
+    batch: &mut crate::batch::Batch<f64>,
+    cfg: &crate::batch::StepConfig,
+    steps: u32,
+) {
+    match batch.model() {
+        ModelKind::Q => held_as::<13, ModelQ>(batch, cfg, steps),
+        ModelKind::B => held_as::<12, ModelB>(batch, cfg, steps),
+        ModelKind::A => held_as::<12, ModelA>(batch, cfg, steps),
+    }
+}
+
+/// `xdot` of every drone of `batch` in still air, SoA (`c * len + i`).
+pub(crate) fn held_derivatives(batch: &crate::batch::Batch<f64>) -> Vec<f64> {
+    match batch.model() {
+        ModelKind::Q => held_derivatives_as::<13, ModelQ>(batch),
+        ModelKind::B => held_derivatives_as::<12, ModelB>(batch),
+        ModelKind::A => held_derivatives_as::<12, ModelA>(batch),
+    }
+}
+
+/// Drone `i`'s state, input and parameters from the batch's columns.
+fn held_drone<const N: usize, M: Reference<N>>(
+    cols: &crate::batch::BatchColumns<'_, f64>,
+    len: usize,
+    pd: usize,
+    i: usize,
+) -> (SVector<f64, N>, Vector4<f64>, M::Params) {
+    let x = SVector::<f64, N>::from_fn(|c, _| cols.state[c * len + i]);
+    let u = Vector4::from_fn(|c, _| cols.input[c * len + i]);
+    let pv: Vec<f64> = (0..pd).map(|k| cols.params[k * len + i]).collect();
+    (x, u, M::params(&pv))
+}
+
+fn held_derivatives_as<const N: usize, M: McModel<N>>(
+    batch: &crate::batch::Batch<f64>,
+) -> Vec<f64> {
+    let len = batch.len();
+    let cols = batch.columns();
+    let pd = batch.model().param_dim();
+    let per: Vec<SVector<f64, N>> = (0..len)
+        .into_par_iter()
+        .map(|i| {
+            let (x, u, p) = held_drone::<N, M>(&cols, len, pd, i);
+            M::derivative(&x, &u, &p, &Env::still())
+        })
+        .collect();
+    let mut out = vec![0.0; N * len];
+    for (i, d) in per.iter().enumerate() {
+        for c in 0..N {
+            out[c * len + i] = d[c];
+        }
+    }
+    out
+}
+
+fn held_as<const N: usize, M: McModel<N>>(
+    batch: &mut crate::batch::Batch<f64>,
+    cfg: &crate::batch::StepConfig,
+    steps: u32,
+) {
+    let len = batch.len();
+    let model = batch.model();
+    let pd = model.param_dim();
+    let pitch = model.pitch_index();
+    let base = batch.steps() as u32;
+    let still = Env::still();
+    let cols = batch.columns();
+    let runs: Vec<(SVector<f64, N>, u32, u32)> = (0..len)
+        .into_par_iter()
+        .map(|i| {
+            let (mut x, u, p) = held_drone::<N, M>(&cols, len, pd, i);
+            let (mut st, mut ev) = (cols.status[i], cols.event_step[i]);
+            if st != Status::Active.code() {
+                return (x, st, ev);
+            }
+            for s in 0..steps {
+                let nx =
+                    integrator::reference::step::<N, M>(cfg.integrator, &x, &u, &p, &still, cfg.dt);
+                if !nx.iter().all(|v| v.is_finite()) {
+                    (st, ev) = (Status::Diverged.code(), base + s + 1);
+                    break;
+                }
+                x = nx;
+                if let Some(t) = pitch
+                    && x[t].abs() >= cfg.pitch_limit
+                {
+                    (st, ev) = (Status::PitchGuard.code(), base + s + 1);
+                    break;
+                }
+            }
+            (x, st, ev)
+        })
+        .collect();
+    let cols = batch.columns_mut();
+    for (i, (x, st, ev)) in runs.into_iter().enumerate() {
+        for c in 0..N {
+            cols.state[c * len + i] = x[c];
+        }
+        cols.status[i] = st;
+        cols.event_step[i] = ev;
+    }
 }

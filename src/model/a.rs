@@ -4,7 +4,7 @@
 //! State `[x, y, z, vx, vy, vz, phi, theta, psi, p, q, r]`: position [m] and velocity [m/s] in
 //! the inertial frame (z down), roll/pitch/yaw [rad], body rates [rad/s].
 
-use super::{Reference, Twin};
+use super::{Env, Reference, Twin};
 use crate::lane::{Lane, sin_cos};
 use nalgebra::{SVector, Vector3, Vector4};
 
@@ -89,13 +89,9 @@ pub mod reference {
         }
     }
 
-    /// `xdot = f_A(x, u, params)`, SPEC eqs. (4)-(7).
-    pub fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsA) -> SVector<f64, 12> {
-        derivative_env(x, u, p, &Env::still())
-    }
-
-    /// [`derivative`] with rotor factors, wind and external force/torque from `env`.
-    pub fn derivative_env(
+    /// `xdot = f_A(x, u, params)`, SPEC eqs. (4)-(7), in environment `env` (rotor factors, wind,
+    /// external force/torque; [`Env::still`] for the plain dynamics).
+    pub fn derivative(
         x: &SVector<f64, 12>,
         u: &Vector4<f64>,
         p: &ParamsA,
@@ -174,8 +170,13 @@ impl Reference<12> for ModelA {
     fn params(p: &[f64]) -> Self::Params {
         crate::params::ParamsA::from_array(p)
     }
-    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
-        reference::derivative(x, u, p)
+    fn derivative(
+        x: &SVector<f64, 12>,
+        u: &Vector4<f64>,
+        p: &Self::Params,
+        env: &Env,
+    ) -> SVector<f64, 12> {
+        reference::derivative(x, u, p, env)
     }
     const CONFIG: [bool; 12] = CONFIG;
 }
@@ -310,15 +311,10 @@ pub mod twin {
         }
     }
 
-    /// `xdot = f_A(x, u, params)`, same operations as [`reference::derivative`].
+    /// `xdot = f_A(x, u, params)` with the hooks of `e` ([`Still`] for the plain dynamics),
+    /// same operations as [`reference::derivative`].
     #[inline(always)]
-    pub fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &ParamsA<R>) -> [R; 12] {
-        derivative_env(x, u, p, &Still)
-    }
-
-    /// [`derivative`] with the hooks of `e`, same operations as [`reference::derivative_env`].
-    #[inline(always)]
-    pub fn derivative_env<R: Lane, E: Env<R>>(
+    pub fn derivative<R: Lane, E: Env<R>>(
         x: &[R; 12],
         u: &[R; 4],
         p: &ParamsA<R>,
@@ -362,8 +358,13 @@ impl Twin<12> for ModelA {
         twin::params(p)
     }
     #[inline(always)]
-    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
-        twin::derivative(x, u, p)
+    fn derivative<R: Lane, E: twin::Env<R>>(
+        x: &[R; 12],
+        u: &[R; 4],
+        p: &Self::Params<R>,
+        e: &E,
+    ) -> [R; 12] {
+        twin::derivative(x, u, p, e)
     }
     const CONFIG: [bool; 12] = CONFIG;
 }

@@ -9,7 +9,7 @@
 //! 2.5: the Lagrangian solve `M_rot^-1 (Q - h)` is the same mathematics but loses up to 7 digits
 //! near |theta| = pi/2 (SPEC sec. 7). The reference also exposes `M_rot`, `h` and `Q`.
 
-use super::{Reference, Twin};
+use super::{Env, Reference, Twin};
 use crate::lane::{Lane, sin_cos};
 use nalgebra::{Matrix3, SVector, Vector3, Vector4, Vector6};
 
@@ -109,14 +109,11 @@ pub mod reference {
         Vector6::new(f[0], f[1], f[2], q_rot[0], q_rot[1], q_rot[2])
     }
 
-    /// `xdot = f_B(x, u, params)` through the Newton-Euler route (SPEC sec. 2.5).
-    pub fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &ParamsB) -> SVector<f64, 12> {
-        derivative_env(x, u, p, &Env::still())
-    }
-
-    /// [`derivative`] with per-rotor thrust and torque factors and an external force (inertial
-    /// frame, Z up) and torque (body FLU) from `env`. Model B has no drag: wind does not act.
-    pub fn derivative_env(
+    /// `xdot = f_B(x, u, params)` through the Newton-Euler route (SPEC sec. 2.5), with per-rotor
+    /// thrust and torque factors and an external force (inertial frame, Z up) and torque (body
+    /// FLU) from `env` ([`Env::still`] for the plain dynamics). Model B has no drag: wind does
+    /// not act.
+    pub fn derivative(
         x: &SVector<f64, 12>,
         u: &Vector4<f64>,
         p: &ParamsB,
@@ -213,8 +210,13 @@ impl Reference<12> for ModelB {
     fn params(p: &[f64]) -> Self::Params {
         crate::params::ParamsB::from_array(p)
     }
-    fn derivative(x: &SVector<f64, 12>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 12> {
-        reference::derivative(x, u, p)
+    fn derivative(
+        x: &SVector<f64, 12>,
+        u: &Vector4<f64>,
+        p: &Self::Params,
+        env: &Env,
+    ) -> SVector<f64, 12> {
+        reference::derivative(x, u, p, env)
     }
     const CONFIG: [bool; 12] = CONFIG;
 }
@@ -288,16 +290,11 @@ pub mod twin {
         ]
     }
 
-    /// `xdot = f_B(x, u, params)`, same operations as [`reference::derivative`].
+    /// `xdot = f_B(x, u, params)` with the hooks of `e` (rotor factors, external force and
+    /// torque; no drag, so no airspeed; [`Still`] for the plain dynamics), same operations as
+    /// [`reference::derivative`].
     #[inline(always)]
-    pub fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &ParamsB<R>) -> [R; 12] {
-        derivative_env(x, u, p, &Still)
-    }
-
-    /// [`derivative`] with the hooks of `e` (rotor factors, external force and torque; no
-    /// drag, so no airspeed), same operations as [`reference::derivative_env`].
-    #[inline(always)]
-    pub fn derivative_env<R: Lane, E: Env<R>>(
+    pub fn derivative<R: Lane, E: Env<R>>(
         x: &[R; 12],
         u: &[R; 4],
         p: &ParamsB<R>,
@@ -365,8 +362,13 @@ impl Twin<12> for ModelB {
         twin::params(p)
     }
     #[inline(always)]
-    fn derivative<R: Lane>(x: &[R; 12], u: &[R; 4], p: &Self::Params<R>) -> [R; 12] {
-        twin::derivative(x, u, p)
+    fn derivative<R: Lane, E: twin::Env<R>>(
+        x: &[R; 12],
+        u: &[R; 4],
+        p: &Self::Params<R>,
+        e: &E,
+    ) -> [R; 12] {
+        twin::derivative(x, u, p, e)
     }
     const CONFIG: [bool; 12] = CONFIG;
 }

@@ -15,6 +15,11 @@ pub mod q;
 
 use crate::lane::Lane;
 use nalgebra::{SVector, Vector4};
+
+/// The environment of the f64 derivatives: rotor factors, wind, external force and torque.
+pub use a::reference::Env;
+/// The environment hooks of the f32 twins, and the still air of the plain dynamics.
+pub use a::twin::{Env as TwinEnv, Still};
 use serde::{Deserialize, Serialize};
 
 /// Which equations of motion a batch integrates.
@@ -114,12 +119,17 @@ impl std::fmt::Display for ModelKind {
 /// The f32 twin of a model, over any [`Lane`] width. `N` is the state length.
 pub trait Twin<const N: usize> {
     /// Parameters, one value per lane.
-    type Params<R: Lane>: Copy;
+    type Params<R: Lane>: Copy + Send + Sync;
     /// Builds the parameters from the model's parameter columns (see
     /// [`ModelKind::param_names`]).
     fn params<R: Lane>(p: &[R]) -> Self::Params<R>;
-    /// `xdot = f(x, u, params)`.
-    fn derivative<R: Lane>(x: &[R; N], u: &[R; 4], p: &Self::Params<R>) -> [R; N];
+    /// `xdot = f(x, u, params)` in environment `e` ([`Still`] for the plain dynamics).
+    fn derivative<R: Lane, E: TwinEnv<R>>(
+        x: &[R; N],
+        u: &[R; 4],
+        p: &Self::Params<R>,
+        e: &E,
+    ) -> [R; N];
     /// Projection applied after every step (quaternion renormalisation); identity by default.
     #[inline(always)]
     fn post_step<R: Lane>(_x: &mut [R; N]) {}
@@ -133,8 +143,13 @@ pub trait Reference<const N: usize> {
     type Params: Copy;
     /// Builds the parameters from the model's parameter columns.
     fn params(p: &[f64]) -> Self::Params;
-    /// `xdot = f(x, u, params)`.
-    fn derivative(x: &SVector<f64, N>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, N>;
+    /// `xdot = f(x, u, params)` in environment `env` ([`Env::still`] for the plain dynamics).
+    fn derivative(
+        x: &SVector<f64, N>,
+        u: &Vector4<f64>,
+        p: &Self::Params,
+        env: &Env,
+    ) -> SVector<f64, N>;
     /// Projection applied after every step; identity by default.
     fn post_step(_x: &mut SVector<f64, N>) {}
     /// Components that are configuration (integrated second in semi-implicit Euler).

@@ -5,7 +5,7 @@
 //! State `[x, y, z, vx, vy, vz, qx, qy, qz, qw, p, q, r]`. The quaternion is renormalised after
 //! every step (`post_step`), in every integrator and every backend.
 
-use super::{Reference, Twin};
+use super::{Env, Reference, Twin};
 use crate::lane::Lane;
 use nalgebra::{Quaternion, SVector, UnitQuaternion, Vector3, Vector4};
 
@@ -61,13 +61,10 @@ pub mod reference {
         Quaternion::new(x[9], x[6], x[7], x[8])
     }
 
-    /// `xdot = f_Q(x, u, params)`: model A's forces, `qdot = q (x) (w, 0) / 2`.
-    pub fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &ParamsA) -> SVector<f64, 13> {
-        derivative_env(x, u, p, &Env::still())
-    }
-
-    /// [`derivative`] with rotor factors, wind and external force/torque from `env`.
-    pub fn derivative_env(
+    /// `xdot = f_Q(x, u, params)`: model A's forces, `qdot = q (x) (w, 0) / 2`, with rotor
+    /// factors, wind and external force/torque from `env` ([`Env::still`] for the plain
+    /// dynamics).
+    pub fn derivative(
         x: &SVector<f64, 13>,
         u: &Vector4<f64>,
         p: &ParamsA,
@@ -141,8 +138,13 @@ impl Reference<13> for ModelQ {
     fn params(p: &[f64]) -> Self::Params {
         crate::params::ParamsA::from_array(p)
     }
-    fn derivative(x: &SVector<f64, 13>, u: &Vector4<f64>, p: &Self::Params) -> SVector<f64, 13> {
-        reference::derivative(x, u, p)
+    fn derivative(
+        x: &SVector<f64, 13>,
+        u: &Vector4<f64>,
+        p: &Self::Params,
+        env: &Env,
+    ) -> SVector<f64, 13> {
+        reference::derivative(x, u, p, env)
     }
     fn post_step(x: &mut SVector<f64, 13>) {
         reference::normalize_attitude(x);
@@ -154,18 +156,13 @@ impl Reference<13> for ModelQ {
 pub mod twin {
     use super::*;
     use crate::model::a::twin::{
-        Env, ParamsA, Still, body_rate_dot, body_torque, linear_accel, rotor_forces,
+        Env, ParamsA, body_rate_dot, body_torque, linear_accel, rotor_forces,
     };
 
-    /// `xdot = f_Q(x, u, params)`, same operations as [`reference::derivative`].
+    /// `xdot = f_Q(x, u, params)` with the hooks of `e` ([`Still`](crate::model::Still) for the plain
+    /// dynamics), same operations as [`reference::derivative`].
     #[inline(always)]
-    pub fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &ParamsA<R>) -> [R; 13] {
-        derivative_env(x, u, p, &Still)
-    }
-
-    /// [`derivative`] with the hooks of `e`, same operations as [`reference::derivative_env`].
-    #[inline(always)]
-    pub fn derivative_env<R: Lane, E: Env<R>>(
+    pub fn derivative<R: Lane, E: Env<R>>(
         x: &[R; 13],
         u: &[R; 4],
         p: &ParamsA<R>,
@@ -217,8 +214,13 @@ impl Twin<13> for ModelQ {
         crate::model::a::twin::params(p)
     }
     #[inline(always)]
-    fn derivative<R: Lane>(x: &[R; 13], u: &[R; 4], p: &Self::Params<R>) -> [R; 13] {
-        twin::derivative(x, u, p)
+    fn derivative<R: Lane, E: crate::model::a::twin::Env<R>>(
+        x: &[R; 13],
+        u: &[R; 4],
+        p: &Self::Params<R>,
+        e: &E,
+    ) -> [R; 13] {
+        twin::derivative(x, u, p, e)
     }
     #[inline(always)]
     fn post_step<R: Lane>(x: &mut [R; 13]) {

@@ -464,8 +464,13 @@ fn models_a_and_b_agree_on_equivalent_wrenches() {
         );
 
         let xa = SVector::<f64, 12>::from_column_slice(&b_to_a_state(&xb));
-        let da = a::reference::derivative(&xa, &ua, &pa);
-        let db = b::reference::derivative(&SVector::<f64, 12>::from_column_slice(&xb), &ub, &pb);
+        let da = a::reference::derivative(&xa, &ua, &pa, &a::reference::Env::still());
+        let db = b::reference::derivative(
+            &SVector::<f64, 12>::from_column_slice(&xb),
+            &ub,
+            &pb,
+            &a::reference::Env::still(),
+        );
         // Position rates: v_A = T rdot_B. Velocity rates: v_dot_A = T r_ddot_B.
         let want_v = t_map(Vector3::new(xb[6], xb[7], xb[8]));
         let want_acc = t_map(Vector3::new(db[6], db[7], db[8]));
@@ -521,7 +526,7 @@ fn model_b_newton_euler_matches_lagrangian_on_golden_cases() {
         );
         let x = SVector::<f64, 12>::from_column_slice(&c.x);
         let u = Vector4::from_column_slice(&c.u);
-        let ne = b::reference::derivative(&x, &u, &p);
+        let ne = b::reference::derivative(&x, &u, &p, &b::reference::Env::still());
         let lag = b::reference::derivative_lagrangian(&x, &u, &p)
             .unwrap_or_else(|| panic!("case {}: M_rot singular at margin {margin}", c.id));
         let e = quadbatch::validate::scaled(ne.as_slice(), lag.as_slice(), &c.error_scale);

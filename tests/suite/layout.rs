@@ -1,17 +1,12 @@
 //! Host/WGSL agreement without a GPU: every shader parses and validates with naga; the
-//! uniform struct, the bindings and the workgroup size reflect exactly as the Rust side says.
+//! uniform structs, the bindings and the workgroup size reflect exactly as the Rust side says.
 
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 use quadbatch::ModelKind;
-use quadbatch::backend::gpu::layout::{BINDINGS, GPU_STEP_UNIFORMS_FIELDS, GpuStepUniforms};
+use quadbatch::backend::gpu::WORKGROUP_SIZE;
 use quadbatch::backend::gpu::shaders::{WgslConst, WgslValue, prelude_constants};
-use quadbatch::backend::gpu::{WORKGROUP_SIZE, shader_source};
 use quadbatch::control::twin::CtrlUniforms;
 use quadbatch::mc::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms, generated_constants};
-
-fn module(model: ModelKind) -> naga::Module {
-    parse(model, shader_source(model))
-}
 
 /// The Monte Carlo kernel of `model` (a or q).
 fn mc_module(model: ModelKind) -> naga::Module {
@@ -29,13 +24,8 @@ fn parse(model: ModelKind, src: String) -> naga::Module {
     m
 }
 
-const MODELS: [ModelKind; 3] = [ModelKind::A, ModelKind::B, ModelKind::Q];
-
 #[test]
 fn every_shader_parses_and_validates() {
-    for m in MODELS {
-        module(m);
-    }
     for m in MC_MODELS {
         mc_module(m);
     }
@@ -46,14 +36,9 @@ fn every_shader_parses_and_validates() {
 #[test]
 fn every_wgsl_file_is_part_of_a_module() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
-    let sources: Vec<String> = MODELS
+    let sources: Vec<String> = MC_MODELS
         .iter()
-        .map(|&m| shader_source(m))
-        .chain(
-            MC_MODELS
-                .iter()
-                .map(|&m| quadbatch::mc::gpu::shader_source(m)),
-        )
+        .map(|&m| quadbatch::mc::gpu::shader_source(m))
         .chain([quadbatch::mc::gpu::reset_shader_source()])
         .collect();
     let mut n = 0;
@@ -70,83 +55,6 @@ fn every_wgsl_file_is_part_of_a_module() {
         }
     }
     assert!(n >= 5, "expected the shader files, found {n}");
-}
-
-#[test]
-fn uniform_struct_layout_matches_host() {
-    for m in MODELS {
-        let module = module(m);
-        let (span, members) = module
-            .types
-            .iter()
-            .find_map(|(_, t)| match (&t.name, &t.inner) {
-                (Some(n), naga::TypeInner::Struct { members, span }) if n == "GpuStepUniforms" => {
-                    Some((*span, members.clone()))
-                }
-                _ => None,
-            })
-            .expect("GpuStepUniforms in WGSL");
-        assert_eq!(
-            span as usize,
-            size_of::<GpuStepUniforms>(),
-            "model {m}: struct size"
-        );
-        assert_eq!(
-            members.len(),
-            GPU_STEP_UNIFORMS_FIELDS.len(),
-            "model {m}: member count"
-        );
-        for (mem, (name, off)) in members.iter().zip(GPU_STEP_UNIFORMS_FIELDS) {
-            assert_eq!(mem.name.as_deref(), Some(name), "model {m}: member order");
-            assert_eq!(mem.offset as usize, off, "model {m}: offset of {name}");
-        }
-    }
-}
-
-#[test]
-fn bindings_match_table() {
-    for m in MODELS {
-        let module = module(m);
-        let mut seen = Vec::new();
-        for (_, g) in module.global_variables.iter() {
-            if let Some(b) = &g.binding {
-                let name = g.name.clone().unwrap_or_default();
-                assert_eq!(b.group, 0, "model {m}: {name} in group 0");
-                let want = BINDINGS
-                    .iter()
-                    .find(|(n, _)| *n == name)
-                    .unwrap_or_else(|| panic!("model {m}: {name} not in BINDINGS"));
-                assert_eq!(b.binding, want.1, "model {m}: binding of {name}");
-                seen.push(name);
-            }
-        }
-        assert_eq!(
-            seen.len(),
-            BINDINGS.len(),
-            "model {m}: every binding declared"
-        );
-    }
-}
-
-#[test]
-fn entry_points_use_the_rust_workgroup_size() {
-    for m in MODELS {
-        let module = module(m);
-        let names: Vec<&str> = module
-            .entry_points
-            .iter()
-            .map(|e| e.name.as_str())
-            .collect();
-        assert_eq!(names, ["step", "derivatives"], "model {m}: entry points");
-        for e in &module.entry_points {
-            assert_eq!(
-                e.workgroup_size,
-                [WORKGROUP_SIZE, 1, 1],
-                "model {m}: {}",
-                e.name
-            );
-        }
-    }
 }
 
 fn struct_members(module: &naga::Module, name: &str) -> (u32, Vec<naga::StructMember>) {
@@ -199,12 +107,21 @@ fn monte_carlo_uniforms_bindings_and_entry_point_match_host() {
             .iter()
             .map(|e| e.name.as_str())
             .collect();
-        assert_eq!(names, ["mc_step"], "model {m}: entry points");
+        // The plain plan's derivatives, then the step kernel of studies, the stepping API and
+        // (with `HELD`) the plain plan.
         assert_eq!(
-            module.entry_points[0].workgroup_size,
-            [WORKGROUP_SIZE, 1, 1],
-            "model {m}: workgroup size"
+            names,
+            ["mc_derivatives", "mc_step"],
+            "model {m}: entry points"
         );
+        for e in &module.entry_points {
+            assert_eq!(
+                e.workgroup_size,
+                [WORKGROUP_SIZE, 1, 1],
+                "model {m}: workgroup size of {}",
+                e.name
+            );
+        }
     }
 }
 
@@ -277,13 +194,11 @@ fn assert_constants(module: &naga::Module, consts: &[WgslConst], what: &str) {
 
 #[test]
 fn generated_constants_hold_the_rust_values() {
-    for m in MODELS {
-        assert_constants(
-            &module(m),
-            &prelude_constants(),
-            &format!("step kernel {m}"),
-        );
-    }
+    assert_constants(
+        &parse(ModelKind::Q, quadbatch::mc::gpu::reset_shader_source()),
+        &prelude_constants(),
+        "reset kernel",
+    );
     for m in MC_MODELS {
         assert_constants(
             &mc_module(m),

@@ -1,56 +1,31 @@
-//! The GPU backend: WGSL kernels on headless wgpu, any batch size.
+//! The GPU backend: the plain plan (held inputs, still air) on the Monte Carlo kernel of
+//! [`crate::mc::gpu`] (`mc_step` with `HELD`, `mc_derivatives`), any batch size.
 //!
 //! Device memory holds one chunk at a time, sized so each buffer stays within
 //! `max_storage_buffer_binding_size` and `max_buffer_size`; the host batch (structure of
-//! arrays) is streamed through it chunk by chunk. Within a chunk, the kernel runs all K steps
-//! with the state in registers. Dispatches are 2D when a chunk needs more than
-//! `max_compute_workgroups_per_dimension` workgroups.
+//! arrays) is streamed through it chunk by chunk. Within a chunk, the kernel runs the steps
+//! with the state in registers, in dispatches of at most the engine's drone-steps. Dispatches
+//! are 2D when a chunk needs more than `max_compute_workgroups_per_dimension` workgroups.
 
 mod context;
-pub mod layout;
 pub mod shaders;
 
 pub use context::{AdapterReport, GpuContext, headless_vulkan_env, list_adapters};
-pub use layout::{BINDINGS, GpuStepUniforms};
-pub use shaders::{WORKGROUP_SIZE, shader_source};
+pub use shaders::WORKGROUP_SIZE;
 
 use super::Backend;
 use crate::batch::{Batch, INPUT_DIM, StepConfig};
 use crate::error::{Error, Result};
-use crate::integrator::Integrator;
+use crate::mc::gpu::{Chunk, Engine, HeldEntry, REC_NONE};
 use crate::model::ModelKind;
 use std::collections::HashMap;
-use std::num::NonZeroU64;
 use std::sync::Arc;
 
-/// Which entry point of a model's module.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-enum Entry {
-    Step(Integrator),
-    Derivatives,
-}
-
-/// Device buffers for up to `cap` drones of one model.
-struct Chunk {
-    model: ModelKind,
-    cap: usize,
-    state: wgpu::Buffer,
-    input: wgpu::Buffer,
-    params: wgpu::Buffer,
-    status: wgpu::Buffer,
-    event: wgpu::Buffer,
-    uniforms: wgpu::Buffer,
-    readback: wgpu::Buffer,
-    bind_group: wgpu::BindGroup,
-}
-
-/// WGSL kernels on a wgpu device.
+/// The plain plan on a wgpu device: the Monte Carlo kernel's held-input pipelines.
 pub struct GpuBackend {
     ctx: Arc<GpuContext>,
     bgl: wgpu::BindGroupLayout,
-    layout: wgpu::PipelineLayout,
-    pipelines: HashMap<(ModelKind, Entry), wgpu::ComputePipeline>,
-    chunk: Option<Chunk>,
+    engines: HashMap<(ModelKind, HeldEntry), Engine<Arc<GpuContext>>>,
     max_chunk: Option<usize>,
     max_groups_x: Option<u32>,
     readback_bytes: usize,
@@ -68,6 +43,13 @@ impl std::fmt::Debug for GpuBackend {
 /// so device memory stays close to the bytes of state, inputs and parameters.
 const READBACK_BYTES: usize = 16 << 20;
 
+/// One chunk of a batch on the device: its first drone, its drones and its buffers.
+struct Part {
+    start: usize,
+    n: usize,
+    chunk: Chunk,
+}
+
 impl GpuBackend {
     /// Opens the best adapter (or the one whose name contains `adapter`).
     pub fn new(adapter: Option<&str>) -> Result<Self> {
@@ -76,47 +58,11 @@ impl GpuBackend {
 
     /// Uses an open device.
     pub fn with_context(ctx: Arc<GpuContext>) -> Self {
-        let entries: Vec<wgpu::BindGroupLayoutEntry> = BINDINGS
-            .iter()
-            .map(|&(name, binding)| wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: match name {
-                    "u" => wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: NonZeroU64::new(size_of::<GpuStepUniforms>() as u64),
-                    },
-                    _ => wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage {
-                            read_only: matches!(name, "input" | "params"),
-                        },
-                        has_dynamic_offset: false,
-                        min_binding_size: NonZeroU64::new(4),
-                    },
-                },
-                count: None,
-            })
-            .collect();
-        let bgl = ctx
-            .device
-            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("quadbatch:bgl"),
-                entries: &entries,
-            });
-        let layout = ctx
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some("quadbatch:layout"),
-                bind_group_layouts: &[Some(&bgl)],
-                immediate_size: 0,
-            });
+        let bgl = crate::mc::gpu::bind_group_layout(&ctx);
         GpuBackend {
             ctx,
             bgl,
-            layout,
-            pipelines: HashMap::new(),
-            chunk: None,
+            engines: HashMap::new(),
             max_chunk: None,
             max_groups_x: None,
             readback_bytes: READBACK_BYTES,
@@ -132,14 +78,12 @@ impl GpuBackend {
     /// path with this).
     pub fn set_max_chunk(&mut self, drones: Option<usize>) {
         self.max_chunk = drones.map(|d| d.max(1));
-        self.chunk = None;
     }
 
     /// Sets the staging buffer size for readback [bytes, rounded down to a multiple of 4, at
     /// least 4]; tests force multi-round readback with a small one.
     pub fn set_readback_bytes(&mut self, bytes: Option<usize>) {
         self.readback_bytes = bytes.map_or(READBACK_BYTES, |b| (b / 4 * 4).max(4));
-        self.chunk = None;
     }
 
     /// Caps the workgroups along x of one dispatch below the device limit (tests force the 2D
@@ -151,10 +95,7 @@ impl GpuBackend {
     /// Most drones of `model` one chunk holds on this device: every buffer within
     /// `max_storage_buffer_binding_size` and `max_buffer_size`.
     pub fn chunk_capacity(&self, model: ModelKind) -> usize {
-        let l = &self.ctx.limits;
-        let limit = l.max_storage_buffer_binding_size.min(l.max_buffer_size);
-        let widest = model.state_dim().max(model.param_dim()).max(INPUT_DIM) as u64 * 4;
-        let dev = (limit / widest) as usize;
+        let dev = crate::mc::gpu::held_capacity(&self.ctx, model);
         self.max_chunk.map_or(dev, |m| m.min(dev))
     }
 
@@ -192,245 +133,97 @@ impl GpuBackend {
         Ok(())
     }
 
-    fn pipeline(&mut self, model: ModelKind, entry: Entry) -> Result<()> {
-        if self.pipelines.contains_key(&(model, entry)) {
-            return Ok(());
+    /// The kernel of `entry` for `model`, built on first use.
+    fn engine(&mut self, model: ModelKind, entry: HeldEntry) -> Result<&Engine<Arc<GpuContext>>> {
+        if !self.engines.contains_key(&(model, entry)) {
+            let e = Engine::held(self.ctx.clone(), self.bgl.clone(), model, entry)?;
+            self.engines.insert((model, entry), e);
         }
-        let dev = &self.ctx.device;
-        let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(&format!("quadbatch:model_{}", model.name())),
-            source: wgpu::ShaderSource::Wgsl(shader_source(model).into()),
-        });
-        let (name, constants): (&str, Vec<(&str, f64)>) = match entry {
-            Entry::Step(i) => ("step", vec![("INTEGRATOR", i.code() as f64)]),
-            Entry::Derivatives => ("derivatives", vec![]),
-        };
-        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(&format!("quadbatch:{name}_{}", model.name())),
-            layout: Some(&self.layout),
-            module: &module,
-            entry_point: Some(name),
-            compilation_options: wgpu::PipelineCompilationOptions {
-                constants: &constants,
-                ..Default::default()
-            },
-            cache: None,
-        });
-        if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(Error::Gpu(format!(
-                "pipeline {name} for model {model}: {e}"
-            )));
-        }
-        self.ctx.take_errors()?;
-        self.pipelines.insert((model, entry), pipeline);
-        Ok(())
+        Ok(&self.engines[&(model, entry)])
     }
 
-    fn ensure_chunk(&mut self, model: ModelKind, cap: usize) -> Result<()> {
-        if let Some(c) = &self.chunk
-            && c.model == model
-            && c.cap >= cap
-        {
-            return Ok(());
-        }
-        self.chunk = None;
-        self.chunk = Some(self.alloc_chunk(model, cap)?);
-        Ok(())
-    }
-
-    /// Buffers and bind group for `cap` drones; allocation failures come back typed.
-    fn alloc_chunk(&self, model: ModelKind, cap: usize) -> Result<Chunk> {
-        let dev = &self.ctx.device;
-        let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let storage = |label: &str, words: usize, extra: wgpu::BufferUsages| {
-            dev.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(label),
-                size: (words.max(1) * 4) as u64,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | extra,
-                mapped_at_creation: false,
-            })
-        };
-        let src = wgpu::BufferUsages::COPY_SRC;
-        let state = storage("quadbatch:state", cap * model.state_dim(), src);
-        let input = storage(
-            "quadbatch:input",
-            cap * INPUT_DIM,
-            wgpu::BufferUsages::empty(),
-        );
-        let params = storage(
-            "quadbatch:params",
-            cap * model.param_dim(),
-            wgpu::BufferUsages::empty(),
-        );
-        let status = storage("quadbatch:status", cap, src);
-        let event = storage("quadbatch:event_step", cap, src);
-        let uniforms = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("quadbatch:uniforms"),
-            size: size_of::<GpuStepUniforms>() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let readback = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("quadbatch:readback"),
-            size: (cap * (model.state_dim() + 2) * 4).min(self.readback_bytes) as u64,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let bind_group = self.ctx.bind_buffers(
-            "quadbatch:bind_group",
-            &self.bgl,
-            &BINDINGS,
-            &[&uniforms, &state, &input, &params, &status, &event],
-        );
-        if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(Error::BatchTooLarge {
-                requested: cap as u64,
-                reason: format!("device allocation failed: {e}"),
-            });
-        }
-        self.ctx.take_errors()?;
-        Ok(Chunk {
-            model,
-            cap,
-            state,
-            input,
-            params,
-            status,
-            event,
-            uniforms,
-            readback,
-            bind_group,
-        })
-    }
-
-    /// Uploads drones `start..start + n` of `batch` into `chunk` (columns packed, stride n).
-    fn write_chunk(&self, chunk: &Chunk, batch: &Batch<f32>, start: usize, n: usize) {
-        let q = &self.ctx.queue;
-        let len = batch.len();
-        let cols = batch.columns();
-        let put = |buf: &wgpu::Buffer, col: &[f32], ncols: usize| {
-            for c in 0..ncols {
-                let src = &col[c * len + start..c * len + start + n];
-                q.write_buffer(buf, (c * n * 4) as u64, bytemuck::cast_slice(src));
-            }
-        };
-        put(&chunk.state, cols.state, batch.model().state_dim());
-        put(&chunk.input, cols.input, INPUT_DIM);
-        put(&chunk.params, cols.params, batch.model().param_dim());
-        q.write_buffer(
-            &chunk.status,
-            0,
-            bytemuck::cast_slice(&cols.status[start..start + n]),
-        );
-        q.write_buffer(
-            &chunk.event,
-            0,
-            bytemuck::cast_slice(&cols.event_step[start..start + n]),
-        );
-    }
-
-    /// Records one dispatch of `entry` over the `uni.count` drones of `chunk`.
-    fn encode_dispatch(
+    /// Uploads drones `start..start + n` of `batch` as one chunk (columns packed, stride `n`;
+    /// the inputs drone-major, as the kernel's `actions`).
+    fn load(
         &self,
-        enc: &mut wgpu::CommandEncoder,
-        chunk: &Chunk,
-        entry: Entry,
-        uni: GpuStepUniforms,
-    ) {
-        let n = uni.count as usize;
-        self.ctx
-            .queue
-            .write_buffer(&chunk.uniforms, 0, bytemuck::bytes_of(&uni));
-        let limit = self.ctx.limits.max_compute_workgroups_per_dimension;
-        let per_dim = self.max_groups_x.map_or(limit, |m| m.min(limit));
-        let wg = (n as u32).div_ceil(WORKGROUP_SIZE);
-        let gx = wg.min(per_dim);
-        let gy = wg.div_ceil(gx);
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("quadbatch:step"),
-            timestamp_writes: None,
-        });
-        pass.set_pipeline(&self.pipelines[&(chunk.model, entry)]);
-        pass.set_bind_group(0, &chunk.bind_group, &[]);
-        pass.dispatch_workgroups(gx, gy, 1);
-    }
-
-    fn encoder(&self) -> wgpu::CommandEncoder {
-        self.ctx
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("quadbatch:step"),
-            })
-    }
-
-    fn wait(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
-        self.ctx.wait(idx)
-    }
-
-    /// Submits `enc`, then copies the chunk's state, status and event columns back through
-    /// its staging buffer (in rounds of at most [`READBACK_BYTES`]) and returns them.
-    fn finish_and_read(
-        &self,
-        enc: wgpu::CommandEncoder,
-        chunk: &Chunk,
+        engine: &Engine<Arc<GpuContext>>,
+        batch: &Batch<f32>,
+        cfg: &StepConfig,
+        start: usize,
         n: usize,
-    ) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
-        let sb = n * chunk.model.state_dim() * 4;
-        let wb = n * 4;
-        // The three columns as one virtual byte range: [state | status | event].
-        let parts = [
-            (&chunk.state, 0, sb),
-            (&chunk.status, sb, wb),
-            (&chunk.event, sb + wb, wb),
-        ];
-        let total = sb + 2 * wb;
-        let round = chunk.readback.size() as usize;
-        let mut bytes = Vec::with_capacity(total);
-        let mut enc = Some(enc);
-        let mut start = 0;
-        while start < total {
-            let len = round.min(total - start);
-            let mut e = enc.take().unwrap_or_else(|| self.encoder());
-            for &(buf, at, size) in &parts {
-                let lo = at.max(start);
-                let hi = (at + size).min(start + len);
-                if lo < hi {
-                    e.copy_buffer_to_buffer(
-                        buf,
-                        (lo - at) as u64,
-                        &chunk.readback,
-                        (lo - start) as u64,
-                        (hi - lo) as u64,
-                    );
-                }
-            }
-            let idx = self.ctx.queue.submit([e.finish()]);
-            let (tx, rx) = std::sync::mpsc::channel();
-            chunk
-                .readback
-                .map_async(wgpu::MapMode::Read, 0..len as u64, move |r| {
-                    let _ = tx.send(r);
-                });
-            self.wait(idx)?;
-            rx.recv()
-                .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
-                .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
-            {
-                let view = chunk
-                    .readback
-                    .get_mapped_range(0..len as u64)
-                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
-                bytes.extend_from_slice(&view);
-            }
-            chunk.readback.unmap();
-            start += len;
+    ) -> Result<Part> {
+        let len = batch.len();
+        let model = batch.model();
+        let cols = batch.columns();
+        let packed = |col: &[f32], ncols: usize| -> Vec<f32> {
+            (0..ncols)
+                .flat_map(|c| col[c * len + start..c * len + start + n].iter().copied())
+                .collect()
+        };
+        let input: Vec<f32> = (0..n)
+            .flat_map(|i| (0..INPUT_DIM).map(move |c| cols.input[c * len + start + i]))
+            .collect();
+        let chunk = engine.load_held(
+            n,
+            &packed(cols.state, model.state_dim()),
+            &packed(cols.params, model.param_dim()),
+            &input,
+            &cols.status[start..start + n],
+            &cols.event_step[start..start + n],
+            cfg.dt as f32,
+            cfg.pitch_limit as f32,
+            self.max_groups_x,
+        )?;
+        Ok(Part { start, n, chunk })
+    }
+
+    /// Submits steps `base..base + steps` of `part` in the engine's blocks; the last
+    /// submission.
+    fn dispatch(
+        engine: &Engine<Arc<GpuContext>>,
+        part: &mut Part,
+        base: u32,
+        steps: u32,
+    ) -> Option<wgpu::SubmissionIndex> {
+        let block = engine.held_block(part.n);
+        let end = base + steps;
+        let mut last = None;
+        let mut s = base;
+        while s < end {
+            let e = s.saturating_add(block).min(end);
+            last = Some(engine.dispatch(&mut part.chunk, s, e, REC_NONE, None));
+            s = e;
         }
-        Ok((
-            bytemuck::allocation::pod_collect_to_vec(&bytes[..sb]),
-            bytemuck::allocation::pod_collect_to_vec(&bytes[sb..sb + wb]),
-            bytemuck::allocation::pod_collect_to_vec(&bytes[sb + wb..]),
-        ))
+        last
+    }
+
+    /// Reads `part` back into `batch` (its state, status and event columns); with `xdot`, the
+    /// state columns (holding the derivatives) go there instead, SoA over the whole batch.
+    fn read(
+        &self,
+        engine: &Engine<Arc<GpuContext>>,
+        part: &Part,
+        batch: &mut Batch<f32>,
+        xdot: Option<&mut Vec<f32>>,
+    ) -> Result<()> {
+        let len = batch.len();
+        let dim = batch.model().state_dim();
+        let (start, n) = (part.start, part.n);
+        let (xs, st, ev) = engine.read_held(&part.chunk, n, dim, self.readback_bytes)?;
+        if let Some(out) = xdot {
+            for c in 0..dim {
+                out[c * len + start..c * len + start + n].copy_from_slice(&xs[c * n..(c + 1) * n]);
+            }
+            return Ok(());
+        }
+        let cols = batch.columns_mut();
+        for c in 0..dim {
+            cols.state[c * len + start..c * len + start + n]
+                .copy_from_slice(&xs[c * n..(c + 1) * n]);
+        }
+        cols.status[start..start + n].copy_from_slice(&st);
+        cols.event_step[start..start + n].copy_from_slice(&ev);
+        Ok(())
     }
 
     /// Streams the batch through the device chunk by chunk: upload, dispatch `entry`, read
@@ -438,16 +231,15 @@ impl GpuBackend {
     fn run(
         &mut self,
         batch: &mut Batch<f32>,
-        entry: Entry,
+        entry: HeldEntry,
         cfg: &StepConfig,
         steps: u32,
     ) -> Result<Vec<f32>> {
         let model = batch.model();
         let len = batch.len();
         self.check_fits(model, len)?;
-        let dim = model.state_dim();
-        let mut out = if entry == Entry::Derivatives {
-            vec![0.0f32; dim * len]
+        let mut out = if entry == HeldEntry::Derivatives {
+            vec![0.0f32; model.state_dim() * len]
         } else {
             Vec::new()
         };
@@ -455,29 +247,22 @@ impl GpuBackend {
             return Ok(out);
         }
         let cap = self.chunk_capacity(model).min(len);
-        self.pipeline(model, entry)?;
-        self.ensure_chunk(model, cap)?;
-        let base_step = batch.steps() as u32;
+        self.engine(model, entry)?;
+        let engine = &self.engines[&(model, entry)];
+        let base = batch.steps() as u32;
         let mut start = 0;
         while start < len {
             let n = cap.min(len - start);
-            let chunk = self.chunk.as_ref().expect("chunk allocated above");
-            self.write_chunk(chunk, batch, start, n);
-            let mut enc = self.encoder();
-            self.encode_dispatch(
-                &mut enc,
-                chunk,
-                entry,
-                GpuStepUniforms::new(n, cfg, steps, base_step),
-            );
-            let (xs, st, ev) = self.finish_and_read(enc, chunk, n)?;
-            if entry == Entry::Derivatives {
-                for c in 0..dim {
-                    out[c * len + start..c * len + start + n]
-                        .copy_from_slice(&xs[c * n..(c + 1) * n]);
+            let mut part = self.load(engine, batch, cfg, start, n)?;
+            match entry {
+                HeldEntry::Step(_) => {
+                    Self::dispatch(engine, &mut part, base, steps);
+                    self.read(engine, &part, batch, None)?;
                 }
-            } else {
-                scatter_chunk(batch, start, n, &xs, &st, &ev);
+                HeldEntry::Derivatives => {
+                    engine.dispatch(&mut part.chunk, 0, 0, REC_NONE, None);
+                    self.read(engine, &part, batch, Some(&mut out))?;
+                }
             }
             start += n;
         }
@@ -486,30 +271,33 @@ impl GpuBackend {
 
     /// Uploads a batch to stay on the device (one buffer set per chunk), for runs that step
     /// many times between readbacks. Device memory: `len * 4 * (state + 4 + params + 2)` bytes
-    /// plus at most 16 MiB of staging per chunk.
+    /// plus at most 16 MiB of staging per chunk while reading back.
     pub fn upload(&mut self, batch: &Batch<f32>) -> Result<GpuBatch> {
         let model = batch.model();
         let len = batch.len();
         self.check_fits(model, len)?;
         let cap = self.chunk_capacity(model).min(len.max(1));
-        let mut chunks = Vec::new();
+        // Any integrator's kernel binds the same layout: the chunks serve every one.
+        let cfg = StepConfig::new(crate::Integrator::Rk4, 1.0);
+        let entry = HeldEntry::Derivatives;
+        self.engine(model, entry)?;
+        let engine = &self.engines[&(model, entry)];
+        let mut parts = Vec::new();
         let mut start = 0;
         while start < len {
             let n = cap.min(len - start);
-            let chunk = self.alloc_chunk(model, n)?;
-            self.write_chunk(&chunk, batch, start, n);
-            chunks.push((start, n, chunk));
+            parts.push(self.load(engine, batch, &cfg, start, n)?);
             start += n;
         }
         Ok(GpuBatch {
             model,
             len,
             steps: batch.steps(),
-            chunks,
+            parts,
         })
     }
 
-    /// Advances a resident batch: every chunk's dispatch in one submission, then waits.
+    /// Advances a resident batch: every chunk's dispatches submitted, then waits.
     pub fn step_resident(&mut self, gb: &mut GpuBatch, cfg: &StepConfig, steps: u32) -> Result<()> {
         cfg.validate_f32()?;
         if gb.steps + steps as u64 > u32::MAX as u64 {
@@ -519,15 +307,19 @@ impl GpuBackend {
                 "at most 2^32 - 1 steps in all",
             ));
         }
-        let entry = Entry::Step(cfg.integrator);
-        self.pipeline(gb.model, entry)?;
-        let mut enc = self.encoder();
-        for (_, n, chunk) in &gb.chunks {
-            let uni = GpuStepUniforms::new(*n, cfg, steps, gb.steps as u32);
-            self.encode_dispatch(&mut enc, chunk, entry, uni);
+        let entry = HeldEntry::Step(cfg.integrator);
+        self.engine(gb.model, entry)?;
+        let engine = &self.engines[&(gb.model, entry)];
+        let mut last = None;
+        for part in &mut gb.parts {
+            part.chunk
+                .set_held_step(cfg.dt as f32, cfg.pitch_limit as f32);
+            last = Self::dispatch(engine, part, gb.steps as u32, steps).or(last);
         }
-        let idx = self.ctx.queue.submit([enc.finish()]);
-        self.wait(idx)?;
+        if let Some(idx) = last {
+            self.ctx.wait(idx)?;
+        }
+        self.ctx.take_errors()?;
         gb.steps += steps as u64;
         Ok(())
     }
@@ -541,9 +333,11 @@ impl GpuBackend {
                 got: batch.len(),
             });
         }
-        for (start, n, chunk) in &gb.chunks {
-            let (xs, st, ev) = self.finish_and_read(self.encoder(), chunk, *n)?;
-            scatter_chunk(batch, *start, *n, &xs, &st, &ev);
+        let entry = HeldEntry::Derivatives;
+        self.engine(gb.model, entry)?;
+        let engine = &self.engines[&(gb.model, entry)];
+        for part in &gb.parts {
+            self.read(engine, part, batch, None)?;
         }
         let done = gb.steps.saturating_sub(batch.steps());
         batch.advance_step_count(done);
@@ -556,7 +350,7 @@ pub struct GpuBatch {
     model: ModelKind,
     len: usize,
     steps: u64,
-    chunks: Vec<(usize, usize, Chunk)>,
+    parts: Vec<Part>,
 }
 
 impl std::fmt::Debug for GpuBatch {
@@ -565,7 +359,7 @@ impl std::fmt::Debug for GpuBatch {
             .field("model", &self.model)
             .field("len", &self.len)
             .field("steps", &self.steps)
-            .field("chunks", &self.chunks.len())
+            .field("chunks", &self.parts.len())
             .finish()
     }
 }
@@ -581,26 +375,8 @@ impl GpuBatch {
     }
     /// Chunks (buffer sets) on the device.
     pub fn chunks(&self) -> usize {
-        self.chunks.len()
+        self.parts.len()
     }
-}
-
-fn scatter_chunk(
-    batch: &mut Batch<f32>,
-    start: usize,
-    n: usize,
-    xs: &[f32],
-    st: &[u32],
-    ev: &[u32],
-) {
-    let len = batch.len();
-    let dim = batch.model().state_dim();
-    let cols = batch.columns_mut();
-    for c in 0..dim {
-        cols.state[c * len + start..c * len + start + n].copy_from_slice(&xs[c * n..(c + 1) * n]);
-    }
-    cols.status[start..start + n].copy_from_slice(st);
-    cols.event_step[start..start + n].copy_from_slice(ev);
 }
 
 impl Backend for GpuBackend {
@@ -613,15 +389,15 @@ impl Backend for GpuBackend {
     fn step(&mut self, batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32) -> Result<()> {
         cfg.validate_f32()?;
         batch.check_step_budget(steps)?;
-        self.run(batch, Entry::Step(cfg.integrator), cfg, steps)?;
+        self.run(batch, HeldEntry::Step(cfg.integrator), cfg, steps)?;
         batch.advance_step_count(steps as u64);
         Ok(())
     }
 
     fn derivatives(&mut self, batch: &Batch<f32>) -> Result<Vec<f64>> {
-        let cfg = StepConfig::new(Integrator::Rk4, 1.0);
+        let cfg = StepConfig::new(crate::Integrator::Rk4, 1.0);
         let mut copy = batch.clone();
-        let d = self.run(&mut copy, Entry::Derivatives, &cfg, 0)?;
+        let d = self.run(&mut copy, HeldEntry::Derivatives, &cfg, 0)?;
         Ok(d.into_iter().map(f64::from).collect())
     }
 }
