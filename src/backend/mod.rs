@@ -1,9 +1,15 @@
-//! Backends advance a [`Batch`] by K steps per call.
+//! Backends advance a [`Batch`] by K steps per call: the *plain plan* (the caller's states,
+//! parameters and inputs held, still air, no controller; non-finite and pitch checks only) on
+//! the Monte Carlo engine of each precision, so that a batch and a study step through the same
+//! model x integrator dispatch, derivatives and (on the GPU) kernel, chunking and
+//! out-of-memory checks.
 //!
-//! * [`ReferenceBackend`]: f64 nalgebra, the ground truth, for validation.
+//! * [`ReferenceBackend`]: f64 nalgebra, the ground truth, for validation
+//!   ([`crate::mc::reference`]).
 //! * [`CpuBackend`]: the f32 twin, SIMD across drones and parallel over all cores (rayon); the
-//!   fallback wherever no GPU adapter exists.
-//! * [`GpuBackend`]: the WGSL transcription of the CPU twin on any wgpu adapter.
+//!   fallback wherever no GPU adapter exists ([`crate::mc::cpu`]).
+//! * [`GpuBackend`]: the WGSL transcription of the CPU twin on any wgpu adapter
+//!   ([`crate::mc::gpu`], `shaders/mc.wgsl` with `HELD`).
 
 pub(crate) mod cpu;
 pub mod gpu;
