@@ -136,6 +136,12 @@ fn chunked_and_2d_dispatch_equal_single_dispatch_bit_for_bit() {
             whole, small_staging,
             "model {model}: multi-round readback differs"
         );
+        // 25 steps in dispatches of 4 (the last of 1): each restarts from the stored state,
+        // status and event step.
+        gpu.set_dispatch_steps(Some(4 * 2_500));
+        let split = run_gpu(&mut gpu, &b, &cfg, 25);
+        gpu.set_dispatch_steps(None);
+        assert_eq!(whole, split, "model {model}: split dispatches differ");
         assert_eq!(whole, chunked, "model {model}: chunked result differs");
         assert_eq!(whole, two_d, "model {model}: 2D dispatch result differs");
         assert_eq!(whole.steps(), 25, "step count");

@@ -29,6 +29,7 @@ pub struct GpuBackend {
     max_chunk: Option<usize>,
     max_groups_x: Option<u32>,
     readback_bytes: usize,
+    dispatch_steps: Option<u64>,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -66,6 +67,7 @@ impl GpuBackend {
             max_chunk: None,
             max_groups_x: None,
             readback_bytes: READBACK_BYTES,
+            dispatch_steps: None,
         }
     }
 
@@ -90,6 +92,12 @@ impl GpuBackend {
     /// dispatch path with this, which otherwise needs more than 4 M drones per chunk).
     pub fn set_max_workgroups_x(&mut self, groups: Option<u32>) {
         self.max_groups_x = groups.map(|g| g.max(1));
+    }
+
+    /// Caps the drone-steps of one dispatch below the engine's (2^26); tests split a call's
+    /// steps over several dispatches with this.
+    pub fn set_dispatch_steps(&mut self, drone_steps: Option<u64>) {
+        self.dispatch_steps = drone_steps.map(|d| d.max(1));
     }
 
     /// Most drones of `model` one chunk holds on this device: every buffer within
@@ -180,12 +188,16 @@ impl GpuBackend {
     /// Submits steps `base..base + steps` of `part` in the engine's blocks; the last
     /// submission.
     fn dispatch(
+        &self,
         engine: &Engine<Arc<GpuContext>>,
         part: &mut Part,
         base: u32,
         steps: u32,
     ) -> Option<wgpu::SubmissionIndex> {
-        let block = engine.held_block(part.n);
+        let block = match self.dispatch_steps {
+            Some(d) => (d / part.n.max(1) as u64).clamp(1, u32::MAX as u64) as u32,
+            None => engine.held_block(part.n),
+        };
         let end = base + steps;
         let mut last = None;
         let mut s = base;
@@ -256,7 +268,7 @@ impl GpuBackend {
             let mut part = self.load(engine, batch, cfg, start, n)?;
             match entry {
                 HeldEntry::Step(_) => {
-                    Self::dispatch(engine, &mut part, base, steps);
+                    self.dispatch(engine, &mut part, base, steps);
                     self.read(engine, &part, batch, None)?;
                 }
                 HeldEntry::Derivatives => {
@@ -314,7 +326,7 @@ impl GpuBackend {
         for part in &mut gb.parts {
             part.chunk
                 .set_held_step(cfg.dt as f32, cfg.pitch_limit as f32);
-            last = Self::dispatch(engine, part, gb.steps as u32, steps).or(last);
+            last = self.dispatch(engine, part, gb.steps as u32, steps).or(last);
         }
         if let Some(idx) = last {
             self.ctx.wait(idx)?;
