@@ -205,7 +205,6 @@ fn wgsl_files_exist_belong_to_one_model_and_assemble() {
     for m in ModelKind::ALL {
         let w = &m.description().wgsl;
         let mc = quadbatch::mc::gpu::shader_source(m);
-        let step = quadbatch::backend::gpu::shader_source(m);
         for f in w.files() {
             let text = std::fs::read_to_string(root.join(f.path))
                 .unwrap_or_else(|e| panic!("model {m}: {}: {e}", f.path));
@@ -216,24 +215,16 @@ fn wgsl_files_exist_belong_to_one_model_and_assemble() {
                 f.path
             );
         }
-        for f in w.support.iter().chain([&w.derivative]) {
-            assert!(
-                step.contains(f.source),
-                "model {m}: step kernel holds {}",
-                f.path
-            );
-        }
         owner.entry(w.derivative.path).or_default().push(m);
         for f in w.mc {
             owner.entry(f.path).or_default().push(m);
         }
-        for src in [mc, step] {
-            let module = naga::front::wgsl::parse_str(&src)
-                .unwrap_or_else(|e| panic!("model {m}: {}", e.emit_to_string(&src)));
-            Validator::new(ValidationFlags::all(), Capabilities::empty())
-                .validate(&module)
-                .unwrap_or_else(|e| panic!("model {m}: {}", e.emit_to_string(&src)));
-        }
+        // The one kernel (studies, the stepping API and the plain plan).
+        let module = naga::front::wgsl::parse_str(&mc)
+            .unwrap_or_else(|e| panic!("model {m}: {}", e.emit_to_string(&mc)));
+        Validator::new(ValidationFlags::all(), Capabilities::empty())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("model {m}: {}", e.emit_to_string(&mc)));
     }
     // Every model file in shaders/ is some model's, and a derivative is one model's only.
     for e in std::fs::read_dir(root.join("shaders")).expect("shaders/") {
