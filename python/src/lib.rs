@@ -15,7 +15,7 @@ use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
 use quadbatch::backend::{EngineChoice, select_engine};
-use quadbatch::mc::{self, ControlLaw, Plan};
+use quadbatch::mc::{self, Plan};
 use quadbatch::scenario::{Scenario, TaskKind};
 use quadbatch::sim::{ACTION_WIDTH, ActionKind, Sim, SimOptions};
 use quadbatch::view::DroneState;
@@ -581,26 +581,21 @@ enum Task {
 
 impl Task {
     fn of(plan: &Plan) -> Task {
-        match &plan.law {
-            ControlLaw::Pid {
-                task,
-                points,
-                switch_step,
-                radius,
-                ..
-            } => match task {
-                TaskKind::Hover => Task::Hover(points[0]),
+        // The plan's task (`None`: a law that tracks none, as the open-loop schedule).
+        match &plan.task {
+            Some(t) => match t.kind {
+                TaskKind::Hover => Task::Hover(t.points[0]),
                 TaskKind::Step => Task::Step {
-                    from: points[0],
-                    to: points[1],
-                    switch_step: *switch_step,
+                    from: t.points[0],
+                    to: t.points[1],
+                    switch_step: t.switch_step,
                 },
                 TaskKind::Waypoints => Task::Waypoints {
-                    points: points.clone(),
-                    radius: *radius,
+                    points: t.points.clone(),
+                    radius: t.radius,
                 },
             },
-            ControlLaw::OpenLoop { .. } => Task::Start,
+            None => Task::Start,
         }
     }
 }
