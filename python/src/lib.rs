@@ -274,7 +274,7 @@ fn with_actions<R>(
         [] => want == 0,
         _ => false,
     };
-    if !ok && !(want == 0 && arr.len() == 0) {
+    if !(ok || (want == 0 && arr.len() == 0)) {
         return Err(invalid(
             "actions",
             format!("shape {shape:?}"),
@@ -362,6 +362,10 @@ fn build_sim(py: Python<'_>, scenario: &Scenario, opts: &SimOptions) -> PyResult
 impl PySim {
     #[new]
     #[pyo3(signature = (scenario, drones=None, seed=None, backend="auto", actions="builtin", first_drone=0, adapter=None))]
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the Python constructor's keyword arguments"
+    )]
     fn new(
         py: Python<'_>,
         scenario: &Bound<'_, PyAny>,
@@ -1059,14 +1063,14 @@ impl EnvCore {
     fn sim_state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let e = lock(&self.inner);
         let d = e.sim.state_dim();
-        Ok(PyArray1::from_slice(py, e.sim.state()).reshape([self.n, d])?)
+        PyArray1::from_slice(py, e.sim.state()).reshape([self.n, d])
     }
 
     /// Each drone's setpoint of the next tick, NED [m] (a copy).
     fn setpoints<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let e = lock(&self.inner);
         let flat: Vec<f64> = e.setpoint.iter().flatten().copied().collect();
-        Ok(PyArray1::from_vec(py, flat).reshape([self.n, 3])?)
+        PyArray1::from_vec(py, flat).reshape([self.n, 3])
     }
 
     #[getter]
@@ -1127,7 +1131,7 @@ impl EnvCore {
 }
 
 fn obs_array(py: Python<'_>, obs: Vec<f32>, n: usize) -> PyResult<Bound<'_, PyArray2<f32>>> {
-    Ok(PyArray1::from_vec(py, obs).reshape([n, OBS])?)
+    PyArray1::from_vec(py, obs).reshape([n, OBS])
 }
 
 fn step_env(e: &mut EnvState, actions: &[f32], want_post: bool) -> quadbatch::Result<StepOut> {
