@@ -537,19 +537,17 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         if (!(RECORD && s == next_rec && s < u.step_end && s < ep_end && status == STATUS_ACTIVE)) {
             break;
         }
-        if (RECORD && s == next_rec) {
-            // The row of sample step `s`: the state as it is, the speeds and environment of
-            // the step by the physics loop's own operations.
-            let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
-            let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
-            let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
-            let on = s < imp_end;
-            let e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
-            record_row(i, slot, x, w_cmd, w_act + lag * (w_cmd - w_act), p_ref, e, STATUS_ACTIVE);
-            slot = slot + 1u;
-            let nr = next_rec + u.rec_every;
-            next_rec = select(nr, 0xffffffffu, nr < next_rec);
-        }
+        // The row of sample step `s` (the break above leaves only that case): the state as it
+        // is, the speeds and environment of the step by the physics loop's own operations.
+        let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
+        let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
+        let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
+        let on = s < imp_end;
+        let e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+        record_row(i, slot, x, w_cmd, w_act + lag * (w_cmd - w_act), p_ref, e, STATUS_ACTIVE);
+        slot = slot + 1u;
+        let nr = next_rec + u.rec_every;
+        next_rec = select(nr, 0xffffffffu, nr < next_rec);
     }
     if (status == STATUS_ACTIVE && s >= ep_end) {
         // The episode has flown the scenario's duration: it stops with a success (the end of a
