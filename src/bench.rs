@@ -374,12 +374,28 @@ pub fn measure_loop(
     choice: crate::backend::EngineChoice,
     adapter: Option<&str>,
     runs: usize,
+    variants: &[String],
 ) -> Result<Vec<LoopRecord>> {
     use crate::mc::{self, ActionKind, Plan};
     use crate::sim::{Sim, SimOptions};
     if runs == 0 {
         return Err(Error::invalid("--runs", 0, "must be >= 1"));
     }
+    let kinds = [
+        ActionKind::Builtin,
+        ActionKind::Position,
+        ActionKind::ThrustRates,
+    ];
+    for v in variants {
+        if v != "study" && !kinds.iter().any(|k| k.name() == v) {
+            return Err(Error::invalid(
+                "--variants",
+                v,
+                "known: study, builtin, position, thrust_rates",
+            ));
+        }
+    }
+    let wanted = |name: &str| variants.is_empty() || variants.iter().any(|v| v == name);
     let sel = crate::backend::select_engine(choice, adapter)?;
     let plan = Plan::new(scenario, Some(drones), None)?;
     let work = drones as f64 * plan.steps as f64;
@@ -408,7 +424,7 @@ pub fn measure_loop(
         }
     };
     let mut times = Vec::new();
-    for _ in 0..runs {
+    for _ in 0..runs * usize::from(wanted("study")) {
         let t = Instant::now();
         mc::simulate(
             &plan,
@@ -420,12 +436,10 @@ pub fn measure_loop(
         )?;
         times.push(t.elapsed().as_secs_f64());
     }
-    out.push(record("study", &mut times));
-    for kind in [
-        ActionKind::Builtin,
-        ActionKind::Position,
-        ActionKind::ThrustRates,
-    ] {
+    if !times.is_empty() {
+        out.push(record("study", &mut times));
+    }
+    for kind in kinds.into_iter().filter(|k| wanted(k.name())) {
         let opts = SimOptions {
             drones: Some(drones),
             actions: kind,
@@ -461,23 +475,26 @@ pub fn measure_loop(
     Ok(out)
 }
 
-/// Prints [`measure_loop`]'s records, each with its ratio to the study.
+/// Prints [`measure_loop`]'s records, each with its ratio to the study where it was measured.
 pub fn print_loop_records(records: &[LoopRecord]) {
     let Some(base) = records.first() else {
         return;
     };
+    let study = records.iter().find(|r| r.variant == "study");
     crate::console::say(format_args!(
         "{} drones, {} steps of {} s, {} physics steps per control period, {} runs; {}; CPU {}\n",
         base.n, base.steps, base.dt, base.per, base.runs, base.device, base.cpu_model
     ));
     for r in records {
+        let ratio = study.map_or(String::new(), |s| {
+            format!(
+                ", {:.2}x the study",
+                r.drone_steps_per_s / s.drone_steps_per_s
+            )
+        });
         crate::console::say(format_args!(
-            "{:>18}: {:.3e} drone-steps/s (min {:.3e}, max {:.3e}), {:.2}x the study\n",
-            r.variant,
-            r.drone_steps_per_s,
-            r.drone_steps_per_s_min,
-            r.drone_steps_per_s_max,
-            r.drone_steps_per_s / base.drone_steps_per_s
+            "{:>18}: {:.3e} drone-steps/s (min {:.3e}, max {:.3e}){ratio}\n",
+            r.variant, r.drone_steps_per_s, r.drone_steps_per_s_min, r.drone_steps_per_s_max,
         ));
     }
 }

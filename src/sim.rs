@@ -262,7 +262,15 @@ impl Sim {
                 ),
             ));
         }
-        if let Some(k) = actions.iter().position(|v| !v.is_finite()) {
+        // Over every core at large N: on one it leaves the others idle for a few per cent of a
+        // call (N = 1e5, 10 physics steps per call).
+        let bad = if actions.len() >= 1 << 16 {
+            use rayon::prelude::*;
+            actions.par_iter().position_first(|v| !v.is_finite())
+        } else {
+            actions.iter().position(|v| !v.is_finite())
+        };
+        if let Some(k) = bad {
             let w = self.actions.width();
             return Err(Error::invalid(
                 format!("actions[{k}]"),

@@ -247,6 +247,9 @@ enum Command {
         /// Timed runs per variant (the median is reported).
         #[arg(long, default_value_t = 3)]
         runs: usize,
+        /// Variants to time (all when absent): study, builtin, position, thrust_rates.
+        #[arg(long, value_delimiter = ',')]
+        variants: Vec<String>,
         /// GPU adapter name (substring).
         #[arg(long)]
         adapter: Option<String>,
@@ -537,6 +540,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             control_rate,
             duration,
             runs,
+            variants,
             adapter,
         } => {
             let mut s = quadbatch::scenario::Scenario::load(&scenario)?;
@@ -556,6 +560,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 backend.into(),
                 adapter.as_deref(),
                 runs,
+                &variants,
             )?;
             quadbatch::bench::print_loop_records(&r);
             Ok(true)

@@ -381,6 +381,13 @@ fn faults_at(plan: &Plan, d: &[&DroneSetup; W], s: u32) -> ([Wide; 4], [Wide; 4]
 pub(crate) struct Controls {
     loops: ControlParams<Wide>,
     law: LawTwin<Wide>,
+    /// The impulse quantile tables in f32 (force, torque), the same for every drone: here
+    /// rather than in each lane group, whose bytes come from memory once per call of the
+    /// stepping API.
+    imp_q: Option<(
+        [f32; super::IMPULSE_TABLE + 1],
+        [f32; super::IMPULSE_TABLE + 1],
+    )>,
 }
 
 impl Controls {
@@ -389,6 +396,10 @@ impl Controls {
         Controls {
             loops: ControlParams::new(&vehicle, &gains),
             law: plan.law.twin_params(),
+            imp_q: plan
+                .impulse
+                .as_ref()
+                .map(|ip| (ip.force_q.map(|v| v as f32), ip.torque_q.map(|v| v as f32))),
         }
     }
 }
@@ -434,15 +445,52 @@ fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
 
 /// One lane group in flight: everything the step loop carries from one step to the next, so
 /// that a run can stop at any step and go on (recording runs advance every group one block of
-/// samples at a time).
+/// samples at a time). `repr(C)` with the fields every step reads first: the stepping API
+/// brings each group from memory once per call and prefetches only that part
+/// ([`Self::hot_bytes`]); the fields after `t0` are read at ticks, events, resets and recording.
+#[repr(C)]
 pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
+    x: [Wide; N],
+    p: M::Params<Wide>,
+    w_cmd: [Wide; 4],
+    w_act: [Wide; 4],
+    lag: [Wide; 4],
+    kt: [Wide; 4],
+    kq: [Wide; 4],
+    gust: [Wide; 3],
+    f_now: [Wide; 3],
+    t_now: [Wide; 3],
+    p_ref: [Wide; 3],
+    active: <Wide as Lane>::Mask,
+    sum_sq: Wide,
+    max_e2: Wide,
+    min_cos: Wide,
+    /// The law's state ([`crate::laws::Law::STATE`]), or the built-in loops' of caller actions.
+    law_st: [Wide; LAW_STATE],
+    heading: (Wide, Wide),
+    gust_keys: WideU,
+    imp_keys: WideU,
+    until_tick: u32,
+    next_tick: u32,
+    /// Next physics step.
+    s: u32,
+    next: u32,
+    imp_next_end: u32,
     /// Where the commands come from at each tick.
     acts: ActionKind,
+    /// Every `t0` is 0: the per-lane clocks are the group's.
+    aligned: bool,
     /// Global step at which each lane's episode began (all 0 in a study; `Sim::reset` moves
     /// them), so that faults, noise counters, tasks and events run on each drone's own clock.
     t0: [u32; W],
-    /// Every `t0` is 0: the per-lane clocks are the group's.
-    aligned: bool,
+    /// Each lane's first fault step of its episode.
+    first_fault: [u32; W],
+    status: [Status; W],
+    event: [u32; W],
+    wp: [usize; W],
+    imp_end: [u32; W],
+    imp_f: [[f32; 3]; W],
+    imp_t: [[f32; 3]; W],
     /// The lanes' draws; fault steps on the group's clock (shifted by `t0`).
     setups: Vec<DroneSetup>,
     live: usize,
@@ -453,44 +501,6 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     /// Which of commands, speeds, setpoint, wind, impulse and rotor factors the writer reads
     /// (`RecordPlan::reads_extras`).
     rec_extras: [bool; 6],
-    x: [Wide; N],
-    p: M::Params<Wide>,
-    /// The law's state ([`crate::laws::Law::STATE`]), or the built-in loops' of caller actions.
-    law_st: [Wide; LAW_STATE],
-    /// Each lane's first fault step of its episode.
-    first_fault: [u32; W],
-    gust: [Wide; 3],
-    heading: (Wide, Wide),
-    gust_keys: WideU,
-    imp_keys: WideU,
-    imp_q: Option<(
-        [f32; super::IMPULSE_TABLE + 1],
-        [f32; super::IMPULSE_TABLE + 1],
-    )>,
-    imp_end: [u32; W],
-    imp_f: [[f32; 3]; W],
-    imp_t: [[f32; 3]; W],
-    f_now: [Wide; 3],
-    t_now: [Wide; 3],
-    imp_next_end: u32,
-    w_cmd: [Wide; 4],
-    w_act: [Wide; 4],
-    wp: [usize; W],
-    p_ref: [Wide; 3],
-    kt: [Wide; 4],
-    kq: [Wide; 4],
-    lag: [Wide; 4],
-    next: u32,
-    status: [Status; W],
-    event: [u32; W],
-    active: <Wide as Lane>::Mask,
-    sum_sq: Wide,
-    max_e2: Wide,
-    min_cos: Wide,
-    until_tick: u32,
-    next_tick: u32,
-    /// Next physics step.
-    s: u32,
     /// Raw values after the state of each lane when its event happened (commands, speeds,
     /// setpoint, the environment of its last step).
     frozen: [[f32; RAW_EXTRA]; W],
@@ -532,10 +542,6 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             heading,
             gust_keys: WideU::new(core::array::from_fn(|l| d[l].gust_key)),
             imp_keys: WideU::new(core::array::from_fn(|l| d[l].impulse_key)),
-            imp_q: plan
-                .impulse
-                .as_ref()
-                .map(|ip| (ip.force_q.map(|v| v as f32), ip.torque_q.map(|v| v as f32))),
             imp_end: [0u32; W],
             imp_f: [[0f32; 3]; W],
             imp_t: [[0f32; 3]; W],
@@ -745,7 +751,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                         };
                     }
                 }
-                if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &self.imp_q) {
+                if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &ctrl.imp_q) {
                     let draws: [u32; W] = if self.aligned {
                         let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
                         pcg_hash_lanes(self.imp_keys ^ c).to_array()
@@ -1040,6 +1046,12 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         self.active = gather(|k| if on[k] { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
     }
 
+    /// Bytes at the start of the group that every step reads (up to `t0`, [`LaneGroup`]'s
+    /// layout).
+    fn hot_bytes(&self) -> usize {
+        (&raw const self.t0 as usize) - (self as *const Self as usize)
+    }
+
     /// Lanes in use (the rest repeat the last drone, inactive).
     pub(crate) fn live(&self) -> usize {
         self.live
@@ -1054,11 +1066,18 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
     /// `status` and its steps flown in the episode (at the event for a stopped drone) into
     /// `steps`.
     pub(crate) fn write_state(&self, x: &mut [f32], status: &mut [u32], steps: &mut [u32]) {
-        let xs = self.x.map(lanes);
-        for l in 0..self.live {
-            for c in 0..N {
-                x[l * N + c] = xs[c][l];
+        // W columns at a time through one register transpose: row `l` of a block is lane `l`'s
+        // values of those columns (a scalar scatter of every value cost ~6 % of a call).
+        for c0 in (0..N).step_by(W) {
+            let n = (N - c0).min(W);
+            let block: [Wide; W] =
+                core::array::from_fn(|k| if k < n { self.x[c0 + k] } else { zero_f() });
+            let rows = Wide::transpose(block);
+            for (l, row) in rows.iter().enumerate().take(self.live) {
+                x[l * N + c0..l * N + c0 + n].copy_from_slice(&row.as_array()[..n]);
             }
+        }
+        for l in 0..self.live {
             let flying = Wide::mask_lane(self.active, l);
             status[l] = self.status[l].code();
             steps[l] = if flying {
@@ -1207,13 +1226,14 @@ pub fn run(
     )
 }
 
-/// Asks the CPU to bring `v`'s bytes into the cache (a hint; nothing on other targets).
+/// Asks the CPU to bring the first `bytes` bytes of `v` into the cache (a hint; nothing on
+/// other targets).
 #[inline(always)]
-fn prefetch<T>(v: &T) {
+fn prefetch<T>(v: &T, bytes: usize) {
     #[cfg(target_arch = "x86_64")]
     {
         let p = v as *const T as *const i8;
-        for off in (0..size_of::<T>()).step_by(64) {
+        for off in (0..bytes.min(size_of::<T>())).step_by(64) {
             // SAFETY: a prefetch never faults; the addresses lie within `v`.
             unsafe {
                 core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(
@@ -1223,7 +1243,7 @@ fn prefetch<T>(v: &T) {
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = v;
+    let _ = (v, bytes);
 }
 
 /// The CPU engine held between calls of the stepping API: every lane group resident, advanced
@@ -1278,7 +1298,7 @@ where
             .for_each(|(r, (((grps, x), st), sp))| {
                 for k in 0..grps.len() {
                     if let Some(next) = grps.get(k + 1) {
-                        prefetch(next);
+                        prefetch(next, next.hot_bytes());
                     }
                     let g = r * RUN + k;
                     let grp = &mut grps[k];
