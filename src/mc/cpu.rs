@@ -457,9 +457,6 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     lag: [Wide; 4],
     kt: [Wide; 4],
     kq: [Wide; 4],
-    gust: [Wide; 3],
-    f_now: [Wide; 3],
-    t_now: [Wide; 3],
     p_ref: [Wide; 3],
     active: <Wide as Lane>::Mask,
     sum_sq: Wide,
@@ -468,8 +465,6 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     /// The law's state ([`crate::laws::Law::STATE`]), or the built-in loops' of caller actions.
     law_st: [Wide; LAW_STATE],
     heading: (Wide, Wide),
-    gust_keys: WideU,
-    imp_keys: WideU,
     until_tick: u32,
     next_tick: u32,
     /// Next physics step.
@@ -480,6 +475,13 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     acts: ActionKind,
     /// Every `t0` is 0: the per-lane clocks are the group's.
     aligned: bool,
+    // Read and written only by plans with gusts (zero otherwise).
+    gust: [Wide; 3],
+    gust_keys: WideU,
+    // Read and written only by plans with impulses (zero otherwise).
+    f_now: [Wide; 3],
+    t_now: [Wide; 3],
+    imp_keys: WideU,
     /// Global step at which each lane's episode began (all 0 in a study; `Sim::reset` moves
     /// them), so that faults, noise counters, tasks and events run on each drone's own clock.
     t0: [u32; W],
@@ -686,6 +688,14 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         // ran it at 2.8x the bare dynamics (BENCHMARKS.md, AMD EPYC). Same operations, same bits.
         let mut x = self.x;
         let (mut sum_sq, mut max_e2, mut min_cos) = (self.sum_sq, self.max_e2, self.min_cos);
+        // Zero and never touched in `self` without gusts or impulses (`hot_bytes`).
+        let (gusts, impulses) = (plan.gust.is_some(), plan.impulse.is_some());
+        let mut gust = if gusts { self.gust } else { [zero; 3] };
+        let (mut f_now, mut t_now) = if impulses {
+            (self.f_now, self.t_now)
+        } else {
+            ([zero; 3], [zero; 3])
+        };
         while self.s < until {
             let s = self.s;
             if !Wide::any(self.active) {
@@ -723,7 +733,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     )
                 };
                 if let Some((a, b, sigma)) = plan.gust {
-                    for (c, g) in self.gust.iter_mut().enumerate() {
+                    for (c, g) in gust.iter_mut().enumerate() {
                         let n = if self.aligned {
                             normal_lanes(
                                 self.gust_keys,
@@ -874,10 +884,10 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             }
             if s >= self.imp_next_end {
                 let on: [bool; W] = core::array::from_fn(|l| s < self.imp_end[l]);
-                self.f_now = core::array::from_fn(|k| {
+                f_now = core::array::from_fn(|k| {
                     gather(|l| if on[l] { self.imp_f[l][k] } else { 0.0 })
                 });
-                self.t_now = core::array::from_fn(|k| {
+                t_now = core::array::from_fn(|k| {
                     gather(|l| if on[l] { self.imp_t[l][k] } else { 0.0 })
                 });
                 self.imp_next_end = self
@@ -888,13 +898,13 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     .min()
                     .unwrap_or(NEVER);
             }
-            let g = self.gust;
+            let g = gust;
             let env = McEnv {
                 kt: self.kt,
                 kq: self.kq,
                 wind: [wind0[0] + g[0], wind0[1] + g[1], wind0[2] + g[2]],
-                force: self.f_now,
-                torque: self.t_now,
+                force: f_now,
+                torque: t_now,
             };
             if until_rec == 0 {
                 until_rec = every;
@@ -952,6 +962,12 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         }
         self.x = x;
         (self.sum_sq, self.max_e2, self.min_cos) = (sum_sq, max_e2, min_cos);
+        if gusts {
+            self.gust = gust;
+        }
+        if impulses {
+            (self.f_now, self.t_now) = (f_now, t_now);
+        }
         self.setups = setups;
     }
 
@@ -1046,10 +1062,17 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         self.active = gather(|k| if on[k] { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
     }
 
-    /// Bytes at the start of the group that every step reads (up to `t0`, [`LaneGroup`]'s
-    /// layout).
-    fn hot_bytes(&self) -> usize {
-        (&raw const self.t0 as usize) - (self as *const Self as usize)
+    /// Bytes at the start of the group that every step of `plan` reads ([`LaneGroup`]'s
+    /// layout): up to the gust columns, the impulse columns or `t0`.
+    fn hot_bytes(&self, plan: &Plan) -> usize {
+        let end = if plan.impulse.is_some() {
+            &raw const self.t0 as usize
+        } else if plan.gust.is_some() {
+            &raw const self.f_now as usize
+        } else {
+            &raw const self.gust as usize
+        };
+        end - (self as *const Self as usize)
     }
 
     /// Lanes in use (the rest repeat the last drone, inactive).
@@ -1298,7 +1321,7 @@ where
             .for_each(|(r, (((grps, x), st), sp))| {
                 for k in 0..grps.len() {
                     if let Some(next) = grps.get(k + 1) {
-                        prefetch(next, next.hot_bytes());
+                        prefetch(next, next.hot_bytes(plan));
                     }
                     let g = r * RUN + k;
                     let grp = &mut grps[k];
