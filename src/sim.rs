@@ -84,6 +84,8 @@ pub struct Sim {
     core: Box<dyn SimCore>,
     buf: SimBuffers,
     episodes: Vec<u32>,
+    /// Each drone's own seed after [`Sim::reseed`] (`None`: the plan's seed for every drone).
+    seeds: Option<Vec<u64>>,
     first: u64,
     periods: u64,
 }
@@ -158,6 +160,7 @@ impl Sim {
             core,
             buf,
             episodes: vec![0; n as usize],
+            seeds: None,
             first: opts.first_drone,
             periods: 0,
             plan,
@@ -295,7 +298,7 @@ impl Sim {
             let e = self.episodes[i]
                 .checked_add(1)
                 .ok_or_else(|| Error::invalid("mask", i, "drone has flown 2^32 - 1 episodes"))?;
-            drones.push((i, self.plan.setup_episode(self.first + i as u64, e)?));
+            drones.push((i, self.draws(i, e)?));
         }
         for (i, _) in &drones {
             self.episodes[*i] += 1;
@@ -303,6 +306,50 @@ impl Sim {
         if !drones.is_empty() {
             self.core.reset(&drones, &mut self.buf)?;
         }
+        Ok(())
+    }
+
+    /// Drone `i`'s draws of its episode `episode`: drone `first + i` of the plan's seed, or,
+    /// after [`Sim::reseed`], drone 0 of its own seed (keeping its index in the batch).
+    fn draws(&self, i: usize, episode: u32) -> Result<mc::DroneSetup> {
+        let index = self.first + i as u64;
+        match &self.seeds {
+            None => self.plan.setup_episode(index, episode),
+            Some(s) => {
+                let mut d = self.plan.setup_seeded(s[i], 0, episode)?;
+                d.index = index;
+                Ok(d)
+            }
+        }
+    }
+
+    /// Starts every drone again at its first episode with a seed of its own: drone `i` draws
+    /// what drone 0 of the scenario seeded `seeds[i]` draws (vehicle, rotor factors, faults,
+    /// initial state, noise), in this episode and in every later one [`Sim::reset`] starts. A
+    /// drone's draws depend on its seed alone, not on its place in the batch or the other
+    /// seeds, so equal seeds give equal drones and a one-drone `Sim` seeded `seeds[i]` flies
+    /// drone `i`'s episodes.
+    pub fn reseed(&mut self, seeds: &[u64]) -> Result<()> {
+        if seeds.len() != self.len() {
+            return Err(Error::invalid(
+                "seeds",
+                format!("{} values", seeds.len()),
+                format!("expected one per drone ({})", self.len()),
+            ));
+        }
+        let old = self.seeds.replace(seeds.to_vec());
+        let drones = (0..self.len())
+            .map(|i| Ok((i, self.draws(i, 0)?)))
+            .collect::<Result<Vec<_>>>();
+        let drones = match drones {
+            Ok(d) => d,
+            Err(e) => {
+                self.seeds = old;
+                return Err(e);
+            }
+        };
+        self.core.reset(&drones, &mut self.buf)?;
+        self.episodes.fill(0);
         Ok(())
     }
 

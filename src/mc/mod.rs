@@ -607,8 +607,14 @@ impl Plan {
     /// Draws of episode `episode` of drone `i`: a pure function of (seed, drone, episode);
     /// episode 0 is [`Plan::setup`].
     pub fn setup_episode(&self, i: u64, episode: u32) -> Result<DroneSetup> {
+        self.setup_seeded(self.seed, i, episode)
+    }
+
+    /// [`Plan::setup_episode`] of the same scenario seeded `seed` instead of the plan's seed
+    /// (the stepping API's drones with seeds of their own, [`crate::sim::Sim::reseed`]).
+    pub fn setup_seeded(&self, seed: u64, i: u64, episode: u32) -> Result<DroneSetup> {
         let s = &self.scenario;
-        let seed = episode_seed(self.seed, episode);
+        let seed = episode_seed(seed, episode);
         let f = s.sample_rotor_factors(seed, i);
         let faults = &s.faults;
         Ok(DroneSetup {

@@ -336,3 +336,50 @@ fn reruns_are_bit_identical() {
     };
     assert_eq!(run(), run());
 }
+
+#[test]
+fn a_reseeded_drone_flies_drone_0_of_its_seed_wherever_it_sits() {
+    let s = faulty(0.4);
+    let seeds = [7u64, 3, 7, 11, 5, 3, 2, 9, 4, 13];
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        let n = seeds.len() as u64;
+        let mut batch = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        fly(&mut batch, 3, &|_| Vec::new());
+        batch.reseed(&seeds).unwrap();
+        assert!(batch.episodes().iter().all(|&e| e == 0));
+        // Past the end of the first episode, then a reset: the second episode too.
+        let periods = batch.episode_steps().div_ceil(batch.steps_per_period()) as usize + 2;
+        fly(&mut batch, periods, &|_| Vec::new());
+        batch.reset(&vec![true; n as usize]).unwrap();
+        fly(&mut batch, 5, &|_| Vec::new());
+        for (i, &seed) in seeds.iter().enumerate() {
+            let opts = SimOptions {
+                drones: Some(1),
+                seed: Some(seed),
+                actions: ActionKind::Builtin,
+                ..SimOptions::default()
+            };
+            let sel = EngineSelection {
+                engine,
+                gpu: ctx.clone(),
+                description: engine.name().into(),
+            };
+            let mut one = Sim::with_engine(&s, &opts, sel).unwrap();
+            fly(&mut one, periods, &|_| Vec::new());
+            one.reset(&[true]).unwrap();
+            fly(&mut one, 5, &|_| Vec::new());
+            let e = engine.name();
+            assert_eq!(batch.state_of(i), one.state_of(0), "{e} drone {i}");
+            assert_eq!(batch.status_of(i), one.status_of(0), "{e} drone {i}");
+            assert_eq!(batch.steps()[i], one.steps()[0], "{e} drone {i}");
+        }
+        assert_eq!(batch.state_of(0), batch.state_of(2));
+        assert_ne!(batch.state_of(0), batch.state_of(1));
+        let e = batch.reseed(&seeds[1..]).unwrap_err().to_string();
+        assert!(
+            e.contains("seeds") && e.contains("expected one per drone (10)"),
+            "{e}"
+        );
+    }
+}
