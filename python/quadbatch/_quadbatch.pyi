@@ -13,6 +13,8 @@ OBS_DIM: int
 """Values per drone of an environment observation (16)."""
 ACTION_DIM: int
 """Values per drone of an action (4)."""
+_NAME_LEN: int
+"""Characters of the longest status name: the width of ``info["status"]``'s ``str`` dtype."""
 
 class QuadbatchError(ValueError):
     """Base of every quadbatch error: the library's one-line message, naming the field."""
@@ -182,7 +184,11 @@ class _EnvCore:
         autoreset: str = "next_step",
         adapter: str | None = None,
     ) -> None: ...
-    def reset(self, seed: int | None = None) -> npt.NDArray[np.float32]: ...
+    def reset(
+        self, seed: int | None = None, seeds: list[int] | None = None
+    ) -> npt.NDArray[np.float32]:
+        """New episodes: a batch drawn from ``seed``, env ``i`` from ``seeds[i]``, or (neither)
+        each drone's next episode; the observations ``(N, 16)``."""
     def step(
         self, actions: npt.ArrayLike, want_post: bool = False
     ) -> tuple[
@@ -192,8 +198,12 @@ class _EnvCore:
         npt.NDArray[np.bool_],
         npt.NDArray[np.uint32],
         npt.NDArray[np.float32] | None,
-        npt.NDArray[np.bool_],
-    ]: ...
+        npt.NDArray[np.bool_] | None,
+        npt.NDArray[np.uint32] | None,
+    ]:
+        """One control period: ``(obs, reward, terminated, truncated, names, final_obs, reset,
+        status)``; ``names`` holds the status names' UCS-4 code points (view it as the names'
+        ``str`` dtype), ``reset`` / ``status`` are None when no drone was reset."""
     def sim_state(self) -> npt.NDArray[np.float32]: ...
     def setpoints(self) -> npt.NDArray[np.float64]: ...
     @property

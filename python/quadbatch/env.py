@@ -48,12 +48,16 @@ Episode ends
 
 Reproducibility
     ``reset(seed=s)`` draws a new batch from seed ``s``: the same seed gives the same bits on the
-    same engine. ``reset()`` without a seed starts every drone's next episode (a pure function of
+    same engine. ``reset(seed=[s_0, ..., s_N-1])`` gives env ``i`` a seed of its own: it flies
+    drone 0 of the scenario seeded ``s_i``, the same bits wherever it sits in the batch and
+    whatever the other seeds (and ``Env`` reset with ``s_i``), in this episode and in every
+    later one. ``reset()`` without a seed starts every drone's next episode (a pure function of
     seed, drone and episode); an autoreset does the same for one drone.
 """
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -70,6 +74,9 @@ OBSERVATION_FIELDS: tuple[str, ...] = (
 """Names of the observation's 16 values, in order (units and frames: module docstring)."""
 
 _NAMES = np.array(_quadbatch.status_names())
+# The engine core writes the status names as this dtype's bytes (UCS-4, the longest name's
+# width), so that `info["status"]` is one view per step, not an indexing of strings.
+_NAME_DTYPE = np.dtype(("U", _quadbatch._NAME_LEN))
 
 # Bounds of the observation space: the quaternion's components in [-1, 1], every other value
 # any finite float32 (a stopped drone keeps its last finite state).
@@ -83,10 +90,9 @@ def _mode(autoreset_mode: AutoresetMode | str) -> AutoresetMode:
     if isinstance(autoreset_mode, AutoresetMode):
         mode = autoreset_mode
     else:
-        try:
-            mode = AutoresetMode(str(autoreset_mode).lower().replace("_", "-"))
-        except ValueError:
-            mode = None
+        # "next_step", "NEXT_STEP", "next-step" or the enum's value "NextStep".
+        key = str(autoreset_mode).lower().replace("_", "").replace("-", "")
+        mode = {m.value.lower(): m for m in AutoresetMode}.get(key)
     if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
         raise _quadbatch.InvalidParameterError(
             f"invalid `autoreset_mode` = {autoreset_mode}: expected AutoresetMode.NEXT_STEP or "
@@ -95,18 +101,45 @@ def _mode(autoreset_mode: AutoresetMode | str) -> AutoresetMode:
     return mode
 
 
-def _seed(seed: int | list[int] | None) -> int | None:
+def _seed(seed: Any) -> int | None:
     if seed is None:
         return None
-    if isinstance(seed, (list, tuple, np.ndarray)):
+    if not isinstance(seed, numbers.Integral):
         raise _quadbatch.InvalidParameterError(
-            "invalid `seed` = list: expected one int for the whole batch (every drone's draws "
-            "derive from it and its index)"
+            f"invalid `seed` = {seed!r}: expected an int >= 0, a list of them (one per env), "
+            "or None"
         )
     seed = int(seed)
-    if seed < 0:
-        raise _quadbatch.InvalidParameterError(f"invalid `seed` = {seed}: expected >= 0")
+    if seed < 0 or seed >= 2**64:
+        raise _quadbatch.InvalidParameterError(
+            f"invalid `seed` = {seed}: expected 0 <= seed < 2**64"
+        )
     return seed
+
+
+def _seeds(seed: Any, num_envs: int) -> tuple[int | None, list[int] | None]:
+    """``(seed, None)`` for one seed (or None), ``(None, seeds)`` for one seed per env."""
+    if not isinstance(seed, (list, tuple, np.ndarray)):
+        return _seed(seed), None
+    seeds = list(seed.ravel()) if isinstance(seed, np.ndarray) else list(seed)
+    if len(seeds) != num_envs:
+        raise _quadbatch.InvalidParameterError(
+            f"invalid `seed` = a list of {len(seeds)}: expected one seed per env ({num_envs})"
+        )
+    out = []
+    for k, s in enumerate(seeds):
+        if s is None:
+            raise _quadbatch.InvalidParameterError(
+                f"invalid `seed[{k}]` = None: a list of seeds needs an int for every env "
+                "(reset(seed=None) starts every env's next episode)"
+            )
+        try:
+            out.append(_seed(s))
+        except _quadbatch.InvalidParameterError as e:
+            raise _quadbatch.InvalidParameterError(
+                str(e).replace("`seed`", f"`seed[{k}]`", 1)
+            ) from None
+    return None, out
 
 
 class VecEnv(VectorEnv):
@@ -175,13 +208,17 @@ class VecEnv(VectorEnv):
     def reset(
         self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Every drone starts a new episode: a new batch drawn from ``seed`` when given, else each
-        drone's next episode. Returns ``(obs (N, 16), info)``."""
-        seed = _seed(seed)
-        if seed is not None:
-            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
-            self.action_space.seed(seed)
-        obs = self._core.reset(seed)
+        """Every drone starts a new episode. ``seed``: an int draws a new batch from it (drone
+        ``i`` of the scenario seeded so, as ``quadbatch run --seed``); a list of ``num_envs``
+        ints gives env ``i`` its own seed ``seed[i]`` (it flies drone 0 of the scenario seeded
+        so, in this episode and in every later one: the same seed gives the same bits whatever
+        the env's place or the other seeds, and equals ``quadbatch.Env`` reset with it); None
+        starts each drone's next episode. Returns ``(obs (N, 16), info)``."""
+        one, each = _seeds(seed, self.num_envs)
+        if one is not None:
+            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(one)
+            self.action_space.seed(one)
+        obs = self._core.reset(one, each)
         return obs, {}
 
     def step(
@@ -189,29 +226,28 @@ class VecEnv(VectorEnv):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One control period of every drone with ``actions`` ``(N, 4)`` in ``[-1, 1]``; returns
         ``(obs, reward, terminated, truncated, info)``."""
-        obs, reward, terminated, truncated, status, post, reset = self._core.step(
+        # One call steps the engine and computes observations, reward, flags, the status names
+        # (after the step: a drone reset in this call is flying its new episode) and the
+        # autoresets; `reset` and `status` (codes before the resets) are None when no drone
+        # was reset.
+        obs, reward, terminated, truncated, names, post, reset, status = self._core.step(
             actions, self._reward_fn is not None
         )
-        # Status after the step; a drone reset in this call is flying its new episode.
-        names = _NAMES[status]
-        info: dict[str, Any] = {
-            "status": np.where(reset, _NAMES[0], names) if reset.any() else names,
-            "_status": self._ones,
-        }
+        info: dict[str, Any] = {"status": names.view(_NAME_DTYPE), "_status": self._ones}
         if self._reward_fn is not None:
             reward = np.asarray(
                 self._reward_fn(post, np.asarray(actions), terminated, truncated),
                 dtype=np.float32,
             ).reshape(self.num_envs)
-            if not self._same_step:
+            if reset is not None and not self._same_step:
                 reward = np.where(reset, np.float32(0.0), reward)
-        if self._same_step and reset.any():
+        if self._same_step and reset is not None:
             final = np.full(self.num_envs, None, dtype=object)
             for i in np.flatnonzero(reset):
                 final[i] = post[i]
             info["final_obs"] = final
             info["_final_obs"] = reset
-            info["final_info"] = {"status": np.where(reset, names, ""), "_status": reset}
+            info["final_info"] = {"status": np.where(reset, _NAMES[status], ""), "_status": reset}
             info["_final_info"] = reset
         return obs, reward, terminated, truncated, info
 
@@ -232,8 +268,10 @@ class VecEnv(VectorEnv):
 
 class Env(gym.Env):
     """One drone of ``scenario`` as a ``gymnasium.Env``: the spaces, scaling, reward and episode
-    ends of :class:`VecEnv` (module docstring), without autoreset. ``drone`` picks which drone of
-    the scenario's study it flies (its draws: vehicle, faults, initial state)."""
+    ends of :class:`VecEnv` (module docstring), without autoreset. It flies drone 0 of the
+    scenario seeded ``seed`` (its draws: vehicle, faults, initial state, noise), the drone that
+    env ``i`` of a :class:`VecEnv` reset with ``seed[i]`` equal to that seed flies. ``backend``:
+    ``"cpu"`` (default), ``"reference"``, ``"gpu"`` or ``"auto"``."""
 
     metadata = {"render_modes": []}
 

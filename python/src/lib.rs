@@ -615,21 +615,74 @@ struct Scale {
     max_offset: f64,
 }
 
-/// One drone's NED position and its observation row.
+/// One drone's observation row: [`observe_q_ned`] for model Q in NED (every shipped scenario),
+/// else [`observe_one`].
+#[inline]
+fn observe_row(
+    model: quadbatch::ModelKind,
+    x: &[f32],
+    setpoint: [f64; 3],
+    frame: Frame,
+    out: &mut [f32],
+) {
+    if model == quadbatch::ModelKind::Q && frame == Frame::Ned && x.len() == 13 {
+        observe_q_ned(x, setpoint, out);
+    } else {
+        observe_one(model, x, setpoint, frame, out);
+    }
+}
+
+/// [`observe_one`] of a model Q state in NED, written out: the same operations in the same order
+/// (`DroneState::from_state`'s quaternion `normalize`: `q * (1 / sqrt(((x x + y y) + z z) + w w))`
+/// in f64, then the sign with `w >= 0`), so the same bits, without the generic path's calls and
+/// copies, which cost as much as a third of the engine's period at N = 4096.
+#[inline]
+fn observe_q_ned(x: &[f32], setpoint: [f64; 3], out: &mut [f32]) {
+    let f = |k: usize| x[k] as f64;
+    let (qx, qy, qz, qw) = (f(6), f(7), f(8), f(9));
+    let r = 1.0 / (qx * qx + qy * qy + qz * qz + qw * qw).sqrt();
+    let (mut qx, mut qy, mut qz, mut qw) = (qx * r, qy * r, qz * r, qw * r);
+    if qw < 0.0 {
+        (qx, qy, qz, qw) = (-qx, -qy, -qz, -qw);
+    }
+    let row = [
+        f(0),
+        f(1),
+        f(2),
+        f(3),
+        f(4),
+        f(5),
+        qx,
+        qy,
+        qz,
+        qw,
+        f(10),
+        f(11),
+        f(12),
+        setpoint[0] - f(0),
+        setpoint[1] - f(1),
+        setpoint[2] - f(2),
+    ];
+    for (o, r) in out.iter_mut().zip(row) {
+        *o = r as f32;
+    }
+}
+
+/// One drone's observation row, through the model's typed view of its state.
 fn observe_one(
     model: quadbatch::ModelKind,
     x: &[f32],
     setpoint: [f64; 3],
     frame: Frame,
     out: &mut [f32],
-) -> [f64; 3] {
+) {
     let mut xs = [0f64; 13];
     for (d, s) in xs.iter_mut().zip(x) {
         *d = *s as f64;
     }
     let Ok(s) = DroneState::from_state(model, &xs[..x.len()]) else {
         out.fill(f32::NAN);
-        return [f64::NAN; 3];
+        return;
     };
     let sp = glam::DVec3::from_array(setpoint);
     let e = sp - s.position;
@@ -663,12 +716,14 @@ fn observe_one(
     for (o, r) in out.iter_mut().zip(row) {
         *o = r as f32;
     }
-    s.position.to_array()
 }
 
-/// Below this many drones the observation loop stays on the calling thread (a rayon dispatch
-/// costs more than it saves).
-const PAR_MIN: usize = 2048;
+/// Below this many drones the per-drone loops around the engine (action scaling, observations:
+/// tens of ns a drone) stay on the calling thread, so that a step makes one parallel dispatch,
+/// the engine's: each further one costs a wake-up of the workers, and on a loaded machine can
+/// wait for a descheduled one (at N = 4096 the two choices measured alike within the noise of
+/// a load average of 6 on 2 cores; see BENCHMARKS.md).
+const PAR_MIN: usize = 16384;
 
 struct EnvState {
     sim: Sim,
@@ -692,6 +747,8 @@ struct EnvState {
     setpoint: Vec<[f64; 3]>,
     obs: Vec<f32>,
     act: Vec<f32>,
+    /// Which drones flew into the current step (kept between steps: no allocation per step).
+    flying: Vec<bool>,
     first_reset_done: bool,
 }
 
@@ -725,6 +782,7 @@ impl EnvState {
             setpoint: vec![[0.0; 3]; n],
             obs: vec![0.0; n * OBS],
             act: vec![0.0; n * ACTION_WIDTH],
+            flying: vec![true; n],
             sim,
             engine: sel.engine,
             gpu: sel.gpu,
@@ -758,8 +816,17 @@ impl EnvState {
     }
 
     /// Every drone's setpoint for the next control tick (the engine's rule for the task on the
-    /// lent state), then every observation row.
+    /// lent state), then every observation row, into `self.obs`.
     fn observe(&mut self) {
+        let n = self.sim.len();
+        // Every row is written: a buffer handed out by the last step is replaced, not copied.
+        self.obs.resize(n * OBS, 0.0);
+        self.observe_where(None);
+    }
+
+    /// [`EnvState::observe`] of the drones in `mask` only (all if `None`): the rows of drones
+    /// reset in a step, so that the others' waypoints advance once per tick, as the engine's.
+    fn observe_where(&mut self, mask: Option<&[bool]>) {
         let model = self.sim.model();
         let dim = self.sim.state_dim();
         let frame = self.frame;
@@ -804,14 +871,24 @@ impl EnvState {
                 }
             };
             *sp = target;
-            observe_one(model, x, target, frame, out);
+            observe_row(model, x, target, frame, out);
         };
-        if n >= PAR_MIN {
+        if let Some(m) = mask {
+            for i in (0..n).filter(|&i| m[i]) {
+                row(
+                    i,
+                    &mut wp[i],
+                    &mut setpoint[i],
+                    &mut self.obs[i * OBS..(i + 1) * OBS],
+                );
+            }
+        } else if n >= PAR_MIN {
             self.obs
                 .par_chunks_mut(OBS)
                 .zip(wp.par_iter_mut())
                 .zip(setpoint.par_iter_mut())
                 .enumerate()
+                .with_min_len(PAR_MIN / 2)
                 .for_each(|(i, ((o, w), sp))| row(i, w, sp, o));
         } else {
             for (i, ((o, w), sp)) in self
@@ -906,9 +983,9 @@ impl EnvState {
         }
     }
 
-    fn reset_all(&mut self, seed: Option<u64>) -> quadbatch::Result<()> {
+    fn reset_all(&mut self, seed: Seeds) -> quadbatch::Result<()> {
         match seed {
-            Some(s) => {
+            Seeds::One(s) => {
                 let mut opts = self.opts.clone();
                 opts.seed = Some(s);
                 let sel = quadbatch::backend::EngineSelection {
@@ -918,8 +995,9 @@ impl EnvState {
                 };
                 self.sim = Sim::with_engine(&self.scenario, &opts, sel)?;
             }
-            None if !self.first_reset_done => {}
-            None => {
+            Seeds::Each(s) => self.sim.reseed(&s)?,
+            Seeds::None if !self.first_reset_done => {}
+            Seeds::None => {
                 let all = vec![true; self.sim.len()];
                 self.sim.reset(&all)?;
             }
@@ -932,19 +1010,61 @@ impl EnvState {
     }
 }
 
-/// Results of one step of the batched environment, before they become NumPy arrays.
+/// The seeds of a `reset`.
+enum Seeds {
+    /// Each drone's next episode (the first reset: the batch as built).
+    None,
+    /// A new batch drawn from one seed: drone `i` of the scenario seeded so.
+    One(u64),
+    /// One seed per drone: drone 0 of the scenario seeded so ([`Sim::reseed`]).
+    Each(Vec<u64>),
+}
+
+/// Results of one step of the batched environment, before they become NumPy arrays (each
+/// vector is handed to NumPy as it is, without a copy).
 struct StepOut {
     /// Observations after the step (rows of reset drones: their new episode's first).
     obs: Vec<f32>,
-    /// Observations after the step before any reset (same-step autoreset's final ones).
+    /// Observations after the step before any reset (same-step autoreset's final ones, and the
+    /// reward function's input), when asked for or when a same-step autoreset happened.
     post: Option<Vec<f32>>,
     reward: Vec<f32>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
-    /// Status code of each drone after the step, before any reset.
-    status: Vec<u32>,
-    /// Drones reset in this call.
-    reset: Vec<bool>,
+    /// Each drone's status name after the step (`active` for a drone reset in it), as
+    /// [`NAME_LEN`] UCS-4 code points each: a NumPy `str` array's bytes.
+    names: Vec<u32>,
+    /// When some drone was reset in this call: which, and every drone's status code after the
+    /// step before the resets.
+    reset: Option<(Vec<bool>, Vec<u32>)>,
+}
+
+/// Characters of the longest status name: the width of `info["status"]`'s NumPy `str` dtype.
+const NAME_LEN: usize = {
+    let mut m = 0;
+    let mut k = 0;
+    while k < Status::ALL.len() {
+        let l = Status::ALL[k].name().len();
+        if l > m {
+            m = l;
+        }
+        k += 1;
+    }
+    m
+};
+
+/// Each status code's name as [`NAME_LEN`] UCS-4 code points, zero-padded (NumPy's `str` layout).
+fn name_table() -> Vec<[u32; NAME_LEN]> {
+    Status::ALL
+        .iter()
+        .map(|s| {
+            let mut row = [0u32; NAME_LEN];
+            for (r, c) in row.iter_mut().zip(s.name().chars()) {
+                *r = c as u32;
+            }
+            row
+        })
+        .collect()
 }
 
 /// The batched core of `quadbatch.VecEnv` and `quadbatch.Env`: actions in `[-1, 1]`, one
@@ -1007,26 +1127,48 @@ impl EnvCore {
         })
     }
 
-    /// Every drone starts a new episode (a new batch drawn from `seed` when given); returns
-    /// the observations `(N, 16)`.
-    #[pyo3(signature = (seed=None))]
+    /// Every drone starts a new episode: a new batch drawn from `seed` when given, drone `i`
+    /// from `seeds[i]` when given (drone 0 of the scenario seeded so), else each drone's next
+    /// episode. Returns the observations `(N, 16)`.
+    #[pyo3(signature = (seed=None, seeds=None))]
     fn reset<'py>(
         &self,
         py: Python<'py>,
         seed: Option<u64>,
+        seeds: Option<Vec<u64>>,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let how = match (seed, seeds) {
+            (Some(_), Some(_)) => {
+                return Err(invalid("seed", "both", "give seed or seeds, not both"));
+            }
+            (Some(s), None) => Seeds::One(s),
+            (None, Some(s)) => {
+                if s.len() != self.n {
+                    return Err(invalid(
+                        "seed",
+                        format!("a list of {}", s.len()),
+                        format!("expected one seed per env ({})", self.n),
+                    ));
+                }
+                Seeds::Each(s)
+            }
+            (None, None) => Seeds::None,
+        };
         let obs = py
             .detach(|| {
                 let mut e = lock(&self.inner);
-                e.reset_all(seed).map(|_| e.obs.clone())
+                e.reset_all(how).map(|_| e.obs.clone())
             })
             .py()?;
         obs_array(py, obs, self.n)
     }
 
-    /// One control period: returns `(obs, reward, terminated, truncated, status, final_obs,
-    /// reset)`; `final_obs` is the observation before the resets of this step (same-step
-    /// autoreset, or when `want_post`), else `None`.
+    /// One control period: returns `(obs, reward, terminated, truncated, names, final_obs,
+    /// reset, status)`. `names`: the status names after the step as uint32 UCS-4 code points,
+    /// `NAME_LEN` per drone (a `str` array once viewed so); `final_obs`: the observations before
+    /// this step's resets when `want_post` or a same-step autoreset happened, else `None`;
+    /// `reset`, `status`: the drones reset in this call and the status codes before the
+    /// resets, `None` when no drone was reset.
     #[pyo3(signature = (actions, want_post=false))]
     #[allow(clippy::type_complexity, reason = "the tuple Python unpacks")]
     fn step<'py>(
@@ -1041,21 +1183,30 @@ impl EnvCore {
         Bound<'py, PyArray1<bool>>,
         Bound<'py, PyArray1<u32>>,
         Option<Bound<'py, PyArray2<f32>>>,
-        Bound<'py, PyArray1<bool>>,
+        Option<Bound<'py, PyArray1<bool>>>,
+        Option<Bound<'py, PyArray1<u32>>>,
     )> {
         let width = self.width.max(ACTION_WIDTH);
         let out = with_actions(py, Some(actions), self.n, width, |a| {
             py.detach(|| step_env(&mut lock(&self.inner), a, want_post))
                 .py()
         })?;
+        let (reset, status) = match out.reset {
+            Some((r, s)) => (
+                Some(PyArray1::from_vec(py, r)),
+                Some(PyArray1::from_vec(py, s)),
+            ),
+            None => (None, None),
+        };
         Ok((
             obs_array(py, out.obs, self.n)?,
             PyArray1::from_vec(py, out.reward),
             PyArray1::from_vec(py, out.terminated),
             PyArray1::from_vec(py, out.truncated),
-            PyArray1::from_vec(py, out.status),
+            PyArray1::from_vec(py, out.names),
             out.post.map(|p| obs_array(py, p, self.n)).transpose()?,
-            PyArray1::from_vec(py, out.reset),
+            reset,
+            status,
         ))
     }
 
@@ -1143,7 +1294,9 @@ fn step_env(e: &mut EnvState, actions: &[f32], want_post: bool) -> quadbatch::Re
             reason: "call reset() first".into(),
         });
     }
-    let active_before: Vec<bool> = e.sim.flying().collect();
+    for (f, c) in e.flying.iter_mut().zip(e.sim.status_codes()) {
+        *f = *c == Status::Active.code();
+    }
     e.scale_actions(actions);
     let kind = e.sim.action_kind();
     if kind == ActionKind::Builtin {
@@ -1155,12 +1308,16 @@ fn step_env(e: &mut EnvState, actions: &[f32], want_post: bool) -> quadbatch::Re
         r?;
     }
     e.observe();
-    let status = e.sim.status_codes().to_vec();
+    let table = name_table();
+    let status = e.sim.status_codes();
     let mut terminated = vec![false; n];
     let mut truncated = vec![false; n];
     let mut reward = vec![0f32; n];
+    let mut names = vec![0u32; n * NAME_LEN];
+    let mut mask = vec![false; n];
+    let mut any_reset = false;
     for i in 0..n {
-        let done = active_before[i] && status[i] != Status::Active.code();
+        let done = e.flying[i] && status[i] != Status::Active.code();
         if done {
             if status[i] == Status::Success.code() {
                 truncated[i] = true;
@@ -1168,31 +1325,54 @@ fn step_env(e: &mut EnvState, actions: &[f32], want_post: bool) -> quadbatch::Re
                 terminated[i] = true;
             }
         }
-        if active_before[i] && !terminated[i] {
+        if e.flying[i] && !terminated[i] {
             let o = &e.obs[i * OBS + 13..i * OBS + 16];
             let d = ((o[0] as f64).powi(2) + (o[1] as f64).powi(2) + (o[2] as f64).powi(2)).sqrt();
             reward[i] = (1.0 - (d / e.max_error).min(1.0)) as f32;
         }
+        // Same-step: the drones that ended now start again now; next-step: those that ended in
+        // the last step start now (`pending` becomes this step's ends).
+        let ended = terminated[i] || truncated[i];
+        let reset = if e.same_step {
+            ended
+        } else {
+            std::mem::replace(&mut e.pending[i], ended)
+        };
+        mask[i] = reset;
+        any_reset |= reset;
+        // A drone reset in this call is flying its new episode.
+        let code = if reset {
+            Status::Active.code()
+        } else {
+            status[i]
+        };
+        // Codes index `Status::ALL` (a code the table lacks reads as `diverged`, as
+        // `Sim::status_of`).
+        let name = table
+            .get(code as usize)
+            .unwrap_or(&table[Status::Diverged.code() as usize]);
+        names[i * NAME_LEN..(i + 1) * NAME_LEN].copy_from_slice(name);
     }
-    let reset: Vec<bool> = if e.same_step {
-        (0..n).map(|i| terminated[i] || truncated[i]).collect()
+    let mut post = want_post.then(|| e.obs.clone());
+    let reset = if any_reset {
+        let codes = e.sim.status_codes().to_vec();
+        if post.is_none() && e.same_step {
+            post = Some(e.obs.clone());
+        }
+        e.sim.reset(&mask)?;
+        e.mark_starts(Some(&mask));
+        e.observe_where(Some(&mask));
+        Some((mask, codes))
     } else {
-        let next: Vec<bool> = (0..n).map(|i| terminated[i] || truncated[i]).collect();
-        std::mem::replace(&mut e.pending, next)
+        None
     };
-    let post = (e.same_step || want_post).then(|| e.obs.clone());
-    if reset.iter().any(|r| *r) {
-        e.sim.reset(&reset)?;
-        e.mark_starts(Some(&reset));
-        e.observe();
-    }
     Ok(StepOut {
-        obs: e.obs.clone(),
+        obs: std::mem::take(&mut e.obs),
         post,
         reward,
         terminated,
         truncated,
-        status,
+        names,
         reset,
     })
 }
@@ -1322,6 +1502,7 @@ fn _quadbatch(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("GpuError", py.get_type::<GpuError>())?;
     m.add("FileError", py.get_type::<FileError>())?;
     m.add("OBS_DIM", OBS)?;
+    m.add("_NAME_LEN", NAME_LEN)?;
     m.add("ACTION_DIM", ACTION_WIDTH)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

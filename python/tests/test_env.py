@@ -41,6 +41,12 @@ def test_spaces_and_metadata():
     assert env.observation_space.contains(obs)
     with pytest.raises(quadbatch.InvalidParameterError):
         make(autoreset_mode=AutoresetMode.DISABLED)
+    # The documented string forms.
+    for name, mode in (("same_step", AutoresetMode.SAME_STEP), ("NextStep", AutoresetMode.NEXT_STEP)):
+        assert make(autoreset_mode=name).metadata["autoreset_mode"] == mode
+    for name in ("disabled", "sometimes"):
+        with pytest.raises(quadbatch.InvalidParameterError, match="autoreset_mode"):
+            make(autoreset_mode=name)
     with pytest.raises(quadbatch.InvalidParameterError):
         make(frame="nwu")
 
@@ -56,6 +62,20 @@ def test_observation_is_the_documented_view_of_the_state():
     sp = env.setpoints()
     assert np.allclose(sp, [0.0, 0.0, -10.0])
     assert np.allclose(obs[:, 13:16], (sp - x[:, 0:3].astype(np.float64)), atol=1e-5)
+    # Bit for bit: the quaternion normalised in f64 as `q / |q|` is computed (one reciprocal
+    # of the square root of ((x x + y y) + z z) + w w, then products), the error in f64, both
+    # rounded to float32 once.
+    for _ in range(3):
+        q = x[:, 6:10].astype(np.float64)
+        r = 1.0 / np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
+                          + q[:, 3] * q[:, 3])
+        q = q * r[:, None]
+        q[q[:, 3] < 0] *= -1
+        assert np.array_equal(obs[:, 6:10], q.astype(np.float32))
+        e = (env.setpoints() - x[:, 0:3].astype(np.float64)).astype(np.float32)
+        assert np.array_equal(obs[:, 13:16], e)
+        obs, *_ = env.step(np.zeros((N, 4), np.float32))
+        x = env.sim_state()
 
 
 def rot(q: np.ndarray) -> np.ndarray:
@@ -131,6 +151,57 @@ def test_reset_seed_reproducible(backend):
     # Without a seed: every drone's next episode.
     obs2, _ = env.reset()
     assert not np.array_equal(obs2, obs)
+
+
+def test_reset_with_one_seed_per_env(backend):
+    """A list of seeds gives each env its own: env ``i`` flies drone 0 of the scenario seeded
+    ``seed[i]``, so the same seed gives the same bits wherever the env sits, whatever the other
+    seeds, through autoresets (10 periods per episode, 14 steps), on a fresh or a used env, and
+    in ``quadbatch.Env`` reset with it."""
+    n = 8 if backend == "reference" else N
+    seeds = [int(s) for s in np.random.default_rng(7).integers(0, 2**63, n)]
+    seeds[1] = seeds[0]  # two envs with one seed: two equal drones
+    perm = np.random.default_rng(8).permutation(n)
+    acts = np.random.default_rng(0).uniform(-0.2, 0.2, (14, n, 4)).astype(np.float32)
+    acts[:, 1] = acts[:, 0]
+
+    def fly(env, seeds, acts):
+        obs, _ = env.reset(seed=seeds)
+        out = [obs]
+        for a in acts:
+            o, r, te, tr, info = env.step(a)
+            out += [o, r, te, tr, info["status"]]
+        return out
+
+    a = fly(make(backend=backend, n=n), seeds, acts)
+    assert any(x.any() for x in a[4::5]), "no episode ended: the autoreset went untested"
+    # Reproducible, and the same bits for the same seed in another place of the batch.
+    used = make(backend=backend, n=n)
+    used.reset(seed=3)
+    used.step(acts[0])
+    b = fly(used, [seeds[k] for k in perm], acts[:, perm])
+    for x, y in zip(a, b):
+        assert np.array_equal(x[perm], y)
+    assert np.array_equal(a[0][0], a[0][1]) and not np.array_equal(a[0][0], a[0][2])
+    # One env, reset with the seed: env 2's episode.
+    one = quadbatch.Env(short_hover(), backend=backend)
+    obs, _ = one.reset(seed=seeds[2])
+    assert np.array_equal(obs, a[0][2])
+    for t in range(10):
+        obs, r, te, tr, info = one.step(acts[t, 2])
+        assert np.array_equal(obs, a[1 + 5 * t][2]) and r == a[2 + 5 * t][2]
+        assert (te, tr, info["status"]) == (a[3 + 5 * t][2], a[4 + 5 * t][2], a[5 + 5 * t][2])
+    # Bad lists are refused naming the argument.
+    env = make(backend=backend, n=n)
+    with pytest.raises(ValueError, match=r"`seed` = a list of %d: expected one seed per env \(%d\)"
+                       % (n - 1, n)):
+        env.reset(seed=seeds[:-1])
+    with pytest.raises(ValueError, match=r"`seed\[3\]` = None"):
+        env.reset(seed=seeds[:3] + [None] + seeds[4:])
+    with pytest.raises(ValueError, match=r"`seed\[0\]` = -1"):
+        env.reset(seed=[-1] + seeds[1:])
+    with pytest.raises(ValueError, match=r"`seed` = 1.5"):
+        env.reset(seed=1.5)
 
 
 def run(env, steps, actions):
@@ -237,6 +308,38 @@ def test_waypoint_setpoints_are_the_engines(tmp_path):
     assert want.shape == got.shape
     assert np.array_equal(got, want)
     assert len(np.unique(want.reshape(-1, 3), axis=0)) >= 3, "the drones reached no waypoint"
+
+
+def test_single_env_on_the_gpu_passes_check_env():
+    """``quadbatch.Env`` on the GPU engine (lavapipe in CI): check_env without a warning, and a
+    reset with a seed gives the same bits again. Without an adapter this skips, or fails under
+    QUADBATCH_REQUIRE_GPU=1."""
+    from conftest import gpu_or_skip
+    from gymnasium.utils.env_checker import check_env
+
+    gpu_or_skip()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = gym.make(
+            quadbatch.env.ENV_ID, scenario=short_hover(duration=1.0), backend="gpu"
+        ).unwrapped
+        check_env(env)
+        env = quadbatch.Env(short_hover(duration=1.0), backend="gpu")
+        check_env(env, skip_render_check=True)
+    assert env.sim_info["engine"] == "gpu"
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=5)
+        out = [obs]
+        for a in np.random.default_rng(2).uniform(-0.3, 0.3, (20, 4)).astype(np.float32):
+            obs, r, te, tr, info = env.step(a)
+            out += [obs, r, te, tr]
+            if te or tr:
+                break
+        runs.append(out)
+    assert len(runs[0]) == len(runs[1]) and all(
+        np.array_equal(x, y) for x, y in zip(*runs)
+    )
 
 
 def test_single_env_passes_check_env():
