@@ -6,9 +6,11 @@ N = 4096 envs, 50 Hz actions, 500 Hz physics), and the per-call overhead at N = 
 
     python python/benches/bench_vecenv.py [--envs 4096] [--steps 200] [--repeats 3] [--json F]
 
-Runs alternate (quadbatch, crazyflow, quadbatch, ...) so a loaded machine slows both alike;
-medians over ``--repeats`` runs are printed. Without crazyflow installed the comparison is
-skipped and said so.
+Runs alternate (quadbatch, ``Sim.step`` alone, crazyflow, quadbatch, ...) so a loaded machine
+slows all alike; medians over ``--repeats`` runs are printed, with each run's process CPU time
+per wall second (how many cores it got). ``Sim.step`` alone (the engine with the same actions,
+no observations, reward or flags) bounds what ``VecEnv.step`` can reach. Without crazyflow
+installed the comparison is skipped and said so.
 """
 
 from __future__ import annotations
@@ -39,16 +41,33 @@ def scenario(dt: float, rate: float, integrator: str) -> dict:
     return sc
 
 
-def time_quadbatch(n: int, steps: int, sc: dict, backend: str) -> float:
+def timed(call, steps: int) -> tuple[float, float]:
+    """``(calls per wall second, process CPU seconds per wall second)`` over ``steps`` calls
+    after 5 warm-up calls."""
+    for _ in range(5):
+        call()
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        call()
+    wall = time.perf_counter() - t0
+    return steps / wall, (time.process_time() - c0) / wall
+
+
+def time_quadbatch(n: int, steps: int, sc: dict, backend: str) -> tuple[float, float]:
     env = quadbatch.VecEnv(sc, num_envs=n, backend=backend, actions="thrust_rates")
     env.reset(seed=0)
     act = np.zeros((n, 4), np.float32)
-    for _ in range(5):
-        env.step(act)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        env.step(act)
-    return steps / (time.perf_counter() - t0)
+    return timed(lambda: env.step(act), steps)
+
+
+def time_sim(n: int, steps: int, sc: dict, backend: str) -> tuple[float, float]:
+    """``Sim.step`` alone with the commands ``VecEnv`` sends for zero actions (hover thrust of
+    the nominal vehicle, zero rates): the engine's share of an env step."""
+    sim = quadbatch.Sim(sc, drones=n, backend=backend, actions="thrust_rates")
+    env = quadbatch.VecEnv(sc, num_envs=1, backend="cpu", actions="thrust_rates")
+    act = np.zeros((n, 4), np.float32)
+    act[:, 0] = env.sim_info["hover_thrust"]
+    return timed(lambda: sim.step(act), steps)
 
 
 def make_crazyflow(n: int, rate: int):
@@ -63,15 +82,16 @@ def make_crazyflow(n: int, rate: int):
     return env, act, jax
 
 
-def time_crazyflow(env, act, jax, steps: int) -> float:
+def time_crazyflow(env, act, jax, steps: int) -> tuple[float, float]:
     for _ in range(5):
         obs, *_ = env.step(act)
     jax.block_until_ready(obs)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         obs, *_ = env.step(act)
     jax.block_until_ready(obs)
-    return steps / (time.perf_counter() - t0)
+    wall = time.perf_counter() - t0
+    return steps / wall, (time.process_time() - c0) / wall
 
 
 def overhead_us(call, calls: int) -> float:
@@ -108,11 +128,18 @@ def main() -> None:
     except Exception as e:  # not installed, or fails here: say why and go on
         cf = None
         cf_note = f"skipped: crazyflow not usable here ({type(e).__name__}: {e})"
-    qb, cfr = [], []
+    qb, sm, cfr = [], [], []
     for _ in range(args.repeats):
         qb.append(time_quadbatch(args.envs, args.steps, sc, args.backend))
+        sm.append(time_sim(args.envs, args.steps, sc, args.backend))
         if cf is not None:
             cfr.append(time_crazyflow(*cf, args.steps))
+    cores = {
+        "quadbatch": [round(c, 2) for _, c in qb],
+        "sim_step": [round(c, 2) for _, c in sm],
+        "crazyflow": [round(c, 2) for _, c in cfr],
+    }
+    qb, sm, cfr = ([r for r, _ in v] for v in (qb, sm, cfr))
     res = {
         "envs": args.envs,
         "action_rate_hz": args.rate,
@@ -124,6 +151,11 @@ def main() -> None:
         "quadbatch_env_steps_per_s": statistics.median(qb),
         "quadbatch_drone_steps_per_s": statistics.median(qb) * args.envs * per,
         "quadbatch_runs": qb,
+        "sim_step_drone_steps_per_s": statistics.median(sm) * args.envs * per,
+        "sim_step_runs": sm,
+        "vecenv_over_sim_step": statistics.median(qb) / statistics.median(sm),
+        "cpu_s_per_wall_s": cores,
+        "load_average": os.getloadavg(),
         "crazyflow": cf_note,
     }
     if cfr:
