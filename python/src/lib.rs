@@ -718,12 +718,14 @@ fn observe_one(
     }
 }
 
-/// Below this many drones the per-drone loops around the engine (action scaling, observations:
-/// tens of ns a drone) stay on the calling thread, so that a step makes one parallel dispatch,
-/// the engine's: each further one costs a wake-up of the workers, and on a loaded machine can
-/// wait for a descheduled one (at N = 4096 the two choices measured alike within the noise of
-/// a load average of 6 on 2 cores; see BENCHMARKS.md).
-const PAR_MIN: usize = 16384;
+/// From this many drones the observation pass (about a quarter of the ~100 ns a drone that a
+/// step spends around the engine) runs on the rayon workers, in chunks of at least half this:
+/// below it a dispatch (a wake-up of the workers, on a loaded machine a wait for a descheduled
+/// one) costs about what it saves.
+const PAR_MIN: usize = 2048;
+
+/// From this many drones the action scaling (a few ns a drone) runs on the rayon workers.
+const SCALE_PAR_MIN: usize = 16384;
 
 struct EnvState {
     sim: Sim,
@@ -965,7 +967,7 @@ impl EnvState {
             return;
         }
         let n = self.sim.len();
-        if n >= PAR_MIN {
+        if n >= SCALE_PAR_MIN {
             self.act
                 .par_chunks_mut(ACTION_WIDTH)
                 .zip(a.par_chunks(ACTION_WIDTH))
