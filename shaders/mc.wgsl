@@ -238,6 +238,10 @@ struct LawIn {
     step: u32,
     // First fault step of the episode (0xffffffff: none).
     fault_step: u32,
+    // Step of the episode at which the law knows of the rotor failure (0xffffffff: never).
+    detect_step: u32,
+    // The failed rotor, 0-based.
+    failed_rotor: u32,
 }
 
 // The law's commands and its new state.
@@ -399,6 +403,8 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     // The episode's first fault step (the host shifts the fault steps by the origin).
     let first_fault = min(min(fail_step, loss_step), stuck_step);
     let fault_step = select(first_fault - origin, first_fault, first_fault == 0xffffffffu);
+    let detect_abs = faults[FAULT_DETECT_STEP * n + i];
+    let detect_step = select(detect_abs - origin, detect_abs, detect_abs == 0xffffffffu);
     var status = STATUS_ACTIVE;
     var ev_step = 0u;
     // A countdown rather than `s % per` per step: integer division has no SIMD form on CPU
@@ -468,7 +474,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     }
                 }
                 if (ACTIONS == ACTION_BUILTIN) {
-                    let lo = law_tick(LawIn(x, p_ref, heading, u.h, s - origin, fault_step), lst);
+                    let lo = law_tick(LawIn(x, p_ref, heading, u.h, s - origin, fault_step, detect_step, fail_rotor), lst);
                     lst = lo.st;
                     w_cmd = lo.w;
                 } else if (ACTIONS == ACTION_MOTORS) {

@@ -16,13 +16,14 @@
 //! controller ([`crate::mc::ActionKind::Builtin`]); caller actions of the stepping API run the
 //! PID's stages instead and never reach a law.
 
+pub mod fault_tolerant;
 pub mod open_loop;
 pub mod pid;
 
 use crate::control::ControlVehicle;
 use crate::error::{Error, Result};
 use crate::lane::Lane;
-use crate::scenario::{Gains, Scenario};
+use crate::scenario::{Dist, Gains, Scenario};
 use nalgebra::{Vector3, Vector4};
 
 pub use crate::mc::cpu::CtrlView as TwinView;
@@ -50,6 +51,12 @@ pub struct Tick {
     /// effectiveness or stuck motor), [`crate::mc::NEVER`] without one: `step - fault_step`
     /// is the time since the fault in steps once `step >= fault_step`.
     pub fault_step: u32,
+    /// First physics step at which the law knows of the episode's rotor failure (the failure
+    /// step plus the drawn detection delay, [`Law::detection_delay`]), [`crate::mc::NEVER`]
+    /// without a failure or for a law that draws no delay.
+    pub detect_step: u32,
+    /// The failed rotor, 0-based (meaningful once `step >= detect_step`).
+    pub failed_rotor: u32,
 }
 
 /// The f64 engine's side of a tick: the controller's view of the state and the model's
@@ -80,6 +87,10 @@ pub struct TwinTick<'a, R> {
     pub steps: &'a [u32],
     /// Each lane's first fault step of the episode ([`Tick::fault_step`]).
     pub fault_steps: &'a [u32],
+    /// Each lane's detection step ([`Tick::detect_step`]).
+    pub detect_steps: &'a [u32],
+    /// Each lane's failed rotor ([`Tick::failed_rotor`]).
+    pub failed_rotors: &'a [u32],
 }
 
 /// [`RefPlant`] of the f32 twin.
@@ -97,6 +108,10 @@ pub trait TwinPlant<R: Lane> {
 pub struct LawContext {
     /// Physics step [s].
     pub dt: f64,
+    /// Physics steps per control period.
+    pub per: u32,
+    /// Control period [s], `per * dt`.
+    pub h: f64,
     /// The scenario's nominal vehicle and actuator limits.
     pub nominal: ControlVehicle,
 }
@@ -221,6 +236,11 @@ pub trait Law: 'static {
     fn compile(c: &Self::Config, ctx: &LawContext) -> Result<Self::Plan>;
     /// The gains of the built-in loops, when the law has its own (the PID's).
     fn loop_gains(_p: &Self::Plan) -> Option<&Gains> {
+        None
+    }
+    /// The delay [s] after a rotor failure before the law knows of it, drawn per drone by the
+    /// plan ([`Tick::detect_step`]); `None` for a law that never learns of failures.
+    fn detection_delay(_p: &Self::Plan) -> Option<Dist> {
         None
     }
     /// Writes the keys into the `Debug` form of `[controller]`, the input of the scenario hash
@@ -430,6 +450,13 @@ macro_rules! registry {
                 }
             }
 
+            /// [`Law::detection_delay`].
+            pub fn detection_delay(&self) -> Option<Dist> {
+                match self {
+                    $(ControlLaw::$variant(p) => <$law as Law>::detection_delay(p),)*
+                }
+            }
+
             /// The pieces of the law's kernel.
             pub fn kernel(&self) -> LawKernel {
                 match self {
@@ -478,6 +505,9 @@ registry! {
     Pid => pid::Pid,
     /// Piecewise-constant motor schedule ([`open_loop::OpenLoop`]).
     OpenLoop => open_loop::OpenLoop,
+    /// The PID until a rotor failure is detected, then the relaxed hover on three rotors
+    /// ([`fault_tolerant::FaultTolerant`]).
+    FaultTolerant => fault_tolerant::FaultTolerant,
 }
 
 impl Error {

@@ -459,6 +459,10 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     law_st: [Wide; LAW_STATE],
     /// Each lane's first fault step of its episode.
     first_fault: [u32; W],
+    /// Each lane's detection step of its episode ([`DroneSetup::detection_step`]).
+    detect: [u32; W],
+    /// Each lane's failed rotor.
+    failed: [u32; W],
     gust: [Wide; 3],
     heading: (Wide, Wide),
     gust_keys: WideU,
@@ -528,6 +532,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             p: M::params(&pcols),
             law_st: [zero_f(); LAW_STATE],
             first_fault: first_faults(&d),
+            detect: d.map(|d| d.detection_step),
+            failed: d.map(|d| d.failure.rotor),
             gust: [zero_f(); 3],
             heading,
             gust_keys: WideU::new(core::array::from_fn(|l| d[l].gust_key)),
@@ -798,6 +804,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                             step: self.aligned.then_some(s),
                             steps: &ls,
                             fault_steps: &self.first_fault,
+                            detect_steps: &self.detect,
+                            failed_rotors: &self.failed,
                         };
                         let plant = Plant::<N, M> {
                             x: &x,
@@ -955,6 +963,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
     pub(crate) fn reset_lane(&mut self, plan: &Plan, l: usize, mut d: DroneSetup) {
         let s = self.s;
         self.first_fault[l] = d.failure.step.min(d.loss.step).min(d.stuck.step);
+        self.detect[l] = d.detection_step;
+        self.failed[l] = d.failure.rotor;
         // Fault steps move onto the group's clock.
         for f in [&mut d.failure, &mut d.loss, &mut d.stuck] {
             if f.step != NEVER {

@@ -91,9 +91,11 @@ pub const FAULT_GUST_KEY: usize = 6;
 pub const FAULT_IMPULSE_KEY: usize = 7;
 /// The drone's row in the recording ([`REC_NONE`]: not recorded).
 pub const FAULT_REC_INDEX: usize = 8;
+/// Step at which the law knows of the rotor failure ([`crate::mc::DroneSetup::detection_step`]).
+pub const FAULT_DETECT_STEP: usize = 9;
 /// Columns of the `faults` buffer: three faults (rotor, step), the gust and impulse keys, the
-/// drone's row in the recording.
-pub const FAULT_COLUMNS: usize = FAULT_REC_INDEX + 1;
+/// drone's row in the recording, the detection step.
+pub const FAULT_COLUMNS: usize = FAULT_DETECT_STEP + 1;
 
 /// `task` of [`McUniforms`]: hold the first setpoint.
 pub const TASK_HOVER: u32 = 0;
@@ -441,6 +443,7 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("FAULT_GUST_KEY", c(FAULT_GUST_KEY)),
         ("FAULT_IMPULSE_KEY", c(FAULT_IMPULSE_KEY)),
         ("FAULT_REC_INDEX", c(FAULT_REC_INDEX)),
+        ("FAULT_DETECT_STEP", c(FAULT_DETECT_STEP)),
         ("REC_NONE", u(REC_NONE)),
         ("RECORD_CMD_BIT", u(RECORD_CMD_BIT)),
         ("RECORD_ACT_BIT", u(RECORD_ACT_BIT)),
@@ -587,6 +590,7 @@ fn host_columns(plan: &Plan, setups: &[DroneSetup], rec_index: &[u32]) -> Host {
             (FAULT_GUST_KEY, d.gust_key),
             (FAULT_IMPULSE_KEY, d.impulse_key),
             (FAULT_REC_INDEX, rec_index[i]),
+            (FAULT_DETECT_STEP, d.detection_step),
         ];
         for (c, v) in f {
             h.faults[c * n + i] = v;
@@ -1615,6 +1619,12 @@ impl super::SimCore for Resident {
                     if f.step != super::NEVER {
                         f.step = f.step.saturating_add(self.clock).min(super::NEVER - 1);
                     }
+                }
+                if d.detection_step != super::NEVER {
+                    d.detection_step = d
+                        .detection_step
+                        .saturating_add(self.clock)
+                        .min(super::NEVER - 1);
                 }
                 let h = host_columns(plan, std::slice::from_ref(&d), &[REC_NONE]);
                 rows.push((i - b) as u32);

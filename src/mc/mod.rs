@@ -85,6 +85,10 @@ pub struct DroneSetup {
     pub loss: FaultDraw,
     /// Stuck motor.
     pub stuck: FaultDraw,
+    /// First step at which the law knows of the rotor failure: its step plus the law's drawn
+    /// detection delay ([`crate::laws::Law::detection_delay`]); [`NEVER`] without a failure
+    /// or for a law without detection.
+    pub detection_step: u32,
     /// Initial state in model A layout (Euler angles).
     pub initial: [f64; 12],
     /// Key of the gust noise stream ([`rng::stream_key`]).
@@ -427,6 +431,8 @@ impl Plan {
         };
         let ctx = crate::laws::LawContext {
             dt,
+            per,
+            h: per as f64 * dt,
             nominal: vehicle,
         };
         let (law, task) = match &s.controller {
@@ -577,6 +583,19 @@ impl Plan {
         }
     }
 
+    /// The detection step of drone `i` with rotor failure `failure` ([`DroneSetup::detection_step`]):
+    /// the law's delay drawn from counter 12 of the faults stream (the three faults use 0..12).
+    fn detection_step(&self, seed: u64, i: u64, failure: &FaultDraw) -> u32 {
+        match self.law.detection_delay() {
+            Some(d) if failure.occurs() => {
+                let u = rng::uniform(seed, i, stream::FAULTS, 12);
+                let delay = step_at(d.sample(0.0, u), self.dt);
+                failure.step.saturating_add(delay).min(NEVER - 1)
+            }
+            _ => NEVER,
+        }
+    }
+
     /// The vehicle and gains of the built-in loops: the PID's, or for an open-loop scenario the
     /// nominal vehicle with default gains (what caller actions other than motor commands use).
     pub fn control(&self) -> (ControlVehicle, Gains) {
@@ -611,14 +630,16 @@ impl Plan {
         let seed = episode_seed(self.seed, episode);
         let f = s.sample_rotor_factors(seed, i);
         let faults = &s.faults;
+        let failure = self.fault(seed, &faults.rotor_failure, i, 0);
         Ok(DroneSetup {
             index: i,
             params: s.sample_vehicle(seed, i)?,
             kt: core::array::from_fn(|r| f[r][0]),
             kq: core::array::from_fn(|r| f[r][1]),
-            failure: self.fault(seed, &faults.rotor_failure, i, 0),
+            failure,
             loss: self.fault(seed, &faults.loss_of_effectiveness, i, 4),
             stuck: self.fault(seed, &faults.stuck_motor, i, 8),
+            detection_step: self.detection_step(seed, i, &failure),
             initial: s.sample_initial(seed, i),
             gust_key: rng::stream_key(seed, i, stream::GUST),
             impulse_key: rng::stream_key(seed, i, stream::IMPULSE),

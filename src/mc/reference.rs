@@ -457,6 +457,8 @@ impl<const N: usize> RefDrone<N> {
                             h: plan.h,
                             step: s,
                             fault_step: self.fault_step,
+                            detect_step: self.d.detection_step,
+                            failed_rotor: self.d.failure.rotor,
                         };
                         let plant = Plant::<N, M> {
                             x: &self.x,

@@ -11,6 +11,7 @@ mod common;
 mod control;
 mod cpu_vs_reference;
 mod errors;
+mod fault_tolerant;
 mod golden;
 mod gpu;
 mod invariants;
