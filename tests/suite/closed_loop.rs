@@ -121,6 +121,10 @@ enum Task {
     Hover,
     /// From the hover point to 1.1 m away at t = 1 s: the velocity and tilt clamps act.
     Step,
+    /// Hover with `kind = "fault_tolerant"`: rotor 1 lost at U[0.8, 1.2] s, detected within
+    /// U[0, 0.02] s, the relaxed hover after it (docs/fault_tolerant.md), the f450 with the FTC
+    /// study's motors and yaw drag.
+    Relaxed,
 }
 
 /// Who closes the loop.
@@ -167,6 +171,22 @@ const CASES: [Case; 4] = [
         source: Source::Builtin,
     },
 ];
+
+/// The fault-tolerant plan: the PID, a rotor failure at a drawn step, the detection at a drawn
+/// step, then the spinning relaxed hover. Both switches are fixed steps per drone (draws of
+/// the drone, not of its state), the same in every engine and in every perturbed run, so the
+/// loop is still a deterministic, Lipschitz map of the initial state and the per-step
+/// perturbations; the gain `G` is measured through both switches. What the time-invariance
+/// step `Phi(n, k) = Phi(n - k, 0)` assumes of this time-varying loop is that a perturbation
+/// entering after the switch is amplified no more than one entering at 0 and carried through
+/// it: the relaxed hover's nutation is neutral (a rotation of (p, q) at constant norm) and the
+/// LQR damps it, while the PID phase before the switch amplifies into the rates by ~100.
+const FTC_CASES: [Case; 1] = [Case {
+    model: ModelKind::Q,
+    integrator: Integrator::Rk4,
+    task: Task::Relaxed,
+    source: Source::Builtin,
+}];
 
 /// The loop opened to the caller (`Sim::step`): the same disturbances and bounds, the commands
 /// from [`caller_law`] through the engine's rate loop (thrust + rates) or its attitude and rate
@@ -217,7 +237,7 @@ impl Case {
     fn scenario(&self, shift: f64, record: bool) -> Scenario {
         let x = |v: f64| v + shift;
         let task = match self.task {
-            Task::Hover => format!(
+            Task::Hover | Task::Relaxed => format!(
                 "{{ type = \"hover\", position = {:?} }}",
                 self.hover_point(shift)
             ),
@@ -229,6 +249,25 @@ impl Case {
         };
         let u = |lo: f64, hi: f64| format!("{{ dist = \"uniform\", min = {lo:?}, max = {hi:?} }}");
         let rel = |s: f64| format!("{{ dist = \"relative\", spread = {s:?} }}");
+        let ftc = matches!(self.task, Task::Relaxed);
+        // The fault-tolerant plan's additions: the FTC study's yaw drag and motors, the
+        // failure and its detection (the rest of the scenario is every case's).
+        let (d_omega, w_max, kind, faults) = if ftc {
+            (
+                "D_omega = [0.0, 0.0, 0.01322]\n",
+                "max = 1000.0\n",
+                format!(
+                    "kind = \"fault_tolerant\"\ndetection_delay = {}",
+                    u(0.0, 0.02)
+                ),
+                format!(
+                    "[faults]\nrotor_failure = {{ rotor = 1, time = {} }}\n",
+                    u(0.8, 1.2)
+                ),
+            )
+        } else {
+            ("", "", "kind = \"pid\"".to_string(), String::new())
+        };
         let text = format!(
             r#"
 [sim]
@@ -252,7 +291,7 @@ c_Q = {r10}
 D_v = [{r50}, {r50}, {r50}]
 rotor_c_T_spread = 0.05
 rotor_c_Q_spread = 0.05
-
+{d_omega}
 [initial]
 position = [{px}, {py}, {pz}]
 velocity = [{v5}, {v5}, {v3}]
@@ -261,11 +300,11 @@ rates = [{v5}, {v5}, {v5}]
 
 [actuators]
 motor_time_constant = 0.02
-
+{w_max}
 [controller]
-kind = "pid"
+{kind}
 task = {task}
-
+{faults}
 [disturbances]
 wind = [2.0, -1.0, 0.0]
 gusts = {{ intensity = 1.0, time_constant = 2.0 }}
@@ -676,6 +715,8 @@ struct Verdict {
     max_error: f64,
     tilt: f64,
     violations: Vec<String>,
+    /// Drones that crashed identically on both engines (fault-tolerant plan only).
+    crashes: usize,
 }
 
 /// The one comparison of every engine pair: `b` against `a`, drone by drone, scales from `a`.
@@ -701,7 +742,16 @@ fn compare(
             pair.a.name(),
             pair.b.name()
         );
-        if (x.status, x.event_step) != (y.status, y.event_step) || x.status != Status::Success {
+        // The fault-tolerant plan: a drone that the relaxed hover does not save (here: carried
+        // beyond the position limit by the case's gusts and impulses on a rotor short) must
+        // crash the same way at the same step on both engines; its state after the event is
+        // frozen and not compared. Every other case has no crash.
+        let same_event = (x.status, x.event_step) == (y.status, y.event_step);
+        if matches!(case.task, Task::Relaxed) && same_event && x.status != Status::Success {
+            v.crashes += 1;
+            continue;
+        }
+        if !same_event || x.status != Status::Success {
             v.violations.push(format!(
                 "{who}: status {:?} at {} vs {:?} at {}",
                 x.status, x.event_step, y.status, y.event_step
@@ -779,6 +829,11 @@ fn the_callers_loop_agrees_drone_by_drone_on_every_engine_within_the_derived_bou
     check_cases(&CALLER_CASES);
 }
 
+#[test]
+fn the_fault_tolerant_plan_agrees_drone_by_drone_on_every_engine_within_the_derived_bounds() {
+    check_cases(&FTC_CASES);
+}
+
 /// The comparison of every engine pair on `cases`, and the check that it can fail.
 fn check_cases(cases: &[Case]) {
     let ctx = context();
@@ -817,15 +872,24 @@ fn check_cases(cases: &[Case]) {
             let v = compare(case, &plan, &loops, &pair, a, b);
             assert!(v.violations.is_empty(), "{}", v.violations.join("\n"));
             report.push(format!(
-                "{:<40} {:>9} vs {:<4}: worst error/bound: state {:.2e}, rms {:.2e}, max_error {:.2e}, max_tilt {:.2e}; G max per block {g_max:.2?}",
+                "{:<40} {:>9} vs {:<4}: worst error/bound: state {:.2e}, rms {:.2e}, max_error {:.2e}, max_tilt {:.2e}; G max per block {g_max:.2?}; identical crashes {}",
                 case.name(),
                 pair.a.name(),
                 pair.b.name(),
                 v.state,
                 v.rms,
                 v.max_error,
-                v.tilt
+                v.tilt,
+                v.crashes
             ));
+            // Most drones of the fault-tolerant plan fly the relaxed hover: the comparison
+            // is about them, not about agreeing crashes.
+            assert!(
+                2 * v.crashes < DRONES as usize,
+                "{}: {} of {DRONES} drones crash",
+                case.name(),
+                v.crashes
+            );
 
             // The comparison can fail: the hover point (and the spread and target around it)
             // moved along x by three times the largest position bound of the case translates
@@ -855,8 +919,8 @@ fn check_cases(cases: &[Case]) {
                 .count();
             assert_eq!(
                 flagged,
-                DRONES as usize,
-                "{} {} vs {}: a {shift:.3e} m shift is caught for every drone: {:?}",
+                DRONES as usize - v.crashes,
+                "{} {} vs {}: a {shift:.3e} m shift is caught for every drone that flew: {:?}",
                 case.name(),
                 pair.a.name(),
                 pair.b.name(),

@@ -119,3 +119,49 @@ fn reference_engine_started_at_the_relaxed_hover_stays_there() {
         assert!(e.spin.abs() * h * nf > 2.0 * std::f64::consts::TAU);
     }
 }
+
+/// The f450 FTC study's text with `edit` applied, compiled: the error's text on failure.
+fn plan_error(edit: impl Fn(String) -> String) -> String {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join("rotor_failure_f450_ftc.toml");
+    let text = edit(std::fs::read_to_string(path).unwrap());
+    match Scenario::from_toml(&text, "edited") {
+        Err(e) => e.to_string(),
+        Ok(s) => match quadbatch::mc::Plan::new(&s, Some(8), None) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("the edited scenario compiled:\n{text}"),
+        },
+    }
+}
+
+#[test]
+fn bad_fault_tolerant_inputs_are_errors_naming_the_field() {
+    let cases: [(&str, &str, &str); 5] = [
+        (
+            "D_omega = [0.0, 0.0, 0.01322]",
+            "D_omega = [0.0, 0.0, 0.0]",
+            "D_omega[2]",
+        ),
+        ("max = 1000.0", "max = 700.0", "actuators.max"),
+        (
+            "detection_delay = { dist = \"uniform\", min = 0.0, max = 0.2 }",
+            "detection_delay = { dist = \"uniform\", min = -0.1, max = 0.2 }",
+            "controller.detection_delay",
+        ),
+        (
+            "detection_delay = { dist = \"uniform\", min = 0.0, max = 0.2 }",
+            "detection_delay = 0.0\nrelaxed = { max_tilt = 2.0 }",
+            "controller.relaxed.max_tilt",
+        ),
+        ("model = \"q\"", "model = \"b\"", "sim.model"),
+    ];
+    for (from, to, field) in cases {
+        let e = plan_error(|t| {
+            assert!(t.contains(from), "{from}");
+            t.replace(from, to)
+        });
+        assert!(e.contains(field), "{to}: {e}");
+        assert_eq!(e.lines().count(), 1, "one line: {e}");
+    }
+}
