@@ -3,7 +3,8 @@
 // detection step, then the relaxed hover on the three remaining rotors. The state is the PID's
 // `ControlState` in the law's columns; after detection `vel_int.x` holds the altitude integral.
 // The plan's tables are the law's uniform block `ctrl.law` (`FaultTolerantUniforms`,
-// generated): 8 rows per failed rotor (LQR gain rows 0-1; rates x, y and axis x, y; torque x,
+// generated): 8 rows per failed rotor (LQR gain rows 0-1; n_bar_x / n_bar_z, n_bar_y / n_bar_z
+// and axis x, y; torque x,
 // y and 1 / -n_z; the allocation rows 4-7), `outer` the outer loop's constants.
 
 alias LawState = ControlState;
@@ -68,8 +69,9 @@ fn relaxed(t: LawIn, st: LawState) -> LawOut {
     let nbx = r[0].x * ux + r[0].y * uy + r[0].z * uz;
     let nby = r[1].x * ux + r[1].y * uy + r[1].z * uz;
     let dn = clamp2(nbx - eq.z, nby - eq.w, o1.z);
-    let dwx = w.x - eq.x;
-    let dwy = w.y - eq.y;
+    // Rates against a rotation about n_bar at the current yaw rate.
+    let dwx = w.x - w.z * eq.x;
+    let dwy = w.y - w.z * eq.y;
     let tx = tq.x - (k0.x * dwx + k0.y * dwy + k0.z * dn.x + k0.w * dn.y);
     let ty = tq.y - (k1.x * dwx + k1.y * dwy + k1.z * dn.x + k1.w * dn.y);
     let thrust = o1.w * fn_ * tq.z;

@@ -373,8 +373,10 @@ pub const ROTOR_VALUES: usize = ROTOR_ROWS * 4;
 mod ix {
     /// LQR gain, row `r` column `c` at `K + 4 r + c`.
     pub(super) const K: usize = 0;
-    pub(super) const WBAR_X: usize = 8;
-    pub(super) const WBAR_Y: usize = 9;
+    /// `n_bar_x / n_bar_z`: body x rate per yaw rate of a rotation about `n_bar`.
+    pub(super) const SPIN_X: usize = 8;
+    /// `n_bar_y / n_bar_z`.
+    pub(super) const SPIN_Y: usize = 9;
     pub(super) const NBAR_X: usize = 10;
     pub(super) const NBAR_Y: usize = 11;
     pub(super) const TAU_X: usize = 12;
@@ -556,8 +558,8 @@ fn rotor_plan(p: &ParamsA, j: usize, h: f64, g: &RelaxedGains, f_max: f64) -> Re
             table[ix::K + 4 * r + c] = k[r][c];
         }
     }
-    table[ix::WBAR_X] = eq.rates[0];
-    table[ix::WBAR_Y] = eq.rates[1];
+    table[ix::SPIN_X] = eq.n[0] / eq.n[2];
+    table[ix::SPIN_Y] = eq.n[1] / eq.n[2];
     table[ix::NBAR_X] = eq.n[0];
     table[ix::NBAR_Y] = eq.n[1];
     table[ix::TAU_X] = t[0];
@@ -636,8 +638,10 @@ impl FaultTolerantPlan {
         let nbx = r[(0, 0)] * ux + r[(1, 0)] * uy + r[(2, 0)] * uz;
         let nby = r[(0, 1)] * ux + r[(1, 1)] * uy + r[(2, 1)] * uz;
         let (dnx, dny) = clamp2(nbx - tb[ix::NBAR_X], nby - tb[ix::NBAR_Y], o[6]);
-        let dwx = cv.w[0] - tb[ix::WBAR_X];
-        let dwy = cv.w[1] - tb[ix::WBAR_Y];
+        // Rates against a rotation about n_bar at the current yaw rate (W_bar at the spin of
+        // the equilibrium): while the spin builds up, the x, y rates of W_bar are not asked.
+        let dwx = cv.w[0] - cv.w[2] * tb[ix::SPIN_X];
+        let dwy = cv.w[1] - cv.w[2] * tb[ix::SPIN_Y];
         let k = ix::K;
         let tx =
             tb[ix::TAU_X] - (tb[k] * dwx + tb[k + 1] * dwy + tb[k + 2] * dnx + tb[k + 3] * dny);
@@ -687,8 +691,10 @@ impl<R: Lane> FaultTolerantTwin<R> {
         let nbx = r[0][0] * ux + r[0][1] * uy + r[0][2] * uz;
         let nby = r[1][0] * ux + r[1][1] * uy + r[1][2] * uz;
         let (dnx, dny) = clamp2_twin(nbx - tb[ix::NBAR_X], nby - tb[ix::NBAR_Y], o[6]);
-        let dwx = cv.w[0] - tb[ix::WBAR_X];
-        let dwy = cv.w[1] - tb[ix::WBAR_Y];
+        // Rates against a rotation about n_bar at the current yaw rate (W_bar at the spin of
+        // the equilibrium): while the spin builds up, the x, y rates of W_bar are not asked.
+        let dwx = cv.w[0] - cv.w[2] * tb[ix::SPIN_X];
+        let dwy = cv.w[1] - cv.w[2] * tb[ix::SPIN_Y];
         let k = ix::K;
         let tx =
             tb[ix::TAU_X] - (tb[k] * dwx + tb[k + 1] * dwy + tb[k + 2] * dnx + tb[k + 3] * dny);
