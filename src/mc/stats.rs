@@ -325,6 +325,19 @@ fn inputs(plan: &Plan) -> Vec<Input> {
             Box::new(|s| s.loss.occurs().then_some(s.loss.fraction)),
         );
     }
+    // The law's drawn detection delay (the fault-tolerant controller's): a law without one
+    // adds nothing, so the other studies' tables stay as they were.
+    if let Some(d) = plan.law.detection_delay() {
+        push(
+            "controller.detection_delay".into(),
+            &d,
+            0.0,
+            Box::new(move |s| {
+                (s.failure.occurs() && s.detection_step != crate::mc::NEVER)
+                    .then(|| (s.detection_step - s.failure.step) as f64 * dt)
+            }),
+        );
+    }
     let ini = &s.initial;
     for (name, arr, base) in [
         ("position", &ini.position, 0),

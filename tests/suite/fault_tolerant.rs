@@ -165,3 +165,43 @@ fn bad_fault_tolerant_inputs_are_errors_naming_the_field() {
         assert_eq!(e.lines().count(), 1, "one line: {e}");
     }
 }
+
+/// The drawn detection delay is a sensitivity input of the FTC study (the figure of
+/// `quadbatch plot`), binned from the drones' own draws, and absent from a law without one.
+#[test]
+fn detection_delay_is_a_sensitivity_input_of_the_fault_tolerant_study_only() {
+    use quadbatch::mc::{EngineKind, Plan, simulate, stats::Accumulators};
+    let ftc = scenario("rotor_failure_f450_ftc.toml");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join("rotor_failure_f450_ftc.toml");
+    let text = std::fs::read_to_string(path).unwrap();
+    let pid_text = text
+        .replace("kind = \"fault_tolerant\"", "kind = \"pid\"")
+        .lines()
+        .filter(|l| !l.starts_with("detection_delay"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let pid = Scenario::from_toml(&pid_text, "pid").unwrap();
+    let n = 16;
+    for (s, expect) in [(&ftc, true), (&pid, false)] {
+        let plan = Plan::new(s, Some(n), None).unwrap();
+        let setups: Vec<_> = (0..n).map(|i| plan.setup(i).unwrap()).collect();
+        let out = simulate(&plan, 0..n, EngineKind::Cpu, None, &|_| {}, None).unwrap();
+        let acc = Accumulators::new(&plan, &out, &setups);
+        let bins = acc
+            .sensitivity
+            .iter()
+            .find(|a| a.parameter == "controller.detection_delay");
+        assert_eq!(bins.is_some(), expect, "{}", plan.law.name());
+        if let Some(b) = bins {
+            assert_eq!((b.lo, b.hi), (0.0, 0.2));
+            // Every drone loses rotor 1, so every drone has a delay and is in one bin.
+            assert_eq!(b.drones.iter().sum::<u64>(), n);
+            for d in &setups {
+                let delay = (d.detection_step - d.failure.step) as f64 * plan.dt;
+                assert!((0.0..=0.2 + plan.dt).contains(&delay), "{delay}");
+            }
+        }
+    }
+}
