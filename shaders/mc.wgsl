@@ -54,6 +54,10 @@ struct McUniforms {
     // Impulse magnitudes at the quantiles k / IMPULSE_TABLE, k = 0..=IMPULSE_TABLE.
     force_q: array<vec4<f32>, IMPULSE_ROWS>,
     torque_q: array<vec4<f32>, IMPULSE_ROWS>,
+    // Trajectory tasks (TASK_CIRCLE, TASK_FIGURE_EIGHT): radius [m], r w [m/s], r w^2 [m/s^2].
+    traj: vec4<f32>,
+    // Trajectory tasks: x = phase per physics step [2^-32 turns].
+    traj_step: vec4<u32>,
 }
 
 // Fixed per pipeline, so that a CPU adapter, which runs untaken branches under a lane mask,
@@ -232,6 +236,9 @@ fn clamp_command(sw: vec4<f32>) -> vec4<f32> {
 struct LawIn {
     x: State,
     p_ref: vec3<f32>,
+    // Velocity [m/s] and acceleration [m/s^2] setpoints: a trajectory's, zero otherwise.
+    v_ref: vec3<f32>,
+    a_ref: vec3<f32>,
     heading: vec2<f32>,
     h: f32,
     // Physics step of the tick since the drone's episode began.
@@ -452,9 +459,30 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     imp_end = select(e, 0xffffffffu, e < s);
                 }
                 let pos = ctrl_pos(x);
-                // The task's setpoint: what the outcome checks measure, whoever commands.
+                // The task's setpoint: what the outcome checks measure, whoever commands;
+                // velocity and acceleration setpoints from a trajectory, zero otherwise
+                // (`mc::Trajectory::twin`).
+                var v_ref = vec3<f32>(0.0);
+                var a_ref = vec3<f32>(0.0);
                 if (HAS_TASK) {
-                    if (u.task == TASK_WAYPOINTS) {
+                    if (u.task >= TASK_CIRCLE) {
+                        let th = f32(bitcast<i32>((s - origin) * u.traj_step.x)) * PHASE_TO_RAD;
+                        let sc = sin_cos(th);
+                        let c0 = u.points[0].xyz;
+                        let r = u.traj.x;
+                        let rw = u.traj.y;
+                        let rw2 = u.traj.z;
+                        if (u.task == TASK_FIGURE_EIGHT) {
+                            let ss = sc.x * sc.y;
+                            p_ref = vec3<f32>(c0.x + r * sc.x, c0.y + r * ss, c0.z);
+                            v_ref = vec3<f32>(rw * sc.y, rw * (sc.y * sc.y - sc.x * sc.x), 0.0);
+                            a_ref = vec3<f32>(-(rw2 * sc.x), -(rw2 * (4.0 * ss)), 0.0);
+                        } else {
+                            p_ref = vec3<f32>(c0.x + r * sc.y, c0.y + r * sc.x, c0.z);
+                            v_ref = vec3<f32>(-(rw * sc.x), rw * sc.y, 0.0);
+                            a_ref = vec3<f32>(-(rw2 * sc.y), -(rw2 * sc.x), 0.0);
+                        }
+                    } else if (u.task == TASK_WAYPOINTS) {
                         let q = u.points[wp].xyz;
                         let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
                         let dist = sqrt(dd.x * dd.x + dd.y * dd.y + dd.z * dd.z);
@@ -468,7 +496,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                     }
                 }
                 if (ACTIONS == ACTION_BUILTIN) {
-                    let lo = law_tick(LawIn(x, p_ref, heading, u.h, s - origin, fault_step), lst);
+                    let lo = law_tick(LawIn(x, p_ref, v_ref, a_ref, heading, u.h, s - origin, fault_step), lst);
                     lst = lo.st;
                     w_cmd = lo.w;
                 } else if (ACTIONS == ACTION_MOTORS) {

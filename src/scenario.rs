@@ -358,7 +358,7 @@ pub(crate) mod exact {
     }
 
     /// An optional `[T; N]`.
-    pub(super) fn option<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
+    pub(crate) fn option<'de, D: Deserializer<'de>, T: Deserialize<'de>, const N: usize>(
         d: D,
     ) -> Result<Option<[T; N]>, D::Error> {
         Option::<Exact<T, N>>::deserialize(d).map(|o| o.map(|e| e.0))
@@ -512,11 +512,25 @@ pub enum TaskKind {
     Waypoints,
     /// Hold `from`, switch to `to` at time `at`.
     Step,
+    /// Fly a horizontal circle of `radius` about `centre` once per `period`, counter-clockwise
+    /// seen from above (north towards east), starting at `centre + (radius, 0, 0)`.
+    Circle,
+    /// Fly a horizontal figure-eight (Gerono's lemniscate `x = r sin th`, `y = r sin th cos th`)
+    /// of half-length `radius` about `centre` once per `period`, starting at `centre`.
+    FigureEight,
+}
+
+impl TaskKind {
+    /// Whether the setpoint is a function of the drone's clock (circle, figure-eight): the
+    /// task then also gives velocity and acceleration setpoints.
+    pub fn is_trajectory(self) -> bool {
+        matches!(self, TaskKind::Circle | TaskKind::FigureEight)
+    }
 }
 
 /// What the controller tracks (`controller.task`). Plain keys rather than a tagged enum, so
 /// that every error keeps its full field path.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[derive(Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Task {
     /// `hover`, `waypoints` or `step`.
@@ -533,7 +547,8 @@ pub struct Task {
     pub points: Option<Vec<[f64; 3]>>,
     /// Waypoints: acceptance radius [m]; `None` (the key absent) means
     /// [`DEFAULT_WAYPOINT_RADIUS`], see [`Task::radius_or_default`]. Kept optional so that a
-    /// radius given to another task type is refused, not ignored.
+    /// radius given to another task type is refused, not ignored. Circle: its radius [m];
+    /// figure-eight: its half-length [m] (required for both).
     #[serde(default)]
     pub radius: Option<f64>,
     /// Step: first setpoint [m].
@@ -544,6 +559,35 @@ pub struct Task {
     pub to: Option<[f64; 3]>,
     /// Step: switch time [s].
     pub at: Option<f64>,
+    /// Circle, figure-eight: centre [m] (NED); the path lies in its horizontal plane.
+    #[serde(default, deserialize_with = "exact::option")]
+    pub centre: Option<[f64; 3]>,
+    /// Circle, figure-eight: time of one lap [s].
+    pub period: Option<f64>,
+}
+
+impl std::fmt::Debug for Task {
+    /// The derived form, with the trajectory keys only when given: the `Debug` of the
+    /// scenario is the input of `summary.json`'s scenario hash, which stays that of the keys
+    /// the hover, waypoint and step tasks had before the trajectories.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut d = f.debug_struct("Task");
+        d.field("kind", &self.kind)
+            .field("position", &self.position)
+            .field("yaw", &self.yaw)
+            .field("points", &self.points)
+            .field("radius", &self.radius)
+            .field("from", &self.from)
+            .field("to", &self.to)
+            .field("at", &self.at);
+        if let Some(c) = &self.centre {
+            d.field("centre", c);
+        }
+        if let Some(p) = &self.period {
+            d.field("period", p);
+        }
+        d.finish()
+    }
 }
 
 /// Acceptance radius of a waypoint when `radius` is not given [m].
@@ -1360,13 +1404,18 @@ fn validate_task(t: &Task) -> Result<()> {
         TaskKind::Hover => "hover",
         TaskKind::Waypoints => "waypoints",
         TaskKind::Step => "step",
+        TaskKind::Circle => "circle",
+        TaskKind::FigureEight => "figure_eight",
     };
     // The keys each type takes; `yaw` is every type's heading setpoint.
     let takes: &[&str] = match t.kind {
         TaskKind::Hover => &["position", "yaw"],
         TaskKind::Waypoints => &["points", "radius", "yaw"],
         TaskKind::Step => &["from", "to", "at", "yaw"],
+        TaskKind::Circle | TaskKind::FigureEight => &["centre", "radius", "period", "yaw"],
     };
+    // Optional where taken: the waypoints' acceptance radius (it has a default).
+    let optional = |key: &str| key == "radius" && t.kind == TaskKind::Waypoints;
     let given = [
         ("position", t.position.is_some()),
         ("points", t.points.is_some()),
@@ -1374,6 +1423,8 @@ fn validate_task(t: &Task) -> Result<()> {
         ("from", t.from.is_some()),
         ("to", t.to.is_some()),
         ("at", t.at.is_some()),
+        ("centre", t.centre.is_some()),
+        ("period", t.period.is_some()),
     ];
     for (key, present) in given {
         if present && !takes.contains(&key) {
@@ -1388,7 +1439,7 @@ fn validate_task(t: &Task) -> Result<()> {
         }
     }
     for (key, present) in given {
-        if !present && takes.contains(&key) && key != "radius" {
+        if !present && takes.contains(&key) && !optional(key) {
             return Err(bad(
                 &format!("controller.task.{key}"),
                 "missing",
@@ -1436,6 +1487,14 @@ fn validate_task(t: &Task) -> Result<()> {
     }
     if let Some(at) = t.at {
         nonneg_f64("controller.task.at", at)?;
+    }
+    if let Some(c) = &t.centre {
+        vec3("centre", c)?;
+    }
+    if let Some(p) = t.period {
+        // Turned into a phase step per physics step on the host (`mc::Trajectory`), whose
+        // bound needs the physics step: checked there.
+        positive_f64("controller.task.period", p)?;
     }
     Ok(())
 }

@@ -579,6 +579,8 @@ enum Task {
         points: Vec<[f64; 3]>,
         radius: f64,
     },
+    /// A circle or figure-eight: the setpoint at the drone's step (`mc::Trajectory`).
+    Trajectory(quadbatch::mc::Trajectory),
     /// An open-loop scenario: the setpoint is where the episode started.
     Start,
 }
@@ -598,6 +600,9 @@ impl Task {
                     points: t.points.clone(),
                     radius: t.radius,
                 },
+                TaskKind::Circle | TaskKind::FigureEight => {
+                    Task::Trajectory(t.trajectory.expect("a trajectory task's path"))
+                }
             },
             None => Task::Start,
         }
@@ -787,6 +792,7 @@ impl EnvState {
                         *from
                     }
                 }
+                Task::Trajectory(tr) => tr.reference(steps[i]).0,
                 Task::Waypoints { points, radius } => {
                     let k = *wp as usize;
                     if k + 1 < points.len() {
@@ -1115,6 +1121,10 @@ impl EnvCore {
                 Task::Hover(_) => "hover",
                 Task::Step { .. } => "step",
                 Task::Waypoints { .. } => "waypoints",
+                Task::Trajectory(tr) => match tr.kind {
+                    TaskKind::FigureEight => "figure_eight",
+                    _ => "circle",
+                },
                 Task::Start => "open_loop",
             },
         )?;

@@ -40,6 +40,11 @@ pub const LOOPS_STATE: usize = 6;
 pub struct Tick {
     /// Position setpoint [m] of the task (the initial position for a law without a task).
     pub p_ref: Vector3<f64>,
+    /// Velocity setpoint [m/s] of the task: the trajectory's (circle, figure-eight), zero for
+    /// the others.
+    pub v_ref: Vector3<f64>,
+    /// Acceleration setpoint [m/s^2] of the task (feed-forward), zero but on a trajectory.
+    pub a_ref: Vector3<f64>,
     /// Yaw setpoint [rad] of the task (0 without one).
     pub yaw: f64,
     /// Control period [s].
@@ -70,6 +75,10 @@ pub trait RefPlant {
 pub struct TwinTick<'a, R> {
     /// Position setpoint [m].
     pub p_ref: [R; 3],
+    /// Velocity setpoint [m/s] ([`Tick::v_ref`]).
+    pub v_ref: [R; 3],
+    /// Acceleration setpoint [m/s^2] ([`Tick::a_ref`]).
+    pub a_ref: [R; 3],
     /// `sin_cos` of the yaw setpoint (constant per task: computed once by the engine).
     pub heading: (R, R),
     /// Control period [s].
@@ -99,6 +108,8 @@ pub struct LawContext {
     pub dt: f64,
     /// The scenario's nominal vehicle and actuator limits.
     pub nominal: ControlVehicle,
+    /// The model flown (its actuator limits are motor speeds, or rotor thrusts for model B).
+    pub model: crate::model::ModelKind,
 }
 
 /// A WGSL type of a uniform member, with its alignment in the uniform address space.

@@ -763,8 +763,17 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                         }
                     }
                 }
-                // The task's setpoint: what the outcome checks measure, whoever commands.
-                if let Some(t) = &plan.task {
+                // The task's setpoint: what the outcome checks measure, whoever commands;
+                // velocity and acceleration setpoints from a trajectory, zero otherwise.
+                let (mut v_ref, mut a_ref) = ([zero; 3], [zero; 3]);
+                if let Some(tr) = plan.task.as_ref().and_then(|t| t.trajectory.as_ref()) {
+                    let phase = if self.aligned {
+                        Wide::splat(tr.phase(s) as f32)
+                    } else {
+                        gather(|l| tr.phase(ls[l]) as f32)
+                    };
+                    (self.p_ref, v_ref, a_ref) = tr.twin(phase);
+                } else if let Some(t) = &plan.task {
                     let points = &t.points;
                     self.p_ref = if t.kind == TaskKind::Waypoints {
                         let px = M::position(&x).map(lanes);
@@ -793,6 +802,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     ActionKind::Builtin => {
                         let tick = TwinTick {
                             p_ref: self.p_ref,
+                            v_ref,
+                            a_ref,
                             heading: self.heading,
                             h,
                             step: self.aligned.then_some(s),

@@ -101,6 +101,10 @@ pub const TASK_HOVER: u32 = 0;
 pub const TASK_WAYPOINTS: u32 = 1;
 /// `task`: first setpoint, the second from `switch_step` on.
 pub const TASK_STEP: u32 = 2;
+/// `task`: a circle about `points[0]` ([`crate::mc::Trajectory`], `traj`, `traj_step`).
+pub const TASK_CIRCLE: u32 = 3;
+/// `task`: a figure-eight about `points[0]`.
+pub const TASK_FIGURE_EIGHT: u32 = 4;
 /// `vec4<f32>` rows of each impulse quantile table of [`McUniforms`] (65 values, padded).
 pub const IMPULSE_ROWS: usize = (IMPULSE_TABLE + 1).div_ceil(4);
 
@@ -247,11 +251,15 @@ pub struct McUniforms {
     pub force_q: [[f32; 4]; IMPULSE_ROWS],
     /// Impulse torque magnitudes [N m].
     pub torque_q: [[f32; 4]; IMPULSE_ROWS],
+    /// Trajectory tasks: radius [m], `r w` [m/s], `r w^2` [m/s^2], unused.
+    pub traj: [f32; 4],
+    /// Trajectory tasks: phase per physics step [2^-32 turns], then unused.
+    pub traj_step: [u32; 4],
 }
 
 /// Name and byte offset of every field of [`McUniforms`], in order (checked against the WGSL
 /// struct by a naga test).
-pub const MC_UNIFORMS_FIELDS: [(&str, usize); 32] = [
+pub const MC_UNIFORMS_FIELDS: [(&str, usize); 34] = [
     ("count", core::mem::offset_of!(McUniforms, count)),
     ("stride", core::mem::offset_of!(McUniforms, stride)),
     ("step_begin", core::mem::offset_of!(McUniforms, step_begin)),
@@ -311,9 +319,11 @@ pub const MC_UNIFORMS_FIELDS: [(&str, usize); 32] = [
     ("points", core::mem::offset_of!(McUniforms, points)),
     ("force_q", core::mem::offset_of!(McUniforms, force_q)),
     ("torque_q", core::mem::offset_of!(McUniforms, torque_q)),
+    ("traj", core::mem::offset_of!(McUniforms, traj)),
+    ("traj_step", core::mem::offset_of!(McUniforms, traj_step)),
 ];
 
-const _: () = assert!(size_of::<McUniforms>() == 928, "McUniforms size");
+const _: () = assert!(size_of::<McUniforms>() == 960, "McUniforms size");
 const _: () = assert!(
     core::mem::offset_of!(McUniforms, wind) == 112,
     "vec4 members start on 16 bytes"
@@ -360,7 +370,13 @@ fn uniforms(plan: &Plan) -> McUniforms {
             TaskKind::Hover => TASK_HOVER,
             TaskKind::Waypoints => TASK_WAYPOINTS,
             TaskKind::Step => TASK_STEP,
+            TaskKind::Circle => TASK_CIRCLE,
+            TaskKind::FigureEight => TASK_FIGURE_EIGHT,
         };
+        if let Some(tr) = &t.trajectory {
+            u.traj = [f(tr.radius), f(tr.speed), f(tr.accel), 0.0];
+            u.traj_step = [tr.phase_step, 0, 0, 0];
+        }
         u.n_points = t.points.len() as u32;
         for (d, p) in u.points.iter_mut().zip(&t.points) {
             *d = [f(p[0]), f(p[1]), f(p[2]), 0.0];
@@ -407,6 +423,12 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("TASK_HOVER", u(TASK_HOVER)),
         ("TASK_WAYPOINTS", u(TASK_WAYPOINTS)),
         ("TASK_STEP", u(TASK_STEP)),
+        ("TASK_CIRCLE", u(TASK_CIRCLE)),
+        ("TASK_FIGURE_EIGHT", u(TASK_FIGURE_EIGHT)),
+        (
+            "PHASE_TO_RAD",
+            WgslValue::F32(crate::mc::PHASE_TO_RAD as f32),
+        ),
         ("DYN_W_ACT", c(DYN_W_ACT)),
         ("DYN_W_CMD", c(DYN_W_CMD)),
         ("DYN_LAW", c(DYN_LAW)),

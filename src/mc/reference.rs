@@ -433,8 +433,15 @@ impl<const N: usize> RefDrone<N> {
                     self.imp_force = Vector3::from(f);
                     self.imp_torque = Vector3::from(t);
                 }
-                // The task's setpoint: what the outcome checks measure, whoever commands.
-                if let Some(t) = &plan.task {
+                // The task's setpoint: what the outcome checks measure, whoever commands;
+                // velocity and acceleration setpoints from a trajectory, zero otherwise.
+                let (mut v_ref, mut a_ref) = (Vector3::zeros(), Vector3::zeros());
+                if let Some(tr) = plan.task.as_ref().and_then(|t| t.trajectory.as_ref()) {
+                    let (p, v, a) = tr.reference(s);
+                    self.p_ref = Vector3::from(p);
+                    v_ref = Vector3::from(v);
+                    a_ref = Vector3::from(a);
+                } else if let Some(t) = &plan.task {
                     if t.kind == TaskKind::Waypoints
                         && self.wp + 1 < t.points.len()
                         && (M::position(&self.x) - Vector3::from(t.points[self.wp])).norm()
@@ -453,6 +460,8 @@ impl<const N: usize> RefDrone<N> {
                     ActionKind::Builtin => {
                         let tick = crate::laws::Tick {
                             p_ref: self.p_ref,
+                            v_ref,
+                            a_ref,
                             yaw: plan.task.as_ref().map_or(0.0, |t| t.yaw),
                             h: plan.h,
                             step: s,
