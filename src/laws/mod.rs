@@ -16,6 +16,7 @@
 //! controller ([`crate::mc::ActionKind::Builtin`]); caller actions of the stepping API run the
 //! PID's stages instead and never reach a law.
 
+pub mod geometric;
 pub mod open_loop;
 pub mod pid;
 
@@ -489,6 +490,8 @@ registry! {
     Pid => pid::Pid,
     /// Piecewise-constant motor schedule ([`open_loop::OpenLoop`]).
     OpenLoop => open_loop::OpenLoop,
+    /// SE(3) tracking controller of Lee, Leok and McClamroch ([`geometric::Geometric`]).
+    Geometric => geometric::Geometric,
 }
 
 impl Error {
