@@ -3,7 +3,9 @@
 //! disturbance on (wind, gusts, random impulses, motor lag, per-rotor c_T/c_Q spread, vehicle
 //! spread, initial-state spread) and no faults, and each drone's final state, `rms_error()`,
 //! `max_error` and `max_tilt()` are compared between the f64 reference and the f32 CPU twin,
-//! and between the CPU twin and the WGSL kernel, within bounds derived below.
+//! and between the CPU twin and the WGSL kernel, within bounds derived below. The geometric
+//! SE(3) controller flies hover and a circle (a trajectory task: moving setpoints with velocity
+//! and acceleration feed-forward) under the same disturbances and bounds (`GEO_CASES`).
 //!
 //! The same comparison runs on the loop opened to the caller (`Sim::step`): a law of this file
 //! reads each engine's f32 state before every physics step and sends collective thrust + body
@@ -121,6 +123,25 @@ enum Task {
     Hover,
     /// From the hover point to 1.1 m away at t = 1 s: the velocity and tilt clamps act.
     Step,
+    /// A 1 m circle once every 4 s (1.57 m/s, 2.5 m/s^2) whose start is the hover point: the
+    /// setpoints move every tick, with velocity and acceleration feed-forward.
+    Circle,
+}
+
+/// The built-in law flying the case.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Law {
+    Pid,
+    /// The SE(3) controller (`kind = "geometric"`) with its default gains. It has no setpoint
+    /// or rate clamps: its domain asks `F . e3 > 0` (never a commanded downward acceleration
+    /// above g), and an attitude error of `e` asks `k_R e` = 486 e rad/s^2 of the f450's
+    /// 107 rad/s^2 roll/pitch authority and ~10 rad/s^2 of yaw, beyond which the mixer's clamps
+    /// trade one axis for another (a yaw error of 0.45 rad tipped 2 of 64 drones past the
+    /// tilt limit on every engine alike). Its cases start within 0.3 times the PID cases'
+    /// spread, yaw included (the largest vertical demand, 15 x 0.3 m + 9 x 0.09 m/s =
+    /// 5.3 m/s^2, stays below g), and on the circle at the path's speed (a start at rest asks
+    /// `k_v r w` = 6.3 m/s^2 at once and saturated a fifth of them).
+    Geometric,
 }
 
 /// Who closes the loop.
@@ -139,6 +160,7 @@ struct Case {
     integrator: Integrator,
     task: Task,
     source: Source,
+    law: Law,
 }
 
 const CASES: [Case; 4] = [
@@ -147,24 +169,28 @@ const CASES: [Case; 4] = [
         integrator: Integrator::Rk4,
         task: Task::Hover,
         source: Source::Builtin,
+        law: Law::Pid,
     },
     Case {
         model: ModelKind::Q,
         integrator: Integrator::Rk4,
         task: Task::Step,
         source: Source::Builtin,
+        law: Law::Pid,
     },
     Case {
         model: ModelKind::B,
         integrator: Integrator::SemiImplicitEuler,
         task: Task::Step,
         source: Source::Builtin,
+        law: Law::Pid,
     },
     Case {
         model: ModelKind::Q,
         integrator: Integrator::Euler,
         task: Task::Hover,
         source: Source::Builtin,
+        law: Law::Pid,
     },
 ];
 
@@ -178,18 +204,49 @@ const CALLER_CASES: [Case; 3] = [
         integrator: Integrator::Rk4,
         task: Task::Hover,
         source: Source::Caller(ActionKind::ThrustRates),
+        law: Law::Pid,
     },
     Case {
         model: ModelKind::B,
         integrator: Integrator::SemiImplicitEuler,
         task: Task::Hover,
         source: Source::Caller(ActionKind::Velocity),
+        law: Law::Pid,
     },
     Case {
         model: ModelKind::Q,
         integrator: Integrator::Rk4,
         task: Task::Hover,
         source: Source::Caller(ActionKind::Motors),
+        law: Law::Pid,
+    },
+];
+
+/// The geometric controller (`kind = "geometric"`) on hover and on the circle, with the same
+/// disturbances and bounds: the law, the trajectory's setpoints (a phase counted in integers,
+/// the same on every engine) and its feed-forward are inside the per-step budget as the PID
+/// is (f32 roundings of a few `u` of commands and setpoints, reaching the state through `dt`).
+const GEO_CASES: [Case; 3] = [
+    Case {
+        model: ModelKind::Q,
+        integrator: Integrator::Rk4,
+        task: Task::Hover,
+        source: Source::Builtin,
+        law: Law::Geometric,
+    },
+    Case {
+        model: ModelKind::A,
+        integrator: Integrator::Rk4,
+        task: Task::Circle,
+        source: Source::Builtin,
+        law: Law::Geometric,
+    },
+    Case {
+        model: ModelKind::B,
+        integrator: Integrator::SemiImplicitEuler,
+        task: Task::Hover,
+        source: Source::Builtin,
+        law: Law::Geometric,
     },
 ];
 
@@ -200,7 +257,8 @@ impl Case {
             Source::Caller(k) => format!(" caller {}", k.name()),
         };
         format!(
-            "model {} {} {:?}{by}",
+            "{:?} model {} {} {:?}{by}",
+            self.law,
             self.model.name(),
             self.integrator.name(),
             self.task
@@ -226,6 +284,14 @@ impl Case {
                 x(0.0),
                 x(1.0)
             ),
+            Task::Circle => format!(
+                "{{ type = \"circle\", centre = [{:?}, 0.0, -10.0], radius = 1.0, period = 4.0 }}",
+                x(-1.0)
+            ),
+        };
+        let (kind, k) = match self.law {
+            Law::Pid => ("pid", 1.0),
+            Law::Geometric => ("geometric", 0.3),
         };
         let u = |lo: f64, hi: f64| format!("{{ dist = \"uniform\", min = {lo:?}, max = {hi:?} }}");
         let rel = |s: f64| format!("{{ dist = \"relative\", spread = {s:?} }}");
@@ -255,7 +321,7 @@ rotor_c_Q_spread = 0.05
 
 [initial]
 position = [{px}, {py}, {pz}]
-velocity = [{v5}, {v5}, {v3}]
+velocity = [{v5}, {vy}, {v3}]
 attitude = [{a2}, {a2}, {yaw}]
 rates = [{v5}, {v5}, {v5}]
 
@@ -263,7 +329,7 @@ rates = [{v5}, {v5}, {v5}]
 motor_time_constant = 0.02
 
 [controller]
-kind = "pid"
+kind = "{kind}"
 task = {task}
 
 [disturbances]
@@ -287,13 +353,21 @@ max_position_error = 5.0
             r10 = rel(0.1),
             r05 = rel(0.05),
             r50 = rel(0.5),
-            px = u(x(-1.0), x(1.0)),
-            py = u(-1.0, 1.0),
-            pz = u(-11.0, -9.0),
-            v5 = u(-0.5, 0.5),
-            v3 = u(-0.3, 0.3),
+            px = u(x(-k), x(k)),
+            py = u(-k, k),
+            pz = u(-10.0 - k, -10.0 + k),
+            v5 = u(-0.5 * k, 0.5 * k),
+            // On the circle the start is at the path's speed, east (`r w`).
+            vy = match self.task {
+                Task::Circle => u(
+                    core::f64::consts::FRAC_PI_2 - 0.5 * k,
+                    core::f64::consts::FRAC_PI_2 + 0.5 * k
+                ),
+                _ => u(-0.5 * k, 0.5 * k),
+            },
+            yaw = u(-k, k),
+            v3 = u(-0.3 * k, 0.3 * k),
             a2 = u(-0.2, 0.2),
-            yaw = u(-1.0, 1.0),
             force = u(0.5, 2.0),
             torque = u(0.005, 0.02),
             rec = if record { "[record]\nevery = 1\n" } else { "" },
@@ -562,13 +636,16 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
         }
     }
     let (att, pitch) = attitude(model);
+    // A trajectory's setpoints reach its centre's coordinates plus its radius.
     let p_ref = match &base_plan.task {
-        Some(t) => t
-            .points
-            .iter()
-            .flatten()
-            .fold(0.0f64, |m, v| m.max(v.abs())),
-        None => unreachable!("pid cases"),
+        Some(t) => {
+            t.points
+                .iter()
+                .flatten()
+                .fold(0.0f64, |m, v| m.max(v.abs()))
+                + t.trajectory.map_or(0.0, |tr| tr.radius)
+        }
+        None => unreachable!("cases with a task"),
     };
     (0..n)
         .map(|j| {
@@ -772,6 +849,11 @@ fn compare(
 #[test]
 fn engines_agree_drone_by_drone_in_closed_loop_within_the_derived_bounds() {
     check_cases(&CASES);
+}
+
+#[test]
+fn the_geometric_controller_agrees_drone_by_drone_on_every_engine_within_the_derived_bounds() {
+    check_cases(&GEO_CASES);
 }
 
 #[test]

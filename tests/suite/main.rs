@@ -11,6 +11,7 @@ mod common;
 mod control;
 mod cpu_vs_reference;
 mod errors;
+mod geometric;
 mod golden;
 mod gpu;
 mod invariants;
