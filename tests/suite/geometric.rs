@@ -438,3 +438,102 @@ fn figure_eight_flies_on_every_engine_and_model() {
         }
     }
 }
+
+/// A waypoint square (0.5 m legs, acceptance radius 0.1 m) flown by the geometric controller on
+/// every engine and model: every drone succeeds and ends at the last waypoint, which becomes
+/// its setpoint only after the three before it were reached in order. Each leg starts as a
+/// 0.5 m step of the setpoint (k_x 0.5 = 3.25 m/s^2, a tilt of 18 degrees), inside the law's
+/// domain. "At the last waypoint": within 1 cm, a tenth of the acceptance radius (the last leg,
+/// begun within the first 6 s, has decayed at >= 2/s for 4 s to below 0.5 (1 + 2.55 x 4) e^-8
+/// = 2 mm, plus the f32 engines' dead band of 0.5 mm, see the hover test).
+#[test]
+fn geometric_waypoints_are_visited_in_order_on_every_engine_and_model() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/circle_crazyflie2.toml");
+    let circle = std::fs::read_to_string(&path).expect("the shipped circle");
+    let last = [0.0, 0.0, -10.0];
+    let text = circle
+        .replace(
+            "task = { type = \"circle\", centre = [0.0, 0.0, -10.0], radius = 1.0, period = 4.0 }",
+            "task = { type = \"waypoints\", points = [[0.5, 0.0, -10.0], [0.5, 0.5, -10.0], [0.0, 0.5, -10.0], [0.0, 0.0, -10.0]], radius = 0.1 }",
+        )
+        .replace("position = [1.0, 0.0, -10.0]", "position = [0.0, 0.0, -10.0]")
+        .replace("velocity = [0.0, 1.5707963267948966, 0.0]", "velocity = [0.0, 0.0, 0.0]")
+        // The first setpoint is 0.5 m away by construction.
+        .replace("max_position_error = 0.5", "max_position_error = 2.0");
+    for model in MODELS {
+        let mut s = Scenario::from_toml(&text, "square").unwrap_or_else(|e| panic!("{e}"));
+        s.sim.model = model;
+        let p = plan(&s, 2);
+        assert_eq!(p.task.as_ref().map(|t| t.kind), Some(TaskKind::Waypoints));
+        for (engine, ctx) in engines() {
+            for o in sim(&p, engine, ctx.as_deref()) {
+                let name = format!("square, model {model}, on {}", engine.name());
+                assert_eq!(o.status, Status::Success, "{name}: {o:?}");
+                let x = ned(model, &o.state);
+                let e = (0..3).map(|k| (x[k] - last[k]).powi(2)).sum::<f64>().sqrt();
+                assert!(e < 0.01, "{name}: ends {e} m from the last waypoint");
+                // The first leg is seen.
+                assert!(o.max_error >= 0.5, "{name}: max error {}", o.max_error);
+                println!(
+                    "{name}: rms {:.4e} m, max {:.4e} m, final {e:.3e} m",
+                    o.rms_error(),
+                    o.max_error
+                );
+            }
+        }
+    }
+}
+
+/// The trajectory runs on each drone's own clock: a drone of the stepping API reset after 10
+/// or after 37 control periods flies its new episode of the shipped circle as the same drone of the
+/// study flies it, bit for bit, on every engine (a task read from the global clock would start
+/// the reset drone elsewhere on the circle; the scenario draws nothing at random, so episode 1
+/// is episode 0).
+#[test]
+fn a_reset_drone_flies_the_circle_from_its_own_start_on_every_engine() {
+    use quadbatch::backend::EngineSelection;
+    use quadbatch::sim::{ActionKind, Sim, SimOptions};
+    let mut s = scenario("circle_crazyflie2.toml");
+    s.sim.duration = 1.0;
+    let n = 3u64;
+    let plan = plan(&s, n);
+    for (engine, ctx) in engines() {
+        let study = sim(&plan, engine, ctx.as_deref());
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        for first in [10usize, 37] {
+            let opts = SimOptions {
+                drones: Some(n),
+                actions: ActionKind::Builtin,
+                ..SimOptions::default()
+            };
+            let sel = EngineSelection {
+                engine,
+                gpu: ctx.clone(),
+                description: engine.name().into(),
+            };
+            let mut sim = Sim::with_engine(&s, &opts, sel).unwrap_or_else(|e| panic!("{e}"));
+            for _ in 0..first {
+                sim.step(&[]).unwrap();
+            }
+            sim.reset(&[false, true, false]).unwrap();
+            let periods = sim.episode_steps().div_ceil(sim.steps_per_period()) as usize;
+            for _ in 0..periods {
+                sim.step(&[]).unwrap();
+            }
+            let out = sim.outcomes().unwrap();
+            let name = format!("{} reset after {first} periods", engine.name());
+            assert_eq!(sim.episodes()[1], 1, "{name}");
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&out[1].state),
+                bits(&study[1].state),
+                "{name}: final state"
+            );
+            assert_eq!(
+                out[1].max_error.to_bits(),
+                study[1].max_error.to_bits(),
+                "{name}: max error"
+            );
+        }
+    }
+}
