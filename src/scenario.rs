@@ -603,13 +603,13 @@ impl Task {
 pub use crate::laws::open_loop::ScheduleEntry;
 pub use crate::laws::pid::Gains;
 
-/// `[controller]`: `kind` names a registered law (`crate::laws`: `pid`, `open_loop`); `task` is
-/// what a closed-loop law tracks; every other key is the law's own ([`crate::laws::Law::Config`],
-/// parsed and checked by the law with its field path: `gains` for `pid`, `schedule` for
-/// `open_loop`).
+/// `[controller]`: `kind` names a registered law (`crate::laws`: `pid`, `open_loop`,
+/// `geometric`); `task` is what a closed-loop law tracks; every other key is the law's own
+/// ([`crate::laws::Law::Config`], parsed and checked by the law with its field path: `gains`
+/// for `pid` and `geometric`, `schedule` for `open_loop`).
 #[derive(Clone, PartialEq, Deserialize)]
 pub struct Controller {
-    /// The law's name (`pid`, `open_loop`).
+    /// The law's name (`pid`, `open_loop`, `geometric`).
     pub kind: String,
     /// What a law with a task tracks ([`crate::laws::Law::TASK`]).
     pub task: Option<Task>,

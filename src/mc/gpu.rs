@@ -194,7 +194,7 @@ pub struct McUniforms {
     pub step_end: u32,
     /// Physics steps per control period.
     pub per: u32,
-    /// `TASK_*`: hover, waypoints, step (unused without a task).
+    /// `TASK_*`: hover, waypoints, step, circle, figure-eight (unused without a task).
     pub task: u32,
     /// Setpoints in `points`.
     pub n_points: u32,
