@@ -12,6 +12,7 @@ mod control;
 mod cpu_vs_reference;
 mod errors;
 mod fault_tolerant;
+mod geometric;
 mod golden;
 mod gpu;
 mod invariants;
