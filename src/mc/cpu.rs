@@ -445,9 +445,10 @@ fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
 
 /// One lane group in flight: everything the step loop carries from one step to the next, so
 /// that a run can stop at any step and go on (recording runs advance every group one block of
-/// samples at a time). `repr(C)` with the fields every step reads first: the stepping API
+/// samples at a time). `repr(C)` with the fields every call reads first: the stepping API
 /// brings each group from memory once per call and prefetches only that part
-/// ([`Self::hot_bytes`]); the fields after `t0` are read at ticks, events, resets and recording.
+/// ([`Self::hot_bytes`]); the gust and impulse columns follow (read only by plans that have
+/// them), then what waypoints, recording and events read.
 #[repr(C)]
 pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     x: [Wide; N],
@@ -475,13 +476,6 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     acts: ActionKind,
     /// Every `t0` is 0: the per-lane clocks are the group's.
     aligned: bool,
-    // Read and written only by plans with gusts (zero otherwise).
-    gust: [Wide; 3],
-    gust_keys: WideU,
-    // Read and written only by plans with impulses (zero otherwise).
-    f_now: [Wide; 3],
-    t_now: [Wide; 3],
-    imp_keys: WideU,
     /// Global step at which each lane's episode began (all 0 in a study; `Sim::reset` moves
     /// them), so that faults, noise counters, tasks and events run on each drone's own clock.
     t0: [u32; W],
@@ -493,13 +487,21 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     failed: [u32; W],
     status: [Status; W],
     event: [u32; W],
-    wp: [usize; W],
+    live: usize,
+    /// The lanes' draws; fault steps on the group's clock (shifted by `t0`).
+    setups: Vec<DroneSetup>,
+    // Read and written only by plans with gusts (zero otherwise).
+    gust: [Wide; 3],
+    gust_keys: WideU,
+    // Read and written only by plans with impulses (zero otherwise).
+    f_now: [Wide; 3],
+    t_now: [Wide; 3],
+    imp_keys: WideU,
     imp_end: [u32; W],
     imp_f: [[f32; 3]; W],
     imp_t: [[f32; 3]; W],
-    /// The lanes' draws; fault steps on the group's clock (shifted by `t0`).
-    setups: Vec<DroneSetup>,
-    live: usize,
+    // Read by waypoint tasks, recording and events only.
+    wp: [usize; W],
     /// Lanes recorded, in index order.
     rec_lanes: Vec<usize>,
     /// Recorded drones before this group's first (its rows' offset in a block).
@@ -1083,11 +1085,13 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         self.active = gather(|k| if on[k] { 1.0 } else { 0.0 }).ge(Wide::splat(0.5));
     }
 
-    /// Bytes at the start of the group that every step of `plan` reads ([`LaneGroup`]'s
-    /// layout): up to the gust columns, the impulse columns or `t0`.
+    /// Bytes at the start of the group that every call of `plan` reads ([`LaneGroup`]'s
+    /// layout): up to the gust columns, the impulse columns or the waypoint indices. A field
+    /// read on every call but not prefetched costs a miss per group and call (the clocks,
+    /// status and event steps that `finish_episodes` and `write_state` read).
     fn hot_bytes(&self, plan: &Plan) -> usize {
         let end = if plan.impulse.is_some() {
-            &raw const self.t0 as usize
+            &raw const self.wp as usize
         } else if plan.gust.is_some() {
             &raw const self.f_now as usize
         } else {
