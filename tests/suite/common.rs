@@ -196,3 +196,38 @@ pub(crate) fn skip(why: &str) {
 
 /// The one-line reason of every GPU test skipped without an adapter.
 pub(crate) const NO_ADAPTER: &str = "no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)";
+
+/// A shipped scenario of `scenarios/` by file name.
+pub(crate) fn scenario(name: &str) -> quadbatch::scenario::Scenario {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(name);
+    quadbatch::scenario::Scenario::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// `s` compiled for `drones` drones.
+pub(crate) fn plan(s: &quadbatch::scenario::Scenario, drones: u64) -> quadbatch::mc::Plan {
+    quadbatch::mc::Plan::new(s, Some(drones), None).unwrap_or_else(|e| panic!("plan: {e}"))
+}
+
+/// Reference, CPU, and the GPU when an adapter exists.
+pub(crate) fn engines() -> Vec<(quadbatch::mc::EngineKind, Option<Arc<GpuContext>>)> {
+    use quadbatch::mc::EngineKind;
+    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
+    match context() {
+        Some(c) => v.push((EngineKind::Gpu, Some(c))),
+        None => skip("gpu engine left out: no wgpu adapter"),
+    }
+    v
+}
+
+/// The study of plan `p` on `engine` (the GPU under the suite's adapter lock).
+pub(crate) fn sim(
+    p: &quadbatch::mc::Plan,
+    engine: quadbatch::mc::EngineKind,
+    ctx: Option<&GpuContext>,
+) -> Vec<quadbatch::mc::DroneOutcome> {
+    let _guard = (engine == quadbatch::mc::EngineKind::Gpu).then(lock);
+    quadbatch::mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+}

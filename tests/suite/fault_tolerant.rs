@@ -2,6 +2,7 @@
 //! docs/fault_tolerant.md): the equilibrium holds on the f64 reference engine, the shipped
 //! scenarios carry the derived yaw drag, and the law flies on every engine.
 
+use crate::common::scenario;
 use nalgebra::{SVector, UnitQuaternion, Vector3, Vector4};
 use quadbatch::Integrator;
 use quadbatch::integrator::reference::step;
@@ -13,13 +14,6 @@ use quadbatch::scenario::Scenario;
 
 /// Unit roundoff of f64.
 const U: f64 = f64::EPSILON / 2.0;
-
-fn scenario(name: &str) -> Scenario {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scenarios")
-        .join(name);
-    Scenario::load(&path).unwrap()
-}
 
 /// The nominal vehicle and rotor thrust limit [N] of a shipped FTC scenario.
 fn vehicle(name: &str) -> (ParamsA, f64) {

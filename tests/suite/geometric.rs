@@ -8,41 +8,12 @@
 //! GPU cases run on whatever adapter wgpu finds (lavapipe in CI) and print one line and return
 //! without one, unless QUADBATCH_REQUIRE_GPU=1.
 
-use crate::common::{context, lock};
+use crate::common::{engines, lock, plan, scenario, sim};
 use quadbatch::ModelKind;
-use quadbatch::backend::gpu::GpuContext;
 use quadbatch::laws::ControlLaw;
-use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status, Trajectory};
+use quadbatch::mc::{EngineKind, Plan, Status, Trajectory};
 use quadbatch::scenario::{Scenario, TaskKind};
 use std::path::Path;
-use std::sync::Arc;
-
-fn scenario(name: &str) -> Scenario {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scenarios")
-        .join(name);
-    Scenario::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
-}
-
-fn plan(s: &Scenario, drones: u64) -> Plan {
-    Plan::new(s, Some(drones), None).unwrap_or_else(|e| panic!("plan: {e}"))
-}
-
-/// Reference, CPU, and the GPU when an adapter exists.
-fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
-    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
-    match context() {
-        Some(c) => v.push((EngineKind::Gpu, Some(c))),
-        None => crate::common::skip("gpu engine left out: no wgpu adapter"),
-    }
-    v
-}
-
-fn sim(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
-    let _guard = (engine == EngineKind::Gpu).then(lock);
-    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
-        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
-}
 
 /// Position in NED of a final state of `model` (model B is Z up).
 fn ned(model: ModelKind, x: &[f64]) -> [f64; 3] {

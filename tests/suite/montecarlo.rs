@@ -5,40 +5,11 @@
 //! GPU cases run on whatever adapter wgpu finds (lavapipe in CI) and print one line and return
 //! without one, unless QUADBATCH_REQUIRE_GPU=1.
 
-use crate::common::{TempDir, context, lock};
+use crate::common::{TempDir, context, engines, lock, plan, scenario, sim};
 use quadbatch::ModelKind;
-use quadbatch::backend::gpu::GpuContext;
 use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status, output};
 use quadbatch::scenario::{Dist, Scenario};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-
-fn scenario(name: &str) -> Scenario {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scenarios")
-        .join(name);
-    Scenario::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
-}
-
-fn plan(s: &Scenario, drones: u64) -> Plan {
-    Plan::new(s, Some(drones), None).unwrap_or_else(|e| panic!("plan: {e}"))
-}
-
-/// Reference, CPU, and the GPU when an adapter exists.
-fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
-    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
-    match context() {
-        Some(c) => v.push((EngineKind::Gpu, Some(c))),
-        None => crate::common::skip("gpu engine left out: no wgpu adapter"),
-    }
-    v
-}
-
-fn sim(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
-    let _guard = (engine == EngineKind::Gpu).then(lock);
-    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
-        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
-}
 
 fn fixed3(v: [f64; 3]) -> [Dist; 3] {
     v.map(Dist::fixed)

@@ -4,30 +4,13 @@
 //! flies the same episode whenever it is reset; reruns are bit-identical; caller commands of
 //! every kind fly; bad input is refused naming the field.
 
-use crate::common::{context, lock};
+use crate::common::{engines, lock, scenario};
 use quadbatch::backend::{EngineSelection, gpu::GpuContext};
 use quadbatch::mc::{self, EngineKind, Plan, Status};
 use quadbatch::scenario::Scenario;
 use quadbatch::sim::{ActionKind, Sim, SimOptions};
 use std::path::Path;
 use std::sync::Arc;
-
-fn scenario(name: &str) -> Scenario {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scenarios")
-        .join(name);
-    Scenario::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
-}
-
-/// Reference, CPU, and the GPU when an adapter exists.
-fn engines() -> Vec<(EngineKind, Option<Arc<GpuContext>>)> {
-    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
-    match context() {
-        Some(c) => v.push((EngineKind::Gpu, Some(c))),
-        None => crate::common::skip("gpu engine left out: no wgpu adapter"),
-    }
-    v
-}
 
 fn build(
     s: &Scenario,
