@@ -76,6 +76,14 @@ override RECORD_GROUPS: u32 = 7u;
 // Recording writes the environment of the step too (wind plus gust, impulse, rotor factors):
 // only when the dataset has those field groups (`RecordPlan::reads_extras`).
 override RECORD_ENV: bool = false;
+// The recorded rows hold only what the kernel writes (src/mc/gpu.rs `device_row`): values per
+// row, and where the commands, speeds, setpoint, status and environment start after the state.
+override REC_WIDTH: u32 = 1u;
+override REC_CMD: u32 = 0u;
+override REC_ACT: u32 = 0u;
+override REC_SETPOINT: u32 = 0u;
+override REC_STATUS: u32 = 0u;
+override REC_ENV: u32 = 0u;
 // Where the commands come from: ACTION_* (`mc::ActionKind::code`).
 override ACTIONS: u32 = 0u;
 // The plain plan (`Backend::step`): the caller's states, parameters and inputs held, still air,
@@ -96,8 +104,8 @@ override HELD: bool = false;
 // Columns: failure rotor, failure step, loss rotor, loss step, stuck rotor, stuck step, gust key,
 // impulse key, record index (REC_NONE: not recorded).
 @group(0) @binding(4) var<storage, read> faults: array<u32>;
-// Raw rows (src/mc/record.rs): value `f` of recorded drone `j` in slot `k` at
-// `(k * REC_WIDTH + f) * rec_count + j`.
+// Recorded rows (the raw rows of src/mc/record.rs less what is not written, `device_row`):
+// value `f` of recorded drone `j` in slot `k` at `(k * REC_WIDTH + f) * rec_count + j`.
 @group(0) @binding(5) var<storage, read_write> rec: array<f32>;
 // The nominal vehicle and the gains of the built-in loops (shaders/control.wgsl):
 // `control::twin::ControlParams::<f32>` field for field.
@@ -126,27 +134,28 @@ fn record_row(i: u32, slot: u32, x: State, w_cmd: vec4<f32>, w_act: vec4<f32>, p
     }
     for (var r = 0u; r < 4u; r++) {
         if ((RECORD_GROUPS & RECORD_CMD_BIT) != 0u) {
-            rec[(base + N_STATE + RAW_CMD + r) * rc + j] = w_cmd[r];
+            rec[(base + N_STATE + REC_CMD + r) * rc + j] = w_cmd[r];
         }
         if ((RECORD_GROUPS & RECORD_ACT_BIT) != 0u) {
-            rec[(base + N_STATE + RAW_ACT + r) * rc + j] = w_act[r];
+            rec[(base + N_STATE + REC_ACT + r) * rc + j] = w_act[r];
         }
     }
     if ((RECORD_GROUPS & RECORD_SETPOINT_BIT) != 0u) {
         for (var k = 0u; k < 3u; k++) {
-            rec[(base + N_STATE + RAW_SETPOINT + k) * rc + j] = p_ref[k];
+            rec[(base + N_STATE + REC_SETPOINT + k) * rc + j] = p_ref[k];
         }
     }
-    rec[(base + N_STATE + RAW_STATUS) * rc + j] = f32(status);
+    rec[(base + N_STATE + REC_STATUS) * rc + j] = f32(status);
     if (RECORD_ENV) {
+        let env = base + N_STATE + REC_ENV;
         for (var k = 0u; k < 3u; k++) {
-            rec[(base + N_STATE + RAW_WIND + k) * rc + j] = e.wind[k];
-            rec[(base + N_STATE + RAW_FORCE + k) * rc + j] = e.force[k];
-            rec[(base + N_STATE + RAW_TORQUE + k) * rc + j] = e.torque[k];
+            rec[(env + k) * rc + j] = e.wind[k];
+            rec[(env + RAW_FORCE - RAW_WIND + k) * rc + j] = e.force[k];
+            rec[(env + RAW_TORQUE - RAW_WIND + k) * rc + j] = e.torque[k];
         }
         for (var r = 0u; r < 4u; r++) {
-            rec[(base + N_STATE + RAW_KT + r) * rc + j] = e.kt[r];
-            rec[(base + N_STATE + RAW_KQ + r) * rc + j] = e.kq[r];
+            rec[(env + RAW_KT - RAW_WIND + r) * rc + j] = e.kt[r];
+            rec[(env + RAW_KQ - RAW_WIND + r) * rc + j] = e.kq[r];
         }
     }
 }

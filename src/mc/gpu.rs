@@ -5,7 +5,8 @@
 
 use super::cpu::McTwin;
 use super::record::{
-    RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
+    RAW_ACT, RAW_CMD, RAW_EXTRA, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE,
+    RAW_WIND,
 };
 use super::{ActionKind, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, Plan, Status};
 use crate::backend::gpu::GpuContext;
@@ -476,7 +477,6 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("RECORD_CMD_BIT", u(RECORD_CMD_BIT)),
         ("RECORD_ACT_BIT", u(RECORD_ACT_BIT)),
         ("RECORD_SETPOINT_BIT", u(RECORD_SETPOINT_BIT)),
-        ("REC_WIDTH", c(super::record::raw_width(model))),
         ("RAW_CMD", c(RAW_CMD)),
         ("RAW_ACT", c(RAW_ACT)),
         ("RAW_SETPOINT", c(RAW_SETPOINT)),
@@ -715,6 +715,17 @@ pub const RECORD_SETPOINT_BIT: u32 = 4;
 /// records nothing (`REC_NONE` in mc.wgsl).
 pub const REC_NONE: u32 = u32::MAX;
 
+/// The copy of a recorded block to a staging buffer at the end of its last dispatch.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RecCopy {
+    /// Staging buffer.
+    pub staging: usize,
+    /// Samples in the block.
+    pub samples: u32,
+    /// Values per row ([`device_row`]).
+    pub width: usize,
+}
+
 /// One chunk of drones resident on the device.
 pub(crate) struct Chunk {
     setups: Vec<DroneSetup>,
@@ -761,6 +772,37 @@ fn mapped(rx: &MapReceiver) -> Result<()> {
         .map_err(|e| Error::Gpu(format!("map_async: {e}")))
 }
 
+/// Whether the kernel writes the environment of a sample (`RECORD_ENV`): wind plus gust,
+/// impulse and rotor factors, all of them when the dataset reads any.
+fn writes_env(plan: &Plan) -> bool {
+    plan.record
+        .as_ref()
+        .is_some_and(|r| r.reads_extras()[3..].contains(&true))
+}
+
+/// The kernel's row of one recorded sample: the raw value ([`super::record::RawBlock`]'s row
+/// index) of each value it holds, in raw-row order. Only what it writes: the state, the
+/// commands, speeds and setpoint the dataset reads (`RECORD_GROUPS`), the status, and the
+/// environment with `RECORD_ENV`. A lean recording (state and commands) of model q holds 18
+/// of the 42 raw values: fewer bytes to copy back, and more samples per block, so fewer
+/// dispatches, each of which costs a CPU adapter every drone's loads and stores.
+pub(crate) fn device_row(plan: &Plan) -> Vec<usize> {
+    let nd = plan.model.state_dim();
+    let reads = plan
+        .record
+        .as_ref()
+        .map_or([false; 6], |r| r.reads_extras());
+    let env = writes_env(plan);
+    let written = |f: usize| match f {
+        RAW_STATUS => true,
+        f if f >= RAW_WIND => env,
+        f => reads[super::record::extra_group(f)],
+    };
+    (0..nd)
+        .chain((0..RAW_EXTRA).filter(|&f| written(f)).map(|f| nd + f))
+        .collect()
+}
+
 impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
     fn new(ctx: C, plan: &Plan, record: bool) -> Result<Self> {
         Self::with_actions(ctx, plan, record, ActionKind::Builtin)
@@ -789,17 +831,23 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
                         .fold(0, |m, (b, _)| m | b) as f64
                 }),
             ),
-            (
-                "RECORD_ENV",
-                flag(
-                    record
-                        && plan
-                            .record
-                            .as_ref()
-                            .is_some_and(|r| r.reads_extras()[3..].contains(&true)),
-                ),
-            ),
+            ("RECORD_ENV", flag(record && writes_env(plan))),
         ];
+        // Where the kernel writes each group in its rows (`device_row`).
+        let row = device_row(plan);
+        let nd = plan.model.state_dim();
+        let at = |f: usize| row.iter().position(|&r| r == nd + f).map_or(0, |d| d - nd) as f64;
+        let constants: Vec<(&str, f64)> = constants
+            .into_iter()
+            .chain([
+                ("REC_WIDTH", row.len() as f64),
+                ("REC_CMD", at(RAW_CMD)),
+                ("REC_ACT", at(RAW_ACT)),
+                ("REC_SETPOINT", at(RAW_SETPOINT)),
+                ("REC_STATUS", at(RAW_STATUS)),
+                ("REC_ENV", at(RAW_WIND)),
+            ])
+            .collect();
         Self::build(
             ctx,
             bgl,
@@ -898,8 +946,7 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
         let n = setups.len();
         let host = host_columns(plan, &setups, rec_index);
         let rec_count = rec_index.iter().filter(|&&j| j != REC_NONE).count();
-        let rec_bytes = (rec_slots as usize * super::record::raw_width(plan.model) * rec_count * 4)
-            .max(4) as u64;
+        let rec_bytes = (rec_slots as usize * device_row(plan).len() * rec_count * 4).max(4) as u64;
         let mut u = uniforms(plan);
         u.rec_count = rec_count as u32;
         self.chunk_from(
@@ -1150,14 +1197,15 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
     }
 
     /// Submits steps `s0..s1` of chunk `c`, recording the row of step `s0` in `slot`
-    /// ([`REC_NONE`]: none). `copy_rec` appends a copy of the recording to staging buffer `k`.
+    /// ([`REC_NONE`]: none). `copy_rec` appends a copy of the block's rows (the kernel's,
+    /// [`device_row`]) to a staging buffer.
     pub(crate) fn dispatch(
         &self,
         c: &mut Chunk,
         s0: u32,
         s1: u32,
         slot: u32,
-        copy_rec: Option<usize>,
+        copy_rec: Option<RecCopy>,
     ) -> wgpu::SubmissionIndex {
         c.u.step_begin = s0;
         c.u.step_end = s1;
@@ -1180,8 +1228,10 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
             pass.set_bind_group(0, &c.bind_group, &[]);
             pass.dispatch_workgroups(c.groups.0, c.groups.1, 1);
         }
-        if let Some(k) = copy_rec {
-            enc.copy_buffer_to_buffer(&c.rec, 0, &c.rec_staging[k], 0, c.rec.size());
+        if let Some(cp) = copy_rec {
+            // The block's samples only (the last block of a run may hold fewer).
+            let bytes = (cp.samples as usize * cp.width * c.rec_count * 4) as u64;
+            enc.copy_buffer_to_buffer(&c.rec, 0, &c.rec_staging[cp.staging], 0, bytes);
         }
         self.ctx.queue.submit([enc.finish()])
     }
@@ -1368,6 +1418,9 @@ fn run_recorded(
         .as_ref()
         .expect("sink only with a recording plan");
     let raw = super::record::raw_width(plan.model);
+    // The kernel's rows hold the values the writer reads (and the environment's rest).
+    let row = device_row(plan);
+    let dw = row.len();
     let mut chunks = Vec::with_capacity(starts.len());
     let mut recorded = 0usize;
     let mut loaded = Vec::new();
@@ -1390,8 +1443,10 @@ fn run_recorded(
     }
     let binding = engine.ctx.limits.max_storage_buffer_binding_size as usize;
     let widest = loaded.iter().map(|l| l.2).max().unwrap_or(0).max(1);
-    let per_block = super::record::samples_per_block(plan, recorded)
-        .min((binding / (widest * raw * 4)).max(1) as u32);
+    // Blocks of `block_bytes` of the kernel's rows; the host's blocks keep the raw layout, of
+    // which only the rows written here are touched.
+    let per_block = super::record::samples_per_block_of(plan, recorded, dw)
+        .min((binding / (widest * dw * 4)).max(1) as u32);
     for (setups, index, _) in loaded {
         chunks.push(engine.load(plan, setups, &index, per_block)?);
     }
@@ -1434,11 +1489,16 @@ fn run_recorded(
                     .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
                 let v: &[f32] = bytemuck::cast_slice(&view);
                 let rc = c.rec_count;
-                // The chunk's drones are one run of each (sample, value) row of the block.
-                data.par_chunks_mut(recorded)
-                    .zip(v.par_chunks(rc))
-                    .take(samples as usize * raw)
-                    .for_each(|(out, src)| out[off..off + rc].copy_from_slice(src));
+                // The chunk's drones are one run of each (sample, value) row of the block:
+                // value `d` of the kernel's row is raw value `row[d]`.
+                data.par_chunks_mut(raw * recorded)
+                    .zip(v.par_chunks(dw * rc))
+                    .take(samples as usize)
+                    .for_each(|(out, src)| {
+                        for (&f, src) in row.iter().zip(src.chunks_exact(rc)) {
+                            out[f * recorded + off..][..rc].copy_from_slice(src);
+                        }
+                    });
             }
             buf.unmap();
         }
@@ -1469,7 +1529,12 @@ fn run_recorded(
                 let last = e == b1 && c.rec_count > 0;
                 // Samples fall on multiples of `every` (`RecordPlan::step_of`).
                 let slot = s.div_ceil(r.every) - first;
-                idx = Some(engine.dispatch(c, s, e, slot, last.then_some(k)));
+                let copy = RecCopy {
+                    staging: k,
+                    samples,
+                    width: row.len(),
+                };
+                idx = Some(engine.dispatch(c, s, e, slot, last.then_some(copy)));
                 s = e;
             }
             if c.rec_count > 0 {

@@ -196,9 +196,14 @@ pub(crate) fn extra_group(c: usize) -> usize {
 
 /// Samples per block for `drones` recorded drones of `model`.
 pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
+    samples_per_block_of(plan, drones, raw_width(plan.model))
+}
+
+/// Samples per block for `drones` recorded drones, rows of `width` values (an engine's own
+/// layout: the GPU kernel writes only what the writer reads).
+pub fn samples_per_block_of(plan: &Plan, drones: usize, width: usize) -> u32 {
     let Some(r) = &plan.record else { return 0 };
-    let row = raw_width(plan.model) * 4;
-    let per = r.block_bytes / (row * drones.max(1));
+    let per = r.block_bytes / (width * 4 * drones.max(1));
     (per.max(1) as u32).min(r.samples.max(1))
 }
 
@@ -1513,9 +1518,15 @@ pub type Sink<'a> = dyn FnMut(RawBlock) -> Result<Option<Vec<f32>>> + 'a;
 /// A buffer of `len` values for the next block: `spare` when the sink returned one (every value
 /// is overwritten by the engine).
 pub fn block_buffer(spare: Option<Vec<f32>>, len: usize) -> Vec<f32> {
-    let mut v = spare.unwrap_or_default();
-    v.resize(len, 0.0);
-    v
+    match spare {
+        Some(mut v) => {
+            v.resize(len, 0.0);
+            v
+        }
+        // Zeroed by the allocator (fresh pages, untouched until written): an engine may
+        // write only some rows of a block (the GPU: those the writer reads).
+        None => vec![0.0; len],
+    }
 }
 
 #[cfg(test)]

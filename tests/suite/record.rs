@@ -797,41 +797,109 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
     );
 }
 
-#[test]
-fn a_lean_recording_writes_every_value_its_fields_read() {
-    // Without motor commands and speeds the CPU engine skips their raw values; everything the
-    // writer reads (state, setpoint, status) must still be written, over recycled NaN-filled
-    // buffers and many blocks, equal to the full recording's. Lanes that crash mid-run take
-    // the per-lane path, the others the lane-run path.
+/// Recorded rows `[drone][sample][raw]` of `p` on the GPU in chunks of 4 drones (some chunks
+/// without a recorded drone), over NaN-filled recycled buffers.
+fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32>) {
+    let _g = lock();
+    let mut blocks: Vec<RawBlock> = Vec::new();
+    let mut sink = |b: RawBlock| {
+        let spare = vec![f32::NAN; b.data.len()];
+        blocks.push(b);
+        Ok(Some(spare))
+    };
+    let out = mc::gpu::run_split(ctx, p, 0..p.drones, Some(4), None, &|_| {}, Some(&mut sink))
+        .expect("chunked run");
+    let raw = record::raw_width(p.model);
+    let n = p.recorded_in(0..p.drones).len();
+    let samples = p.record.as_ref().expect("plan").samples as usize;
+    let mut all = vec![f32::NAN; n * samples * raw];
+    for b in &blocks {
+        for j in 0..n {
+            for k in 0..b.samples as usize {
+                for f in 0..raw {
+                    all[(j * samples + b.first as usize + k) * raw + f] =
+                        b.data[(k * raw + f) * n + j];
+                }
+            }
+        }
+    }
+    (out, all)
+}
+
+/// A recording of fewer fields on `engine` writes every value the writer reads (the state,
+/// the status and each group of `RecordPlan::reads_extras`) equal to the full recording's,
+/// over recycled NaN-filled buffers and many blocks; on the GPU, whose kernel writes rows of
+/// those values only (`device_row`), also in chunks of 4 drones. Lanes that crash mid-run take
+/// the CPU engine's per-lane path, the others the lane-run path.
+fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>) {
     let full = study(ModelKind::Q, 20, 0.5, RecordFormat::Parquet);
-    let mut lean = full.clone();
-    lean.record.as_mut().expect("record").fields = vec![FieldGroup::State, FieldGroup::Setpoint];
     let pf = plan_blocks(&full, 80, 16 << 10);
-    let pl = plan_blocks(&lean, 80, 16 << 10);
-    assert_eq!(
-        pl.record.as_ref().expect("plan").reads_extras(),
-        [false, false, true, false, false, false],
-        "lean reads only the setpoint of the extras"
-    );
-    let (of, rf) = record_run(&pf, EngineKind::Cpu, None);
-    let (ol, rl) = record_run(&pl, EngineKind::Cpu, None);
-    assert_eq!(of, ol, "recording fields change no outcome");
+    let (of, rf) = record_run(&pf, engine, ctx);
     assert!(
         of.iter().any(|o| o.status != Status::Success),
-        "some drones crash, exercising the per-lane rows"
+        "some drones crash, exercising the rows after events"
     );
     let raw = record::raw_width(ModelKind::Q);
     let nd = ModelKind::Q.state_dim();
-    let read: Vec<usize> = (0..nd)
-        .chain(nd + record::RAW_SETPOINT..nd + record::RAW_SETPOINT + 3)
-        .chain([nd + record::RAW_STATUS])
-        .collect();
-    assert_eq!(rf.len(), rl.len());
-    for (i, (a, b)) in rf.chunks(raw).zip(rl.chunks(raw)).enumerate() {
-        for &f in &read {
-            assert_eq!(a[f].to_bits(), b[f].to_bits(), "row {i}, raw value {f}");
+    use FieldGroup as F;
+    for fields in [
+        vec![F::State, F::Setpoint],
+        vec![F::State, F::MotorCommands],
+        vec![F::Position, F::MotorSpeeds, F::Wind],
+        vec![F::Euler, F::RotorFactors],
+        vec![F::Tilt, F::Impulse, F::MotorCommands],
+    ] {
+        let mut lean = full.clone();
+        lean.record.as_mut().expect("record").fields = fields.clone();
+        let pl = plan_blocks(&lean, 80, 16 << 10);
+        let reads = pl.record.as_ref().expect("plan").reads_extras();
+        assert!(!reads.iter().all(|&r| r), "{fields:?}: a lean recording");
+        let read: Vec<usize> = (0..nd)
+            .chain([nd + record::RAW_STATUS])
+            .chain(
+                record::RAW_GROUPS
+                    .iter()
+                    .zip(reads)
+                    .filter(|(_, r)| *r)
+                    .flat_map(|(&(_, at, count), _)| nd + at..nd + at + count),
+            )
+            .collect();
+        let mut runs = vec![("whole", record_run(&pl, engine, ctx))];
+        if let Some(ctx) = ctx {
+            runs.push(("chunks of 4", record_run_chunked(&pl, ctx)));
+        }
+        for (how, (ol, rl)) in runs {
+            assert_eq!(
+                of, ol,
+                "{fields:?} {how}: recording fields change no outcome"
+            );
+            assert_eq!(rf.len(), rl.len(), "{fields:?} {how}: rows");
+            for (i, (a, b)) in rf.chunks(raw).zip(rl.chunks(raw)).enumerate() {
+                for &f in &read {
+                    assert_eq!(
+                        a[f].to_bits(),
+                        b[f].to_bits(),
+                        "{} {fields:?} {how}: row {i}, raw value {f}",
+                        engine.name()
+                    );
+                }
+            }
         }
     }
+}
+
+#[test]
+fn a_lean_recording_writes_every_value_its_fields_read() {
+    check_lean_recordings(EngineKind::Cpu, None);
+}
+
+#[test]
+fn a_lean_recording_writes_every_value_its_fields_read_on_gpu() {
+    let Some(ctx) = context() else {
+        crate::common::skip(crate::common::NO_ADAPTER);
+        return;
+    };
+    check_lean_recordings(EngineKind::Gpu, Some(&ctx));
 }
 
 #[test]
