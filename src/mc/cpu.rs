@@ -751,6 +751,12 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 self.next_tick = until.div_ceil(plan.per);
                 break;
             }
+            // Read the law's and the loops' constants and the drone parameters through
+            // references the optimiser cannot see through: otherwise it hoists every load of
+            // them out of the step loop into stack slots, ~540 instructions at each call
+            // (~1.1 physics steps of a group: a call of the stepping API flies 10), where a
+            // study pays them once. The loop reads them from the same L1 lines either way.
+            let ctrl = core::hint::black_box(ctrl);
             // A countdown rather than `s % per`: an integer division per step costs ~10 % here.
             if self.until_tick == 0 {
                 self.until_tick = plan.per;
@@ -958,7 +964,13 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 }
             }
             until_rec -= 1;
-            let nx = S::step::<Wide, N, M, McEnv<Wide>>(&x, &self.w_act, &self.p, &env, dt);
+            let nx = S::step::<Wide, N, M, McEnv<Wide>>(
+                &x,
+                &self.w_act,
+                core::hint::black_box(&self.p),
+                &env,
+                dt,
+            );
             let fin = nx
                 .iter()
                 .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
@@ -1368,6 +1380,7 @@ where
             .first()
             .map_or(0, |g| g.step_now())
             .saturating_add(plan.per);
+        let (rows, _) = actions.as_chunks::<ACTION_WIDTH>();
         // Runs of groups per task: within one, the next group's memory is fetched while the
         // current one flies (every group's state comes from DRAM once per call at large N).
         const RUN: usize = 64;
@@ -1393,13 +1406,18 @@ where
                     }
                     let (grp, rest) = grps[k..].split_first_mut().expect("k < len");
                     let live = grp.live();
-                    let act: Option<[[f32; ACTION_WIDTH]; W]> = kind_reads.then(|| {
-                        core::array::from_fn(|l| {
-                            let i = g * W + l.min(live - 1);
-                            core::array::from_fn(|k| actions[i * wa + k])
-                        })
-                    });
-                    grp.advance::<S>(plan, ctrl, until, None, act.as_ref(), rest.first());
+                    // A whole group reads its rows where the caller wrote them; a last group
+                    // of fewer drones repeats its last row into the idle lanes.
+                    let tail: [[f32; ACTION_WIDTH]; W];
+                    let act: Option<&[[f32; ACTION_WIDTH]; W]> = if !kind_reads {
+                        None
+                    } else if let Some(rows) = rows.get(g * W..(g + 1) * W).filter(|_| live == W) {
+                        Some(rows.try_into().expect("W rows"))
+                    } else {
+                        tail = core::array::from_fn(|l| rows[g * W + l.min(live - 1)]);
+                        Some(&tail)
+                    };
+                    grp.advance::<S>(plan, ctrl, until, None, act, rest.first());
                     grp.finish_episodes(plan);
                     let (a, b) = (k * W, (k * W + live).min(st.len()));
                     grp.write_state(&mut x[a * N..b * N], &mut st[a..b], &mut sp[a..b]);
