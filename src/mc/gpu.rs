@@ -772,6 +772,49 @@ fn mapped(rx: &MapReceiver) -> Result<()> {
         .map_err(|e| Error::Gpu(format!("map_async: {e}")))
 }
 
+/// The override constants of the study kernel (`mc_step`) for `plan`, recording or not, with
+/// commands from `acts`: the plan's features, and where the recorded rows hold each group
+/// ([`device_row`]). Every override of `mc.wgsl` but the plain plan's `HELD` (and
+/// `INTEGRATOR`, which both set) is set here (a naga test).
+pub fn kernel_overrides(plan: &Plan, record: bool, acts: ActionKind) -> Vec<(&'static str, f64)> {
+    let flag = |b: bool| if b { 1.0 } else { 0.0 };
+    let constants = [
+        ("INTEGRATOR", plan.integrator.code() as f64),
+        ("HAS_GUST", flag(plan.gust.is_some())),
+        ("HAS_IMPULSE", flag(plan.impulse.is_some())),
+        ("HAS_TASK", flag(plan.task.is_some())),
+        ("RECORD", flag(record)),
+        ("ACTIONS", acts.code() as f64),
+        (
+            "RECORD_GROUPS",
+            plan.record.as_ref().map_or(0.0, |r| {
+                let g = r.reads_extras();
+                [RECORD_CMD_BIT, RECORD_ACT_BIT, RECORD_SETPOINT_BIT]
+                    .iter()
+                    .zip(g)
+                    .filter(|(_, read)| *read)
+                    .fold(0, |m, (b, _)| m | b) as f64
+            }),
+        ),
+        ("RECORD_ENV", flag(record && writes_env(plan))),
+    ];
+    // Where the kernel writes each group in its rows (`device_row`).
+    let row = device_row(plan);
+    let nd = plan.model.state_dim();
+    let at = |f: usize| row.iter().position(|&r| r == nd + f).map_or(0, |d| d - nd) as f64;
+    constants
+        .into_iter()
+        .chain([
+            ("REC_WIDTH", row.len() as f64),
+            ("REC_CMD", at(RAW_CMD)),
+            ("REC_ACT", at(RAW_ACT)),
+            ("REC_SETPOINT", at(RAW_SETPOINT)),
+            ("REC_STATUS", at(RAW_STATUS)),
+            ("REC_ENV", at(RAW_WIND)),
+        ])
+        .collect()
+}
+
 /// Whether the kernel writes the environment of a sample (`RECORD_ENV`): wind plus gust,
 /// impulse and rotor factors, all of them when the dataset reads any.
 fn writes_env(plan: &Plan) -> bool {
@@ -812,42 +855,7 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
     fn with_actions(ctx: C, plan: &Plan, record: bool, acts: ActionKind) -> Result<Self> {
         let law = plan.law.kernel();
         let bgl = bind_group_layout(&ctx, &law);
-        let flag = |b: bool| if b { 1.0 } else { 0.0 };
-        let constants = [
-            ("INTEGRATOR", plan.integrator.code() as f64),
-            ("HAS_GUST", flag(plan.gust.is_some())),
-            ("HAS_IMPULSE", flag(plan.impulse.is_some())),
-            ("HAS_TASK", flag(plan.task.is_some())),
-            ("RECORD", flag(record)),
-            ("ACTIONS", acts.code() as f64),
-            (
-                "RECORD_GROUPS",
-                plan.record.as_ref().map_or(0.0, |r| {
-                    let g = r.reads_extras();
-                    [RECORD_CMD_BIT, RECORD_ACT_BIT, RECORD_SETPOINT_BIT]
-                        .iter()
-                        .zip(g)
-                        .filter(|(_, read)| *read)
-                        .fold(0, |m, (b, _)| m | b) as f64
-                }),
-            ),
-            ("RECORD_ENV", flag(record && writes_env(plan))),
-        ];
-        // Where the kernel writes each group in its rows (`device_row`).
-        let row = device_row(plan);
-        let nd = plan.model.state_dim();
-        let at = |f: usize| row.iter().position(|&r| r == nd + f).map_or(0, |d| d - nd) as f64;
-        let constants: Vec<(&str, f64)> = constants
-            .into_iter()
-            .chain([
-                ("REC_WIDTH", row.len() as f64),
-                ("REC_CMD", at(RAW_CMD)),
-                ("REC_ACT", at(RAW_ACT)),
-                ("REC_SETPOINT", at(RAW_SETPOINT)),
-                ("REC_STATUS", at(RAW_STATUS)),
-                ("REC_ENV", at(RAW_WIND)),
-            ])
-            .collect();
+        let constants = kernel_overrides(plan, record, acts);
         Self::build(
             ctx,
             bgl,

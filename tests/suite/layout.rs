@@ -345,3 +345,43 @@ fn every_registered_law_assembles_with_its_uniform_block() {
         }
     }
 }
+
+/// The override constants the study kernel's pipelines set (`kernel_overrides`) are exactly
+/// those `mc.wgsl` declares, less the plain plan's `HELD`: a name set from Rust that the kernel
+/// lacks would fail at pipeline creation, and one the kernel declares but Rust never sets
+/// would silently keep its WGSL default (the recorded rows' layout, for instance).
+#[test]
+fn the_kernel_overrides_are_the_ones_the_engine_sets() {
+    use quadbatch::mc::ActionKind;
+    use quadbatch::mc::gpu::kernel_overrides;
+    use std::collections::BTreeSet;
+    let recorded = crate::common::scenario("dataset_f450.toml");
+    assert!(recorded.record.is_some(), "dataset_f450 records");
+    let plain = crate::common::scenario("robustness_f450.toml");
+    for model in MC_MODELS {
+        let module = mc_module(model);
+        let declared: BTreeSet<String> = module
+            .overrides
+            .iter()
+            .filter_map(|(_, o)| o.name.clone())
+            .filter(|n| n != "HELD")
+            .collect();
+        for (s, record) in [(&recorded, true), (&plain, false)] {
+            let mut s = s.clone();
+            s.sim.model = model;
+            let plan = crate::common::plan(&s, 4);
+            for acts in ActionKind::ALL {
+                let set: BTreeSet<String> = kernel_overrides(&plan, record, acts)
+                    .iter()
+                    .map(|(n, _)| n.to_string())
+                    .collect();
+                assert_eq!(
+                    set,
+                    declared,
+                    "model {model}, recording {record}, actions {}",
+                    acts.name()
+                );
+            }
+        }
+    }
+}
