@@ -113,9 +113,9 @@ override HELD: bool = false;
 // The caller's action of each drone for this dispatch's tick (`ActionKind`, ACTION_WIDTH = 4).
 @group(0) @binding(7) var<storage, read> actions: array<vec4<f32>>;
 
-// The raw row of drone `i` in slot `slot`: its state `x`, the commands, speeds and setpoint
-// held over the step (those of RECORD_GROUPS), the status, and the environment `e` of the step
-// (with RECORD_ENV).
+// The recorded row of drone `i` in slot `slot` (the layout of `device_row`, REC_*): its state
+// `x`, the commands, speeds and setpoint held over the step (those of RECORD_GROUPS), the
+// status, and the environment `e` of the step (with RECORD_ENV).
 fn record_row(i: u32, slot: u32, x: State, w_cmd: vec4<f32>, w_act: vec4<f32>, p_ref: vec3<f32>, e: McEnv, status: u32) {
     let j = faults[FAULT_REC_INDEX * u.stride + i];
     if (j == REC_NONE || slot == REC_NONE) {

@@ -751,14 +751,14 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 self.next_tick = until.div_ceil(plan.per);
                 break;
             }
-            // Read the law's and the loops' constants and the drone parameters through
-            // references the optimiser cannot see through: otherwise it hoists every load of
-            // them out of the step loop into stack slots, ~540 instructions at each call
-            // (~1.1 physics steps of a group: a call of the stepping API flies 10), where a
-            // study pays them once. The loop reads them from the same L1 lines either way.
-            let ctrl = core::hint::black_box(ctrl);
             // A countdown rather than `s % per`: an integer division per step costs ~10 % here.
             if self.until_tick == 0 {
+                // The law's and the loops' constants are read through a reference the optimiser
+                // cannot see through: otherwise it hoists the loads of them out of the step loop
+                // into stack slots, hundreds of instructions at each call (~1.1 physics steps of
+                // a group; a call of the stepping API flies 10), where a study pays them once.
+                // The tick reads them from the same L1 lines either way.
+                let ctrl = core::hint::black_box(ctrl);
                 self.until_tick = plan.per;
                 let tick = self.next_tick;
                 self.next_tick += 1;
@@ -964,13 +964,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 }
             }
             until_rec -= 1;
-            let nx = S::step::<Wide, N, M, McEnv<Wide>>(
-                &x,
-                &self.w_act,
-                core::hint::black_box(&self.p),
-                &env,
-                dt,
-            );
+            let nx = S::step::<Wide, N, M, McEnv<Wide>>(&x, &self.w_act, &self.p, &env, dt);
             let fin = nx
                 .iter()
                 .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));

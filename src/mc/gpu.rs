@@ -477,10 +477,6 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("RECORD_CMD_BIT", u(RECORD_CMD_BIT)),
         ("RECORD_ACT_BIT", u(RECORD_ACT_BIT)),
         ("RECORD_SETPOINT_BIT", u(RECORD_SETPOINT_BIT)),
-        ("RAW_CMD", c(RAW_CMD)),
-        ("RAW_ACT", c(RAW_ACT)),
-        ("RAW_SETPOINT", c(RAW_SETPOINT)),
-        ("RAW_STATUS", c(RAW_STATUS)),
         ("RAW_WIND", c(RAW_WIND)),
         ("RAW_FORCE", c(RAW_FORCE)),
         ("RAW_TORQUE", c(RAW_TORQUE)),
@@ -772,6 +768,7 @@ fn mapped(rx: &MapReceiver) -> Result<()> {
         .map_err(|e| Error::Gpu(format!("map_async: {e}")))
 }
 
+#[doc(hidden)]
 /// The override constants of the study kernel (`mc_step`) for `plan`, recording or not, with
 /// commands from `acts`: the plan's features, and where the recorded rows hold each group
 /// ([`device_row`]). Every override of `mc.wgsl` but the plain plan's `HELD` (and
@@ -829,7 +826,8 @@ fn writes_env(plan: &Plan) -> bool {
 /// environment with `RECORD_ENV`. A lean recording (state and commands) of model q holds 18
 /// of the 42 raw values: fewer bytes to copy back, and more samples per block, so fewer
 /// dispatches, each of which costs a CPU adapter every drone's loads and stores.
-pub(crate) fn device_row(plan: &Plan) -> Vec<usize> {
+#[doc(hidden)]
+pub fn device_row(plan: &Plan) -> Vec<usize> {
     let nd = plan.model.state_dim();
     let reads = plan
         .record
@@ -1373,7 +1371,7 @@ pub fn run_split(
     let mut cap = chunk_capacity(ctx, plan.model) as u64;
     if sink.is_some() {
         // A chunk's recording buffer holds at least one sample of all its drones.
-        let row = (super::record::raw_width(plan.model) * 4) as u64;
+        let row = (device_row(plan).len() * 4) as u64;
         cap = cap.min(ctx.limits.max_storage_buffer_binding_size / row);
     }
     if cap == 0 {
@@ -1409,9 +1407,10 @@ pub fn run_split(
     run_recorded(&engine, plan, &range, &starts, &setups_of, progress, sink)
 }
 
-/// Every chunk resident at once, advanced one block of samples at a time: one dispatch per
-/// sample (its row written at the dispatch's first step), the recording copied to one of two
-/// staging buffers after each block and read while the device runs the next.
+/// Every chunk resident at once, advanced one block of samples at a time (dispatches of up to
+/// [`Engine::block`] steps, each writing the rows of the sample steps it flies), the block's
+/// rows ([`device_row`]) copied to one of two staging buffers and read back, in the raw
+/// layout and in the CPU engine's blocks, while the device runs the next.
 fn run_recorded(
     engine: &Engine<&GpuContext>,
     plan: &Plan,
@@ -1451,10 +1450,20 @@ fn run_recorded(
     }
     let binding = engine.ctx.limits.max_storage_buffer_binding_size as usize;
     let widest = loaded.iter().map(|l| l.2).max().unwrap_or(0).max(1);
-    // Blocks of `block_bytes` of the kernel's rows; the host's blocks keep the raw layout, of
-    // which only the rows written here are touched.
-    let per_block = super::record::samples_per_block_of(plan, recorded, dw)
-        .min((binding / (widest * dw * 4)).max(1) as u32);
+    // The writer gets the blocks the CPU engine hands over (`block_bytes` of raw values, so the
+    // same row groups and the same memory bound); the device runs `per_block` samples between
+    // two read-backs, a whole number of those when the binding allows: `block_bytes` of its
+    // own rows, which hold only what the writer reads (fewer dispatches, each of which costs
+    // a CPU adapter every drone's loads and stores).
+    let host_block = super::record::samples_per_block(plan, recorded);
+    let bound = (binding / (widest * dw * 4)).max(1) as u32;
+    let device = super::record::samples_per_block_of(plan, recorded, dw).min(bound);
+    let per_block = if device >= host_block {
+        device / host_block * host_block
+    } else {
+        device
+    };
+    let host_block = host_block.min(per_block);
     for (setups, index, _) in loaded {
         chunks.push(engine.load(plan, setups, &index, per_block)?);
     }
@@ -1484,38 +1493,48 @@ fn run_recorded(
         if let Some(idx) = idx {
             engine.ctx.wait(idx)?;
         }
-        let mut data = super::record::block_buffer(spare.take(), recorded * samples as usize * raw);
+        // Every chunk's staging buffer mapped for the whole block.
+        let mut views = Vec::with_capacity(chunks.len());
         for ((c, rx), &off) in chunks.iter().zip(&rxs).zip(&offsets) {
             if c.rec_count == 0 {
                 continue;
             }
             mapped(rx)?;
-            let buf = &c.rec_staging[k];
-            {
-                let view = buf
-                    .get_mapped_range(..)
-                    .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
-                let v: &[f32] = bytemuck::cast_slice(&view);
-                let rc = c.rec_count;
+            let view = c.rec_staging[k]
+                .get_mapped_range(..)
+                .map_err(|e| Error::Gpu(format!("get_mapped_range: {e}")))?;
+            views.push((view, c.rec_count, off));
+        }
+        engine.ctx.take_errors()?;
+        let mut p0 = 0u32;
+        while p0 < samples {
+            let ps = host_block.min(samples - p0);
+            let mut data = super::record::block_buffer(spare.take(), recorded * ps as usize * raw);
+            for (view, rc, off) in &views {
+                let (rc, off) = (*rc, *off);
+                let v: &[f32] = bytemuck::cast_slice(view);
                 // The chunk's drones are one run of each (sample, value) row of the block:
                 // value `d` of the kernel's row is raw value `row[d]`.
                 data.par_chunks_mut(raw * recorded)
-                    .zip(v.par_chunks(dw * rc))
-                    .take(samples as usize)
+                    .zip(v.par_chunks(dw * rc).skip(p0 as usize))
+                    .take(ps as usize)
                     .for_each(|(out, src)| {
                         for (&f, src) in row.iter().zip(src.chunks_exact(rc)) {
                             out[f * recorded + off..][..rc].copy_from_slice(src);
                         }
                     });
             }
-            buf.unmap();
+            spare = sink(super::record::RawBlock {
+                first: first + p0,
+                samples: ps,
+                data,
+            })?;
+            p0 += ps;
         }
-        engine.ctx.take_errors()?;
-        spare = sink(super::record::RawBlock {
-            first,
-            samples,
-            data,
-        })?;
+        drop(views);
+        for c in chunks.iter().filter(|c| c.rec_count > 0) {
+            c.rec_staging[k].unmap();
+        }
         Ok(())
     };
     let mut first = 0u32;

@@ -201,7 +201,7 @@ pub fn samples_per_block(plan: &Plan, drones: usize) -> u32 {
 
 /// Samples per block for `drones` recorded drones, rows of `width` values (an engine's own
 /// layout: the GPU kernel writes only what the writer reads).
-pub fn samples_per_block_of(plan: &Plan, drones: usize, width: usize) -> u32 {
+pub(crate) fn samples_per_block_of(plan: &Plan, drones: usize, width: usize) -> u32 {
     let Some(r) = &plan.record else { return 0 };
     let per = r.block_bytes / (width * 4 * drones.max(1));
     (per.max(1) as u32).min(r.samples.max(1))
@@ -210,8 +210,9 @@ pub fn samples_per_block_of(plan: &Plan, drones: usize, width: usize) -> u32 {
 /// Raw values of samples `first..first + samples` of every recorded drone, laid out
 /// `[sample][raw value][drone]`: value `f` of recorded drone `j` in the block's sample `k` at
 /// `(k * raw_width + f) * drones + j` (f32, the model state in its own layout). Each value is a
-/// column slice per sample, as the kernel writes them and as Parquet stores them. Values the
-/// plan's fields do not read ([`RecordPlan::reads_extras`]) may hold anything.
+/// column slice per sample, as Parquet stores them (the GPU kernel writes the same slices for
+/// the values read only, `mc::gpu::device_row`). Values the plan's fields do not read
+/// ([`RecordPlan::reads_extras`]) may hold anything.
 #[derive(Clone, Debug, Default)]
 pub struct RawBlock {
     /// First sample.
@@ -1515,8 +1516,9 @@ impl Finished {
 /// next block, so that the engine does not fault in fresh pages for every block.
 pub type Sink<'a> = dyn FnMut(RawBlock) -> Result<Option<Vec<f32>>> + 'a;
 
-/// A buffer of `len` values for the next block: `spare` when the sink returned one (every value
-/// is overwritten by the engine).
+/// A buffer of `len` values for the next block: `spare` when the sink returned one. The engine
+/// writes every value the writer reads ([`RecordPlan::reads_extras`]); the others keep whatever
+/// the buffer held.
 pub fn block_buffer(spare: Option<Vec<f32>>, len: usize) -> Vec<f32> {
     match spare {
         Some(mut v) => {

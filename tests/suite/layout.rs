@@ -385,3 +385,85 @@ fn the_kernel_overrides_are_the_ones_the_engine_sets() {
         }
     }
 }
+
+/// The recorded rows' layout, for every model and every set of extra field groups (64): the
+/// kernel's row holds the state, then the commands, speeds and setpoint read, the status, and
+/// the whole environment when any of its groups is read, in raw-row order; each `REC_*`
+/// override points at its group's raw values, `REC_WIDTH` is the row's length.
+#[test]
+fn the_recorded_rows_hold_what_the_writer_reads_where_the_overrides_say() {
+    use quadbatch::mc::ActionKind;
+    use quadbatch::mc::gpu::{device_row, kernel_overrides};
+    use quadbatch::mc::record::{
+        RAW_ACT, RAW_CMD, RAW_EXTRA, RAW_GROUPS, RAW_SETPOINT, RAW_STATUS, RAW_WIND,
+    };
+    use quadbatch::scenario::FieldGroup;
+    let base = crate::common::scenario("dataset_f450.toml");
+    for model in MC_MODELS {
+        let nd = model.state_dim();
+        for mask in 0..64u32 {
+            let groups: Vec<FieldGroup> = (0..6)
+                .filter(|b| mask >> b & 1 == 1)
+                .map(|b| RAW_GROUPS[b].0)
+                .collect();
+            let mut s = base.clone();
+            s.sim.model = model;
+            s.record.as_mut().expect("record").fields = std::iter::once(FieldGroup::State)
+                .chain(groups.clone())
+                .collect();
+            let plan = crate::common::plan(&s, 4);
+            let reads = plan.record.as_ref().expect("plan").reads_extras();
+            assert_eq!(
+                reads,
+                core::array::from_fn(|b| mask >> b & 1 == 1),
+                "model {model}, {groups:?}"
+            );
+            let row = device_row(&plan);
+            let env = reads[3..].contains(&true);
+            let want: Vec<usize> = (0..nd)
+                .chain(
+                    (0..RAW_EXTRA)
+                        .filter(|&f| {
+                            f == RAW_STATUS
+                                || (f >= RAW_WIND && env)
+                                || RAW_GROUPS.iter().zip(reads).any(|(&(_, at, count), r)| {
+                                    r && at < RAW_WIND && (at..at + count).contains(&f)
+                                })
+                        })
+                        .map(|f| nd + f),
+                )
+                .collect();
+            assert_eq!(row, want, "model {model}, {groups:?}");
+            let o: std::collections::HashMap<&str, f64> =
+                kernel_overrides(&plan, true, ActionKind::Builtin)
+                    .into_iter()
+                    .collect();
+            assert_eq!(
+                o["REC_WIDTH"],
+                row.len() as f64,
+                "model {model}, {groups:?}"
+            );
+            let at = |name: &str| nd + o[name] as usize;
+            let placed = |name: &str, raw: usize, count: usize| {
+                for k in 0..count {
+                    assert_eq!(
+                        row[at(name) + k],
+                        nd + raw + k,
+                        "model {model}, {groups:?}: {name} + {k}"
+                    );
+                }
+            };
+            placed("REC_STATUS", RAW_STATUS, 1);
+            for (name, raw, count, read) in [
+                ("REC_CMD", RAW_CMD, 4, reads[0]),
+                ("REC_ACT", RAW_ACT, 4, reads[1]),
+                ("REC_SETPOINT", RAW_SETPOINT, 3, reads[2]),
+                ("REC_ENV", RAW_WIND, RAW_EXTRA - RAW_WIND, env),
+            ] {
+                if read {
+                    placed(name, raw, count);
+                }
+            }
+        }
+    }
+}

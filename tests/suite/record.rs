@@ -797,8 +797,9 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
     );
 }
 
-/// Recorded rows `[drone][sample][raw]` of `p` on the GPU in chunks of 4 drones (some chunks
-/// without a recorded drone), over NaN-filled recycled buffers.
+/// Recorded rows `[drone][sample][raw]` of `p` on the GPU in chunks of 4 drones and 12
+/// drone-steps per dispatch (3 steps of a chunk: a sample's steps span several dispatches),
+/// over NaN-filled recycled buffers.
 fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32>) {
     let _g = lock();
     let mut blocks: Vec<RawBlock> = Vec::new();
@@ -807,8 +808,16 @@ fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32
         blocks.push(b);
         Ok(Some(spare))
     };
-    let out = mc::gpu::run_split(ctx, p, 0..p.drones, Some(4), None, &|_| {}, Some(&mut sink))
-        .expect("chunked run");
+    let out = mc::gpu::run_split(
+        ctx,
+        p,
+        0..p.drones,
+        Some(4),
+        Some(12),
+        &|_| {},
+        Some(&mut sink),
+    )
+    .expect("chunked run");
     let raw = record::raw_width(p.model);
     let n = p.recorded_in(0..p.drones).len();
     let samples = p.record.as_ref().expect("plan").samples as usize;
@@ -828,27 +837,44 @@ fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32
 
 /// A recording of fewer fields on `engine` writes every value the writer reads (the state,
 /// the status and each group of `RecordPlan::reads_extras`) equal to the full recording's,
-/// over recycled NaN-filled buffers and many blocks; on the GPU, whose kernel writes rows of
-/// those values only (`device_row`), also in chunks of 4 drones. Lanes that crash mid-run take
-/// the CPU engine's per-lane path, the others the lane-run path.
-fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>) {
-    let full = study(ModelKind::Q, 20, 0.5, RecordFormat::Parquet);
+/// over recycled NaN-filled buffers and many blocks, the last one short; on the GPU, whose
+/// kernel writes rows of those values only (`device_row`), also in chunks of 4 drones (some
+/// without a recorded drone) with split dispatches. Lanes that crash mid-run take the CPU
+/// engine's per-lane path, the others the lane-run path.
+fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>, model: ModelKind) {
+    let full = study(model, 23, 0.3, RecordFormat::Parquet);
     let pf = plan_blocks(&full, 80, 16 << 10);
     let (of, rf) = record_run(&pf, engine, ctx);
     assert!(
         of.iter().any(|o| o.status != Status::Success),
         "some drones crash, exercising the rows after events"
     );
-    let raw = record::raw_width(ModelKind::Q);
-    let nd = ModelKind::Q.state_dim();
+    let ids = pf.recorded_in(0..80);
+    assert!(
+        (0..80u64)
+            .step_by(4)
+            .any(|c| !ids.iter().any(|&i| i / 4 == c / 4)),
+        "some chunk of 4 has no recorded drone"
+    );
+    let samples = pf.record.as_ref().expect("plan").samples;
+    assert_ne!(
+        samples % record::samples_per_block(&pf, ids.len()),
+        0,
+        "the last block is short"
+    );
+    let raw = record::raw_width(model);
+    let nd = model.state_dim();
     use FieldGroup as F;
-    for fields in [
+    let sets = [
         vec![F::State, F::Setpoint],
         vec![F::State, F::MotorCommands],
         vec![F::Position, F::MotorSpeeds, F::Wind],
         vec![F::Euler, F::RotorFactors],
         vec![F::Tilt, F::Impulse, F::MotorCommands],
-    ] {
+    ];
+    // Model Q all five; the others the first two (the state sizes differ).
+    let count = if model == ModelKind::Q { sets.len() } else { 2 };
+    for fields in sets.into_iter().take(count) {
         let mut lean = full.clone();
         lean.record.as_mut().expect("record").fields = fields.clone();
         let pl = plan_blocks(&lean, 80, 16 << 10);
@@ -890,7 +916,7 @@ fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>) {
 
 #[test]
 fn a_lean_recording_writes_every_value_its_fields_read() {
-    check_lean_recordings(EngineKind::Cpu, None);
+    check_lean_recordings(EngineKind::Cpu, None, ModelKind::Q);
 }
 
 #[test]
@@ -899,7 +925,9 @@ fn a_lean_recording_writes_every_value_its_fields_read_on_gpu() {
         crate::common::skip(crate::common::NO_ADAPTER);
         return;
     };
-    check_lean_recordings(EngineKind::Gpu, Some(&ctx));
+    for model in [ModelKind::Q, ModelKind::A] {
+        check_lean_recordings(EngineKind::Gpu, Some(&ctx), model);
+    }
 }
 
 #[test]

@@ -356,3 +356,54 @@ fn a_reseeded_drone_flies_drone_0_of_its_seed_wherever_it_sits() {
         );
     }
 }
+
+#[test]
+fn each_drone_flies_its_own_action_row_wherever_it_sits() {
+    // Distinct thrust + rates per drone and period, in a batch of whole lane groups and a
+    // tail (on 8 and 16 lanes alike): each drone must fly exactly as alone in a batch of one
+    // (the same global index), so a row read from another drone, group or period shows.
+    let s = faulty(0.3);
+    let n = 2 * quadbatch::backend::CpuBackend::LANES.max(16) + 3;
+    // Around the nominal hover thrust (0.468 kg f450: 4.6 N of at most 9.2), far from the
+    // motors' limits, where a clamp would hide which row was read.
+    let hover = {
+        let v = crate::common::plan(&s, 1).nominal;
+        (v.params.m * v.params.g) as f32
+    };
+    let act = move |i: usize, period: usize| -> [f32; 4] {
+        let (i, k) = (i as f32, period as f32);
+        [
+            hover * (0.9 + 0.004 * i + 0.01 * k),
+            0.02 * (i - 10.0),
+            -0.05 * (k - 3.0),
+            0.01 * i,
+        ]
+    };
+    let periods = 12;
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        let mut batch = build(&s, n as u64, ActionKind::ThrustRates, engine, &ctx);
+        for k in 0..periods {
+            let a: Vec<f32> = (0..n).flat_map(|i| act(i, k)).collect();
+            batch.step(&a).unwrap();
+        }
+        for i in 0..n {
+            let opts = SimOptions {
+                drones: Some(1),
+                first_drone: i as u64,
+                actions: ActionKind::ThrustRates,
+                ..SimOptions::default()
+            };
+            let mut one = stepper(&s, &opts, engine, ctx.as_ref());
+            for k in 0..periods {
+                one.step(&act(i, k)).unwrap();
+            }
+            let e = engine.name();
+            assert_eq!(batch.state_of(i), one.state_of(0), "{e} drone {i}");
+            assert_eq!(batch.status_of(i), one.status_of(0), "{e} drone {i}");
+            assert_eq!(batch.steps()[i], one.steps()[0], "{e} drone {i}");
+        }
+        // The commands differ enough to tell the drones apart.
+        assert_ne!(batch.state_of(0), batch.state_of(1), "{}", engine.name());
+    }
+}
