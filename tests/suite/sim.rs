@@ -2,7 +2,9 @@
 //! control period at a time gives a study's outcomes bit for bit; a position action equal to
 //! the task's setpoint is the built-in PID; every drone runs on its own clock, so a reset drone
 //! flies the same episode whenever it is reset; reruns are bit-identical; caller commands of
-//! every kind fly; bad input is refused naming the field.
+//! every kind fly; each drone flies its own action row wherever it sits in the lane groups;
+//! bad input is refused naming the field; and `Backend::step` (the plain plan) computes what
+//! the study's loop computes for the same drone with nothing else in it.
 
 use crate::common::{engines, lock, scenario, stepper};
 use quadbatch::backend::gpu::GpuContext;
@@ -405,5 +407,119 @@ fn each_drone_flies_its_own_action_row_wherever_it_sits() {
         }
         // The commands differ enough to tell the drones apart.
         assert_ne!(batch.state_of(0), batch.state_of(1), "{}", engine.name());
+    }
+}
+
+#[test]
+fn the_plain_plan_is_the_studys_loop_with_nothing_in_it() {
+    // `Backend::step` (held inputs, still air, no controller) against the study's own step
+    // loop flying the same drone: an open-loop schedule holding the same motor speeds, no lag,
+    // no disturbances, no rotor spread, limits out of reach, one control period of 200 steps
+    // through the stepping API. Nothing the study adds may change a value: the motors start
+    // at the command (lag factor 1 moves them by `1 * 0`), the rotor factors are 1, the wind,
+    // gust and impulse 0. So the lean loops of the plain plan compute the study's numbers, on
+    // the reference and the CPU engine equal value for value. On the GPU the two are separate
+    // pipelines of the kernel (`HELD` on or off), which its compiler may contract into fused
+    // multiply-adds differently, so they are held to the tight GPU-vs-CPU bound of
+    // `quadbatch validate` (`crosscheck::compare_tight`: the same f32 algorithm).
+    use quadbatch::backend::{Backend, CpuBackend, GpuBackend, ReferenceBackend};
+    use quadbatch::batch::{Batch, StepConfig};
+    use quadbatch::crosscheck::{ACCEL_SCALE, GPU_CPU_RTOL_PER_STEP};
+    use quadbatch::params::ParamsA;
+    let p = ParamsA::f450();
+    let w = p.hover_speed();
+    let u = [w * 1.01, w * 0.995, w * 0.99, w * 1.005];
+    let x0 = [
+        0.0, 0.0, -10.0, 1.0, -0.5, 0.2, 0.1, -0.15, 0.3, 0.5, -0.8, 0.3,
+    ];
+    let steps = 200u32;
+    let text = format!(
+        "[sim]\nmodel = \"a\"\nintegrator = \"rk4\"\ndt = 0.001\nduration = 1.0\n\
+         control_rate = 5.0\ndrones = 1\nseed = 1\n\n[vehicle]\npreset = \"f450\"\n\n\
+         [initial]\nposition = [{:?}, {:?}, {:?}]\nvelocity = [{:?}, {:?}, {:?}]\n\
+         attitude = [{:?}, {:?}, {:?}]\nrates = [{:?}, {:?}, {:?}]\n\n\
+         [controller]\nkind = \"open_loop\"\nschedule = [{{ t = 0.0, u = [{:?}, {:?}, {:?}, {:?}] }}]\n\n\
+         [outcome]\nground_altitude = -1000000.0\nmax_tilt = 1.4\nmax_position_error = 1000000.0\n",
+        x0[0],
+        x0[1],
+        x0[2],
+        x0[3],
+        x0[4],
+        x0[5],
+        x0[6],
+        x0[7],
+        x0[8],
+        x0[9],
+        x0[10],
+        x0[11],
+        u[0],
+        u[1],
+        u[2],
+        u[3]
+    );
+    let s = Scenario::from_toml(&text, "plain as a study").unwrap_or_else(|e| panic!("{e}"));
+    let cfg = StepConfig::new(quadbatch::Integrator::Rk4, 1e-3);
+    for (engine, ctx) in engines() {
+        let _guard = (engine == EngineKind::Gpu).then(lock);
+        let opts = SimOptions {
+            drones: Some(1),
+            actions: ActionKind::Builtin,
+            ..SimOptions::default()
+        };
+        let mut study = stepper(&s, &opts, engine, ctx.as_ref());
+        assert_eq!(study.steps_per_period(), steps);
+        study.step(&[]).unwrap();
+        assert_eq!(study.status_of(0), Status::Active, "{}", engine.name());
+        let e = engine.name();
+        let got: Vec<f64> = match engine {
+            EngineKind::Reference => {
+                let mut b =
+                    Batch::<f64>::uniform(quadbatch::ModelKind::A, 1, &p.to_array(), &x0, &u)
+                        .expect("valid drone");
+                ReferenceBackend::new()
+                    .step(&mut b, &cfg, steps)
+                    .expect("step");
+                b.state(0)
+            }
+            _ => {
+                let mut b =
+                    Batch::<f32>::uniform(quadbatch::ModelKind::A, 1, &p.to_array(), &x0, &u)
+                        .expect("valid drone");
+                match engine {
+                    EngineKind::Cpu => CpuBackend::new().step(&mut b, &cfg, steps),
+                    _ => GpuBackend::with_context(ctx.clone().expect("context"))
+                        .step(&mut b, &cfg, steps),
+                }
+                .expect("step");
+                b.state(0)
+            }
+        };
+        let want: Vec<f64> = study.state_of(0).iter().map(|&v| v as f64).collect();
+        assert_eq!(got.len(), want.len());
+        let moved = (0..12).filter(|&c| got[c] != x0[c] as f32 as f64).count();
+        assert_eq!(moved, 12, "{e}: every component moved");
+        let theta = [x0[7], got[7], want[7]].map(f64::abs);
+        let margin = std::f64::consts::FRAC_PI_2 - theta.into_iter().fold(0.0, f64::max);
+        for c in 0..12 {
+            match engine {
+                // The stepping API's state is f32 on every engine: the reference's f64 rounded.
+                EngineKind::Reference => {
+                    assert_eq!(got[c] as f32 as f64, want[c], "{e}: component {c}")
+                }
+                EngineKind::Cpu => assert_eq!(got[c], want[c], "{e}: component {c}"),
+                _ => {
+                    let rtol = GPU_CPU_RTOL_PER_STEP * steps as f64;
+                    let scale = got[c].abs().max(want[c].abs()) + (got[c] - x0[c]).abs() / margin;
+                    let bound = rtol * (1e-3 * ACCEL_SCALE + scale);
+                    let d = (got[c] - want[c]).abs();
+                    assert!(
+                        d <= bound,
+                        "{e}: component {c}: |{} - {}| = {d:e} > {bound:e}",
+                        got[c],
+                        want[c]
+                    );
+                }
+            }
+        }
     }
 }
