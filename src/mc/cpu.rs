@@ -1364,7 +1364,6 @@ where
     fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
         let plan = &self.plan;
         let ctrl = &self.ctrl;
-        let wa = ACTION_WIDTH;
         let kind_reads = self
             .groups
             .first()
@@ -1391,11 +1390,11 @@ where
                         // The next group's action rows (its hot bytes are prefetched by
                         // `advance`, spread over the steps): read once per call, they come
                         // from memory, a miss per group and call otherwise.
-                        let a = (g + 1) * W * wa;
-                        if let Some(rows) = actions.get(a..a + W * wa).filter(|_| kind_reads) {
-                            let rows: &[f32; W * ACTION_WIDTH] =
-                                rows.try_into().expect("W rows of ACTION_WIDTH");
-                            prefetch(rows, size_of_val(rows));
+                        if let Some(next) =
+                            rows.get((g + 1) * W..(g + 2) * W).filter(|_| kind_reads)
+                        {
+                            let next: &[[f32; ACTION_WIDTH]; W] = next.try_into().expect("W rows");
+                            prefetch(next, size_of_val(next));
                         }
                     }
                     let (grp, rest) = grps[k..].split_first_mut().expect("k < len");

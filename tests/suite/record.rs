@@ -53,15 +53,26 @@ fn record_run(
     ctx: Option<&GpuContext>,
 ) -> (Vec<DroneOutcome>, Vec<f32>) {
     let _guard = (engine == EngineKind::Gpu).then(lock);
+    record_with(p, |sink| {
+        mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, Some(sink))
+            .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+    })
+}
+
+/// The outcomes of `run` (a run of `p` handing its blocks to the sink it is given) and the
+/// recorded raw rows, assembled `[drone][sample][raw]`. Every block gets a recycled buffer full
+/// of NaN: a value the engine fails to write shows.
+fn record_with(
+    p: &Plan,
+    run: impl FnOnce(&mut record::Sink<'_>) -> Vec<DroneOutcome>,
+) -> (Vec<DroneOutcome>, Vec<f32>) {
     let mut blocks: Vec<RawBlock> = Vec::new();
-    // Every block gets a recycled buffer full of NaN: a value the engine fails to write shows.
     let mut sink = |b: RawBlock| {
         let spare = vec![f32::NAN; b.data.len()];
         blocks.push(b);
         Ok(Some(spare))
     };
-    let out = mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, Some(&mut sink))
-        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()));
+    let out = run(&mut sink);
     let r = p.record.as_ref().expect("recording plan");
     let raw = record::raw_width(p.model);
     let drones = p.recorded_in(0..p.drones).len();
@@ -85,6 +96,18 @@ fn record_run(
     }
     assert_eq!(next, r.samples, "every sample arrived");
     (out, all)
+}
+
+/// Asserts that some chunk of 4 of drones `0..n` of `p` has no recorded drone (the GPU skips
+/// such a chunk's copy; the cases that split into chunks of 4 cover it).
+fn assert_a_chunk_of_4_records_nothing(p: &Plan, n: u64) {
+    let ids = p.recorded_in(0..n);
+    assert!(
+        (0..n)
+            .step_by(4)
+            .any(|c| !ids.iter().any(|&i| i / 4 == c / 4)),
+        "some chunk of 4 has no recorded drone"
+    );
 }
 
 fn run_plain(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
@@ -203,13 +226,8 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
     let s = study(ModelKind::Q, 10, 0.3, RecordFormat::Parquet);
     let raw = record::raw_width(ModelKind::Q);
     let p = plan_blocks(&s, 70, 5 * 70 * raw * 4);
+    assert_a_chunk_of_4_records_nothing(&p, 70);
     let ids = p.recorded_in(0..70);
-    assert!(
-        (0..70u64)
-            .step_by(4)
-            .any(|c| !ids.iter().any(|&i| i / 4 == c / 4)),
-        "some chunk of 4 has no recorded drone"
-    );
     let (whole, rows) = record_run(&p, EngineKind::Gpu, Some(&ctx));
     let _g = lock();
     let mut blocks: Vec<RawBlock> = Vec::new();
@@ -802,37 +820,10 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
 /// over NaN-filled recycled buffers.
 fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32>) {
     let _g = lock();
-    let mut blocks: Vec<RawBlock> = Vec::new();
-    let mut sink = |b: RawBlock| {
-        let spare = vec![f32::NAN; b.data.len()];
-        blocks.push(b);
-        Ok(Some(spare))
-    };
-    let out = mc::gpu::run_split(
-        ctx,
-        p,
-        0..p.drones,
-        Some(4),
-        Some(12),
-        &|_| {},
-        Some(&mut sink),
-    )
-    .expect("chunked run");
-    let raw = record::raw_width(p.model);
-    let n = p.recorded_in(0..p.drones).len();
-    let samples = p.record.as_ref().expect("plan").samples as usize;
-    let mut all = vec![f32::NAN; n * samples * raw];
-    for b in &blocks {
-        for j in 0..n {
-            for k in 0..b.samples as usize {
-                for f in 0..raw {
-                    all[(j * samples + b.first as usize + k) * raw + f] =
-                        b.data[(k * raw + f) * n + j];
-                }
-            }
-        }
-    }
-    (out, all)
+    record_with(p, |sink| {
+        mc::gpu::run_split(ctx, p, 0..p.drones, Some(4), Some(12), &|_| {}, Some(sink))
+            .expect("chunked run")
+    })
 }
 
 /// A recording of fewer fields on `engine` writes every value the writer reads (the state,
@@ -849,13 +840,8 @@ fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>, model: Mo
         of.iter().any(|o| o.status != Status::Success),
         "some drones crash, exercising the rows after events"
     );
+    assert_a_chunk_of_4_records_nothing(&pf, 80);
     let ids = pf.recorded_in(0..80);
-    assert!(
-        (0..80u64)
-            .step_by(4)
-            .any(|c| !ids.iter().any(|&i| i / 4 == c / 4)),
-        "some chunk of 4 has no recorded drone"
-    );
     let samples = pf.record.as_ref().expect("plan").samples;
     assert_ne!(
         samples % record::samples_per_block(&pf, ids.len()),
