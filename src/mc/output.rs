@@ -135,10 +135,26 @@ fn try_lock(f: &File, path: &Path, dir: &Path, exclusive: bool) -> Result<bool> 
     }
 }
 
+/// The lock on a study folder's lock file, released explicitly when dropped. Closing the file
+/// alone does not release it while a child process that another thread spawned meanwhile still
+/// holds a copy of the descriptor (between its fork and its exec, which closes it): the folder
+/// then stayed "in use" by this very process for a moment after its run had returned (seen in
+/// the test suite, whose CLI tests spawn processes beside in-process runs). Unlocking releases
+/// the lock of the open file description, so for every copy of it at once.
+#[derive(Debug)]
+pub struct DirLock(File);
+
+impl Drop for DirLock {
+    fn drop(&mut self) {
+        // Nothing to release on a file system without locks: the error is ignored.
+        let _ = self.0.unlock();
+    }
+}
+
 /// Opens (creating it) and locks the lock file of `dir` exclusively for writer `command`, never
 /// waiting, and writes the holder into it. On a file system without locks the folder goes
 /// unlocked (nothing can lock it).
-fn lock_dir(dir: &Path, command: &str) -> Result<File> {
+fn lock_dir(dir: &Path, command: &str) -> Result<DirLock> {
     use std::io::Write;
     let path = dir.join(LOCK);
     let mut f = std::fs::OpenOptions::new()
@@ -153,7 +169,7 @@ fn lock_dir(dir: &Path, command: &str) -> Result<File> {
         f.write_all(holder_text(command).as_bytes())
             .map_err(|e| Error::io(&path, e))?;
     }
-    Ok(f)
+    Ok(DirLock(f))
 }
 
 /// Takes a shared lock on study folder `dir` for as long as the returned file lives: it fails
@@ -161,7 +177,7 @@ fn lock_dir(dir: &Path, command: &str) -> Result<File> {
 /// write access: an existing lock file is opened read-only; where there is none and none can be
 /// made (a colleague's folder, a read-only mount), no quadbatch process can be writing there
 /// either, and the folder is read without a lock (`None`).
-pub fn lock_for_reading(dir: &Path) -> Result<Option<File>> {
+pub fn lock_for_reading(dir: &Path) -> Result<Option<DirLock>> {
     if !dir.is_dir() {
         return Err(Error::study(dir, "not a folder"));
     }
@@ -187,7 +203,7 @@ pub fn lock_for_reading(dir: &Path) -> Result<Option<File>> {
         }
         Err(e) => return Err(Error::io(&path, e)),
     };
-    Ok(try_lock(&f, &path, dir, false)?.then_some(f))
+    Ok(try_lock(&f, &path, dir, false)?.then_some(DirLock(f)))
 }
 
 /// True for the files and folders quadbatch itself keeps in an output folder besides results.
@@ -212,7 +228,7 @@ pub struct StudyDir {
     staging: PathBuf,
     overwrite: bool,
     published: bool,
-    _lock: File,
+    _lock: DirLock,
 }
 
 impl StudyDir {
@@ -663,7 +679,7 @@ fn canonical(p: &Path) -> PathBuf {
 struct Shard {
     dir: PathBuf,
     summary: Summary,
-    _lock: Option<File>,
+    _lock: Option<DirLock>,
 }
 
 /// Reads shard folder `d`: its lock (shared), `summary.json` (the completion marker) and the
@@ -925,4 +941,26 @@ pub fn format_table(s: &Summary) -> String {
         t.push('\n');
     }
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_dropped_lock_is_released_while_a_copy_of_its_descriptor_lives() {
+        // A copy of the descriptor stands for a child process spawned between the lock and its
+        // release (it holds one until its exec): the folder must be free once the lock drops.
+        let dir = std::env::temp_dir().join(format!("quadbatch-lock-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let lock = lock_dir(&dir, "run").expect("lock");
+        let copy = lock.0.try_clone().expect("a copy of the descriptor");
+        let e = lock_for_reading(&dir).expect_err("held for writing");
+        assert!(e.to_string().contains("in use"), "{e}");
+        drop(lock);
+        let read = lock_for_reading(&dir).expect("free once the lock is dropped");
+        assert!(read.is_some(), "a shared lock taken");
+        drop((read, copy));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
