@@ -19,6 +19,7 @@ mod invariants;
 mod layout;
 mod model_description;
 mod montecarlo;
+mod pinned;
 mod plot;
 mod record;
 mod reproduce;
