@@ -160,20 +160,21 @@ fn record_row(i: u32, slot: u32, x: State, w_cmd: vec4<f32>, w_act: vec4<f32>, p
     }
 }
 
-// Thrust and torque factors of each rotor at step `s` from the drone's spread `kt0`, `kq0` and
-// faults: twin of `fault_factors_f32` in src/mc/reference.rs. Per-rotor factors by masks rather
-// than kt[rotor] (a dynamically indexed vector lands in memory on some drivers).
-struct RotorFactors {
-    kt: vec4<f32>,
-    kq: vec4<f32>,
+// Drone `i`'s fault draws, for the actuate stage (shaders/stage/actuate.wgsl).
+fn load_faults(i: u32) -> Faults {
+    let n = u.stride;
+    return Faults(pcol4(PARAM_KT, i), pcol4(PARAM_KQ, i), pcol(PARAM_LOSS, i), faults[FAULT_FAIL_ROTOR * n + i], faults[FAULT_FAIL_STEP * n + i], faults[FAULT_LOSS_ROTOR * n + i], faults[FAULT_LOSS_STEP * n + i], faults[FAULT_STUCK_ROTOR * n + i], faults[FAULT_STUCK_STEP * n + i]);
 }
 
-fn fault_factors(kt0: vec4<f32>, kq0: vec4<f32>, loss_fraction: f32, fail_rotor: u32, fail_step: u32, loss_rotor: u32, loss_step: u32, s: u32) -> RotorFactors {
-    let fail_on = (rotor_mask(fail_rotor) & vec4<bool>(s >= fail_step));
-    let loss_on = (rotor_mask(loss_rotor) & vec4<bool>(s >= loss_step));
-    let kt1 = select(kt0, kt0 * 0.0, fail_on);
-    let kq1 = select(kq0, kq0 * 0.0, fail_on);
-    return RotorFactors(select(kt1, kt1 * loss_fraction, loss_on), select(kq1, kq1 * loss_fraction, loss_on));
+// Drone `i`'s gust and impulse, for the environment stage (shaders/stage/environment.wgsl).
+fn load_air(i: u32) -> Air {
+    let o = N_STATE;
+    return Air(
+        vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i)),
+        flags[FLAG_IMPULSE_END * u.stride + i],
+        vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i)),
+        vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i)),
+    );
 }
 
 fn col(c: u32, i: u32) -> f32 {
@@ -285,12 +286,8 @@ fn frozen_rows(i: u32, first: u32, slot0: u32) {
         // The environment of the last step simulated, `event step - 1`, rebuilt from
         // the stored gust, impulse and the drone's faults.
         let sl = flags[FLAG_EVENT_STEP * n + i] - 1u;
-        let k = fault_factors(pcol4(PARAM_KT, i), pcol4(PARAM_KQ, i), pcol(PARAM_LOSS, i), faults[FAULT_FAIL_ROTOR * n + i], faults[FAULT_FAIL_STEP * n + i], faults[FAULT_LOSS_ROTOR * n + i], faults[FAULT_LOSS_STEP * n + i], sl);
-        let on = sl < flags[FLAG_IMPULSE_END * n + i];
-        let gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
-        let imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
-        let imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
-        e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+        let k = fault_factors(load_faults(i), sl);
+        e = environment(load_air(i), k.kt, k.kq, sl);
     }
     let w_cmd = load4(o + DYN_W_CMD, i);
     let w_act = load4(o + DYN_W_ACT, i);
@@ -391,27 +388,12 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             vec3<f32>(col(o + DYN_LAW + 3u, i), col(o + DYN_LAW + 4u, i), col(o + DYN_LAW + 5u, i)),
         );
     }
-    var gust = vec3<f32>(col(o + DYN_GUST, i), col(o + DYN_GUST + 1u, i), col(o + DYN_GUST + 2u, i));
+    var air = load_air(i);
     var p_ref = vec3<f32>(col(o + DYN_P_REF, i), col(o + DYN_P_REF + 1u, i), col(o + DYN_P_REF + 2u, i));
-    var sum_sq = col(o + DYN_SUM_SQ, i);
-    var max_e2 = col(o + DYN_MAX_E2, i);
-    var min_cos = col(o + DYN_MIN_COS, i);
-    let kt0 = pcol4(PARAM_KT, i);
-    let kq0 = pcol4(PARAM_KQ, i);
-    let loss_fraction = pcol(PARAM_LOSS, i);
-    let gust_b = pcol(PARAM_GUST_B, i);
-    let gust_sigma = pcol(PARAM_GUST_SIGMA, i);
-    let fail_rotor = faults[FAULT_FAIL_ROTOR * n + i];
-    let fail_step = faults[FAULT_FAIL_STEP * n + i];
-    let loss_rotor = faults[FAULT_LOSS_ROTOR * n + i];
-    let loss_step = faults[FAULT_LOSS_STEP * n + i];
-    let stuck_rotor = faults[FAULT_STUCK_ROTOR * n + i];
-    let stuck_step = faults[FAULT_STUCK_STEP * n + i];
-    let gust_key = faults[FAULT_GUST_KEY * n + i];
-    let imp_key = faults[FAULT_IMPULSE_KEY * n + i];
-    var imp_end = flags[FLAG_IMPULSE_END * n + i];
-    var imp_f = vec3<f32>(col(o + DYN_IMP_F, i), col(o + DYN_IMP_F + 1u, i), col(o + DYN_IMP_F + 2u, i));
-    var imp_t = vec3<f32>(col(o + DYN_IMP_T, i), col(o + DYN_IMP_T + 1u, i), col(o + DYN_IMP_T + 2u, i));
+    var m = Metrics(col(o + DYN_SUM_SQ, i), col(o + DYN_MAX_E2, i), col(o + DYN_MIN_COS, i));
+    let fl = load_faults(i);
+    let fail_rotor = fl.fail_rotor;
+    let dr = AirDraws(faults[FAULT_GUST_KEY * n + i], faults[FAULT_IMPULSE_KEY * n + i], pcol(PARAM_GUST_B, i), pcol(PARAM_GUST_SIGMA, i));
     // Constant per task, as in the twin.
     let heading = sin_cos(u.yaw);
     // Global step at which the drone's episode began (a multiple of `per`): faults (shifted on
@@ -420,7 +402,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let ep_end = select(origin + u.episode_steps, 0xffffffffu, origin + u.episode_steps < origin);
     let tick0 = origin / u.per;
     // The episode's first fault step (the host shifts the fault steps by the origin).
-    let first_fault = min(min(fail_step, loss_step), stuck_step);
+    let first_fault = min(min(fl.fail_step, fl.loss_step), fl.stuck_step);
     let fault_step = select(first_fault - origin, first_fault, first_fault == 0xffffffffu);
     let detect_abs = faults[FAULT_DETECT_STEP * n + i];
     let detect_step = select(detect_abs - origin, detect_abs, detect_abs == 0xffffffffu);
@@ -462,20 +444,7 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 until_tick = u.per;
                 let tick = next_tick - tick0;
                 next_tick = next_tick + 1u;
-                if (HAS_GUST) {
-                    // Components spelled out: a dynamically indexed vector lands in memory on some
-                    // drivers (llvmpipe), which costs far more than the three lines.
-                    let nz = vec3<f32>(normal_keyed(gust_key, 3u * tick), normal_keyed(gust_key, 3u * tick + 1u), normal_keyed(gust_key, 3u * tick + 2u));
-                    gust = select(u.gust_a * gust + gust_b * nz, gust_sigma * nz, tick == 0u);
-                }
-                if (HAS_IMPULSE && s >= imp_end && draw_keyed(imp_key, 16u * tick) < u.impulse_threshold) {
-                    let fm = table_lookup(true, draw_keyed(imp_key, 16u * tick + 1u));
-                    let tm = table_lookup(false, draw_keyed(imp_key, 16u * tick + 2u));
-                    imp_f = random_direction(imp_key, 8u * tick + 2u) * fm;
-                    imp_t = random_direction(imp_key, 8u * tick + 5u) * tm;
-                    let e = s + u.impulse_steps;
-                    imp_end = select(e, 0xffffffffu, e < s);
-                }
+                air = environment_tick(air, dr, s, tick);
                 let pos = ctrl_pos(x);
                 // The task's setpoint: what the outcome checks measure, whoever commands;
                 // velocity and acceleration setpoints from a trajectory, zero otherwise
@@ -548,32 +517,19 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             let run_end = min(min(min(s + until_tick, u.step_end), ep_end), next_rec);
             until_tick = until_tick - (run_end - s);
             for (; s < run_end; s++) {
-            let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
-            let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
-            let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
-            w_act = w_act + lag * (w_cmd - w_act);
-            let on = s < imp_end;
-            let env = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
+            let k = actuate(fl, s, w_cmd, w_act);
+            w_act = k.w_act;
+            let env = environment(air, k.kt, k.kq, s);
             let nx = integrate(x, w_act, p, env, u.dt);
-            if (!all_finite(nx)) {
+            let c = check(nx, p_ref, m);
+            if (c.status == STATUS_DIVERGED) {
                 status = STATUS_DIVERGED;
                 ev_step = s + 1u - origin;
                 break;
             }
             x = nx;
-            let d3 = ctrl_pos(x) - p_ref;
-            let e2 = d3.x * d3.x + d3.y * d3.y + d3.z * d3.z;
-            let ct = cos_tilt(x);
-            sum_sq = sum_sq + e2;
-            max_e2 = select(max_e2, e2, e2 >= max_e2);
-            min_cos = select(min_cos, ct, min_cos >= ct);
-            if (!(altitude(x) >= u.ground_altitude)) {
-                status = STATUS_GROUND;
-            } else if (!(ct >= u.cos_max_tilt)) {
-                status = STATUS_TILT;
-            } else if (!(u.max_position_error2 >= e2)) {
-                status = STATUS_POSITION_ERROR;
-            }
+            m = c.m;
+            status = c.status;
             if (status != STATUS_ACTIVE) {
                 ev_step = s + 1u - origin;
                 break;
@@ -585,12 +541,9 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         }
         // The row of sample step `s` (the break above leaves only that case): the state as it
         // is, the speeds and environment of the step by the physics loop's own operations.
-        let k = fault_factors(kt0, kq0, loss_fraction, fail_rotor, fail_step, loss_rotor, loss_step, s);
-        let stuck_on = (rotor_mask(stuck_rotor) & vec4<bool>(s >= stuck_step));
-        let lag = select(vec4<f32>(u.motor_alpha), vec4<f32>(0.0), stuck_on);
-        let on = s < imp_end;
-        let e = McEnv(k.kt, k.kq, u.wind.xyz + gust, select(vec3<f32>(0.0), imp_f, on), select(vec3<f32>(0.0), imp_t, on));
-        record_row(i, slot, x, w_cmd, w_act + lag * (w_cmd - w_act), p_ref, e, STATUS_ACTIVE);
+        let k = actuate(fl, s, w_cmd, w_act);
+        let e = environment(air, k.kt, k.kq, s);
+        record_row(i, slot, x, w_cmd, k.w_act, p_ref, e, STATUS_ACTIVE);
         slot = slot + 1u;
         let nr = next_rec + u.rec_every;
         next_rec = select(nr, 0xffffffffu, nr < next_rec);
@@ -610,15 +563,15 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         store3(o + DYN_LAW, i, cst.vel_int);
         store3(o + DYN_LAW + 3u, i, cst.rate_int);
     }
-    store3(o + DYN_GUST, i, gust);
+    store3(o + DYN_GUST, i, air.gust);
     store3(o + DYN_P_REF, i, p_ref);
-    state[(o + DYN_SUM_SQ) * n + i] = sum_sq;
-    state[(o + DYN_MAX_E2) * n + i] = max_e2;
-    state[(o + DYN_MIN_COS) * n + i] = min_cos;
-    store3(o + DYN_IMP_F, i, imp_f);
-    store3(o + DYN_IMP_T, i, imp_t);
+    state[(o + DYN_SUM_SQ) * n + i] = m.sum_sq;
+    state[(o + DYN_MAX_E2) * n + i] = m.max_e2;
+    state[(o + DYN_MIN_COS) * n + i] = m.min_cos;
+    store3(o + DYN_IMP_F, i, air.imp_f);
+    store3(o + DYN_IMP_T, i, air.imp_t);
     flags[FLAG_WAYPOINT * n + i] = wp;
-    flags[FLAG_IMPULSE_END * n + i] = imp_end;
+    flags[FLAG_IMPULSE_END * n + i] = air.imp_end;
     if (status != STATUS_ACTIVE) {
         flags[FLAG_STATUS * n + i] = status;
         flags[FLAG_EVENT_STEP * n + i] = ev_step;

@@ -38,6 +38,7 @@ pub mod plot;
 pub mod rng;
 pub mod scenario;
 pub mod sim;
+pub mod stage;
 pub mod status;
 pub mod threads;
 pub mod validate;

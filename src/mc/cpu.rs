@@ -25,6 +25,7 @@ use crate::model::b::ModelB;
 use crate::model::q::ModelQ;
 use crate::rng;
 use crate::scenario::TaskKind;
+use crate::stage::{actuate, check, environment};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -281,7 +282,7 @@ impl McTwin<12> for ModelB {
     }
 }
 
-const W: usize = Wide::WIDTH;
+pub(crate) const W: usize = Wide::WIDTH;
 
 fn zero_f() -> Wide {
     Wide::splat(0.0)
@@ -289,17 +290,17 @@ fn zero_f() -> Wide {
 
 /// Integer lanes as wide as [`Wide`], for the in-kernel RNG.
 #[cfg(target_feature = "avx512f")]
-type WideU = wide::u32x16;
+pub(crate) type WideU = wide::u32x16;
 #[cfg(target_feature = "avx512f")]
 type WideI = wide::i32x16;
 #[cfg(not(target_feature = "avx512f"))]
-type WideU = wide::u32x8;
+pub(crate) type WideU = wide::u32x8;
 #[cfg(not(target_feature = "avx512f"))]
 type WideI = wide::i32x8;
 
 /// [`rng::pcg_hash`] on every lane.
 #[inline(always)]
-fn pcg_hash_lanes(x: WideU) -> WideU {
+pub(crate) fn pcg_hash_lanes(x: WideU) -> WideU {
     let state = x * WideU::splat(747_796_405) + WideU::splat(2_891_336_453);
     let word = ((state >> ((state >> 28) + WideU::splat(4))) ^ state) * WideU::splat(277_803_737);
     (word >> 22) ^ word
@@ -308,7 +309,7 @@ fn pcg_hash_lanes(x: WideU) -> WideU {
 /// [`rng::normal_keyed_f32`] on every lane: the counter is the same for every drone of the
 /// group, so its hash is computed once.
 #[inline(always)]
-fn normal_lanes(keys: WideU, c: u32) -> Wide {
+pub(crate) fn normal_lanes(keys: WideU, c: u32) -> Wide {
     normal_hashed(
         keys,
         WideU::splat(rng::pcg_hash(c.wrapping_mul(2))),
@@ -318,7 +319,7 @@ fn normal_lanes(keys: WideU, c: u32) -> Wide {
 
 /// [`rng::normal_keyed_f32`] on every lane with its own counter `c[l]`.
 #[inline(always)]
-fn normal_lanes_each(keys: WideU, c: [u32; W]) -> Wide {
+pub(crate) fn normal_lanes_each(keys: WideU, c: [u32; W]) -> Wide {
     normal_hashed(
         keys,
         WideU::new(c.map(|c| rng::pcg_hash(c.wrapping_mul(2)))),
@@ -340,7 +341,7 @@ fn normal_hashed(keys: WideU, h0: WideU, h1: WideU) -> Wide {
 
 /// One lane value from per-lane f32 values.
 #[inline(always)]
-fn gather(f: impl Fn(usize) -> f32) -> Wide {
+pub(crate) fn gather(f: impl Fn(usize) -> f32) -> Wide {
     let a: [f32; W] = core::array::from_fn(f);
     Wide::load(&a)
 }
@@ -350,30 +351,6 @@ fn lanes(v: Wide) -> [f32; W] {
     let mut a = [0.0; W];
     v.store(&mut a);
     a
-}
-
-/// Thrust/torque factors and motor lag factors of each lane at step `s`.
-fn faults_at(plan: &Plan, d: &[&DroneSetup; W], s: u32) -> ([Wide; 4], [Wide; 4], [Wide; 4]) {
-    let mut kt = [[0f32; W]; 4];
-    let mut kq = [[0f32; W]; 4];
-    let mut lag = [[0f32; W]; 4];
-    for (l, d) in d.iter().enumerate() {
-        let (t, q, stuck) = super::reference::fault_factors_f32(d, s);
-        for r in 0..4 {
-            kt[r][l] = t[r];
-            kq[r][l] = q[r];
-            lag[r][l] = if stuck[r] {
-                0.0
-            } else {
-                plan.motor_alpha as f32
-            };
-        }
-    }
-    (
-        kt.map(|a| Wide::load(&a)),
-        kq.map(|a| Wide::load(&a)),
-        lag.map(|a| Wide::load(&a)),
-    )
 }
 
 /// The constants of a run's control ticks, built once: the built-in loops' (caller actions, and
@@ -434,15 +411,6 @@ fn first_faults(d: &[&DroneSetup; W]) -> [u32; W] {
     d.map(|d| d.failure.step.min(d.loss.step).min(d.stuck.step))
 }
 
-/// First fault step after `s` over the lanes.
-fn next_fault(d: &[&DroneSetup; W], s: u32) -> u32 {
-    d.iter()
-        .flat_map(|d| [d.failure.step, d.loss.step, d.stuck.step])
-        .filter(|&t| t > s)
-        .min()
-        .unwrap_or(NEVER)
-}
-
 /// The gust gains `(b, sigma)` of drone `d` in f32 ([`super::GustPlan::gains`], rounded once
 /// from f64 as the kernel's columns are); zero without gusts.
 fn gust_gains(plan: &Plan, d: &DroneSetup) -> (f32, f32) {
@@ -464,9 +432,8 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     p: M::Params<Wide>,
     w_cmd: [Wide; 4],
     w_act: [Wide; 4],
-    lag: [Wide; 4],
-    kt: [Wide; 4],
-    kq: [Wide; 4],
+    /// The actuate stage's rotor and lag factors ([`actuate::twin::Factors`]).
+    rotors: actuate::twin::Factors,
     p_ref: [Wide; 3],
     active: <Wide as Lane>::Mask,
     sum_sq: Wide,
@@ -501,18 +468,13 @@ pub(crate) struct LaneGroup<const N: usize, M: McTwin<N>> {
     setups: Vec<DroneSetup>,
     // Read and written only by plans with gusts (zero otherwise).
     gust: [Wide; 3],
-    gust_keys: WideU,
-    /// Each lane's gust noise gain `b` and initial standard deviation `sigma` [m/s], from its
-    /// drawn intensity ([`super::GustPlan::gains`]).
-    gust_b: Wide,
-    gust_sigma: Wide,
+    /// The environment stage's gust keys and gains, from each lane's drawn intensity.
+    gusts: environment::twin::GustLanes,
     // Read and written only by plans with impulses (zero otherwise).
     f_now: [Wide; 3],
     t_now: [Wide; 3],
-    imp_keys: WideU,
-    imp_end: [u32; W],
-    imp_f: [[f32; 3]; W],
-    imp_t: [[f32; 3]; W],
+    /// The environment stage's impulses.
+    impulses: environment::twin::ImpulseLanes,
     // Read by waypoint tasks, recording and events only.
     wp: [usize; W],
     /// Lanes recorded, in index order.
@@ -540,7 +502,6 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             .collect();
         let splat = |v: f64| Wide::splat(v as f32);
         let heading = sin_cos(splat(plan.task.as_ref().map_or(0.0, |t| t.yaw)));
-        let (kt, kq, lag) = faults_at(plan, &d, 0);
         let rec_lanes = (0..live)
             .filter(|&l| plan.is_recorded(setups[l].index))
             .collect();
@@ -563,13 +524,17 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             failed: d.map(|d| d.failure.rotor),
             gust: [zero_f(); 3],
             heading,
-            gust_keys: WideU::new(core::array::from_fn(|l| d[l].gust_key)),
-            gust_b: gather(|l| gust_gains(plan, d[l]).0),
-            gust_sigma: gather(|l| gust_gains(plan, d[l]).1),
-            imp_keys: WideU::new(core::array::from_fn(|l| d[l].impulse_key)),
-            imp_end: [0u32; W],
-            imp_f: [[0f32; 3]; W],
-            imp_t: [[0f32; 3]; W],
+            gusts: environment::twin::GustLanes {
+                keys: WideU::new(core::array::from_fn(|l| d[l].gust_key)),
+                b: gather(|l| gust_gains(plan, d[l]).0),
+                sigma: gather(|l| gust_gains(plan, d[l]).1),
+            },
+            impulses: environment::twin::ImpulseLanes {
+                keys: WideU::new(core::array::from_fn(|l| d[l].impulse_key)),
+                end: [0u32; W],
+                f: [[0f32; 3]; W],
+                t: [[0f32; 3]; W],
+            },
             f_now: [zero_f(); 3],
             t_now: [zero_f(); 3],
             imp_next_end: NEVER,
@@ -577,10 +542,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             w_act: [zero_f(); 4],
             wp: [0usize; W],
             p_ref: M::position(&x),
-            kt,
-            kq,
-            lag,
-            next: next_fault(&d, 0),
+            rotors: actuate::twin::faults_at(plan, &d, 0),
+            next: actuate::twin::next_fault(&d, 0),
             status: [Status::Active; W],
             event: [plan.steps; W],
             active: gather(|l| if l < live { 1.0 } else { 0.0 }).ge(Wide::splat(0.5)),
@@ -705,7 +668,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         let h = splat(plan.h);
         let wind0 = plan.wind.map(splat);
         let (w_min, w_max) = (splat(plan.w_min), splat(plan.w_max));
-        let max_err2 = splat(plan.max_position_error * plan.max_position_error);
+        let limits = check::twin::Limits::new(plan);
         let zero = Wide::splat(0.0);
         let mut until_rec = match &rec {
             Some(_) => (every - self.s % every) % every,
@@ -772,46 +735,20 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                         core::array::from_fn(|l| s - self.t0[l]),
                     )
                 };
-                if let Some(gp) = plan.gust {
-                    let (a, b, sigma) = (splat(gp.a), self.gust_b, self.gust_sigma);
-                    for (c, g) in gust.iter_mut().enumerate() {
-                        let n = if self.aligned {
-                            normal_lanes(
-                                self.gust_keys,
-                                tick.wrapping_mul(3).wrapping_add(c as u32),
-                            )
-                        } else {
-                            normal_lanes_each(
-                                self.gust_keys,
-                                lt.map(|t| t.wrapping_mul(3).wrapping_add(c as u32)),
-                            )
-                        };
-                        *g = if self.aligned {
-                            if tick == 0 { sigma * n } else { a * *g + b * n }
-                        } else {
-                            let first = gather(|l| if lt[l] == 0 { 1.0 } else { 0.0 });
-                            Wide::select(first.ge(Wide::splat(0.5)), sigma * n, a * *g + b * n)
-                        };
-                    }
-                }
-                if let (Some(ip), Some((fq, tq))) = (plan.impulse.as_ref(), &ctrl.imp_q) {
-                    let draws: [u32; W] = if self.aligned {
-                        let c = WideU::splat(rng::pcg_hash(tick.wrapping_mul(16)));
-                        pcg_hash_lanes(self.imp_keys ^ c).to_array()
-                    } else {
-                        core::array::from_fn(|l| {
-                            rng::draw_keyed(d[l].impulse_key, lt[l].wrapping_mul(16))
-                        })
-                    };
-                    for l in 0..self.live {
-                        if s >= self.imp_end[l] && draws[l] < ip.threshold {
-                            (self.imp_f[l], self.imp_t[l]) =
-                                super::impulse_draw_f32(fq, tq, d[l].impulse_key, lt[l]);
-                            self.imp_end[l] = s.saturating_add(ip.steps);
-                            self.imp_next_end = s;
-                        }
-                    }
-                }
+                environment::twin::environment_tick(
+                    plan,
+                    ctrl.imp_q.as_ref(),
+                    &d,
+                    self.live,
+                    &mut gust,
+                    &self.gusts,
+                    &mut self.impulses,
+                    &mut self.imp_next_end,
+                    s,
+                    tick,
+                    self.aligned,
+                    &lt,
+                );
                 // The task's setpoint: what the outcome checks measure, whoever commands;
                 // velocity and acceleration setpoints from a trajectory, zero otherwise.
                 let (mut v_ref, mut a_ref) = ([zero; 3], [zero; 3]);
@@ -925,37 +862,26 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 let from = (s - s_start) as usize * share;
                 prefetch_range(n, from, (from + share).min(next_bytes));
             }
-            if s >= self.next {
-                (self.kt, self.kq, self.lag) = faults_at(plan, &d, s);
-                self.next = next_fault(&d, s);
-            }
-            for r in 0..4 {
-                self.w_act[r] = self.w_act[r] + self.lag[r] * (self.w_cmd[r] - self.w_act[r]);
-            }
-            if s >= self.imp_next_end {
-                let on: [bool; W] = core::array::from_fn(|l| s < self.imp_end[l]);
-                f_now = core::array::from_fn(|k| {
-                    gather(|l| if on[l] { self.imp_f[l][k] } else { 0.0 })
-                });
-                t_now = core::array::from_fn(|k| {
-                    gather(|l| if on[l] { self.imp_t[l][k] } else { 0.0 })
-                });
-                self.imp_next_end = self
-                    .imp_end
-                    .iter()
-                    .copied()
-                    .filter(|&e| e > s)
-                    .min()
-                    .unwrap_or(NEVER);
-            }
-            let g = gust;
-            let env = McEnv {
-                kt: self.kt,
-                kq: self.kq,
-                wind: [wind0[0] + g[0], wind0[1] + g[1], wind0[2] + g[2]],
-                force: f_now,
-                torque: t_now,
-            };
+            actuate::twin::actuate(
+                plan,
+                &d,
+                s,
+                &mut self.rotors,
+                &mut self.next,
+                &self.w_cmd,
+                &mut self.w_act,
+            );
+            let env = environment::twin::environment(
+                &self.impulses,
+                &mut self.imp_next_end,
+                &mut f_now,
+                &mut t_now,
+                wind0,
+                &gust,
+                self.rotors.kt,
+                self.rotors.kq,
+                s,
+            );
             if until_rec == 0 {
                 until_rec = every;
                 if let Some(out) = rec {
@@ -965,29 +891,18 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             }
             until_rec -= 1;
             let nx = S::step::<Wide, N, M, McEnv<Wide>>(&x, &self.w_act, &self.p, &env, dt);
-            let fin = nx
-                .iter()
-                .fold(nx[0].finite(), |m, v| Wide::and(m, v.finite()));
-            let pos = M::position(&nx);
-            let pr = self.p_ref;
-            let d3 = [pos[0] - pr[0], pos[1] - pr[1], pos[2] - pr[2]];
-            let e2 = d3[0] * d3[0] + d3[1] * d3[1] + d3[2] * d3[2];
-            let cos_tilt = M::cos_tilt(&nx);
             let active = self.active;
-            let ok = Wide::and(active, fin);
-            for (x, n) in x.iter_mut().zip(nx) {
-                *x = Wide::select(ok, n, *x);
-            }
-            sum_sq += Wide::select(ok, e2, zero);
-            max_e2 = Wide::select(Wide::and(ok, e2.ge(max_e2)), e2, max_e2);
-            min_cos = Wide::select(Wide::and(ok, min_cos.ge(cos_tilt)), cos_tilt, min_cos);
-            let ground = Wide::not(M::altitude(&nx).ge(splat(plan.ground_altitude)));
-            let tilt = Wide::not(cos_tilt.ge(splat(plan.cos_max_tilt)));
-            let perr = Wide::not(max_err2.ge(e2));
-            let ev = Wide::and(
+            let events = check::twin::check::<N, M>(
+                &limits,
                 active,
-                Wide::or(Wide::not(fin), Wide::or(ground, Wide::or(tilt, perr))),
+                &mut x,
+                &nx,
+                &self.p_ref,
+                &mut sum_sq,
+                &mut max_e2,
+                &mut min_cos,
             );
+            let ev = events.ev;
             self.s = s + 1;
             if Wide::any(ev) {
                 let now = self.extras_now(&env);
@@ -995,15 +910,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     if !Wide::mask_lane(ev, l) {
                         continue;
                     }
-                    self.status[l] = if !Wide::mask_lane(fin, l) {
-                        Status::Diverged
-                    } else if Wide::mask_lane(ground, l) {
-                        Status::Ground
-                    } else if Wide::mask_lane(tilt, l) {
-                        Status::Tilt
-                    } else {
-                        Status::PositionError
-                    };
+                    self.status[l] = events.status(l);
                     self.event[l] = s + 1 - self.t0[l];
                     self.frozen[l] = *now;
                 }
@@ -1045,15 +952,15 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             set(v, x0[c] as f32);
         }
         let xl: [f32; N] = core::array::from_fn(|c| x0[c] as f32);
-        let mut keys = self.gust_keys.to_array();
+        let mut keys = self.gusts.keys.to_array();
         keys[l] = d.gust_key;
-        self.gust_keys = WideU::new(keys);
+        self.gusts.keys = WideU::new(keys);
         let (b, sigma) = gust_gains(plan, &d);
-        set(&mut self.gust_b, b);
-        set(&mut self.gust_sigma, sigma);
-        let mut keys = self.imp_keys.to_array();
+        set(&mut self.gusts.b, b);
+        set(&mut self.gusts.sigma, sigma);
+        let mut keys = self.impulses.keys.to_array();
         keys[l] = d.impulse_key;
-        self.imp_keys = WideU::new(keys);
+        self.impulses.keys = WideU::new(keys);
         self.setups[l] = d;
         let live = self.live;
         let dd: [&DroneSetup; W] = core::array::from_fn(|k| &self.setups[k.min(live - 1)]);
@@ -1062,8 +969,8 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             .map(|c| gather(|k| pa[k][c] as f32))
             .collect();
         self.p = M::params(&pcols);
-        (self.kt, self.kq, self.lag) = faults_at(plan, &dd, s);
-        self.next = next_fault(&dd, s);
+        self.rotors = actuate::twin::faults_at(plan, &dd, s);
+        self.next = actuate::twin::next_fault(&dd, s);
         for v in self.law_st.iter_mut() {
             set(v, 0.0);
         }
@@ -1078,9 +985,9 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
             set(&mut self.w_cmd[r], 0.0);
             set(&mut self.w_act[r], 0.0);
         }
-        self.imp_end[l] = 0;
-        self.imp_f[l] = [0.0; 3];
-        self.imp_t[l] = [0.0; 3];
+        self.impulses.end[l] = 0;
+        self.impulses.f[l] = [0.0; 3];
+        self.impulses.t[l] = [0.0; 3];
         // The impulse columns are rebuilt at the next step.
         self.imp_next_end = s;
         self.wp[l] = 0;

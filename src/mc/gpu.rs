@@ -524,6 +524,8 @@ pub fn shader_source_for(model: ModelKind, law: &LawKernel) -> String {
         law.wgsl,
     ]);
     parts.extend(w.mc.iter().map(|f| f.source));
+    // The step's stages (src/stage/), in the registry's order.
+    parts.extend(crate::stage::STAGES.iter().map(|st| st.wgsl));
     parts.push(RNG_WGSL);
     let mut s = shaders::prelude();
     s.push_str(&consts);

@@ -19,8 +19,8 @@ use crate::model::b::ModelB;
 use crate::model::q::ModelQ;
 use crate::model::{ModelKind, Reference};
 use crate::params::{ParamsA, ParamsB};
-use crate::rng;
 use crate::scenario::TaskKind;
+use crate::stage::{actuate, check, environment};
 use nalgebra::{Matrix3, SVector, Vector3, Vector4};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -173,41 +173,6 @@ impl McModel<12> for ModelB {
     }
 }
 
-/// Thrust and torque factor of each rotor at step `s`, and which motors are stuck.
-pub(crate) fn fault_factors(d: &DroneSetup, s: u32) -> ([f64; 4], [f64; 4], [bool; 4]) {
-    let mut kt = d.kt;
-    let mut kq = d.kq;
-    let mut stuck = [false; 4];
-    for (f, frac) in [(&d.failure, 0.0), (&d.loss, d.loss.fraction)] {
-        if s >= f.step {
-            kt[f.rotor as usize] *= frac;
-            kq[f.rotor as usize] *= frac;
-        }
-    }
-    if s >= d.stuck.step {
-        stuck[d.stuck.rotor as usize] = true;
-    }
-    (kt, kq, stuck)
-}
-
-/// f32 twin of [`fault_factors`]: the factors rounded to f32 first, then multiplied in f32, as
-/// the kernel does.
-pub(crate) fn fault_factors_f32(d: &DroneSetup, s: u32) -> ([f32; 4], [f32; 4], [bool; 4]) {
-    let mut kt = d.kt.map(|v| v as f32);
-    let mut kq = d.kq.map(|v| v as f32);
-    let mut stuck = [false; 4];
-    for (f, frac) in [(&d.failure, 0.0), (&d.loss, d.loss.fraction as f32)] {
-        if s >= f.step {
-            kt[f.rotor as usize] *= frac;
-            kq[f.rotor as usize] *= frac;
-        }
-    }
-    if s >= d.stuck.step {
-        stuck[d.stuck.rotor as usize] = true;
-    }
-    (kt, kq, stuck)
-}
-
 /// The controller's view of state `x` of `model` (NED / FRD for every model).
 pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
     match model {
@@ -351,10 +316,8 @@ pub(crate) struct RefDrone<const N: usize> {
     law_st: [f64; LAW_STATE],
     /// First fault step of the episode ([`crate::laws::Tick::fault_step`]).
     fault_step: u32,
-    gust: Vector3<f64>,
-    imp_end: u32,
-    imp_force: Vector3<f64>,
-    imp_torque: Vector3<f64>,
+    /// The environment stage's gust and impulse.
+    air: environment::reference::State,
     w_cmd: Vector4<f64>,
     w_act: Vector4<f64>,
     wp: usize,
@@ -363,9 +326,8 @@ pub(crate) struct RefDrone<const N: usize> {
     event_step: u32,
     /// Still flying.
     active: bool,
-    sum_sq: f64,
-    max_e2: f64,
-    min_cos: f64,
+    /// The check stage's metrics.
+    metrics: check::reference::Metrics,
     /// The environment of the last step simulated, recorded again after an event.
     env: Env,
     /// Next physics step of the drone's episode.
@@ -378,10 +340,7 @@ impl<const N: usize> RefDrone<N> {
         RefDrone {
             law_st: [0.0; LAW_STATE],
             fault_step: d.failure.step.min(d.loss.step).min(d.stuck.step),
-            gust: Vector3::zeros(),
-            imp_end: 0,
-            imp_force: Vector3::zeros(),
-            imp_torque: Vector3::zeros(),
+            air: environment::reference::State::new(),
             w_cmd: Vector4::zeros(),
             w_act: Vector4::zeros(),
             wp: 0,
@@ -389,9 +348,11 @@ impl<const N: usize> RefDrone<N> {
             status: Status::Active,
             event_step: plan.steps,
             active: true,
-            sum_sq: 0.0,
-            max_e2: 0.0,
-            min_cos: M::cos_tilt(&x),
+            metrics: check::reference::Metrics {
+                sum_sq: 0.0,
+                max_e2: 0.0,
+                min_cos: M::cos_tilt(&x),
+            },
             env: Env::still(),
             s: 0,
             x,
@@ -411,29 +372,12 @@ impl<const N: usize> RefDrone<N> {
         rec: Option<(&BlockOut, usize)>,
     ) {
         let every = plan.record.as_ref().map_or(0, |r| r.every);
-        let wind = Vector3::from(plan.wind);
         let d = &self.d;
         while self.active && self.s < until {
             let s = self.s;
             if s.is_multiple_of(plan.per) {
                 let tick = s / plan.per;
-                if let Some(gp) = plan.gust {
-                    let (a, (b, sigma)) = (gp.a, gp.gains(d.gust_intensity));
-                    for c in 0..3 {
-                        let n = rng::normal_keyed(d.gust_key, tick.wrapping_mul(3).wrapping_add(c));
-                        let g = &mut self.gust[c as usize];
-                        *g = if tick == 0 { sigma * n } else { a * *g + b * n };
-                    }
-                }
-                if let Some(ip) = &plan.impulse
-                    && s >= self.imp_end
-                    && super::impulse_starts(ip, d.impulse_key, tick)
-                {
-                    let (f, t) = super::impulse_draw(ip, d.impulse_key, tick);
-                    self.imp_end = s.saturating_add(ip.steps);
-                    self.imp_force = Vector3::from(f);
-                    self.imp_torque = Vector3::from(t);
-                }
+                environment::reference::environment_tick(plan, d, &mut self.air, s, tick);
                 // The task's setpoint: what the outcome checks measure, whoever commands;
                 // velocity and acceleration setpoints from a trajectory, zero otherwise.
                 let (mut v_ref, mut a_ref) = (Vector3::zeros(), Vector3::zeros());
@@ -521,27 +465,8 @@ impl<const N: usize> RefDrone<N> {
                     self.w_act = self.w_cmd;
                 }
             }
-            let (kt, kq, stuck) = fault_factors(d, s);
-            for (r, stuck) in stuck.iter().enumerate() {
-                if !stuck {
-                    self.w_act[r] += plan.motor_alpha * (self.w_cmd[r] - self.w_act[r]);
-                }
-            }
-            self.env = Env {
-                kt: Vector4::from(kt),
-                kq: Vector4::from(kq),
-                wind: wind + self.gust,
-                force: if s < self.imp_end {
-                    self.imp_force
-                } else {
-                    Vector3::zeros()
-                },
-                torque: if s < self.imp_end {
-                    self.imp_torque
-                } else {
-                    Vector3::zeros()
-                },
-            };
+            let (kt, kq) = actuate::reference::actuate(plan, d, s, &self.w_cmd, &mut self.w_act);
+            self.env = environment::reference::environment(plan, &self.air, kt, kq, s);
             if let Some((out, j)) = rec
                 && s.is_multiple_of(every)
             {
@@ -566,27 +491,13 @@ impl<const N: usize> RefDrone<N> {
                 &self.env,
                 plan.dt,
             );
-            if !nx.iter().all(|v| v.is_finite()) {
-                self.status = Status::Diverged;
-                self.event_step = s + 1;
-                self.active = false;
-                break;
-            }
-            self.x = nx;
-            let e2 = (M::position(&self.x) - self.p_ref).norm_squared();
-            let cos_tilt = M::cos_tilt(&self.x);
-            self.sum_sq += e2;
-            self.max_e2 = self.max_e2.max(e2);
-            self.min_cos = self.min_cos.min(cos_tilt);
-            let event = if M::altitude(&self.x) < plan.ground_altitude {
-                Some(Status::Ground)
-            } else if cos_tilt < plan.cos_max_tilt {
-                Some(Status::Tilt)
-            } else if e2 > plan.max_position_error * plan.max_position_error {
-                Some(Status::PositionError)
-            } else {
-                None
-            };
+            let event = check::reference::check::<N, M>(
+                plan,
+                &mut self.x,
+                nx,
+                &self.p_ref,
+                &mut self.metrics,
+            );
             if let Some(ev) = event {
                 self.status = ev;
                 self.event_step = s + 1;
@@ -610,9 +521,9 @@ impl<const N: usize> RefDrone<N> {
                 s => s,
             },
             event_step: self.event_step,
-            sum_sq_error: self.sum_sq,
-            max_error: self.max_e2.sqrt(),
-            min_cos_tilt: self.min_cos,
+            sum_sq_error: self.metrics.sum_sq,
+            max_error: self.metrics.max_e2.sqrt(),
+            min_cos_tilt: self.metrics.min_cos,
             state: self.x.as_slice().to_vec(),
         }
     }

@@ -467,3 +467,63 @@ fn the_recorded_rows_hold_what_the_writer_reads_where_the_overrides_say() {
         }
     }
 }
+
+/// Every registered stage (src/stage/mod.rs) is in the kernel of every model and law, its WGSL
+/// file is the one it embeds, and each function it names is defined under that name in its
+/// WGSL, its f64 `reference` and its f32 `twin`.
+#[test]
+fn every_registered_stage_defines_its_functions_in_the_three_twins() {
+    let stages = quadbatch::stage::STAGES;
+    let names: Vec<&str> = stages.iter().map(|s| s.name).collect();
+    assert_eq!(
+        names,
+        ["actuate", "environment", "check"],
+        "the step's order"
+    );
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    for st in stages {
+        let wgsl = std::fs::read_to_string(root.join(st.wgsl_path))
+            .unwrap_or_else(|e| panic!("stage {}: {}: {e}", st.name, st.wgsl_path));
+        assert_eq!(wgsl, st.wgsl, "stage {}: embedded WGSL", st.name);
+        let rust_path = root.join(format!("src/stage/{}.rs", st.name));
+        let rust = std::fs::read_to_string(&rust_path)
+            .unwrap_or_else(|e| panic!("stage {}: {}: {e}", st.name, rust_path.display()));
+        let (reference, twin) = rust
+            .split_once("pub mod twin")
+            .unwrap_or_else(|| panic!("stage {}: no `pub mod twin`", st.name));
+        assert!(
+            reference.contains("pub mod reference"),
+            "stage {}: no `pub mod reference`",
+            st.name
+        );
+        assert!(!st.functions.is_empty(), "stage {}: no functions", st.name);
+        for f in st.functions {
+            let defines =
+                |src: &str| src.contains(&format!("fn {f}(")) || src.contains(&format!("fn {f}<"));
+            assert!(
+                defines(reference),
+                "stage {}: reference lacks fn {f}",
+                st.name
+            );
+            assert!(defines(twin), "stage {}: twin lacks fn {f}", st.name);
+        }
+    }
+    for law in &quadbatch::laws::kernels() {
+        for m in MC_MODELS {
+            let module = parse(m, quadbatch::mc::gpu::shader_source_for(m, law));
+            for st in stages {
+                for f in st.functions {
+                    assert!(
+                        module
+                            .functions
+                            .iter()
+                            .any(|(_, g)| g.name.as_deref() == Some(*f)),
+                        "stage {}, law {}, model {m}: WGSL lacks fn {f}",
+                        st.name,
+                        law.name
+                    );
+                }
+            }
+        }
+    }
+}
