@@ -446,42 +446,12 @@ fn mc_step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 next_tick = next_tick + 1u;
                 air = environment_tick(air, dr, s, tick);
                 let pos = ctrl_pos(x);
-                // The task's setpoint: what the outcome checks measure, whoever commands;
-                // velocity and acceleration setpoints from a trajectory, zero otherwise
-                // (`mc::Trajectory::twin`).
-                var v_ref = vec3<f32>(0.0);
-                var a_ref = vec3<f32>(0.0);
-                if (HAS_TASK) {
-                    if (u.task >= TASK_CIRCLE) {
-                        let th = f32(bitcast<i32>((s - origin) * u.traj_step.x)) * PHASE_TO_RAD;
-                        let sc = sin_cos(th);
-                        let c0 = u.points[0].xyz;
-                        let r = u.traj.x;
-                        let rw = u.traj.y;
-                        let rw2 = u.traj.z;
-                        if (u.task == TASK_FIGURE_EIGHT) {
-                            let ss = sc.x * sc.y;
-                            p_ref = vec3<f32>(c0.x + r * sc.x, c0.y + r * ss, c0.z);
-                            v_ref = vec3<f32>(rw * sc.y, rw * (sc.y * sc.y - sc.x * sc.x), 0.0);
-                            a_ref = vec3<f32>(-(rw2 * sc.x), -(rw2 * (4.0 * ss)), 0.0);
-                        } else {
-                            p_ref = vec3<f32>(c0.x + r * sc.y, c0.y + r * sc.x, c0.z);
-                            v_ref = vec3<f32>(-(rw * sc.x), rw * sc.y, 0.0);
-                            a_ref = vec3<f32>(-(rw2 * sc.y), -(rw2 * sc.x), 0.0);
-                        }
-                    } else if (u.task == TASK_WAYPOINTS) {
-                        let q = u.points[wp].xyz;
-                        let dd = vec3<f32>(pos.x - q.x, pos.y - q.y, pos.z - q.z);
-                        let dist = sqrt(dd.x * dd.x + dd.y * dd.y + dd.z * dd.z);
-                        if (wp + 1u < u.n_points && dist < u.radius) {
-                            wp = wp + 1u;
-                        }
-                        p_ref = u.points[wp].xyz;
-                    } else {
-                        let k = select(0u, 1u, u.task == TASK_STEP && s - origin >= u.switch_step);
-                        p_ref = u.points[k].xyz;
-                    }
-                }
+                // The task's setpoint: what the outcome checks measure, whoever commands.
+                let sp = setpoint(x, s - origin, wp, p_ref);
+                p_ref = sp.p_ref;
+                wp = sp.wp;
+                let v_ref = sp.v_ref;
+                let a_ref = sp.a_ref;
                 if (ACTIONS == ACTION_BUILTIN) {
                     let lo = law_tick(LawIn(x, p_ref, v_ref, a_ref, heading, u.h, s - origin, fault_step, detect_step, fail_rotor), lst);
                     lst = lo.st;

@@ -24,8 +24,7 @@ use crate::model::a::twin::Env;
 use crate::model::b::ModelB;
 use crate::model::q::ModelQ;
 use crate::rng;
-use crate::scenario::TaskKind;
-use crate::stage::{actuate, check, environment};
+use crate::stage::{actuate, check, environment, tick};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -347,7 +346,7 @@ pub(crate) fn gather(f: impl Fn(usize) -> f32) -> Wide {
 }
 
 #[inline(always)]
-fn lanes(v: Wide) -> [f32; W] {
+pub(crate) fn lanes(v: Wide) -> [f32; W] {
     let mut a = [0.0; W];
     v.store(&mut a);
     a
@@ -749,39 +748,16 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     self.aligned,
                     &lt,
                 );
-                // The task's setpoint: what the outcome checks measure, whoever commands;
-                // velocity and acceleration setpoints from a trajectory, zero otherwise.
-                let (mut v_ref, mut a_ref) = ([zero; 3], [zero; 3]);
-                if let Some(tr) = plan.task.as_ref().and_then(|t| t.trajectory.as_ref()) {
-                    let phase = if self.aligned {
-                        Wide::splat(tr.phase(s) as f32)
-                    } else {
-                        gather(|l| tr.phase(ls[l]) as f32)
-                    };
-                    (self.p_ref, v_ref, a_ref) = tr.twin(phase);
-                } else if let Some(t) = &plan.task {
-                    let points = &t.points;
-                    self.p_ref = if t.kind == TaskKind::Waypoints {
-                        let px = M::position(&x).map(lanes);
-                        for (l, k) in self.wp.iter_mut().enumerate() {
-                            let q = points[*k];
-                            let dd: [f32; 3] = core::array::from_fn(|j| px[j][l] - q[j] as f32);
-                            let dist = (dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]).sqrt();
-                            if *k + 1 < points.len() && dist < t.radius as f32 {
-                                *k += 1;
-                            }
-                        }
-                        core::array::from_fn(|j| gather(|l| points[self.wp[l]][j] as f32))
-                    } else if self.aligned {
-                        let k = usize::from(t.kind == TaskKind::Step && s >= t.switch_step);
-                        points[k].map(splat)
-                    } else {
-                        let k: [usize; W] = core::array::from_fn(|l| {
-                            usize::from(t.kind == TaskKind::Step && ls[l] >= t.switch_step)
-                        });
-                        core::array::from_fn(|j| gather(|l| points[k[l]][j] as f32))
-                    };
-                }
+                // The task's setpoint: what the outcome checks measure, whoever commands.
+                let (v_ref, a_ref) = tick::twin::setpoint::<N, M>(
+                    plan,
+                    s,
+                    self.aligned,
+                    &ls,
+                    &x,
+                    &mut self.wp,
+                    &mut self.p_ref,
+                );
                 let clamp_cmd =
                     |u: Wide| Wide::select(u.ge(w_max), w_max, Wide::select(u.ge(w_min), u, w_min));
                 self.w_cmd = match self.acts {

@@ -19,8 +19,7 @@ use crate::model::b::ModelB;
 use crate::model::q::ModelQ;
 use crate::model::{ModelKind, Reference};
 use crate::params::{ParamsA, ParamsB};
-use crate::scenario::TaskKind;
-use crate::stage::{actuate, check, environment};
+use crate::stage::{actuate, check, environment, tick};
 use nalgebra::{Matrix3, SVector, Vector3, Vector4};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -378,29 +377,14 @@ impl<const N: usize> RefDrone<N> {
             if s.is_multiple_of(plan.per) {
                 let tick = s / plan.per;
                 environment::reference::environment_tick(plan, d, &mut self.air, s, tick);
-                // The task's setpoint: what the outcome checks measure, whoever commands;
-                // velocity and acceleration setpoints from a trajectory, zero otherwise.
-                let (mut v_ref, mut a_ref) = (Vector3::zeros(), Vector3::zeros());
-                if let Some(tr) = plan.task.as_ref().and_then(|t| t.trajectory.as_ref()) {
-                    let (p, v, a) = tr.reference(s);
-                    self.p_ref = Vector3::from(p);
-                    v_ref = Vector3::from(v);
-                    a_ref = Vector3::from(a);
-                } else if let Some(t) = &plan.task {
-                    if t.kind == TaskKind::Waypoints
-                        && self.wp + 1 < t.points.len()
-                        && (M::position(&self.x) - Vector3::from(t.points[self.wp])).norm()
-                            < t.radius
-                    {
-                        self.wp += 1;
-                    }
-                    let k = if t.kind == TaskKind::Step && s >= t.switch_step {
-                        1
-                    } else {
-                        self.wp
-                    };
-                    self.p_ref = Vector3::from(t.points[k]);
-                }
+                // The task's setpoint: what the outcome checks measure, whoever commands.
+                let (v_ref, a_ref) = tick::reference::setpoint::<N, M>(
+                    plan,
+                    s,
+                    &self.x,
+                    &mut self.wp,
+                    &mut self.p_ref,
+                );
                 let cmd = match acts {
                     ActionKind::Builtin => {
                         let tick = crate::laws::Tick {

@@ -2,7 +2,7 @@
 //!
 //! | stage | when | what | file |
 //! |---|---|---|---|
-//! | tick | each control period | the task's setpoint, the law's (or the caller's) commands | the engines' step loops, `src/laws/` |
+//! | [`tick`] | each control period | the task's setpoint, the law's (or the caller's) commands | `src/stage/tick.rs`, `shaders/stage/tick.wgsl`; the laws in `src/laws/` |
 //! | [`actuate`] | each physics step | faults in effect, motor lag toward the commands | `src/stage/actuate.rs`, `shaders/stage/actuate.wgsl` |
 //! | [`environment`] | each control period and step | wind plus gust, impulses: the environment of the step | `src/stage/environment.rs`, `shaders/stage/environment.wgsl` |
 //! | integrate | each physics step | the state advanced in that environment | `src/integrator.rs`, `shaders/integrate.wgsl` |
@@ -18,6 +18,7 @@
 pub mod actuate;
 pub mod check;
 pub mod environment;
+pub mod tick;
 
 /// What a stage declares about itself.
 #[derive(Debug)]
@@ -45,4 +46,9 @@ pub struct StageInfo {
 
 /// The registry: every stage that has its own files, in the order of the step. A new stage is
 /// its file pair and one line here.
-pub const STAGES: &[&StageInfo] = &[&actuate::STAGE, &environment::STAGE, &check::STAGE];
+pub const STAGES: &[&StageInfo] = &[
+    &tick::STAGE,
+    &actuate::STAGE,
+    &environment::STAGE,
+    &check::STAGE,
+];

@@ -477,7 +477,7 @@ fn every_registered_stage_defines_its_functions_in_the_three_twins() {
     let names: Vec<&str> = stages.iter().map(|s| s.name).collect();
     assert_eq!(
         names,
-        ["actuate", "environment", "check"],
+        ["tick", "actuate", "environment", "check"],
         "the step's order"
     );
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
