@@ -26,6 +26,7 @@ pub mod bench;
 pub mod console;
 pub mod control;
 pub mod crosscheck;
+pub mod engine;
 pub mod error;
 pub mod integrator;
 pub mod lane;

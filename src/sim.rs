@@ -142,15 +142,15 @@ impl Sim {
             .collect::<Result<Vec<_>>>()?;
         let core = match sel.engine {
             EngineKind::Reference => {
-                mc::reference::resident(&plan, opts.actions, setups, &mut buf)?
+                crate::engine::reference::resident(&plan, opts.actions, setups, &mut buf)?
             }
-            EngineKind::Cpu => mc::cpu::resident(&plan, opts.actions, setups, &mut buf)?,
+            EngineKind::Cpu => crate::engine::cpu::resident(&plan, opts.actions, setups, &mut buf)?,
             EngineKind::Gpu => {
                 let ctx = sel
                     .gpu
                     .clone()
                     .ok_or_else(|| Error::BackendUnavailable("no GPU context".into()))?;
-                mc::gpu::resident(ctx, &plan, opts.actions, setups, &mut buf)?
+                crate::engine::gpu::resident(ctx, &plan, opts.actions, setups, &mut buf)?
             }
         };
         Ok(Sim {

@@ -26,7 +26,7 @@ enum Frame {
 }
 
 /// How a drone's setpoint is chosen: the engine's own rule for the task (see
-/// `mc::reference`'s control tick), replayed on the lent state.
+/// `engine::reference`'s control tick), replayed on the lent state.
 #[derive(Clone)]
 enum Task {
     Hover([f64; 3]),

@@ -4,10 +4,10 @@ use crate::error::{Error, Result};
 use crate::lane::Lane;
 use std::sync::Arc;
 
-pub(crate) use crate::mc::cpu::Wide;
+pub(crate) use crate::engine::cpu::Wide;
 
 /// The f32 CPU backend: the plain plan (held inputs, still air) on the CPU Monte Carlo engine
-/// ([`crate::mc::cpu`]), eight (AVX-512: sixteen) drones per SIMD lane group, drones split over
+/// ([`crate::engine::cpu`]), eight (AVX-512: sixteen) drones per SIMD lane group, drones split over
 /// all cores in cache-sized chunks, K steps per call inside the inner loop.
 #[derive(Clone, Debug)]
 pub struct CpuBackend {
@@ -89,12 +89,12 @@ impl Backend for CpuBackend {
             .div_ceil(Wide::WIDTH)
             * Wide::WIDTH;
         let chunk = self.chunk.min(per_task.max(Wide::WIDTH));
-        self.install(|| crate::mc::cpu::held(batch, cfg, steps, chunk));
+        self.install(|| crate::engine::cpu::held(batch, cfg, steps, chunk));
         batch.advance_step_count(steps as u64);
         Ok(())
     }
 
     fn derivatives(&mut self, batch: &Batch<f32>) -> Result<Vec<f64>> {
-        Ok(crate::mc::cpu::held_derivatives(batch))
+        Ok(crate::engine::cpu::held_derivatives(batch))
     }
 }

@@ -5,11 +5,11 @@
 //! out-of-memory checks.
 //!
 //! * [`ReferenceBackend`]: f64 nalgebra, the ground truth, for validation
-//!   ([`crate::mc::reference`]).
+//!   ([`crate::engine::reference`]).
 //! * [`CpuBackend`]: the f32 twin, SIMD across drones and parallel over all cores (rayon); the
-//!   fallback wherever no GPU adapter exists ([`crate::mc::cpu`]).
+//!   fallback wherever no GPU adapter exists ([`crate::engine::cpu`]).
 //! * [`GpuBackend`]: the WGSL transcription of the CPU twin on any wgpu adapter
-//!   ([`crate::mc::gpu`], `shaders/mc.wgsl` with `HELD`).
+//!   ([`crate::engine::gpu`], `shaders/mc.wgsl` with `HELD`).
 
 pub(crate) mod cpu;
 pub mod gpu;

@@ -27,8 +27,8 @@ use crate::lane::Lane;
 use crate::scenario::{Dist, Gains, Scenario};
 use nalgebra::{Vector3, Vector4};
 
-pub use crate::mc::cpu::CtrlView as TwinView;
-pub use crate::mc::reference::CtrlView as RefView;
+pub use crate::engine::cpu::CtrlView as TwinView;
+pub use crate::engine::reference::CtrlView as RefView;
 
 /// State values per drone that every engine keeps for the built-in loops of the stepping API's
 /// caller actions (the PID's two integrators, [`crate::control::twin::ControlState`]): they

@@ -24,12 +24,11 @@
 //! kernels from the same integer RNG ([`crate::rng::normal_keyed`]), so drone `i` sees the same
 //! numbers on every backend, whatever N, chunking or shard.
 
-pub mod cpu;
-pub mod gpu;
 pub mod output;
 pub mod record;
-pub mod reference;
 pub mod stats;
+
+use crate::engine::{cpu, gpu, reference};
 
 use crate::control::ControlVehicle;
 use crate::error::{Error, Result};
@@ -196,7 +195,7 @@ pub const PHASE_TO_RAD: f64 = core::f64::consts::TAU / 4_294_967_296.0;
 /// with `w = phase_step PHASE_TO_RAD / dt` the angular rate of the phase as rounded to a whole
 /// number of 2^-32 turns per step (relative period error below `2^-33 period / dt`, 1e-7 for
 /// a 4 s lap at 1 kHz): `v` and `a` are the exact derivatives of the path that is flown.
-/// The reference ([`Trajectory::reference`]) and the f32 twins (`mc::cpu`, `mc.wgsl`) differ
+/// The reference ([`Trajectory::reference`]) and the f32 twins (`engine::cpu`, `mc.wgsl`) differ
 /// only by the f32 roundings of the angle and the products, bounded for all time.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Trajectory {

@@ -12,7 +12,7 @@
 //! altitude, tilt and mixer in f64 and over lanes) and the dispatch from a `ModelKind` to
 //! them (`src/mc/{reference,cpu,gpu}.rs`, `src/backend/`). `tests/suite/model_description.rs`
 //! checks the descriptions in themselves and against the typed view and the WGSL files; unit
-//! tests in `mc::reference` and `mc::cpu` check the engines' models against them.
+//! tests in `engine::reference` and `engine::cpu` check the engines' models against them.
 
 use crate::error::Result;
 use crate::params::ParamsA;

@@ -67,9 +67,9 @@ pub mod reference {
 /// The f32 twin, over the CPU engine's lanes.
 pub mod twin {
     use super::*;
+    use crate::engine::cpu::{W, Wide};
     use crate::lane::Lane;
     use crate::mc::NEVER;
-    use crate::mc::cpu::{W, Wide};
 
     /// f32 twin of [`reference::fault_factors`] for one drone: the factors rounded to f32
     /// first, then multiplied in f32, as the kernel does.

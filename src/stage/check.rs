@@ -28,7 +28,7 @@ pub const STAGE: super::StageInfo = super::StageInfo {
 /// The f64 reference.
 pub mod reference {
     use super::*;
-    use crate::mc::reference::McModel;
+    use crate::engine::reference::McModel;
     use nalgebra::{SVector, Vector3};
 
     /// What the outcome reports of a drone's flight so far.
@@ -75,8 +75,8 @@ pub mod reference {
 /// The f32 twin, over the CPU engine's lanes.
 pub mod twin {
     use super::*;
+    use crate::engine::cpu::{McTwin, Wide};
     use crate::lane::Lane;
-    use crate::mc::cpu::{McTwin, Wide};
 
     type Mask = <Wide as Lane>::Mask;
 

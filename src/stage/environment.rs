@@ -127,10 +127,10 @@ pub mod reference {
 /// arguments.
 pub mod twin {
     use super::*;
-    use crate::lane::Lane;
-    use crate::mc::cpu::{
+    use crate::engine::cpu::{
         McEnv, W, Wide, WideU, gather, normal_lanes, normal_lanes_each, pcg_hash_lanes,
     };
+    use crate::lane::Lane;
     use crate::rng;
 
     /// A lane group's gust draws: keys and gains, fixed over an episode.

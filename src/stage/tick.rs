@@ -43,7 +43,7 @@ pub const STAGE: super::StageInfo = super::StageInfo {
 /// The f64 reference.
 pub mod reference {
     use super::*;
-    use crate::mc::reference::McModel;
+    use crate::engine::reference::McModel;
     use nalgebra::{SVector, Vector3};
 
     /// The task's setpoint at step `s` of the drone's episode, state `x`: writes the position
@@ -83,7 +83,7 @@ pub mod reference {
 /// The f32 twin, over the CPU engine's lanes.
 pub mod twin {
     use super::*;
-    use crate::mc::cpu::{McTwin, W, Wide, gather, lanes};
+    use crate::engine::cpu::{McTwin, W, Wide, gather, lanes};
 
     /// The task's setpoint of every lane at group step `s` (twin of [`reference::setpoint`]):
     /// `aligned`, every lane at step `s` of its episode (a study), else lane `l` at its own

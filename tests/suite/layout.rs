@@ -6,11 +6,11 @@ use quadbatch::ModelKind;
 use quadbatch::backend::gpu::WORKGROUP_SIZE;
 use quadbatch::backend::gpu::shaders::{WgslConst, WgslValue, prelude_constants};
 use quadbatch::control::twin::CtrlUniforms;
-use quadbatch::mc::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms, generated_constants};
+use quadbatch::engine::gpu::{MC_BINDINGS, MC_UNIFORMS_FIELDS, McUniforms, generated_constants};
 
 /// The Monte Carlo kernel of `model` (a or q).
 fn mc_module(model: ModelKind) -> naga::Module {
-    parse(model, quadbatch::mc::gpu::shader_source(model))
+    parse(model, quadbatch::engine::gpu::shader_source(model))
 }
 
 const MC_MODELS: [ModelKind; 3] = [ModelKind::A, ModelKind::B, ModelKind::Q];
@@ -30,22 +30,21 @@ fn every_shader_parses_and_validates() {
         mc_module(m);
     }
     // The reset scatter kernel of the stepping API.
-    parse(ModelKind::Q, quadbatch::mc::gpu::reset_shader_source());
+    parse(ModelKind::Q, quadbatch::engine::gpu::reset_shader_source());
 }
 
 #[test]
 fn every_wgsl_file_is_part_of_a_module() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
-    let sources: Vec<String> = MC_MODELS
-        .iter()
-        .map(|&m| quadbatch::mc::gpu::shader_source(m))
-        .chain([quadbatch::mc::gpu::reset_shader_source()])
-        .chain(
-            quadbatch::laws::kernels()
-                .iter()
-                .flat_map(|law| MC_MODELS.map(|m| quadbatch::mc::gpu::shader_source_for(m, law))),
-        )
-        .collect();
+    let sources: Vec<String> =
+        MC_MODELS
+            .iter()
+            .map(|&m| quadbatch::engine::gpu::shader_source(m))
+            .chain([quadbatch::engine::gpu::reset_shader_source()])
+            .chain(quadbatch::laws::kernels().iter().flat_map(|law| {
+                MC_MODELS.map(|m| quadbatch::engine::gpu::shader_source_for(m, law))
+            }))
+            .collect();
     let mut n = 0;
     for e in std::fs::read_dir(&dir).expect("shaders/") {
         let p = e.expect("entry").path();
@@ -132,8 +131,8 @@ fn monte_carlo_uniforms_bindings_and_entry_point_match_host() {
 
 #[test]
 fn reset_kernel_uniforms_and_bindings_match_host() {
-    use quadbatch::mc::gpu::{RESET_BINDINGS, RESET_UNIFORMS_FIELDS, ResetUniforms};
-    let module = parse(ModelKind::Q, quadbatch::mc::gpu::reset_shader_source());
+    use quadbatch::engine::gpu::{RESET_BINDINGS, RESET_UNIFORMS_FIELDS, ResetUniforms};
+    let module = parse(ModelKind::Q, quadbatch::engine::gpu::reset_shader_source());
     let (span, members) = struct_members(&module, "ResetUniforms");
     assert_eq!(
         span as usize,
@@ -200,7 +199,7 @@ fn assert_constants(module: &naga::Module, consts: &[WgslConst], what: &str) {
 #[test]
 fn generated_constants_hold_the_rust_values() {
     assert_constants(
-        &parse(ModelKind::Q, quadbatch::mc::gpu::reset_shader_source()),
+        &parse(ModelKind::Q, quadbatch::engine::gpu::reset_shader_source()),
         &prelude_constants(),
         "reset kernel",
     );
@@ -286,7 +285,7 @@ fn every_registered_law_assembles_with_its_uniform_block() {
     let loops = CtrlUniforms::fields();
     for law in &laws {
         for m in MC_MODELS {
-            let src = quadbatch::mc::gpu::shader_source_for(m, law);
+            let src = quadbatch::engine::gpu::shader_source_for(m, law);
             let module = parse(m, src);
             for f in ["law_load", "law_store", "law_tick"] {
                 assert!(
@@ -352,8 +351,8 @@ fn every_registered_law_assembles_with_its_uniform_block() {
 /// would silently keep its WGSL default (the recorded rows' layout, for instance).
 #[test]
 fn the_kernel_overrides_are_the_ones_the_engine_sets() {
+    use quadbatch::engine::gpu::kernel_overrides;
     use quadbatch::mc::ActionKind;
-    use quadbatch::mc::gpu::kernel_overrides;
     use std::collections::BTreeSet;
     let recorded = crate::common::scenario("dataset_f450.toml");
     assert!(recorded.record.is_some(), "dataset_f450 records");
@@ -392,8 +391,8 @@ fn the_kernel_overrides_are_the_ones_the_engine_sets() {
 /// override points at its group's raw values, `REC_WIDTH` is the row's length.
 #[test]
 fn the_recorded_rows_hold_what_the_writer_reads_where_the_overrides_say() {
+    use quadbatch::engine::gpu::{device_row, kernel_overrides};
     use quadbatch::mc::ActionKind;
-    use quadbatch::mc::gpu::{device_row, kernel_overrides};
     use quadbatch::mc::record::{
         RAW_ACT, RAW_CMD, RAW_EXTRA, RAW_GROUPS, RAW_SETPOINT, RAW_STATUS, RAW_WIND,
     };
@@ -510,7 +509,7 @@ fn every_registered_stage_defines_its_functions_in_the_three_twins() {
     }
     for law in &quadbatch::laws::kernels() {
         for m in MC_MODELS {
-            let module = parse(m, quadbatch::mc::gpu::shader_source_for(m, law));
+            let module = parse(m, quadbatch::engine::gpu::shader_source_for(m, law));
             for st in stages {
                 for f in st.functions {
                     assert!(

@@ -3,7 +3,7 @@
 //! state with units of their kind, the pitch index on an Euler block, parameters that validate
 //! and hover, NED copies and altitude that read what the typed view computes, and WGSL files
 //! that exist, are each named by one model, and assemble into kernels naga accepts. (The
-//! engines' `McModel` against the description: `mc::reference`'s unit tests.)
+//! engines' `McModel` against the description: `engine::reference`'s unit tests.)
 
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 use quadbatch::ModelKind;
@@ -204,7 +204,7 @@ fn wgsl_files_exist_belong_to_one_model_and_assemble() {
     let mut owner: std::collections::BTreeMap<&str, Vec<ModelKind>> = Default::default();
     for m in ModelKind::ALL {
         let w = &m.description().wgsl;
-        let mc = quadbatch::mc::gpu::shader_source(m);
+        let mc = quadbatch::engine::gpu::shader_source(m);
         for f in w.files() {
             let text = std::fs::read_to_string(root.join(f.path))
                 .unwrap_or_else(|e| panic!("model {m}: {}: {e}", f.path));

@@ -253,8 +253,8 @@ fn cpu_grouping_does_not_change_any_bit() {
     let mut s = chaotic();
     s.sim.duration = 1.5;
     let p = plan(&s, 100);
-    let whole = mc::cpu::run(&p, 0..100, &|_| {}, None).expect("run");
-    let tail = mc::cpu::run(&p, 37..100, &|_| {}, None).expect("run");
+    let whole = quadbatch::engine::cpu::run(&p, 0..100, &|_| {}, None).expect("run");
+    let tail = quadbatch::engine::cpu::run(&p, 37..100, &|_| {}, None).expect("run");
     assert_eq!(
         &whole[37..],
         &tail[..],
@@ -276,13 +276,16 @@ fn gpu_chunking_does_not_change_any_bit() {
     s.sim.duration = 1.5;
     let p = plan(&s, 100);
     let _g = lock();
-    let whole = mc::gpu::run_chunked(&ctx, &p, 0..100, None, &|_| {}, None).expect("run");
-    let chunked = mc::gpu::run_chunked(&ctx, &p, 0..100, Some(37), &|_| {}, None).expect("run");
+    let whole =
+        quadbatch::engine::gpu::run_chunked(&ctx, &p, 0..100, None, &|_| {}, None).expect("run");
+    let chunked = quadbatch::engine::gpu::run_chunked(&ctx, &p, 0..100, Some(37), &|_| {}, None)
+        .expect("run");
     assert_eq!(
         whole, chunked,
         "outcomes in chunks of 37 equal the single chunk"
     );
-    let tail = mc::gpu::run_chunked(&ctx, &p, 60..100, Some(16), &|_| {}, None).expect("run");
+    let tail = quadbatch::engine::gpu::run_chunked(&ctx, &p, 60..100, Some(16), &|_| {}, None)
+        .expect("run");
     assert_eq!(
         &whole[60..],
         &tail[..],
@@ -519,8 +522,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>) {{
     out[2u * i] = draw_keyed(keys[i], i * 7u);
     out[2u * i + 1u] = bitcast<u32>(normal_keyed(keys[i], i * 3u + 1000000u));
 }}",
-        mc::gpu::rng_prelude(),
-        mc::gpu::RNG_WGSL
+        quadbatch::engine::gpu::rng_prelude(),
+        quadbatch::engine::gpu::RNG_WGSL
     );
     let n = 4096u32;
     let keys: Vec<u32> = (0..n as u64)

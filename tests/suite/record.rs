@@ -237,8 +237,16 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
     };
     // Chunks of 4 drones, 12 drone-steps per dispatch: 3 steps of a chunk per dispatch, so
     // each 10-step sample spans 4 dispatches and only the first may write its row.
-    let chunked = mc::gpu::run_split(&ctx, &p, 0..70, Some(4), Some(12), &|_| {}, Some(&mut sink))
-        .expect("chunked run");
+    let chunked = quadbatch::engine::gpu::run_split(
+        &ctx,
+        &p,
+        0..70,
+        Some(4),
+        Some(12),
+        &|_| {},
+        Some(&mut sink),
+    )
+    .expect("chunked run");
     assert_eq!(
         whole, chunked,
         "outcomes in chunks of 4, 3 steps per dispatch"
@@ -821,8 +829,16 @@ fn a_full_disk_is_an_io_error_naming_the_file_and_nothing_gets_the_final_name() 
 fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32>) {
     let _g = lock();
     record_with(p, |sink| {
-        mc::gpu::run_split(ctx, p, 0..p.drones, Some(4), Some(12), &|_| {}, Some(sink))
-            .expect("chunked run")
+        quadbatch::engine::gpu::run_split(
+            ctx,
+            p,
+            0..p.drones,
+            Some(4),
+            Some(12),
+            &|_| {},
+            Some(sink),
+        )
+        .expect("chunked run")
     })
 }
 

@@ -372,15 +372,16 @@ fn reintegrate(ds: &Dataset, what: Use) -> (f64, usize, String) {
                     env.kq = nalgebra::Vector4::from(spread_q);
                 }
             }
-            let got = mc::reference::step(model, integrator, &params, &env, &x, &u, dt);
+            let got =
+                quadbatch::engine::reference::step(model, integrator, &params, &env, &x, &u, dt);
             // Scale of the terms the derivative sums, per component (SPEC sec. 6's
             // error_scale): everything but the rotors, and each rotor alone.
-            let d0 = mc::reference::derivative(model, &params, &env, &x, &[0.0; 4]);
+            let d0 = quadbatch::engine::reference::derivative(model, &params, &env, &x, &[0.0; 4]);
             let mut scale: Vec<f64> = d0.iter().map(|v| v.abs()).collect();
             for r in 0..4 {
                 let mut ur = [0.0; 4];
                 ur[r] = u[r];
-                let dr = mc::reference::derivative(model, &params, &env, &x, &ur);
+                let dr = quadbatch::engine::reference::derivative(model, &params, &env, &x, &ur);
                 for (s, (a, b)) in scale.iter_mut().zip(dr.iter().zip(&d0)) {
                     *s += (a - b).abs();
                 }

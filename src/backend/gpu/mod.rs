@@ -1,5 +1,5 @@
 //! The GPU backend: the plain plan (held inputs, still air) on the Monte Carlo kernel of
-//! [`crate::mc::gpu`] (`mc_step` with `HELD`, `mc_derivatives`), any batch size.
+//! [`crate::engine::gpu`] (`mc_step` with `HELD`, `mc_derivatives`), any batch size.
 //!
 //! Device memory holds one chunk at a time, sized so each buffer stays within
 //! `max_storage_buffer_binding_size` and `max_buffer_size`; the host batch (structure of
@@ -7,16 +7,15 @@
 //! with the state in registers, in dispatches of at most the engine's drone-steps. Dispatches
 //! are 2D when a chunk needs more than `max_compute_workgroups_per_dimension` workgroups.
 
-mod context;
-pub mod shaders;
+pub use crate::engine::gpu::shaders;
 
-pub use context::{AdapterReport, GpuContext, headless_vulkan_env, list_adapters};
+pub use crate::engine::gpu::{AdapterReport, GpuContext, headless_vulkan_env, list_adapters};
 pub use shaders::WORKGROUP_SIZE;
 
 use super::Backend;
 use crate::batch::{Batch, INPUT_DIM, StepConfig};
+use crate::engine::gpu::{Chunk, Engine, HeldEntry, REC_NONE};
 use crate::error::{Error, Result};
-use crate::mc::gpu::{Chunk, Engine, HeldEntry, REC_NONE};
 use crate::model::ModelKind;
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -59,7 +58,7 @@ impl GpuBackend {
 
     /// Uses an open device.
     pub fn with_context(ctx: Arc<GpuContext>) -> Self {
-        let bgl = crate::mc::gpu::bind_group_layout(&ctx, &crate::mc::gpu::held_law());
+        let bgl = crate::engine::gpu::bind_group_layout(&ctx, &crate::engine::gpu::held_law());
         GpuBackend {
             ctx,
             bgl,
@@ -103,7 +102,7 @@ impl GpuBackend {
     /// Most drones of `model` one chunk holds on this device: every buffer within
     /// `max_storage_buffer_binding_size` and `max_buffer_size`.
     pub fn chunk_capacity(&self, model: ModelKind) -> usize {
-        let dev = crate::mc::gpu::held_capacity(&self.ctx, model);
+        let dev = crate::engine::gpu::held_capacity(&self.ctx, model);
         self.max_chunk.map_or(dev, |m| m.min(dev))
     }
 

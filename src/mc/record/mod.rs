@@ -204,7 +204,7 @@ pub(crate) fn samples_per_block_of(plan: &Plan, drones: usize, width: usize) -> 
 /// `[sample][raw value][drone]`: value `f` of recorded drone `j` in the block's sample `k` at
 /// `(k * raw_width + f) * drones + j` (f32, the model state in its own layout). Each value is a
 /// column slice per sample, as Parquet stores them (the GPU kernel writes the same slices for
-/// the values read only, `mc::gpu::device_row`). Values the plan's fields do not read
+/// the values read only, `engine::gpu::device_row`). Values the plan's fields do not read
 /// ([`RecordPlan::reads_extras`]) may hold anything.
 #[derive(Clone, Debug, Default)]
 pub struct RawBlock {

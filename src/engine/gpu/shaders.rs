@@ -1,6 +1,6 @@
 //! WGSL building blocks: a prelude generated from Rust constants and the files shared by the
 //! kernels (`common.wgsl`, the model files, `integrate.wgsl`). The Monte Carlo kernel
-//! ([`crate::mc::gpu::shader_source`]) assembles them with its bindings, entry points and
+//! ([`crate::engine::gpu::shader_source`]) assembles them with its bindings, entry points and
 //! environment hooks; the plain plan of [`super::GpuBackend`] runs in it too. Constants flow
 //! from Rust to WGSL only.
 

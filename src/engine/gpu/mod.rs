@@ -3,17 +3,20 @@
 //! block of steps per dispatch; drones are streamed through the device in chunks that fit its
 //! binding limits, and each chunk is read back once at the end.
 
+mod context;
+pub mod shaders;
+
+pub use context::{AdapterReport, GpuContext, headless_vulkan_env, list_adapters};
+
 use super::cpu::McTwin;
-use super::record::{
-    RAW_ACT, RAW_CMD, RAW_EXTRA, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE,
-    RAW_WIND,
-};
-use super::{ActionKind, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, Plan, Status};
-use crate::backend::gpu::GpuContext;
-use crate::backend::gpu::shaders::{self, WORKGROUP_SIZE, WgslConst, WgslValue, wgsl_u32};
 use crate::control::twin::{ControlParams, CtrlUniforms};
 use crate::error::{Error, Result};
 use crate::laws::{LAW_STATE, LawKernel};
+use crate::mc::record::{
+    RAW_ACT, RAW_CMD, RAW_EXTRA, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE,
+    RAW_WIND,
+};
+use crate::mc::{ActionKind, DroneOutcome, DroneSetup, IMPULSE_TABLE, MAX_TABLE, Plan, Status};
 use crate::model::ModelKind;
 use crate::model::a::ModelA;
 use crate::model::b::ModelB;
@@ -21,6 +24,7 @@ use crate::model::q::ModelQ;
 use crate::scenario::TaskKind;
 use bytemuck::{Pod, Zeroable};
 use rayon::prelude::*;
+use shaders::{WORKGROUP_SIZE, WgslConst, WgslValue, wgsl_u32};
 use std::num::NonZeroU64;
 
 // Offsets of the engine's own columns after the model state in the `state` buffer
@@ -462,7 +466,7 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("ACTION_THRUST_RATES", u(ActionKind::ThrustRates.code())),
         ("ACTION_VELOCITY", u(ActionKind::Velocity.code())),
         ("ACTION_POSITION", u(ActionKind::Position.code())),
-        ("ACTION_WIDTH", c(super::ACTION_WIDTH)),
+        ("ACTION_WIDTH", c(crate::mc::ACTION_WIDTH)),
         ("FAULT_FAIL_ROTOR", c(FAULT_FAIL_ROTOR)),
         ("FAULT_FAIL_STEP", c(FAULT_FAIL_STEP)),
         ("FAULT_LOSS_ROTOR", c(FAULT_LOSS_ROTOR)),
@@ -536,11 +540,11 @@ pub fn shader_source_for(model: ModelKind, law: &LawKernel) -> String {
     s
 }
 
-const MC: &str = include_str!("../../shaders/mc.wgsl");
-const MC_ENV: &str = include_str!("../../shaders/mc_env.wgsl");
-const CONTROL: &str = include_str!("../../shaders/control.wgsl");
+const MC: &str = include_str!("../../../shaders/mc.wgsl");
+const MC_ENV: &str = include_str!("../../../shaders/mc_env.wgsl");
+const CONTROL: &str = include_str!("../../../shaders/control.wgsl");
 /// The kernels' RNG (`shaders/rng.wgsl`), needs `SQRT_3` from [`rng_prelude`].
-pub const RNG_WGSL: &str = include_str!("../../shaders/rng.wgsl");
+pub const RNG_WGSL: &str = include_str!("../../../shaders/rng.wgsl");
 
 /// The constant `rng.wgsl` needs, as WGSL.
 pub fn rng_prelude() -> String {
@@ -702,7 +706,7 @@ pub(crate) struct Engine<C: std::ops::Deref<Target = GpuContext>> {
 /// Bits of the kernel's `RECORD_GROUPS` override: the raw row groups it writes (motor
 /// commands, speeds, setpoint), those the dataset's fields read ([`RecordPlan::reads_extras`]).
 ///
-/// [`RecordPlan::reads_extras`]: super::record::RecordPlan::reads_extras
+/// [`RecordPlan::reads_extras`]: crate::mc::record::RecordPlan::reads_extras
 pub const RECORD_CMD_BIT: u32 = 1;
 /// See [`RECORD_CMD_BIT`].
 pub const RECORD_ACT_BIT: u32 = 2;
@@ -822,7 +826,7 @@ fn writes_env(plan: &Plan) -> bool {
         .is_some_and(|r| r.reads_extras()[3..].contains(&true))
 }
 
-/// The kernel's row of one recorded sample: the raw value ([`super::record::RawBlock`]'s row
+/// The kernel's row of one recorded sample: the raw value ([`crate::mc::record::RawBlock`]'s row
 /// index) of each value it holds, in raw-row order. Only what it writes: the state, the
 /// commands, speeds and setpoint the dataset reads (`RECORD_GROUPS`), the status, and the
 /// environment with `RECORD_ENV`. A lean recording (state and commands) of model q holds 18
@@ -839,7 +843,7 @@ pub fn device_row(plan: &Plan) -> Vec<usize> {
     let written = |f: usize| match f {
         RAW_STATUS => true,
         f if f >= RAW_WIND => env,
-        f => reads[super::record::extra_group(f)],
+        f => reads[crate::mc::record::extra_group(f)],
     };
     (0..nd)
         .chain((0..RAW_EXTRA).filter(|&f| written(f)).map(|f| nd + f))
@@ -1056,7 +1060,7 @@ impl<C: std::ops::Deref<Target = GpuContext>> Engine<C> {
             Some(a) => storage("quadbatch:mc_actions", a, wgpu::BufferUsages::COPY_DST),
             None => dev.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("quadbatch:mc_actions"),
-                size: (n * super::ACTION_WIDTH * 4).max(16) as u64,
+                size: (n * crate::mc::ACTION_WIDTH * 4).max(16) as u64,
                 usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             }),
@@ -1350,7 +1354,7 @@ pub fn run_chunked(
     range: core::ops::Range<u64>,
     max_chunk: Option<usize>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: Option<&mut super::record::Sink>,
+    sink: Option<&mut crate::mc::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     run_split(ctx, plan, range, max_chunk, None, progress, sink)
 }
@@ -1364,7 +1368,7 @@ pub fn run_split(
     max_chunk: Option<usize>,
     dispatch_steps: Option<u64>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: Option<&mut super::record::Sink>,
+    sink: Option<&mut crate::mc::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     let mut engine = Engine::new(ctx, plan, sink.is_some())?;
     if let Some(d) = dispatch_steps {
@@ -1420,13 +1424,13 @@ fn run_recorded(
     starts: &[u64],
     setups_of: &dyn Fn(u64) -> Result<Vec<DroneSetup>>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: &mut super::record::Sink,
+    sink: &mut crate::mc::record::Sink,
 ) -> Result<Vec<DroneOutcome>> {
     let r = plan
         .record
         .as_ref()
         .expect("sink only with a recording plan");
-    let raw = super::record::raw_width(plan.model);
+    let raw = crate::mc::record::raw_width(plan.model);
     // The kernel's rows hold the values the writer reads (and the environment's rest).
     let row = device_row(plan);
     let dw = row.len();
@@ -1457,9 +1461,9 @@ fn run_recorded(
     // two read-backs, a whole number of those when the binding allows: `block_bytes` of its
     // own rows, which hold only what the writer reads (fewer dispatches, each of which costs
     // a CPU adapter every drone's loads and stores).
-    let host_block = super::record::samples_per_block(plan, recorded);
+    let host_block = crate::mc::record::samples_per_block(plan, recorded);
     let bound = (binding / (widest * dw * 4)).max(1) as u32;
-    let device = super::record::samples_per_block_of(plan, recorded, dw).min(bound);
+    let device = crate::mc::record::samples_per_block_of(plan, recorded, dw).min(bound);
     let per_block = if device >= host_block {
         device / host_block * host_block
     } else {
@@ -1511,7 +1515,8 @@ fn run_recorded(
         let mut p0 = 0u32;
         while p0 < samples {
             let ps = host_block.min(samples - p0);
-            let mut data = super::record::block_buffer(spare.take(), recorded * ps as usize * raw);
+            let mut data =
+                crate::mc::record::block_buffer(spare.take(), recorded * ps as usize * raw);
             for (view, rc, off) in &views {
                 let (rc, off) = (*rc, *off);
                 let v: &[f32] = bytemuck::cast_slice(view);
@@ -1526,7 +1531,7 @@ fn run_recorded(
                         }
                     });
             }
-            spare = sink(super::record::RawBlock {
+            spare = sink(crate::mc::record::RawBlock {
                 first: first + p0,
                 samples: ps,
                 data,
@@ -1600,12 +1605,12 @@ pub fn run(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: Option<&mut super::record::Sink>,
+    sink: Option<&mut crate::mc::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     run_chunked(ctx, plan, range, None, progress, sink)
 }
 
-const MC_RESET: &str = include_str!("../../shaders/mc_reset.wgsl");
+const MC_RESET: &str = include_str!("../../../shaders/mc_reset.wgsl");
 
 /// The complete WGSL module of the reset scatter kernel (entry point `mc_reset`).
 pub fn reset_shader_source() -> String {
@@ -1634,7 +1639,7 @@ struct Resident {
 }
 
 impl Resident {
-    fn read_back(&mut self, out: &mut super::SimBuffers) -> Result<()> {
+    fn read_back(&mut self, out: &mut crate::mc::SimBuffers) -> Result<()> {
         let ctx = &self.engine.ctx;
         let nd = self.plan.model.state_dim();
         let mut rxs = Vec::with_capacity(self.chunks.len());
@@ -1695,14 +1700,14 @@ impl Resident {
     }
 }
 
-impl super::SimCore for Resident {
-    fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
+impl crate::mc::SimCore for Resident {
+    fn step(&mut self, actions: &[f32], out: &mut crate::mc::SimBuffers) -> Result<()> {
         let per = self.plan.per;
         let s0 = self.clock;
         let s1 = s0
             .checked_add(per)
             .ok_or_else(|| Error::invalid("step", s0, "the batch has flown 2^32 physics steps"))?;
-        let w = super::ACTION_WIDTH;
+        let w = crate::mc::ACTION_WIDTH;
         let mut last = None;
         for (c, &b) in self.chunks.iter_mut().zip(&self.starts) {
             let n = c.setups.len();
@@ -1729,7 +1734,11 @@ impl super::SimCore for Resident {
         self.read_back(out)
     }
 
-    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut super::SimBuffers) -> Result<()> {
+    fn reset(
+        &mut self,
+        drones: &[(usize, DroneSetup)],
+        out: &mut crate::mc::SimBuffers,
+    ) -> Result<()> {
         use wgpu::util::DeviceExt;
         let ctx = self.engine.ctx.clone();
         let plan = &self.plan;
@@ -1744,15 +1753,15 @@ impl super::SimCore for Resident {
             for (i, d) in drones.iter().filter(|(i, _)| (b..b + n).contains(i)) {
                 let mut d = d.clone();
                 for f in [&mut d.failure, &mut d.loss, &mut d.stuck] {
-                    if f.step != super::NEVER {
-                        f.step = f.step.saturating_add(self.clock).min(super::NEVER - 1);
+                    if f.step != crate::mc::NEVER {
+                        f.step = f.step.saturating_add(self.clock).min(crate::mc::NEVER - 1);
                     }
                 }
-                if d.detection_step != super::NEVER {
+                if d.detection_step != crate::mc::NEVER {
                     d.detection_step = d
                         .detection_step
                         .saturating_add(self.clock)
-                        .min(super::NEVER - 1);
+                        .min(crate::mc::NEVER - 1);
                 }
                 let h = host_columns(plan, std::slice::from_ref(&d), &[REC_NONE]);
                 rows.push((i - b) as u32);
@@ -1894,8 +1903,8 @@ pub(crate) fn resident(
     plan: &Plan,
     acts: ActionKind,
     setups: Vec<DroneSetup>,
-    out: &mut super::SimBuffers,
-) -> Result<Box<dyn super::SimCore>> {
+    out: &mut crate::mc::SimBuffers,
+) -> Result<Box<dyn crate::mc::SimCore>> {
     let mut plan = plan.clone();
     plan.record = None;
     let (reset_pipeline, reset_bgl) = reset_pipeline(&ctx)?;
@@ -1959,7 +1968,7 @@ pub(crate) fn held_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
     let widest = model
         .state_dim()
         .max(model.param_dim())
-        .max(super::ACTION_WIDTH) as u64
+        .max(crate::mc::ACTION_WIDTH) as u64
         * 4;
     (limit / widest).min(u32::MAX as u64) as usize
 }

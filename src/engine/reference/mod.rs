@@ -2,8 +2,6 @@
 //! The steps are those of the module documentation of [`crate::mc`]; [`super::cpu`] and
 //! `shaders/mc.wgsl` are its f32 twins.
 
-use super::record::BlockOut;
-use super::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, Plan, Status};
 use crate::control::ControlVehicle;
 use crate::control::reference::{
     ControlState, attitude_loop, mix, mix_x, position_loop, rate_loop, rate_setpoint,
@@ -13,6 +11,8 @@ use crate::error::{Error, Result};
 use crate::integrator;
 use crate::laws::LAW_STATE;
 use crate::laws::pid::{loops_state, store_loops_state};
+use crate::mc::record::BlockOut;
+use crate::mc::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, Plan, Status};
 use crate::model::a::ModelA;
 use crate::model::a::reference::Env;
 use crate::model::b::ModelB;
@@ -205,7 +205,7 @@ fn step_as<const N: usize, M: McModel<N>>(
 /// layout) advanced by `integrator` with the motor speeds [rad/s] (model B: rotor thrusts [N])
 /// `u` held over the step, vehicle `p` (model A's set; model B converts it) and environment
 /// `env` (rotor factors, wind plus gust, impulse force and torque). What a drone's step is in
-/// [`run`], for re-integrating a recorded row from its own columns ([`super::record`]).
+/// [`run`], for re-integrating a recorded row from its own columns ([`crate::mc::record`]).
 ///
 /// # Panics
 /// If `x` does not have the model's state dimension.
@@ -260,7 +260,7 @@ pub fn derivative(model: ModelKind, p: &ParamsA, env: &Env, x: &[f64], u: &[f64;
     }
 }
 
-/// Writes drone `j`'s raw values of sample `k` ([`super::record`]) into `out`: twin of
+/// Writes drone `j`'s raw values of sample `k` ([`crate::mc::record`]) into `out`: twin of
 /// `LaneGroup::record_row` and `record_row` in mc.wgsl.
 #[allow(
     clippy::too_many_arguments,
@@ -277,7 +277,7 @@ fn record_row<const N: usize>(
     env: &Env,
     status: Status,
 ) {
-    use super::record::{
+    use crate::mc::record::{
         RAW_ACT, RAW_CMD, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
     };
     // SAFETY: recorded drone `j` is simulated by this call alone.
@@ -556,8 +556,8 @@ impl<const N: usize> RefDrone<N> {
     }
 }
 
-impl<const N: usize, M: McModel<N> + Send + Sync> super::SimCore for Resident<N, M> {
-    fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
+impl<const N: usize, M: McModel<N> + Send + Sync> crate::mc::SimCore for Resident<N, M> {
+    fn step(&mut self, actions: &[f32], out: &mut crate::mc::SimBuffers) -> Result<()> {
         let (plan, acts) = (&self.plan, self.acts);
         self.drones
             .par_iter_mut()
@@ -575,7 +575,11 @@ impl<const N: usize, M: McModel<N> + Send + Sync> super::SimCore for Resident<N,
         Ok(())
     }
 
-    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut super::SimBuffers) -> Result<()> {
+    fn reset(
+        &mut self,
+        drones: &[(usize, DroneSetup)],
+        out: &mut crate::mc::SimBuffers,
+    ) -> Result<()> {
         for (i, setup) in drones {
             let d = RefDrone::<N>::new::<M>(&self.plan, setup.clone());
             d.write_state(
@@ -597,8 +601,8 @@ fn resident_with<const N: usize, M: McModel<N> + Send + Sync + 'static>(
     plan: &Plan,
     acts: ActionKind,
     setups: Vec<DroneSetup>,
-    out: &mut super::SimBuffers,
-) -> Result<Box<dyn super::SimCore>> {
+    out: &mut crate::mc::SimBuffers,
+) -> Result<Box<dyn crate::mc::SimCore>> {
     let mut plan = plan.clone();
     plan.record = None;
     let drones: Vec<RefDrone<N>> = setups
@@ -634,8 +638,8 @@ pub(crate) fn resident(
     plan: &Plan,
     acts: ActionKind,
     setups: Vec<DroneSetup>,
-    out: &mut super::SimBuffers,
-) -> Result<Box<dyn super::SimCore>> {
+    out: &mut crate::mc::SimBuffers,
+) -> Result<Box<dyn crate::mc::SimCore>> {
     match plan.model {
         ModelKind::Q => resident_with::<13, ModelQ>(plan, acts, setups, out),
         ModelKind::B => resident_with::<12, ModelB>(plan, acts, setups, out),
@@ -667,7 +671,7 @@ pub fn run(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: Option<&mut super::record::Sink>,
+    sink: Option<&mut crate::mc::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     let recorded = if sink.is_some() {
         plan.recorded_in(range.clone())
@@ -675,7 +679,7 @@ pub fn run(
         Vec::new()
     };
     let (raw, samples) = (
-        super::record::raw_width(plan.model),
+        crate::mc::record::raw_width(plan.model),
         plan.record.as_ref().map_or(0, |r| r.samples),
     );
     let bytes = recorded.len().saturating_mul(samples as usize * raw * 4);
@@ -707,7 +711,7 @@ pub fn run(
             .collect::<Result<Vec<_>>>()?
     };
     if let Some(sink) = sink {
-        sink(super::record::RawBlock {
+        sink(crate::mc::record::RawBlock {
             first: 0,
             samples,
             data,

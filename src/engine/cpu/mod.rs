@@ -3,8 +3,6 @@
 //! over the cores. Same steps, names and order of operations as [`super::reference`];
 //! `shaders/mc.wgsl` transcribes it.
 
-use super::record::{RAW_CMD, RAW_EXTRA};
-use super::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, NEVER, Plan, Status};
 use crate::batch::{Batch, StepConfig};
 use crate::control::twin::{
     ControlParams, attitude_loop, mix, mix_x, position_loop, rate_loop, rate_setpoint,
@@ -16,6 +14,8 @@ use crate::integrator::twin::{Euler, Rk4, Scheme, SemiImplicitEuler};
 use crate::lane::{Lane, sin_cos};
 use crate::laws::pid::{load_twin, store_twin};
 use crate::laws::{LAW_STATE, LawTwin, TwinPlant, TwinTick};
+use crate::mc::record::{RAW_CMD, RAW_EXTRA};
+use crate::mc::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, NEVER, Plan, Status};
 use crate::model::ModelKind;
 use crate::model::Still;
 use crate::model::Twin;
@@ -361,8 +361,8 @@ pub(crate) struct Controls {
     /// rather than in each lane group, whose bytes come from memory once per call of the
     /// stepping API.
     imp_q: Option<(
-        [f32; super::IMPULSE_TABLE + 1],
-        [f32; super::IMPULSE_TABLE + 1],
+        [f32; crate::mc::IMPULSE_TABLE + 1],
+        [f32; crate::mc::IMPULSE_TABLE + 1],
     )>,
 }
 
@@ -410,7 +410,7 @@ fn first_faults(d: &[&DroneSetup; W]) -> [u32; W] {
     d.map(|d| d.failure.step.min(d.loss.step).min(d.stuck.step))
 }
 
-/// The gust gains `(b, sigma)` of drone `d` in f32 ([`super::GustPlan::gains`], rounded once
+/// The gust gains `(b, sigma)` of drone `d` in f32 ([`crate::mc::GustPlan::gains`], rounded once
 /// from f64 as the kernel's columns are); zero without gusts.
 fn gust_gains(plan: &Plan, d: &DroneSetup) -> (f32, f32) {
     plan.gust.map_or((0.0, 0.0), |gp| {
@@ -562,7 +562,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
     /// force and torque, rotor factors.
     #[inline(always)]
     fn extra(&self, env: &McEnv<Wide>, c: usize) -> Wide {
-        use super::record::{
+        use crate::mc::record::{
             RAW_ACT, RAW_FORCE, RAW_KQ, RAW_KT, RAW_SETPOINT, RAW_STATUS, RAW_TORQUE, RAW_WIND,
         };
         match c {
@@ -588,7 +588,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
     /// Writes sample `k` of the recorded lanes into `out`, flying lanes in environment `env`
     /// (frozen lanes repeat their last row): twin of the reference's `record_row`, for every
     /// lane.
-    fn record_row(&self, out: &super::record::BlockOut, k: u32, env: &McEnv<Wide>) {
+    fn record_row(&self, out: &crate::mc::record::BlockOut, k: u32, env: &McEnv<Wide>) {
         let m = self.rec_lanes.len();
         if m == 0 {
             return;
@@ -603,12 +603,12 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                 for (c, x) in xs.iter().enumerate() {
                     out.put_run(k, c, j0, x);
                 }
-                for c in (0..RAW_EXTRA).filter(|&c| c != super::record::RAW_STATUS) {
-                    if self.rec_extras[super::record::extra_group(c)] {
+                for c in (0..RAW_EXTRA).filter(|&c| c != crate::mc::record::RAW_STATUS) {
+                    if self.rec_extras[crate::mc::record::extra_group(c)] {
                         out.put_run(k, N + c, j0, &lanes(self.extra(env, c)));
                     }
                 }
-                out.put_run(k, N + super::record::RAW_STATUS, j0, &[0.0; W]);
+                out.put_run(k, N + crate::mc::record::RAW_STATUS, j0, &[0.0; W]);
             }
             return;
         }
@@ -623,15 +623,15 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
                     out.put(k, c, j, x[l]);
                 }
                 for (c, &v) in extra.iter().enumerate() {
-                    if c != super::record::RAW_STATUS
-                        && self.rec_extras[super::record::extra_group(c)]
+                    if c != crate::mc::record::RAW_STATUS
+                        && self.rec_extras[crate::mc::record::extra_group(c)]
                     {
                         out.put(k, N + c, j, v);
                     }
                 }
                 out.put(
                     k,
-                    N + super::record::RAW_STATUS,
+                    N + crate::mc::record::RAW_STATUS,
                     j,
                     self.status[l].code() as f32,
                 );
@@ -649,7 +649,7 @@ impl<const N: usize, M: McTwin<N>> LaneGroup<N, M> {
         plan: &Plan,
         ctrl: &Controls,
         until: u32,
-        rec: Option<&super::record::BlockOut>,
+        rec: Option<&crate::mc::record::BlockOut>,
         act: Option<&[[f32; ACTION_WIDTH]; W]>,
         next: Option<&Self>,
     ) {
@@ -1077,7 +1077,7 @@ fn run_with<const N: usize, M: McTwin<N>, S: Scheme>(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: Option<&mut super::record::Sink>,
+    sink: Option<&mut crate::mc::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     let ctrl = Controls::new(plan);
     if let Some(sink) = sink {
@@ -1131,7 +1131,7 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
     range: core::ops::Range<u64>,
     ctrl: &Controls,
     progress: &(dyn Fn(u64) + Sync),
-    sink: &mut super::record::Sink,
+    sink: &mut crate::mc::record::Sink,
 ) -> Result<Vec<DroneOutcome>> {
     let r = plan
         .record
@@ -1150,22 +1150,23 @@ fn run_recorded<const N: usize, M: McTwin<N>, S: Scheme>(
         g.rec_base = recorded;
         recorded += g.rec_lanes.len();
     }
-    let per_block = super::record::samples_per_block(plan, recorded);
-    let raw = N + super::record::RAW_EXTRA;
+    let per_block = crate::mc::record::samples_per_block(plan, recorded);
+    let raw = N + crate::mc::record::RAW_EXTRA;
     let n = range.end - range.start;
     let mut first = 0u32;
     let mut spare = None;
     while first < r.samples {
         let samples = per_block.min(r.samples - first);
         let until = r.step_of(first + samples);
-        let mut data = super::record::block_buffer(spare.take(), recorded * samples as usize * raw);
+        let mut data =
+            crate::mc::record::block_buffer(spare.take(), recorded * samples as usize * raw);
         {
-            let out = super::record::BlockOut::new(&mut data, recorded, raw, first);
+            let out = crate::mc::record::BlockOut::new(&mut data, recorded, raw, first);
             groups
                 .par_iter_mut()
                 .for_each(|g| g.advance::<S>(plan, ctrl, until, Some(&out), None, None));
         }
-        spare = sink(super::record::RawBlock {
+        spare = sink(crate::mc::record::RawBlock {
             first,
             samples,
             data,
@@ -1182,7 +1183,7 @@ pub fn run(
     plan: &Plan,
     range: core::ops::Range<u64>,
     progress: &(dyn Fn(u64) + Sync),
-    sink: Option<&mut super::record::Sink>,
+    sink: Option<&mut crate::mc::record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
     dispatch!(
         plan.model,
@@ -1228,7 +1229,7 @@ struct Resident<const N: usize, M: McTwin<N>, S: Scheme> {
 
 impl<const N: usize, M: McTwin<N>, S: Scheme> Resident<N, M, S> {
     /// Writes lane group `g`'s drones into the lent buffers.
-    fn write_group(&self, g: usize, out: &mut super::SimBuffers) {
+    fn write_group(&self, g: usize, out: &mut crate::mc::SimBuffers) {
         let grp = &self.groups[g];
         let (b, n) = (g * W, grp.live());
         grp.write_state(
@@ -1239,12 +1240,12 @@ impl<const N: usize, M: McTwin<N>, S: Scheme> Resident<N, M, S> {
     }
 }
 
-impl<const N: usize, M: McTwin<N> + Send + Sync, S: Scheme + Send> super::SimCore
+impl<const N: usize, M: McTwin<N> + Send + Sync, S: Scheme + Send> crate::mc::SimCore
     for Resident<N, M, S>
 where
     LaneGroup<N, M>: Send,
 {
-    fn step(&mut self, actions: &[f32], out: &mut super::SimBuffers) -> Result<()> {
+    fn step(&mut self, actions: &[f32], out: &mut crate::mc::SimBuffers) -> Result<()> {
         let plan = &self.plan;
         let ctrl = &self.ctrl;
         let kind_reads = self
@@ -1302,7 +1303,11 @@ where
         Ok(())
     }
 
-    fn reset(&mut self, drones: &[(usize, DroneSetup)], out: &mut super::SimBuffers) -> Result<()> {
+    fn reset(
+        &mut self,
+        drones: &[(usize, DroneSetup)],
+        out: &mut crate::mc::SimBuffers,
+    ) -> Result<()> {
         for (i, d) in drones {
             let g = &mut self.groups[i / W];
             g.reset_lane(&self.plan, i % W, d.clone());
@@ -1324,8 +1329,8 @@ fn resident_with<const N: usize, M: McTwin<N> + Send + Sync + 'static, S: Scheme
     plan: &Plan,
     acts: ActionKind,
     setups: Vec<DroneSetup>,
-    out: &mut super::SimBuffers,
-) -> Result<Box<dyn super::SimCore>>
+    out: &mut crate::mc::SimBuffers,
+) -> Result<Box<dyn crate::mc::SimCore>>
 where
     LaneGroup<N, M>: Send,
 {
@@ -1354,8 +1359,8 @@ pub(crate) fn resident(
     plan: &Plan,
     acts: ActionKind,
     setups: Vec<DroneSetup>,
-    out: &mut super::SimBuffers,
-) -> Result<Box<dyn super::SimCore>> {
+    out: &mut crate::mc::SimBuffers,
+) -> Result<Box<dyn crate::mc::SimCore>> {
     dispatch!(
         plan.model,
         plan.integrator,
@@ -1578,7 +1583,7 @@ mod tests {
         }
     }
 
-    /// The f32 twin of each model against its description, as `mc::reference`'s test does for
+    /// The f32 twin of each model against its description, as `engine::reference`'s test does for
     /// the f64 engine: the view's NED copies, position and altitude bit for bit (copies and
     /// sign flips are exact in f32 too), and the mixer of the rotor layout.
     fn check_description<const N: usize, M: McTwin<N>>(model: ModelKind) {
