@@ -401,7 +401,7 @@ pub fn measure_loop(
     runs: usize,
     variants: &[String],
 ) -> Result<Vec<LoopRecord>> {
-    use crate::mc::{self, ActionKind, Plan};
+    use crate::mc::{ActionKind, Plan};
     use crate::sim::{Sim, SimOptions};
     if runs == 0 {
         return Err(Error::invalid("--runs", 0, "must be >= 1"));
@@ -426,7 +426,7 @@ pub fn measure_loop(
         .filter(|_| wanted("study"))
         .chain(kinds.into_iter().filter(|k| wanted(k.name())).map(Some))
         .collect();
-    let sel = crate::backend::select_engine(choice, adapter)?;
+    let (engine, why) = crate::engine::Engine::select(choice, adapter)?;
     let plan = Plan::new(scenario, Some(drones), None)?;
     let work = drones as f64 * plan.steps as f64;
     let periods = plan.steps.div_ceil(plan.per);
@@ -443,14 +443,7 @@ pub fn measure_loop(
         let Some(kind) = kind else {
             let c0 = process_cpu_seconds();
             let t = Instant::now();
-            mc::simulate(
-                &plan,
-                0..drones,
-                sel.engine,
-                sel.gpu.as_deref(),
-                &|_| {},
-                None,
-            )?;
+            engine.run(&plan, 0..drones, &|_| {}, None)?;
             return Ok((t.elapsed().as_secs_f64(), cpu_since(c0)));
         };
         let opts = SimOptions {
@@ -458,12 +451,7 @@ pub fn measure_loop(
             actions: kind,
             ..SimOptions::default()
         };
-        let engine = crate::backend::EngineSelection {
-            engine: sel.engine,
-            gpu: sel.gpu.clone(),
-            description: sel.description.clone(),
-        };
-        let mut sim = Sim::with_engine(scenario, &opts, engine)?;
+        let mut sim = Sim::with_engine(scenario, &opts, engine.clone())?;
         let mut actions = vec![0f32; sim.action_len()];
         let c0 = process_cpu_seconds();
         let t = Instant::now();
@@ -519,7 +507,7 @@ pub fn measure_loop(
             let cpu_all: Option<Vec<f64>> = cpu[v].iter().copied().collect();
             LoopRecord {
                 variant: kind.map_or("study".into(), |k| format!("sim {}", k.name())),
-                device: sel.description.clone(),
+                device: why.clone(),
                 cpu_model: cpu_model(),
                 n: drones,
                 steps: plan.steps,

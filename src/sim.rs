@@ -35,9 +35,9 @@
 //! its next episode, a pure function of (seed, drone, episode): reruns are bit-identical, and
 //! episode 0 of drone `i` is drone `i` of `quadbatch run` with the same seed.
 
-use crate::backend::{EngineChoice, EngineSelection, select_engine};
+use crate::engine::{Engine, EngineChoice};
 use crate::error::{Error, Result};
-use crate::mc::{self, DroneOutcome, EngineKind, Plan, SimBuffers, SimCore, Status};
+use crate::mc::{self, DroneOutcome, Plan, SimBuffers, SimCore, Status};
 use crate::model::ModelKind;
 use crate::scenario::Scenario;
 
@@ -78,7 +78,7 @@ impl Default for SimOptions {
 /// A batch of drones held on an engine, advanced one control period per [`Sim::step`].
 pub struct Sim {
     plan: Plan,
-    engine: EngineKind,
+    engine: Engine,
     description: String,
     actions: ActionKind,
     core: Box<dyn SimCore>,
@@ -103,19 +103,17 @@ impl std::fmt::Debug for Sim {
 
 impl Sim {
     /// Builds the batch of `scenario` on the engine `opts` picks (the one rule of
-    /// [`select_engine`]).
+    /// [`Engine::select`]).
     pub fn new(scenario: &Scenario, opts: &SimOptions) -> Result<Self> {
-        let sel = select_engine(opts.backend, opts.adapter.as_deref())?;
-        Self::with_engine(scenario, opts, sel)
+        let (engine, why) = Engine::select(opts.backend, opts.adapter.as_deref())?;
+        let mut sim = Self::with_engine(scenario, opts, engine)?;
+        sim.description = why;
+        Ok(sim)
     }
 
     /// [`Sim::new`] on an engine already selected (`opts.backend` and `opts.adapter` are not
     /// read), e.g. to share one GPU context between batches.
-    pub fn with_engine(
-        scenario: &Scenario,
-        opts: &SimOptions,
-        sel: EngineSelection,
-    ) -> Result<Self> {
+    pub fn with_engine(scenario: &Scenario, opts: &SimOptions, engine: Engine) -> Result<Self> {
         let plan = Plan::new(scenario, opts.drones, opts.seed)?;
         let n = plan.drones;
         if opts
@@ -131,7 +129,7 @@ impl Sim {
         }
         let dim = plan.model.state_dim();
         // Before anything of the batch's size is allocated.
-        mc::check_memory_sim(&plan, n, sel.engine)?;
+        mc::check_memory_sim(&plan, n, &engine)?;
         let mut buf = SimBuffers {
             state: vec![0.0; n as usize * dim],
             status: vec![Status::Active.code(); n as usize],
@@ -140,22 +138,10 @@ impl Sim {
         let setups = (opts.first_drone..opts.first_drone + n)
             .map(|i| plan.setup(i))
             .collect::<Result<Vec<_>>>()?;
-        let core = match sel.engine {
-            EngineKind::Reference => {
-                crate::engine::reference::resident(&plan, opts.actions, setups, &mut buf)?
-            }
-            EngineKind::Cpu => crate::engine::cpu::resident(&plan, opts.actions, setups, &mut buf)?,
-            EngineKind::Gpu => {
-                let ctx = sel
-                    .gpu
-                    .clone()
-                    .ok_or_else(|| Error::BackendUnavailable("no GPU context".into()))?;
-                crate::engine::gpu::resident(ctx, &plan, opts.actions, setups, &mut buf)?
-            }
-        };
+        let core = engine.resident(&plan, opts.actions, setups, &mut buf)?;
         Ok(Sim {
-            engine: sel.engine,
-            description: sel.description,
+            description: engine.describe(),
+            engine,
             actions: opts.actions,
             core,
             buf,
@@ -165,6 +151,13 @@ impl Sim {
             periods: 0,
             plan,
         })
+    }
+
+    /// The same batch, with `line` as what [`Sim::describe`] says (how its engine was picked
+    /// and why, as [`Engine::select`] said it).
+    pub fn described_as(mut self, line: String) -> Self {
+        self.description = line;
+        self
     }
 
     /// [`Sim::new`] from a scenario file.
@@ -213,8 +206,8 @@ impl Sim {
     }
 
     /// The engine that runs.
-    pub fn engine(&self) -> EngineKind {
-        self.engine
+    pub fn engine(&self) -> &Engine {
+        &self.engine
     }
 
     /// One line saying what runs the numbers and, for `auto`, why.

@@ -6,8 +6,8 @@ use crate::{PyResultExt, invalid, lock, scenario_of, sim_options, with_actions};
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use quadbatch::backend::select_engine;
-use quadbatch::mc::{self, Plan};
+use quadbatch::engine::Engine;
+use quadbatch::mc::Plan;
 use quadbatch::scenario::{Scenario, TaskKind};
 use quadbatch::sim::{ACTION_WIDTH, ActionKind, Sim, SimOptions};
 use quadbatch::view::DroneState;
@@ -195,8 +195,7 @@ const SCALE_PAR_MIN: usize = 16384;
 struct EnvState {
     sim: Sim,
     /// The engine picked at construction, reused by `reset(seed)` (one GPU context).
-    engine: mc::EngineKind,
-    gpu: Option<std::sync::Arc<quadbatch::backend::gpu::GpuContext>>,
+    engine: Engine,
     scenario: Scenario,
     opts: SimOptions,
     frame: Frame,
@@ -221,7 +220,7 @@ struct EnvState {
 
 impl EnvState {
     fn new(
-        sel: quadbatch::backend::EngineSelection,
+        engine: Engine,
         sim: Sim,
         scenario: Scenario,
         opts: SimOptions,
@@ -251,8 +250,7 @@ impl EnvState {
             act: vec![0.0; n * ACTION_WIDTH],
             flying: vec![true; n],
             sim,
-            engine: sel.engine,
-            gpu: sel.gpu,
+            engine,
             scenario,
             opts,
             frame,
@@ -456,12 +454,9 @@ impl EnvState {
             Seeds::One(s) => {
                 let mut opts = self.opts.clone();
                 opts.seed = Some(s);
-                let sel = quadbatch::backend::EngineSelection {
-                    engine: self.engine,
-                    gpu: self.gpu.clone(),
-                    description: self.sim.describe().to_string(),
-                };
-                self.sim = Sim::with_engine(&self.scenario, &opts, sel)?;
+                let why = self.sim.describe().to_string();
+                self.sim =
+                    Sim::with_engine(&self.scenario, &opts, self.engine.clone())?.described_as(why);
             }
             Seeds::Each(s) => self.sim.reseed(&s)?,
             Seeds::None if !self.first_reset_done => {}
@@ -575,21 +570,17 @@ impl EnvCore {
             "same_step" => true,
             a => return Err(invalid("autoreset", a, "expected next_step or same_step")),
         };
-        let (sel, sim) = py
+        let (engine, sim) = py
             .detach(|| -> quadbatch::Result<_> {
-                let sel = select_engine(opts.backend, opts.adapter.as_deref())?;
-                let keep = quadbatch::backend::EngineSelection {
-                    engine: sel.engine,
-                    gpu: sel.gpu.clone(),
-                    description: sel.description.clone(),
-                };
-                Ok((keep, Sim::with_engine(&sc, &opts, sel)?))
+                let (engine, why) = Engine::select(opts.backend, opts.adapter.as_deref())?;
+                let sim = Sim::with_engine(&sc, &opts, engine.clone())?.described_as(why);
+                Ok((engine, sim))
             })
             .py()?;
         let n = sim.len();
         let width = sim.action_kind().width();
         Ok(EnvCore {
-            inner: Mutex::new(EnvState::new(sel, sim, sc, opts, frame, same_step)),
+            inner: Mutex::new(EnvState::new(engine, sim, sc, opts, frame, same_step)),
             n,
             width,
         })

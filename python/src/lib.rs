@@ -13,7 +13,7 @@ use pyo3::create_exception;
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
-use quadbatch::backend::{EngineChoice, select_engine};
+use quadbatch::engine::{Engine, EngineChoice};
 use quadbatch::scenario::Scenario;
 use quadbatch::sim::{ACTION_WIDTH, ActionKind, SimOptions};
 use quadbatch::{Error, Status};
@@ -304,7 +304,7 @@ fn _headless_vulkan_env() -> Option<(&'static str, &'static str)> {
 /// Whether the GPU engine can run here (a wgpu adapter, software ones too).
 #[pyfunction]
 fn gpu_available(py: Python<'_>) -> bool {
-    py.detach(|| select_engine(EngineChoice::Gpu, None).is_ok())
+    py.detach(|| Engine::select(EngineChoice::Gpu, None).is_ok())
 }
 
 #[pymodule]

@@ -4,7 +4,7 @@
 use crate::{PyResultExt, engine_choice, invalid, py_err, scenario_of};
 use pyo3::prelude::*;
 use quadbatch::Error;
-use quadbatch::backend::{EngineChoice, select_engine};
+use quadbatch::engine::{Engine, EngineChoice};
 use quadbatch::mc::{self, Plan};
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -31,8 +31,8 @@ pub(crate) fn _run_study(
         Some(b) => engine_choice(b)?,
         None => EngineChoice::parse("sim.backend", &sc.sim.backend).py()?,
     };
-    let picked = py
-        .detach(|| select_engine(choice, adapter.as_deref()))
+    let (engine, _) = py
+        .detach(|| Engine::select(choice, adapter.as_deref()))
         .py()?;
     let cancel = AtomicBool::new(false);
     let done = std::sync::atomic::AtomicU64::new(0);
@@ -46,16 +46,17 @@ pub(crate) fn _run_study(
     });
     let result = std::thread::scope(|s| -> PyResult<quadbatch::Result<mc::RunReport>> {
         let h = s.spawn(|| {
-            mc::run_to_dir_cancellable(
+            mc::run_to_dir(
                 &plan,
-                range.clone(),
-                picked.engine,
-                picked.gpu.as_deref(),
+                &engine,
                 &out,
-                overwrite,
-                &|d| done.store(d, Ordering::Relaxed),
-                &extra,
-                &cancel,
+                &mc::RunOptions {
+                    range: range.clone(),
+                    overwrite,
+                    progress: &|d| done.store(d, Ordering::Relaxed),
+                    extra: extra.clone(),
+                    cancel: Some(&cancel),
+                },
             )
         });
         // The calling thread waits without the GIL and wakes every 50 ms for signals (Ctrl-C

@@ -55,29 +55,7 @@ enum BackendArg {
 }
 
 /// The engine of `run` and `simulate`: one engine, picked by the library's one rule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-enum EngineArg {
-    /// A hardware GPU adapter if there is one (or the adapter named), else the CPU engine.
-    Auto,
-    /// WGSL kernels on a wgpu adapter (a software one too).
-    Gpu,
-    /// f32 SIMD CPU engine.
-    Cpu,
-    /// f64 nalgebra reference.
-    Reference,
-}
-
-impl From<EngineArg> for quadbatch::backend::EngineChoice {
-    fn from(a: EngineArg) -> Self {
-        use quadbatch::backend::EngineChoice as C;
-        match a {
-            EngineArg::Auto => C::Auto,
-            EngineArg::Gpu => C::Gpu,
-            EngineArg::Cpu => C::Cpu,
-            EngineArg::Reference => C::Reference,
-        }
-    }
-}
+use quadbatch::engine::EngineChoice as EngineArg;
 
 #[derive(clap::Args)]
 struct SimulateArgs {
@@ -341,7 +319,7 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
     }
     let plan = mc::Plan::new(&scenario, a.drones, a.seed)?;
     let choice = match a.backend {
-        Some(b) => b.into(),
+        Some(b) => b,
         None => quadbatch::backend::EngineChoice::parse("sim.backend", &scenario.sim.backend)?,
     };
     let (range, shard) = match &a.shard {
@@ -351,10 +329,9 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
         }
         None => (0..plan.drones, None),
     };
-    let picked = quadbatch::backend::select_engine(choice, a.adapter.as_deref())?;
-    let (engine, ctx) = (picked.engine, picked.gpu.as_deref());
+    let (engine, why) = quadbatch::engine::Engine::select(choice, a.adapter.as_deref())?;
     if !a.quiet {
-        outln!("backend: {}", picked.description);
+        outln!("backend: {why}");
         outln!(
             "{}: drones {}..{} of {}, {} steps of {} s ({} s), model {}, {}",
             a.scenario.display(),
@@ -388,15 +365,17 @@ fn run_study(a: RunArgs) -> quadbatch::Result<bool> {
         "shard": shard,
         "command_line": std::env::args().collect::<Vec<_>>(),
     });
-    let report = mc::run_to_dir_with(
+    let report = mc::run_to_dir(
         &plan,
-        range.clone(),
-        engine,
-        ctx,
+        &engine,
         &a.out,
-        a.overwrite,
-        &|done| bar.set_position(done),
-        &extra,
+        &mc::RunOptions {
+            range: range.clone(),
+            overwrite: a.overwrite,
+            progress: &|done| bar.set_position(done),
+            extra,
+            cancel: None,
+        },
     );
     bar.finish_and_clear();
     let report = report?;
@@ -487,12 +466,10 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
                 BackendArg::Cpu => (None, true),
                 // The one rule of every command: a hardware adapter, else the CPU.
                 BackendArg::Auto => {
-                    let s = quadbatch::backend::select_engine(
-                        quadbatch::backend::EngineChoice::Auto,
-                        adapter.as_deref(),
-                    )?;
-                    outln!("backend: {}", s.description);
-                    let g = s.gpu.map(GpuBackend::with_context);
+                    let (engine, why) =
+                        quadbatch::engine::Engine::select(EngineArg::Auto, adapter.as_deref())?;
+                    outln!("backend: {why}");
+                    let g = engine.gpu().cloned().map(GpuBackend::with_context);
                     let cpu = g.is_none();
                     (g, cpu)
                 }
@@ -565,7 +542,7 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
             let r = quadbatch::bench::measure_loop(
                 &s,
                 drones,
-                backend.into(),
+                backend,
                 adapter.as_deref(),
                 runs,
                 &variants,
@@ -787,9 +764,9 @@ fn run(cli: Cli) -> quadbatch::Result<bool> {
 /// The GPU backend when the library's rule for `auto` picks the GPU engine (a hardware adapter,
 /// or the one named), printing what it picked and why.
 fn auto_gpu(adapter: Option<&str>) -> quadbatch::Result<Option<GpuBackend>> {
-    let s = quadbatch::backend::select_engine(quadbatch::backend::EngineChoice::Auto, adapter)?;
-    outln!("backend: {}", s.description);
-    Ok(s.gpu.map(GpuBackend::with_context))
+    let (engine, why) = quadbatch::engine::Engine::select(EngineArg::Auto, adapter)?;
+    outln!("backend: {why}");
+    Ok(engine.gpu().cloned().map(GpuBackend::with_context))
 }
 
 fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
@@ -837,19 +814,19 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
         batch.set_state(i, &x)?;
     }
     let cfg = StepConfig::new(integrator, dt);
-    let picked = quadbatch::backend::select_engine(backend.into(), adapter)?;
-    outln!("backend: {}", picked.description);
+    let (engine, why) = quadbatch::engine::Engine::select(backend, adapter)?;
+    outln!("backend: {why}");
     // Timed: the backend's step only (for the GPU, upload and readback included); precision
     // conversions stay outside.
-    let (desc, secs, out) = match picked.engine {
-        quadbatch::mc::EngineKind::Reference => {
+    let (desc, secs, out) = match engine {
+        quadbatch::engine::Engine::Reference => {
             let mut b = ReferenceBackend::new();
             let t0 = Instant::now();
             b.step(&mut batch, &cfg, steps)?;
             (b.describe(), t0.elapsed().as_secs_f64(), batch)
         }
-        quadbatch::mc::EngineKind::Gpu => {
-            let mut g = GpuBackend::with_context(picked.gpu.expect("the gpu engine has a context"));
+        quadbatch::engine::Engine::Gpu(ctx) => {
+            let mut g = GpuBackend::with_context(ctx);
             let mut b32 = batch.convert::<f32>()?;
             let t0 = Instant::now();
             g.step(&mut b32, &cfg, steps)?;
@@ -859,7 +836,7 @@ fn simulate(args: &SimulateArgs) -> quadbatch::Result<bool> {
                 b32.convert::<f64>()?,
             )
         }
-        quadbatch::mc::EngineKind::Cpu => {
+        quadbatch::engine::Engine::Cpu => {
             let mut c = CpuBackend::new();
             let mut b32 = batch.convert::<f32>()?;
             let t0 = Instant::now();

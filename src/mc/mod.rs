@@ -28,7 +28,7 @@ pub mod output;
 pub mod record;
 pub mod stats;
 
-use crate::engine::{cpu, gpu, reference};
+use crate::engine::{Engine, cpu, gpu, reference};
 
 use crate::control::ControlVehicle;
 use crate::error::{Error, Result};
@@ -933,54 +933,15 @@ impl DroneOutcome {
     }
 }
 
-/// Which engine simulates.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum EngineKind {
-    /// f64 reference.
-    Reference,
-    /// f32 SIMD CPU twin.
-    Cpu,
-    /// WGSL kernel.
-    Gpu,
-}
-
-impl EngineKind {
-    /// Name as on the command line.
-    pub const fn name(self) -> &'static str {
-        match self {
-            EngineKind::Reference => "reference",
-            EngineKind::Cpu => "cpu",
-            EngineKind::Gpu => "gpu",
-        }
-    }
-}
-
-/// Simulates drones `range` of `plan` on `engine`, calling `progress(drones_done)` now and then
-/// (recording runs count drones times the fraction of the run done). With `sink`, the recorded
-/// drones' rows go to it block by block, in sample order ([`record`]).
+/// Simulates drones `range` of `plan` on `engine` ([`Engine::run`]).
 pub fn simulate(
     plan: &Plan,
     range: core::ops::Range<u64>,
-    engine: EngineKind,
-    gpu: Option<&crate::backend::gpu::GpuContext>,
+    engine: &Engine,
     progress: &(dyn Fn(u64) + Sync),
     sink: Option<&mut record::Sink>,
 ) -> Result<Vec<DroneOutcome>> {
-    if sink.is_some() && plan.record.is_none() {
-        return Err(Error::invalid(
-            "record",
-            "missing",
-            "a sink needs a plan with a [record] section",
-        ));
-    }
-    match engine {
-        EngineKind::Reference => reference::run(plan, range, progress, sink),
-        EngineKind::Cpu => cpu::run(plan, range, progress, sink),
-        EngineKind::Gpu => {
-            let ctx = gpu.ok_or_else(|| Error::BackendUnavailable("no GPU context".into()))?;
-            gpu::run(ctx, plan, range, progress, sink)
-        }
-    }
+    engine.run(plan, range, progress, sink)
 }
 
 /// Host buffers the stepping API lends its caller, written by the engines after each call:
@@ -1057,13 +1018,13 @@ pub struct RunReport {
 /// drone's outcome (held until `outcomes.parquet` is written, once more while the engine's
 /// parts are joined) with its final state, the index order, and the engine's own state of it
 /// (the CPU engine keeps every lane group alive through a recording).
-pub fn host_bytes_per_drone(plan: &Plan, engine: EngineKind) -> u64 {
+pub fn host_bytes_per_drone(plan: &Plan, engine: &Engine) -> u64 {
     let outcome = std::mem::size_of::<DroneOutcome>() as u64;
     // The final state's heap block, rounded up to the allocator's 16 B with its header.
     let state = (plan.model.state_dim() as u64 * 8 + 8).next_multiple_of(16) + 16;
     let order = 2 * std::mem::size_of::<u64>() as u64 + 4;
     let engine_state = match engine {
-        EngineKind::Cpu if plan.record.is_some() => cpu::lane_bytes_per_drone(plan),
+        Engine::Cpu if plan.record.is_some() => cpu::lane_bytes_per_drone(plan),
         _ => 0,
     };
     2 * outcome + state + order + engine_state
@@ -1115,7 +1076,7 @@ pub fn available_memory() -> Option<u64> {
 /// Refuses a run of drones `range` whose host memory ([`host_bytes_per_drone`]) exceeds what
 /// the machine has available, before anything runs, with the figures and the shard count the
 /// whole study would need.
-pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKind) -> Result<()> {
+pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: &Engine) -> Result<()> {
     let n = range.end - range.start;
     let per = host_bytes_per_drone(plan, engine);
     let need = n.saturating_mul(per);
@@ -1141,7 +1102,7 @@ pub fn check_memory(plan: &Plan, range: &core::ops::Range<u64>, engine: EngineKi
 }
 
 /// The error of `n` drones needing `per` bytes each of host memory where `avail` are free.
-fn too_large(n: u64, engine: EngineKind, per: u64, avail: u64, advice: &str) -> Error {
+fn too_large(n: u64, engine: &Engine, per: u64, avail: u64, advice: &str) -> Error {
     Error::BatchTooLarge {
         requested: n,
         reason: format!(
@@ -1155,15 +1116,15 @@ fn too_large(n: u64, engine: EngineKind, per: u64, avail: u64, advice: &str) -> 
 
 /// Fails before anything is allocated when `n` drones of the stepping API would not fit in host
 /// memory: the lent buffers, the draws and the engine's resident state of each drone.
-pub fn check_memory_sim(plan: &Plan, n: u64, engine: EngineKind) -> Result<()> {
+pub fn check_memory_sim(plan: &Plan, n: u64, engine: &Engine) -> Result<()> {
     let dim = plan.model.state_dim() as u64;
     let buffers = dim * 4 + 8 + 4 * ACTION_WIDTH as u64 + 4;
     let setup = std::mem::size_of::<DroneSetup>() as u64;
     let resident = match engine {
-        EngineKind::Cpu => cpu::lane_bytes_per_drone(plan),
-        EngineKind::Reference => reference::resident_bytes_per_drone(plan),
+        Engine::Cpu => cpu::lane_bytes_per_drone(plan),
+        Engine::Reference => reference::resident_bytes_per_drone(plan),
         // Host columns during the upload.
-        EngineKind::Gpu => {
+        Engine::Gpu(_) => {
             ((dim as usize
                 + gpu::DYN_COLUMNS
                 + gpu::PARAM_COLUMNS
@@ -1188,98 +1149,74 @@ pub fn check_memory_sim(plan: &Plan, n: u64, engine: EngineKind) -> Result<()> {
     Ok(())
 }
 
-/// Simulates drones `range` of `plan` on `engine` and writes `summary.json`,
+/// How a study runs into its folder ([`run_to_dir`]): which drones, whether it may replace the
+/// folder's earlier results, its progress callback, what `run.json` keeps besides the run's
+/// conditions, and a flag that stops it.
+pub struct RunOptions<'a> {
+    /// The drones to simulate (a shard's range; the whole study by default).
+    pub range: core::ops::Range<u64>,
+    /// Replace the folder's earlier results (only once every new file is complete).
+    pub overwrite: bool,
+    /// Called with the drones done now and then.
+    pub progress: &'a (dyn Fn(u64) + Sync),
+    /// An object merged into `run.json` (the shard `[k, M]`, the command line), or null.
+    pub extra: serde_json::Value,
+    /// When it becomes true (a signal handler, another thread) the run stops within one slice
+    /// of drones and returns [`Error::Interrupted`], leaving the folder as an error does
+    /// (earlier results untouched, no temporary file). Without a `[record]` section the drones
+    /// run in slices of the range, each drone's outcome a function of its own draws only, so
+    /// the files are the same bits as an uncancellable run's; a recording run checks the flag
+    /// at each block of rows.
+    pub cancel: Option<&'a std::sync::atomic::AtomicBool>,
+}
+
+impl RunOptions<'_> {
+    /// Every drone of `plan`, no overwrite, no progress, nothing extra, no stop.
+    pub fn new(plan: &Plan) -> Self {
+        RunOptions {
+            range: 0..plan.drones,
+            overwrite: false,
+            progress: &|_| {},
+            extra: serde_json::Value::Null,
+            cancel: None,
+        }
+    }
+}
+
+/// Simulates drones `opts.range` of `plan` on `engine` and writes `summary.json`,
 /// `outcomes.parquet` and `run.json` (and the dataset, if the plan records one) into `out`.
 ///
 /// The folder is locked for the whole run ([`output::StudyDir`]): another run into it fails at
 /// once naming this one. Writability and memory are checked before anything runs. Every file is
 /// written into a staging folder and published only when all are complete, replacing the
-/// folder's earlier results (`overwrite`) only then; an error or an interruption leaves those
-/// as they were and no temporary file.
+/// folder's earlier results (`opts.overwrite`) only then; an error or an interruption leaves
+/// those as they were and no temporary file.
 pub fn run_to_dir(
     plan: &Plan,
-    range: core::ops::Range<u64>,
-    engine: EngineKind,
-    gpu: Option<&crate::backend::gpu::GpuContext>,
+    engine: &Engine,
     out: &std::path::Path,
-    overwrite: bool,
-    progress: &(dyn Fn(u64) + Sync),
-) -> Result<RunReport> {
-    run_to_dir_with(
-        plan,
-        range,
-        engine,
-        gpu,
-        out,
-        overwrite,
-        progress,
-        &serde_json::Value::Null,
-    )
-}
-
-/// [`run_to_dir`] with `extra` (an object, or null) merged into `run.json`: the shard `[k, M]`,
-/// the command line, anything the caller wants kept with the run's conditions.
-#[allow(
-    clippy::too_many_arguments,
-    reason = "run_to_dir's arguments and one more"
-)]
-pub fn run_to_dir_with(
-    plan: &Plan,
-    range: core::ops::Range<u64>,
-    engine: EngineKind,
-    gpu: Option<&crate::backend::gpu::GpuContext>,
-    out: &std::path::Path,
-    overwrite: bool,
-    progress: &(dyn Fn(u64) + Sync),
-    extra: &serde_json::Value,
-) -> Result<RunReport> {
-    run_to_dir_impl(
-        plan, range, engine, gpu, out, overwrite, progress, extra, None,
-    )
-}
-
-/// [`run_to_dir_with`] that a caller can stop: when `cancel` becomes true (from a signal
-/// handler, another thread) the run stops within one slice of drones and returns
-/// [`Error::Interrupted`], leaving the folder as an error does (earlier results untouched, no
-/// temporary file). Without a `[record]` section the drones run in slices of the range, each
-/// drone's outcome being a function of its own draws only, so the files are the same bits as
-/// [`run_to_dir_with`]'s; a recording run checks the flag at each block of rows.
-#[allow(
-    clippy::too_many_arguments,
-    reason = "run_to_dir_with's arguments and the flag"
-)]
-pub fn run_to_dir_cancellable(
-    plan: &Plan,
-    range: core::ops::Range<u64>,
-    engine: EngineKind,
-    gpu: Option<&crate::backend::gpu::GpuContext>,
-    out: &std::path::Path,
-    overwrite: bool,
-    progress: &(dyn Fn(u64) + Sync),
-    extra: &serde_json::Value,
-    cancel: &std::sync::atomic::AtomicBool,
+    opts: &RunOptions<'_>,
 ) -> Result<RunReport> {
     run_to_dir_impl(
         plan,
-        range,
+        opts.range.clone(),
         engine,
-        gpu,
         out,
-        overwrite,
-        progress,
-        extra,
-        Some(cancel),
+        opts.overwrite,
+        opts.progress,
+        &opts.extra,
+        opts.cancel,
     )
 }
 
 /// Drones of one slice of a cancellable run: enough to keep every engine's workers busy
 /// (the GPU's chunks hold up to about a million drones), and at most 1/32 of the range so that
 /// a stop waits for about 3 % of the run.
-fn cancel_slice(engine: EngineKind, n: u64) -> u64 {
+fn cancel_slice(engine: &Engine, n: u64) -> u64 {
     let floor = match engine {
-        EngineKind::Reference => 256,
-        EngineKind::Cpu => 16_384,
-        EngineKind::Gpu => 1 << 20,
+        Engine::Reference => 256,
+        Engine::Cpu => 16_384,
+        Engine::Gpu(_) => 1 << 20,
     };
     n.div_ceil(32).max(floor)
 }
@@ -1288,13 +1225,12 @@ fn cancel_slice(engine: EngineKind, n: u64) -> u64 {
 fn simulate_cancellable(
     plan: &Plan,
     range: core::ops::Range<u64>,
-    engine: EngineKind,
-    gpu: Option<&crate::backend::gpu::GpuContext>,
+    engine: &Engine,
     progress: &(dyn Fn(u64) + Sync),
     cancel: Option<&std::sync::atomic::AtomicBool>,
 ) -> Result<Vec<DroneOutcome>> {
     let Some(cancel) = cancel else {
-        return simulate(plan, range, engine, gpu, progress, None);
+        return engine.run(plan, range, progress, None);
     };
     let slice = cancel_slice(engine, range.end - range.start);
     let mut outcomes = Vec::with_capacity((range.end - range.start) as usize);
@@ -1305,14 +1241,7 @@ fn simulate_cancellable(
         }
         let end = (start + slice).min(range.end);
         let done = start - range.start;
-        outcomes.extend(simulate(
-            plan,
-            start..end,
-            engine,
-            gpu,
-            &|d| progress(done + d),
-            None,
-        )?);
+        outcomes.extend(engine.run(plan, start..end, &|d| progress(done + d), None)?);
         start = end;
     }
     if cancel.load(std::sync::atomic::Ordering::Relaxed) {
@@ -1321,15 +1250,11 @@ fn simulate_cancellable(
     Ok(outcomes)
 }
 
-#[allow(
-    clippy::too_many_arguments,
-    reason = "run_to_dir_with's arguments and the flag"
-)]
+#[allow(clippy::too_many_arguments, reason = "RunOptions spelled out")]
 fn run_to_dir_impl(
     plan: &Plan,
     range: core::ops::Range<u64>,
-    engine: EngineKind,
-    gpu: Option<&crate::backend::gpu::GpuContext>,
+    engine: &Engine,
     out: &std::path::Path,
     overwrite: bool,
     progress: &(dyn Fn(u64) + Sync),
@@ -1344,18 +1269,12 @@ fn run_to_dir_impl(
     let t0 = std::time::Instant::now();
     let (outcomes, dataset) = match &plan.record {
         None => (
-            simulate_cancellable(plan, range.clone(), engine, gpu, progress, cancel)?,
+            simulate_cancellable(plan, range.clone(), engine, progress, cancel)?,
             None,
         ),
         Some(_) => {
             let drones = plan.recorded_in(range.clone());
-            let meta = record::metadata(
-                plan,
-                engine,
-                gpu.map(|g| g.describe()),
-                &range,
-                drones.len(),
-            );
+            let meta = record::metadata(plan, engine, &range, drones.len());
             let writer = record::DatasetWriter::create(stage, plan, drones, &meta)?;
             // Up to three blocks alive: one being written, one waiting in the channel, one being
             // filled; spent buffers go back to the engine.
@@ -1383,7 +1302,7 @@ fn run_to_dir_impl(
                 })?;
                 Ok(back_rx.try_recv().ok())
             };
-            let sim = simulate(plan, range.clone(), engine, gpu, progress, Some(&mut sink));
+            let sim = engine.run(plan, range.clone(), progress, Some(&mut sink));
             drop(tx);
             let written = handle
                 .join()
@@ -1411,7 +1330,7 @@ fn run_to_dir_impl(
     let mut info = serde_json::json!({
         "quadbatch_version": env!("CARGO_PKG_VERSION"),
         "engine": engine.name(),
-        "adapter": gpu.map(|g| g.describe()),
+        "adapter": engine.gpu().map(|g| g.describe()),
         "threads": rayon::current_num_threads(),
         "drone_range": [range.start, range.end],
         "drones_total": plan.drones,
@@ -1419,7 +1338,7 @@ fn run_to_dir_impl(
         "dt_s": plan.dt,
         "integrator": plan.integrator.name(),
         "model": plan.model.name(),
-        "precision": if engine == EngineKind::Reference { "f64" } else { "f32" },
+        "precision": engine.precision(),
         "sim_seconds": sim_seconds,
         "drone_steps_simulated": drone_steps,
         "drone_steps_per_s": drone_steps as f64 / sim_seconds,

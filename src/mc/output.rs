@@ -4,7 +4,8 @@
 //! complete, so a killed run leaves nothing that looks finished.
 
 use super::stats::{Accumulators, Study, Summary, fnv1a};
-use super::{DroneOutcome, DroneSetup, EngineKind, Plan, Status};
+use super::{DroneOutcome, DroneSetup, Plan, Status};
+use crate::engine::Engine;
 use crate::error::{Error, Result};
 use arrow_array::builder::{Float64Builder, StringBuilder, UInt8Builder, UInt32Builder};
 use arrow_array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
@@ -28,7 +29,7 @@ pub const RUN: &str = "run.json";
 const ROW_GROUP: usize = 65_536;
 
 /// The study header of `plan` run on `engine`.
-pub fn study(plan: &Plan, engine: EngineKind) -> Study {
+pub fn study(plan: &Plan, engine: &Engine) -> Study {
     Study {
         scenario_hash: fnv1a(&format!("{:?}", plan.scenario)),
         model: plan.model.name().into(),
@@ -579,7 +580,7 @@ fn writer_props(schema: &Schema) -> WriterProperties {
 pub fn write_outcomes_and_summarize(
     out: &Path,
     plan: &Plan,
-    engine: EngineKind,
+    engine: &Engine,
     range: [u64; 2],
     outcomes: &[DroneOutcome],
 ) -> Result<Summary> {

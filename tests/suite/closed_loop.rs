@@ -101,8 +101,9 @@ use nalgebra::Vector3;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::control::ControlVehicle;
 use quadbatch::crosscheck::{ACCEL_SCALE, GPU_CPU_RTOL_PER_STEP};
+use quadbatch::engine::Engine;
 use quadbatch::mc::record::{RawBlock, raw_width};
-use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status};
+use quadbatch::mc::{self, DroneOutcome, Plan, Status};
 use quadbatch::scenario::{Dist, Scenario};
 use quadbatch::sim::{ActionKind, SimOptions};
 use quadbatch::validate::{F32_DERIV_PER_MARGIN, F32_PER_STEP_MIXED};
@@ -423,9 +424,9 @@ max_position_error = 5.0
     }
 }
 
-fn sim(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
-    let _guard = (engine == EngineKind::Gpu).then(lock);
-    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
+fn sim(p: &Plan, engine: &Engine) -> Vec<DroneOutcome> {
+    let _guard = engine.is_gpu().then(lock);
+    mc::simulate(p, 0..p.drones, engine, &|_| {}, None)
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
 }
 
@@ -438,15 +439,8 @@ fn recorded(p: &Plan) -> (Vec<f32>, Vec<DroneOutcome>) {
         data = b.data;
         Ok(None)
     };
-    let out = mc::simulate(
-        p,
-        0..p.drones,
-        EngineKind::Reference,
-        None,
-        &|_| {},
-        Some(&mut sink),
-    )
-    .unwrap_or_else(|e| panic!("reference: {e}"));
+    let out = mc::simulate(p, 0..p.drones, &Engine::Reference, &|_| {}, Some(&mut sink))
+        .unwrap_or_else(|e| panic!("reference: {e}"));
     (data, out)
 }
 
@@ -513,8 +507,7 @@ fn fly(
     case: &Case,
     s: &Scenario,
     target: [f64; 3],
-    engine: EngineKind,
-    ctx: Option<&Arc<GpuContext>>,
+    engine: &Engine,
     record: bool,
 ) -> (Vec<f32>, usize, Vec<DroneOutcome>) {
     let model = case.model;
@@ -522,20 +515,20 @@ fn fly(
         Source::Builtin => {
             let p = Plan::new(s, None, None).unwrap_or_else(|e| panic!("{e}"));
             if record {
-                assert_eq!(engine, EngineKind::Reference, "records of the reference");
+                assert_eq!(*engine, Engine::Reference, "records of the reference");
                 let (data, out) = recorded(&p);
                 return (data, raw_width(model), out);
             }
-            return (Vec::new(), 0, sim(&p, engine, ctx.map(|c| &**c)));
+            return (Vec::new(), 0, sim(&p, engine));
         }
         Source::Caller(kind) => kind,
     };
-    let _guard = (engine == EngineKind::Gpu).then(lock);
+    let _guard = engine.is_gpu().then(lock);
     let opts = SimOptions {
         actions: kind,
         ..SimOptions::default()
     };
-    let mut sim = stepper(s, &opts, engine, ctx);
+    let mut sim = stepper(s, &opts, engine);
     assert_eq!(sim.steps_per_period(), 1, "the caller acts every step");
     let (vehicle, _) = sim.plan().control();
     let (n, dim) = (sim.len(), sim.state_dim());
@@ -620,8 +613,7 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
         case,
         &case.scenario(0.0, true),
         target,
-        EngineKind::Reference,
-        None,
+        &Engine::Reference,
         true,
     );
     assert_eq!(base.len(), steps * raw * n, "every step recorded");
@@ -650,7 +642,7 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
             d => panic!("uniform initial draws expected, got {d:?}"),
         }
         let p = Plan::new(&s, None, None).expect("plan");
-        let (data, _, out) = fly(case, &s, target, EngineKind::Reference, None, true);
+        let (data, _, out) = fly(case, &s, target, &Engine::Reference, true);
         for j in 0..n {
             // The perturbation's size in the mixed metric, exact (f64 draws).
             let x0 = base_setups[j].initial_state(model);
@@ -728,11 +720,38 @@ fn measure_loop(case: &Case) -> Vec<Loop> {
         .collect()
 }
 
+/// One side of an engine pair; the GPU's device is the suite's ([`context`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Side {
+    Reference,
+    Cpu,
+    Gpu,
+}
+
+impl Side {
+    fn name(self) -> &'static str {
+        match self {
+            Side::Reference => "reference",
+            Side::Cpu => "cpu",
+            Side::Gpu => "gpu",
+        }
+    }
+
+    /// The engine of this side, none for the GPU without an adapter.
+    fn engine(self, ctx: &Option<Arc<GpuContext>>) -> Option<Engine> {
+        match self {
+            Side::Reference => Some(Engine::Reference),
+            Side::Cpu => Some(Engine::Cpu),
+            Side::Gpu => ctx.clone().map(Engine::Gpu),
+        }
+    }
+}
+
 /// An engine pair and its budget (module docs).
 #[derive(Clone, Copy, Debug)]
 struct Pair {
-    a: EngineKind,
-    b: EngineKind,
+    a: Side,
+    b: Side,
     /// Mixed-metric budget per physics step, before the margin term.
     per_step: f64,
     /// `F32_DERIV_PER_MARGIN` where one side is f64, 0 between two f32 engines.
@@ -763,8 +782,8 @@ impl Pair {
 fn pairs(dt: f64) -> [Pair; 2] {
     [
         Pair {
-            a: EngineKind::Reference,
-            b: EngineKind::Cpu,
+            a: Side::Reference,
+            b: Side::Cpu,
             per_step: F32_PER_STEP_MIXED,
             per_margin: F32_DERIV_PER_MARGIN,
             input: U,
@@ -772,8 +791,8 @@ fn pairs(dt: f64) -> [Pair; 2] {
             read: U,
         },
         Pair {
-            a: EngineKind::Cpu,
-            b: EngineKind::Gpu,
+            a: Side::Cpu,
+            b: Side::Gpu,
             per_step: GPU_CPU_RTOL_PER_STEP * (1.0 + dt * ACCEL_SCALE),
             per_margin: 0.0,
             input: 0.0,
@@ -925,20 +944,15 @@ fn check_cases(cases: &[Case]) {
     for case in cases {
         let loops = measure_loop(case);
         let plan = case.plan(0.0, false);
-        let run = |shift: f64, e: EngineKind| {
+        let run = |shift: f64, e: Side| {
             let s = case.scenario(shift, false);
             let target = case.hover_point(shift);
-            match e {
-                EngineKind::Gpu => ctx
-                    .as_ref()
-                    .map(|c| fly(case, &s, target, e, Some(c), false).2),
-                _ => Some(fly(case, &s, target, e, None, false).2),
-            }
+            e.engine(&ctx)
+                .map(|engine| fly(case, &s, target, &engine, false).2)
         };
-        let outcomes = |e: EngineKind| run(0.0, e);
-        let results =
-            [EngineKind::Reference, EngineKind::Cpu, EngineKind::Gpu].map(|e| (e, outcomes(e)));
-        let get = |e: EngineKind| {
+        let outcomes = |e: Side| run(0.0, e);
+        let results = [Side::Reference, Side::Cpu, Side::Gpu].map(|e| (e, outcomes(e)));
+        let get = |e: Side| {
             results
                 .iter()
                 .find(|(k, _)| *k == e)

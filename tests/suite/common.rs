@@ -4,6 +4,7 @@
 use quadbatch::Batch;
 use quadbatch::backend::gpu::GpuContext;
 use quadbatch::batch::Scalar;
+use quadbatch::engine::Engine;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
@@ -211,24 +212,20 @@ pub(crate) fn plan(s: &quadbatch::scenario::Scenario, drones: u64) -> quadbatch:
 }
 
 /// Reference, CPU, and the GPU when an adapter exists.
-pub(crate) fn engines() -> Vec<(quadbatch::mc::EngineKind, Option<Arc<GpuContext>>)> {
-    use quadbatch::mc::EngineKind;
-    let mut v = vec![(EngineKind::Reference, None), (EngineKind::Cpu, None)];
+pub(crate) fn engines() -> Vec<Engine> {
+    let mut v = vec![Engine::Reference, Engine::Cpu];
     match context() {
-        Some(c) => v.push((EngineKind::Gpu, Some(c))),
+        Some(c) => v.push(Engine::Gpu(c)),
         None => skip("gpu engine left out: no wgpu adapter"),
     }
     v
 }
 
 /// The study of plan `p` on `engine` (the GPU under the suite's adapter lock).
-pub(crate) fn sim(
-    p: &quadbatch::mc::Plan,
-    engine: quadbatch::mc::EngineKind,
-    ctx: Option<&GpuContext>,
-) -> Vec<quadbatch::mc::DroneOutcome> {
-    let _guard = (engine == quadbatch::mc::EngineKind::Gpu).then(lock);
-    quadbatch::mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
+pub(crate) fn sim(p: &quadbatch::mc::Plan, engine: &Engine) -> Vec<quadbatch::mc::DroneOutcome> {
+    let _guard = engine.is_gpu().then(lock);
+    engine
+        .run(p, 0..p.drones, &|_| {}, None)
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
 }
 
@@ -236,14 +233,8 @@ pub(crate) fn sim(
 pub(crate) fn stepper(
     s: &quadbatch::scenario::Scenario,
     opts: &quadbatch::sim::SimOptions,
-    engine: quadbatch::mc::EngineKind,
-    ctx: Option<&Arc<GpuContext>>,
+    engine: &Engine,
 ) -> quadbatch::sim::Sim {
-    let sel = quadbatch::backend::EngineSelection {
-        engine,
-        gpu: ctx.cloned(),
-        description: engine.name().into(),
-    };
-    quadbatch::sim::Sim::with_engine(s, opts, sel)
+    quadbatch::sim::Sim::with_engine(s, opts, engine.clone())
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
 }

@@ -5,6 +5,7 @@
 use crate::common::scenario;
 use nalgebra::{SVector, UnitQuaternion, Vector3, Vector4};
 use quadbatch::Integrator;
+use quadbatch::engine::Engine;
 use quadbatch::integrator::reference::step;
 use quadbatch::laws::fault_tolerant::{rate_residual, relaxed_hover, yaw_drag};
 use quadbatch::model::a::reference::Env;
@@ -164,12 +165,12 @@ fn bad_fault_tolerant_inputs_are_errors_naming_the_field() {
 /// `quadbatch plot`), binned from the drones' own draws, and absent from a law without one.
 #[test]
 fn detection_delay_is_a_sensitivity_input_of_the_fault_tolerant_study_only() {
-    use quadbatch::mc::{EngineKind, Plan, simulate, stats::Accumulators};
+    use quadbatch::mc::{Plan, simulate, stats::Accumulators};
     let n = 16;
     for (s, expect) in ftc_and_pid(|t| t) {
         let plan = Plan::new(&s, Some(n), None).unwrap();
         let setups: Vec<_> = (0..n).map(|i| plan.setup(i).unwrap()).collect();
-        let out = simulate(&plan, 0..n, EngineKind::Cpu, None, &|_| {}, None).unwrap();
+        let out = simulate(&plan, 0..n, &Engine::Cpu, &|_| {}, None).unwrap();
         let acc = Accumulators::new(&plan, &out, &setups);
         let bins = acc
             .sensitivity
@@ -215,7 +216,7 @@ fn detection_is_a_column_of_the_outcomes_and_recorded_draws_of_the_fault_toleran
     use arrow_array::Array;
     use arrow_array::cast::AsArray;
     use arrow_array::types::{Float64Type, UInt32Type};
-    use quadbatch::mc::{self, EngineKind, Plan, output, record};
+    use quadbatch::mc::{self, Plan, output, record};
     let read = |p: &std::path::Path| {
         let f = std::fs::File::open(p).unwrap();
         let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
@@ -238,12 +239,13 @@ fn detection_is_a_column_of_the_outcomes_and_recorded_draws_of_the_fault_toleran
         let dir = crate::common::TempDir::new("detection");
         mc::run_to_dir(
             &plan,
-            0..n,
-            EngineKind::Cpu,
-            None,
+            &Engine::Cpu,
             dir.path(),
-            true,
-            &|_| {},
+            &mc::RunOptions {
+                range: 0..n,
+                overwrite: true,
+                ..mc::RunOptions::new(&plan)
+            },
         )
         .unwrap();
         let out = read(&dir.path().join(output::OUTCOMES));

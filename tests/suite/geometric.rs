@@ -11,7 +11,7 @@
 use crate::common::{engines, lock, plan, scenario, sim, stepper};
 use quadbatch::ModelKind;
 use quadbatch::laws::ControlLaw;
-use quadbatch::mc::{EngineKind, Plan, Status, Trajectory};
+use quadbatch::mc::{Plan, Status, Trajectory};
 use quadbatch::scenario::{Scenario, TaskKind};
 use std::path::Path;
 
@@ -84,8 +84,8 @@ fn geometric_hover_converges_from_an_offset_on_every_engine_model_and_preset() {
             let t = p.steps as f64 * p.dt;
             let bound = offset * (1.0 + 2.55 * t) * (-2.0 * t).exp()
                 + 3f64.sqrt() * ratio * ulp10 / (2.0 * p.dt);
-            for (engine, ctx) in engines() {
-                for o in sim(&p, engine, ctx.as_deref()) {
+            for engine in engines() {
+                for o in sim(&p, &engine) {
                     let name = format!("{preset}, model {model}, on {}", engine.name());
                     assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                     let x = ned(model, &o.state);
@@ -158,8 +158,8 @@ fn the_shipped_circle_is_tracked_within_the_predicted_error_on_every_engine() {
     let th2 = (tr.accel / pa.g).atan().powi(2);
     let duration = p.steps as f64 * p.dt;
     let (end, _, _) = tr.reference(p.steps);
-    for (engine, ctx) in engines() {
-        for o in sim(&p, engine, ctx.as_deref()) {
+    for engine in engines() {
+        for o in sim(&p, &engine) {
             let name = format!("circle on {}", engine.name());
             assert_eq!(o.status, Status::Success, "{name}: {o:?}");
             let x = &o.state;
@@ -416,8 +416,8 @@ fn figure_eight_flies_on_every_engine_and_model() {
             .expect("a path");
         assert_eq!(tr.kind, TaskKind::FigureEight, "the task replaced");
         let p = plan(&s, 2);
-        for (engine, ctx) in engines() {
-            for o in sim(&p, engine, ctx.as_deref()) {
+        for engine in engines() {
+            for o in sim(&p, &engine) {
                 let name = format!("figure-eight, model {model}, on {}", engine.name());
                 assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                 // The start behind the path is seen.
@@ -452,8 +452,8 @@ fn geometric_waypoints_are_visited_in_order_on_every_engine_and_model() {
         s.sim.model = model;
         let p = plan(&s, 2);
         assert_eq!(p.task.as_ref().map(|t| t.kind), Some(TaskKind::Waypoints));
-        for (engine, ctx) in engines() {
-            for o in sim(&p, engine, ctx.as_deref()) {
+        for engine in engines() {
+            for o in sim(&p, &engine) {
                 let name = format!("square, model {model}, on {}", engine.name());
                 assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                 let x = ned(model, &o.state);
@@ -483,16 +483,16 @@ fn a_reset_drone_flies_the_circle_from_its_own_start_on_every_engine() {
     s.sim.duration = 1.0;
     let n = 3u64;
     let plan = plan(&s, n);
-    for (engine, ctx) in engines() {
-        let study = sim(&plan, engine, ctx.as_deref());
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let study = sim(&plan, &engine);
+        let _guard = engine.is_gpu().then(lock);
         for first in [10usize, 37] {
             let opts = SimOptions {
                 drones: Some(n),
                 actions: ActionKind::Builtin,
                 ..SimOptions::default()
             };
-            let mut sim = stepper(&s, &opts, engine, ctx.as_ref());
+            let mut sim = stepper(&s, &opts, &engine);
             for _ in 0..first {
                 sim.step(&[]).unwrap();
             }

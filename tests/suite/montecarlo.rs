@@ -7,7 +7,8 @@
 
 use crate::common::{TempDir, context, engines, lock, plan, scenario, sim};
 use quadbatch::ModelKind;
-use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status, output};
+use quadbatch::engine::Engine;
+use quadbatch::mc::{self, DroneOutcome, Plan, Status, output};
 use quadbatch::scenario::{Dist, Scenario};
 use std::path::{Path, PathBuf};
 
@@ -39,8 +40,8 @@ fn pid_holds_both_presets_within_1_cm_for_10_s_on_every_backend_and_model() {
         s.initial.attitude = fixed3([0.0, 0.0, 0.2]);
         let p = plan(&s, 2);
         assert_eq!(p.steps, 10_000, "10 s at 1 ms");
-        for (engine, ctx) in engines() {
-            for o in sim(&p, engine, ctx.as_deref()) {
+        for engine in engines() {
+            for o in sim(&p, &engine) {
                 let name = format!("{preset}, model {model}, on {}", engine.name());
                 assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                 assert!(o.max_error < 0.01, "{name}: max error {} m", o.max_error);
@@ -70,9 +71,9 @@ task = { type = "waypoints", points = [[0.0, 0.0, -10.0], [3.0, 0.0, -10.0], [3.
         let mut s = Scenario::from_toml(text, "waypoints").expect("valid");
         s.sim.model = model;
         let p = plan(&s, 2);
-        for (engine, ctx) in engines() {
+        for engine in engines() {
             let name = format!("model {model} on {}", engine.name());
-            for o in sim(&p, engine, ctx.as_deref()) {
+            for o in sim(&p, &engine) {
                 assert_eq!(o.status, Status::Success, "{name}: {o:?}");
                 let x = ned(model, &o.state);
                 let d = (0..3).map(|k| (x[k] - last[k]).powi(2)).sum::<f64>().sqrt();
@@ -92,8 +93,8 @@ fn rotor_failure_crashes_the_nominal_vehicle_on_every_backend_and_model() {
         s.vehicle.m = None;
         s.sim.model = model;
         let p = plan(&s, 4);
-        for (engine, ctx) in engines() {
-            for o in sim(&p, engine, ctx.as_deref()) {
+        for engine in engines() {
+            for o in sim(&p, &engine) {
                 let t = o.event_step as f64 * p.dt;
                 let name = format!("{preset}, model {model}, on {}", engine.name());
                 assert_ne!(o.status, Status::Success, "{name}");
@@ -153,8 +154,8 @@ stuck_motor = { rotor = "random", time = { dist = "uniform", min = 0.5, max = 4.
 #[test]
 fn cpu_and_reference_agree_benign_every_drone_chaotic_99_percent() {
     let p = plan(&benign(), 64);
-    let r = sim(&p, EngineKind::Reference, None);
-    let c = sim(&p, EngineKind::Cpu, None);
+    let r = sim(&p, &Engine::Reference);
+    let c = sim(&p, &Engine::Cpu);
     assert!(
         r.iter().all(|o| o.status == Status::Success),
         "benign: every drone succeeds"
@@ -164,8 +165,8 @@ fn cpu_and_reference_agree_benign_every_drone_chaotic_99_percent() {
     let mut s = chaotic();
     s.sim.duration = 3.0;
     let p = plan(&s, 256);
-    let r = sim(&p, EngineKind::Reference, None);
-    let c = sim(&p, EngineKind::Cpu, None);
+    let r = sim(&p, &Engine::Reference);
+    let c = sim(&p, &Engine::Cpu);
     let failed = r.iter().filter(|o| o.status != Status::Success).count();
     let same = statuses_agree(&r, &c);
     println!("chaotic vs f64: {failed} of 256 fail; {same} statuses agree");
@@ -191,8 +192,8 @@ max_position_error = 0.5
     let s = Scenario::from_toml(text, "impulses").expect("valid");
     let p = plan(&s, 64);
     let mut counts = Vec::new();
-    for (engine, ctx) in engines() {
-        let out = sim(&p, engine, ctx.as_deref());
+    for engine in engines() {
+        let out = sim(&p, &engine);
         // Without impulses the nominal hover has no error at all (see the hold test); a push of
         // 2-6 N for 0.2 s moves a 1.2 kg vehicle by decimetres.
         let pushed = out.iter().filter(|o| o.max_error > 0.1).count();
@@ -216,8 +217,8 @@ fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
         return;
     };
     let p = plan(&benign(), 512);
-    let c = sim(&p, EngineKind::Cpu, None);
-    let g = sim(&p, EngineKind::Gpu, Some(&ctx));
+    let c = sim(&p, &Engine::Cpu);
+    let g = sim(&p, &Engine::Gpu(ctx.clone()));
     assert_eq!(
         statuses_agree(&c, &g),
         c.len(),
@@ -232,8 +233,8 @@ fn cpu_and_gpu_statuses_agree_benign_every_drone_chaotic_999_per_mille() {
         let mut s = chaotic();
         s.sim.model = model;
         let p = plan(&s, n as u64);
-        let c = sim(&p, EngineKind::Cpu, None);
-        let g = sim(&p, EngineKind::Gpu, Some(&ctx));
+        let c = sim(&p, &Engine::Cpu);
+        let g = sim(&p, &Engine::Gpu(ctx.clone()));
         let failed = c.iter().filter(|o| o.status != Status::Success).count();
         let same = statuses_agree(&c, &g);
         println!("chaotic, model {model}: {failed} of {n} fail on the CPU; {same} statuses agree");
@@ -293,11 +294,14 @@ fn gpu_chunking_does_not_change_any_bit() {
     );
 }
 
-fn run_dir(p: &Plan, range: std::ops::Range<u64>, engine: EngineKind, dir: &Path) -> PathBuf {
-    let ctx = (engine == EngineKind::Gpu).then(context).flatten();
-    let _guard = (engine == EngineKind::Gpu).then(lock);
-    mc::run_to_dir(p, range, engine, ctx.as_deref(), dir, true, &|_| {})
-        .unwrap_or_else(|e| panic!("run: {e}"));
+fn run_dir(p: &Plan, range: std::ops::Range<u64>, engine: &Engine, dir: &Path) -> PathBuf {
+    let _guard = engine.is_gpu().then(lock);
+    let opts = mc::RunOptions {
+        range,
+        overwrite: true,
+        ..mc::RunOptions::new(p)
+    };
+    mc::run_to_dir(p, engine, dir, &opts).unwrap_or_else(|e| panic!("run: {e}"));
     dir.join(output::SUMMARY)
 }
 
@@ -307,11 +311,11 @@ fn reruns_give_byte_identical_summaries() {
     s.sim.duration = 2.0;
     let p = plan(&s, 96);
     let tmp = TempDir::new("rerun");
-    let mut engines = vec![EngineKind::Cpu];
-    if context().is_some() {
-        engines.push(EngineKind::Gpu);
+    let mut engines = vec![Engine::Cpu];
+    if let Some(ctx) = context() {
+        engines.push(Engine::Gpu(ctx));
     }
-    for engine in engines {
+    for engine in &engines {
         let a = run_dir(&p, 0..96, engine, &tmp.path().join("a"));
         let b = run_dir(&p, 0..96, engine, &tmp.path().join("b"));
         let (a, b) = (std::fs::read(a).expect("a"), std::fs::read(b).expect("b"));
@@ -346,13 +350,13 @@ fn four_merged_shards_equal_the_whole_run() {
     let n = 70_003;
     let p = plan(&s, n);
     let tmp = TempDir::new("shards");
-    let whole = run_dir(&p, 0..n, EngineKind::Cpu, &tmp.path().join("whole"));
+    let whole = run_dir(&p, 0..n, &Engine::Cpu, &tmp.path().join("whole"));
     let mut dirs = Vec::new();
     // Merge takes the shards in any order.
     for k in [2, 0, 3, 1] {
         let r = mc::shard_range(n, k, 4).expect("shard");
         let d = tmp.path().join(format!("shard{k}"));
-        run_dir(&p, r, EngineKind::Cpu, &d);
+        run_dir(&p, r, &Engine::Cpu, &d);
         dirs.push(d);
     }
     let merged = tmp.path().join("merged");
@@ -436,8 +440,8 @@ fn outcomes_parquet_holds_one_row_per_drone_as_simulated() {
     s.sim.duration = 2.0;
     let p = plan(&s, 50);
     let tmp = TempDir::new("parquet");
-    let outcomes = sim(&p, EngineKind::Cpu, None);
-    run_dir(&p, 0..50, EngineKind::Cpu, tmp.path());
+    let outcomes = sim(&p, &Engine::Cpu);
+    run_dir(&p, 0..50, &Engine::Cpu, tmp.path());
     let b = concat(&read_parquet(&tmp.path().join(output::OUTCOMES)));
     assert_eq!(b.num_rows(), 50, "rows");
     check_outcome_encodings(&tmp.path().join(output::OUTCOMES));
@@ -481,8 +485,17 @@ fn run_refuses_a_used_folder_and_bad_plans_name_the_field() {
     let p = plan(&s, 4);
     let tmp = TempDir::new("refuse");
     std::fs::write(tmp.path().join("keep.txt"), b"x").expect("write");
-    let e = mc::run_to_dir(&p, 0..4, EngineKind::Cpu, None, tmp.path(), false, &|_| {})
-        .expect_err("non-empty folder without --overwrite");
+    let e = mc::run_to_dir(
+        &p,
+        &Engine::Cpu,
+        tmp.path(),
+        &mc::RunOptions {
+            range: 0..4,
+            overwrite: false,
+            ..mc::RunOptions::new(&p)
+        },
+    )
+    .expect_err("non-empty folder without --overwrite");
     assert!(e.to_string().contains("--overwrite"), "{e}");
     assert!(
         !tmp.path().join(output::SUMMARY).exists(),
@@ -612,8 +625,8 @@ fn open_loop_schedule_flies_through_the_law_registry_on_every_backend_and_model(
         let p = open_loop(model, 3.0, "[{ t = 0.0, u = [0.0, 0.0, 0.0, 0.0] }]");
         let free_fall = (2.0 * 10.0 / p.nominal.params.g).sqrt();
         let mut steps = Vec::new();
-        for (engine, ctx) in engines() {
-            for o in sim(&p, engine, ctx.as_deref()) {
+        for engine in engines() {
+            for o in sim(&p, &engine) {
                 let name = format!("model {model}, on {}", engine.name());
                 assert_eq!(o.status, Status::Ground, "{name}");
                 let t = o.event_step as f64 * p.dt;
@@ -649,8 +662,8 @@ fn open_loop_schedule_flies_through_the_law_registry_on_every_backend_and_model(
             1.0,
             "[{ t = 0.0, u = [0.0, 0.0, 0.0, 0.0] }, { t = 0.1, u = [1e9, 1e9, 1e9, 1e9] }]",
         );
-        for (engine, ctx) in engines() {
-            for o in sim(&p, engine, ctx.as_deref()) {
+        for engine in engines() {
+            for o in sim(&p, &engine) {
                 let name = format!("model {model}, on {}", engine.name());
                 assert_eq!(o.status, Status::Success, "{name}");
                 let z = ned(model, &o.state)[2];
@@ -668,19 +681,18 @@ fn cancellable_run_writes_the_same_bytes_and_stops_when_asked() {
     s.sim.duration = 0.05;
     let p = plan(&s, 40_000);
     let tmp = TempDir::new("cancel");
-    let a = run_dir(&p, 0..40_000, EngineKind::Cpu, &tmp.path().join("a"));
+    let a = run_dir(&p, 0..40_000, &Engine::Cpu, &tmp.path().join("a"));
     let never = AtomicBool::new(false);
     let b = tmp.path().join("b");
-    mc::run_to_dir_cancellable(
+    mc::run_to_dir(
         &p,
-        0..40_000,
-        EngineKind::Cpu,
-        None,
+        &Engine::Cpu,
         &b,
-        true,
-        &|_| {},
-        &serde_json::Value::Null,
-        &never,
+        &mc::RunOptions {
+            overwrite: true,
+            cancel: Some(&never),
+            ..mc::RunOptions::new(&p)
+        },
     )
     .expect("run");
     for f in [output::SUMMARY, output::OUTCOMES] {
@@ -693,16 +705,16 @@ fn cancellable_run_writes_the_same_bytes_and_stops_when_asked() {
     // Stopped from the progress callback during the first slice: an error, nothing published,
     // the earlier results kept.
     let stop = AtomicBool::new(false);
-    let e = mc::run_to_dir_cancellable(
+    let e = mc::run_to_dir(
         &p,
-        0..40_000,
-        EngineKind::Cpu,
-        None,
+        &Engine::Cpu,
         &b,
-        true,
-        &|_| stop.store(true, Ordering::Relaxed),
-        &serde_json::Value::Null,
-        &stop,
+        &mc::RunOptions {
+            overwrite: true,
+            progress: &|_| stop.store(true, Ordering::Relaxed),
+            cancel: Some(&stop),
+            ..mc::RunOptions::new(&p)
+        },
     )
     .expect_err("stopped");
     assert!(matches!(e, quadbatch::Error::Interrupted), "{e}");
@@ -735,7 +747,7 @@ fn a_drawn_gust_intensity_is_the_one_each_drone_flies_and_reports_on_every_engin
     // same: the intensity has a stream of its own), and not as with another intensity.
     let drawn = plan(&gusty(Dist::Uniform { min: 0.0, max: 3.0 }), 12);
     let tmp = TempDir::new("gust-intensity");
-    let summary = crate::common::read_json(&run_dir(&drawn, 0..12, EngineKind::Cpu, tmp.path()));
+    let summary = crate::common::read_json(&run_dir(&drawn, 0..12, &Engine::Cpu, tmp.path()));
     let sens = summary["sensitivity"].as_array().expect("sensitivity");
     let entry = sens
         .iter()
@@ -759,8 +771,8 @@ fn a_drawn_gust_intensity_is_the_one_each_drone_flies_and_reports_on_every_engin
         .expect("f64");
     let fixed_plan = plan(&gusty(Dist::fixed(1.0)), 12);
     assert!(!fixed_plan.draws_gust_intensity() && drawn.draws_gust_intensity());
-    for (engine, ctx) in engines() {
-        let got = sim(&drawn, engine, ctx.as_deref());
+    for engine in engines() {
+        let got = sim(&drawn, &engine);
         let mut values = Vec::new();
         for (i, o) in got.iter().enumerate() {
             let v = reported.value(i);
@@ -769,17 +781,10 @@ fn a_drawn_gust_intensity_is_the_one_each_drone_flies_and_reports_on_every_engin
             values.push(v);
             let one = |value: f64| {
                 let p = plan(&gusty(Dist::fixed(value)), 12);
-                let _guard = (engine == EngineKind::Gpu).then(lock);
-                mc::simulate(
-                    &p,
-                    i as u64..i as u64 + 1,
-                    engine,
-                    ctx.as_deref(),
-                    &|_| {},
-                    None,
-                )
-                .expect("simulate")
-                .remove(0)
+                let _guard = engine.is_gpu().then(lock);
+                mc::simulate(&p, i as u64..i as u64 + 1, &engine, &|_| {}, None)
+                    .expect("simulate")
+                    .remove(0)
             };
             let same = one(v);
             assert_eq!(

@@ -19,7 +19,8 @@
 use crate::common::{TempDir, context, lock, read_json, scenario, skip, write_json};
 use arrow_array::{Array, RecordBatch};
 use quadbatch::ModelKind;
-use quadbatch::mc::{self, EngineKind};
+use quadbatch::engine::Engine;
+use quadbatch::mc::{self};
 use serde_json::{Map, Value, json};
 use std::path::{Path, PathBuf};
 
@@ -162,11 +163,7 @@ fn digests(b: &RecordBatch) -> Map<String, Value> {
 }
 
 /// Runs `case` on `engine` into a fresh folder and gathers what is pinned of it.
-fn produce(
-    case: &Case,
-    engine: EngineKind,
-    gpu: Option<&quadbatch::backend::gpu::GpuContext>,
-) -> Value {
+fn produce(case: &Case, engine: &Engine) -> Value {
     let mut s = scenario(case.scenario);
     if let Some(m) = case.model {
         s.sim.model = m;
@@ -174,7 +171,7 @@ fn produce(
     let plan = crate::common::plan(&s, case.drones);
     let dir = TempDir::new("pinned");
     let out = dir.path().join("study");
-    mc::run_to_dir(&plan, 0..plan.drones, engine, gpu, &out, false, &|_| {})
+    mc::run_to_dir(&plan, engine, &out, &mc::RunOptions::new(&plan))
         .unwrap_or_else(|e| panic!("{} on {}: {e}", case.name, engine.name()));
     let mut pin = json!({
         "summary": read_json(&out.join("summary.json")),
@@ -220,15 +217,11 @@ fn brief(v: &Value) -> String {
 }
 
 /// Checks (or with QUADBATCH_WRITE_PINS=1 writes) every case on `engine`.
-fn check_engine(
-    engine: EngineKind,
-    gpu: Option<&quadbatch::backend::gpu::GpuContext>,
-    label: &str,
-) {
+fn check_engine(engine: &Engine, label: &str) {
     let mut failures = Vec::new();
     for case in CASES {
         let file = pin_dir().join(format!("{}.{label}.json", case.name));
-        let new = produce(case, engine, gpu);
+        let new = produce(case, engine);
         if writing() {
             std::fs::create_dir_all(pin_dir()).expect("pin folder");
             write_json(&file, &new);
@@ -268,12 +261,12 @@ fn check_engine(
 
 #[test]
 fn pinned_studies_are_unchanged_on_the_reference_engine() {
-    check_engine(EngineKind::Reference, None, "reference");
+    check_engine(&Engine::Reference, "reference");
 }
 
 #[test]
 fn pinned_studies_are_unchanged_on_the_cpu_engine() {
-    check_engine(EngineKind::Cpu, None, "cpu");
+    check_engine(&Engine::Cpu, "cpu");
 }
 
 #[test]
@@ -290,7 +283,7 @@ fn pinned_studies_are_unchanged_on_the_gpu_engine() {
         return;
     }
     let _guard = lock();
-    check_engine(EngineKind::Gpu, Some(&ctx), "gpu");
+    check_engine(&Engine::Gpu(ctx), "gpu");
 }
 
 /// The comparison itself can fail: a moved value, a missing key and a missing column are

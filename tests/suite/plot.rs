@@ -10,7 +10,8 @@ use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::file::properties::WriterProperties;
 use quadbatch::Error;
-use quadbatch::mc::{self, EngineKind, Plan, output};
+use quadbatch::engine::Engine;
+use quadbatch::mc::{self, Plan, output};
 use quadbatch::plot::plot_dir;
 use quadbatch::scenario::Scenario;
 use std::path::{Path, PathBuf};
@@ -25,8 +26,17 @@ fn study_with(dir: &Path, extra: &str) {
         .unwrap_or_else(|e| panic!("scenario: {e}"));
     s.sim.duration = 0.5;
     let plan = Plan::new(&s, Some(64), None).unwrap_or_else(|e| panic!("plan: {e}"));
-    mc::run_to_dir(&plan, 0..64, EngineKind::Cpu, None, dir, true, &|_| {})
-        .unwrap_or_else(|e| panic!("run: {e}"));
+    mc::run_to_dir(
+        &plan,
+        &Engine::Cpu,
+        dir,
+        &mc::RunOptions {
+            range: 0..64,
+            overwrite: true,
+            ..mc::RunOptions::new(&plan)
+        },
+    )
+    .unwrap_or_else(|e| panic!("run: {e}"));
 }
 
 fn study(dir: &Path) {
@@ -411,8 +421,18 @@ fn survivors_are_drawn_with_their_failure_and_detection_marked() {
     let mut s = Scenario::from_toml(&text, "ftc").unwrap_or_else(|e| panic!("{e}"));
     s.sim.duration = 2.0;
     let plan = Plan::new(&s, Some(40), None).expect("plan");
-    let out = mc::simulate(&plan, 0..40, EngineKind::Cpu, None, &|_| {}, None).expect("run");
-    mc::run_to_dir(&plan, 0..40, EngineKind::Cpu, None, dir, true, &|_| {}).expect("run");
+    let out = mc::simulate(&plan, 0..40, &Engine::Cpu, &|_| {}, None).expect("run");
+    mc::run_to_dir(
+        &plan,
+        &Engine::Cpu,
+        dir,
+        &mc::RunOptions {
+            range: 0..40,
+            overwrite: true,
+            ..mc::RunOptions::new(&plan)
+        },
+    )
+    .expect("run");
     let ok: Vec<u64> = out
         .iter()
         .filter(|o| o.status == mc::Status::Success)

@@ -11,8 +11,9 @@ use crate::common::{TempDir, context, lock};
 use arrow_array::{Array, Float32Array, Float64Array, RecordBatch, UInt8Array, UInt32Array};
 use quadbatch::ModelKind;
 use quadbatch::backend::gpu::GpuContext;
+use quadbatch::engine::Engine;
 use quadbatch::mc::record::{self, RawBlock};
-use quadbatch::mc::{self, DroneOutcome, EngineKind, Plan, Status};
+use quadbatch::mc::{self, DroneOutcome, Plan, Status};
 use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat, Scenario};
 use std::io::Read;
 use std::path::Path;
@@ -47,14 +48,10 @@ fn plan_blocks(s: &Scenario, drones: u64, bytes: usize) -> Plan {
 }
 
 /// Outcomes and the recorded raw rows, assembled `[drone][sample][raw]`.
-fn record_run(
-    p: &Plan,
-    engine: EngineKind,
-    ctx: Option<&GpuContext>,
-) -> (Vec<DroneOutcome>, Vec<f32>) {
-    let _guard = (engine == EngineKind::Gpu).then(lock);
+fn record_run(p: &Plan, engine: &Engine) -> (Vec<DroneOutcome>, Vec<f32>) {
+    let _guard = engine.is_gpu().then(lock);
     record_with(p, |sink| {
-        mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, Some(sink))
+        mc::simulate(p, 0..p.drones, engine, &|_| {}, Some(sink))
             .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
     })
 }
@@ -110,27 +107,23 @@ fn assert_a_chunk_of_4_records_nothing(p: &Plan, n: u64) {
     );
 }
 
-fn run_plain(p: &Plan, engine: EngineKind, ctx: Option<&GpuContext>) -> Vec<DroneOutcome> {
-    let _guard = (engine == EngineKind::Gpu).then(lock);
-    mc::simulate(p, 0..p.drones, engine, ctx, &|_| {}, None)
+fn run_plain(p: &Plan, engine: &Engine) -> Vec<DroneOutcome> {
+    let _guard = engine.is_gpu().then(lock);
+    mc::simulate(p, 0..p.drones, engine, &|_| {}, None)
         .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
 }
 
 /// Sample `k` of a run is what a run of `k every` steps ends with: same engine, same bits.
-fn check_samples_against_short_runs(
-    model: ModelKind,
-    engine: EngineKind,
-    ctx: Option<&GpuContext>,
-) {
+fn check_samples_against_short_runs(model: ModelKind, engine: &Engine) {
     // 1200 steps: 18 samples, the last 10 steps short; blocks of 4 samples (the last of 2).
     let every = 70;
     let s = study(model, every, 0.6, RecordFormat::Parquet);
     let raw = record::raw_width(model);
     let p = plan_blocks(&s, 48, 4 * 48 * raw * 4);
-    let (outcomes, rows) = record_run(&p, engine, ctx);
+    let (outcomes, rows) = record_run(&p, engine);
     assert_eq!(
         outcomes,
-        run_plain(&p, engine, ctx),
+        run_plain(&p, engine),
         "{}: recording changes no outcome",
         engine.name()
     );
@@ -170,7 +163,7 @@ fn check_samples_against_short_runs(
         short.record = None;
         let sp = plan(&short, 48);
         assert_eq!(sp.steps, k * every, "short run length");
-        let end = run_plain(&sp, engine, ctx);
+        let end = run_plain(&sp, engine);
         for (j, &i) in ids.iter().enumerate() {
             let row = &rows[(j * samples + k as usize) * raw..(j * samples + k as usize + 1) * raw];
             let o = &end[i as usize];
@@ -201,9 +194,9 @@ fn check_samples_against_short_runs(
 #[test]
 fn recorded_samples_are_the_states_of_shorter_runs_on_cpu_and_reference() {
     for model in [ModelKind::Q, ModelKind::A, ModelKind::B] {
-        check_samples_against_short_runs(model, EngineKind::Cpu, None);
+        check_samples_against_short_runs(model, &Engine::Cpu);
     }
-    check_samples_against_short_runs(ModelKind::Q, EngineKind::Reference, None);
+    check_samples_against_short_runs(ModelKind::Q, &Engine::Reference);
 }
 
 #[test]
@@ -213,7 +206,7 @@ fn recorded_samples_are_the_states_of_shorter_runs_on_gpu() {
         return;
     };
     for model in [ModelKind::Q, ModelKind::A, ModelKind::B] {
-        check_samples_against_short_runs(model, EngineKind::Gpu, Some(&ctx));
+        check_samples_against_short_runs(model, &Engine::Gpu(ctx.clone()));
     }
 }
 
@@ -228,7 +221,7 @@ fn gpu_recording_in_chunks_and_blocks_changes_no_bit() {
     let p = plan_blocks(&s, 70, 5 * 70 * raw * 4);
     assert_a_chunk_of_4_records_nothing(&p, 70);
     let ids = p.recorded_in(0..70);
-    let (whole, rows) = record_run(&p, EngineKind::Gpu, Some(&ctx));
+    let (whole, rows) = record_run(&p, &Engine::Gpu(ctx.clone()));
     let _g = lock();
     let mut blocks: Vec<RawBlock> = Vec::new();
     let mut sink = |b: RawBlock| {
@@ -317,8 +310,17 @@ fn the_zstd_level_reaches_the_encoder_and_changes_no_value() {
         s.record.as_mut().expect("record").zstd_level = Some(level);
         let p = plan(&s, 64);
         let dir = TempDir::new("record-zstd-level");
-        let report = mc::run_to_dir(&p, 0..64, EngineKind::Cpu, None, dir.path(), false, &|_| {})
-            .expect("run");
+        let report = mc::run_to_dir(
+            &p,
+            &Engine::Cpu,
+            dir.path(),
+            &mc::RunOptions {
+                range: 0..64,
+                overwrite: false,
+                ..mc::RunOptions::new(&p)
+            },
+        )
+        .expect("run");
         let (path, _) = report.dataset.expect("a dataset");
         let bytes = std::fs::metadata(&path).expect("file").len();
         let (batches, _) = read_parquet(&path);
@@ -358,15 +360,16 @@ fn parquet_reads_back_equal_to_the_engine_rows() {
     let dir = TempDir::new("record-parquet");
     let s = study(ModelKind::Q, 25, 0.5, RecordFormat::Parquet);
     let p = plan(&s, 100);
-    let (_, rows) = record_run(&p, EngineKind::Cpu, None);
+    let (_, rows) = record_run(&p, &Engine::Cpu);
     let report = mc::run_to_dir(
         &p,
-        0..100,
-        EngineKind::Cpu,
-        None,
+        &Engine::Cpu,
         dir.path(),
-        false,
-        &|_| {},
+        &mc::RunOptions {
+            range: 0..100,
+            overwrite: false,
+            ..mc::RunOptions::new(&p)
+        },
     )
     .expect("run");
     let (path, n_rows) = report.dataset.expect("a dataset");
@@ -562,7 +565,17 @@ fn check_npz_against_parquet(model: ModelKind, fields: Vec<FieldGroup>, zstd_lev
         "more than one piece per block, more than one block"
     );
     let dir = TempDir::new("record-npz");
-    mc::run_to_dir(&p, 0..60, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
+    mc::run_to_dir(
+        &p,
+        &Engine::Cpu,
+        dir.path(),
+        &mc::RunOptions {
+            range: 0..60,
+            overwrite: false,
+            ..mc::RunOptions::new(&p)
+        },
+    )
+    .expect("run");
     let mut sp = s.clone();
     sp.record.as_mut().expect("record").format = RecordFormat::Parquet;
     sp.record.as_mut().expect("record").zstd_level = zstd_level;
@@ -570,12 +583,13 @@ fn check_npz_against_parquet(model: ModelKind, fields: Vec<FieldGroup>, zstd_lev
     let dir2 = TempDir::new("record-npz-parquet");
     mc::run_to_dir(
         &pp,
-        0..60,
-        EngineKind::Cpu,
-        None,
+        &Engine::Cpu,
         dir2.path(),
-        false,
-        &|_| {},
+        &mc::RunOptions {
+            range: 0..60,
+            overwrite: false,
+            ..mc::RunOptions::new(&pp)
+        },
     )
     .expect("run");
     let path = dir.path().join(record::NPZ);
@@ -625,7 +639,7 @@ fn check_npz_against_parquet(model: ModelKind, fields: Vec<FieldGroup>, zstd_lev
         .collect();
     let width = cols.len() + 1;
     // Every row is the row-by-row definition of its raw values.
-    let (_, raw_rows) = record_run(&p, EngineKind::Cpu, None);
+    let (_, raw_rows) = record_run(&p, &Engine::Cpu);
     let raw = record::raw_width(model);
     for k in 0..samples {
         for j in 0..ids.len() {
@@ -702,7 +716,7 @@ fn recorded_speeds_follow_the_motor_lag_of_their_step() {
     let mut s = s;
     s.sim.duration = 0.3;
     let p = plan(&s, 32);
-    let (_, rows) = record_run(&p, EngineKind::Cpu, None);
+    let (_, rows) = record_run(&p, &Engine::Cpu);
     let raw = record::raw_width(p.model);
     let nd = p.model.state_dim();
     let samples = p.record.as_ref().expect("plan").samples as usize;
@@ -848,10 +862,10 @@ fn record_run_chunked(p: &Plan, ctx: &GpuContext) -> (Vec<DroneOutcome>, Vec<f32
 /// kernel writes rows of those values only (`device_row`), also in chunks of 4 drones (some
 /// without a recorded drone) with split dispatches. Lanes that crash mid-run take the CPU
 /// engine's per-lane path, the others the lane-run path.
-fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>, model: ModelKind) {
+fn check_lean_recordings(engine: &Engine, model: ModelKind) {
     let full = study(model, 23, 0.3, RecordFormat::Parquet);
     let pf = plan_blocks(&full, 80, 16 << 10);
-    let (of, rf) = record_run(&pf, engine, ctx);
+    let (of, rf) = record_run(&pf, engine);
     assert!(
         of.iter().any(|o| o.status != Status::Success),
         "some drones crash, exercising the rows after events"
@@ -892,8 +906,8 @@ fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>, model: Mo
                     .flat_map(|(&(_, at, count), _)| nd + at..nd + at + count),
             )
             .collect();
-        let mut runs = vec![("whole", record_run(&pl, engine, ctx))];
-        if let Some(ctx) = ctx {
+        let mut runs = vec![("whole", record_run(&pl, engine))];
+        if let Some(ctx) = engine.gpu() {
             runs.push(("chunks of 4", record_run_chunked(&pl, ctx)));
         }
         for (how, (ol, rl)) in runs {
@@ -918,7 +932,7 @@ fn check_lean_recordings(engine: EngineKind, ctx: Option<&GpuContext>, model: Mo
 
 #[test]
 fn a_lean_recording_writes_every_value_its_fields_read() {
-    check_lean_recordings(EngineKind::Cpu, None, ModelKind::Q);
+    check_lean_recordings(&Engine::Cpu, ModelKind::Q);
 }
 
 #[test]
@@ -928,7 +942,7 @@ fn a_lean_recording_writes_every_value_its_fields_read_on_gpu() {
         return;
     };
     for model in [ModelKind::Q, ModelKind::A] {
-        check_lean_recordings(EngineKind::Gpu, Some(&ctx), model);
+        check_lean_recordings(&Engine::Gpu(ctx.clone()), model);
     }
 }
 
@@ -998,8 +1012,17 @@ fn parquet_pages_are_bounded_by_size_not_by_row_count() {
         "more rows than the default page row limit: {rows}"
     );
     let dir = TempDir::new("record-pages");
-    let report =
-        mc::run_to_dir(&p, 0..30, EngineKind::Cpu, None, dir.path(), false, &|_| {}).expect("run");
+    let report = mc::run_to_dir(
+        &p,
+        &Engine::Cpu,
+        dir.path(),
+        &mc::RunOptions {
+            range: 0..30,
+            overwrite: false,
+            ..mc::RunOptions::new(&p)
+        },
+    )
+    .expect("run");
     let (path, _) = report.dataset.expect("a dataset");
     use parquet::column::page::Page;
     use parquet::file::reader::{FileReader, SerializedFileReader};

@@ -11,9 +11,9 @@
 use crate::common::{TempDir, context, lock};
 use arrow_array::{Array, Float32Array, Float64Array, UInt8Array, UInt32Array};
 use quadbatch::ModelKind;
-use quadbatch::backend::gpu::GpuContext;
+use quadbatch::engine::Engine;
 use quadbatch::integrator::Integrator;
-use quadbatch::mc::{self, EngineKind, Plan, Status};
+use quadbatch::mc::{self, Plan, Status};
 use quadbatch::model::a::reference::Env;
 use quadbatch::params::ParamsA;
 use quadbatch::scenario::{FieldGroup, Record, RecordCompression, RecordFormat, Scenario};
@@ -493,14 +493,23 @@ fn check_draws(ds: &Dataset) {
     );
 }
 
-fn check(engine: EngineKind, ctx: Option<&GpuContext>, model: ModelKind, format: RecordFormat) {
+fn check(engine: &Engine, model: ModelKind, format: RecordFormat) {
     let s = study(model, format);
     let p = Plan::new(&s, Some(24), None).expect("plan");
     let dir = TempDir::new("reproduce");
     let report = {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
-        mc::run_to_dir(&p, 0..24, engine, ctx, dir.path(), false, &|_| {})
-            .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
+        let _guard = engine.is_gpu().then(lock);
+        mc::run_to_dir(
+            &p,
+            engine,
+            dir.path(),
+            &mc::RunOptions {
+                range: 0..24,
+                overwrite: false,
+                ..mc::RunOptions::new(&p)
+            },
+        )
+        .unwrap_or_else(|e| panic!("{}: {e}", engine.name()))
     };
     let (path, _) = report.dataset.expect("a dataset");
     let ds = match format {
@@ -533,16 +542,11 @@ fn check(engine: EngineKind, ctx: Option<&GpuContext>, model: ModelKind, format:
 #[test]
 fn a_dataset_reproduces_its_own_dynamics_on_cpu_and_reference() {
     for model in [ModelKind::Q, ModelKind::A, ModelKind::B] {
-        check(EngineKind::Cpu, None, model, RecordFormat::Parquet);
+        check(&Engine::Cpu, model, RecordFormat::Parquet);
     }
-    check(EngineKind::Cpu, None, ModelKind::Q, RecordFormat::Npy);
-    check(
-        EngineKind::Reference,
-        None,
-        ModelKind::Q,
-        RecordFormat::Parquet,
-    );
-    check(EngineKind::Reference, None, ModelKind::A, RecordFormat::Npy);
+    check(&Engine::Cpu, ModelKind::Q, RecordFormat::Npy);
+    check(&Engine::Reference, ModelKind::Q, RecordFormat::Parquet);
+    check(&Engine::Reference, ModelKind::A, RecordFormat::Npy);
 }
 
 #[test]
@@ -551,13 +555,9 @@ fn a_dataset_reproduces_its_own_dynamics_on_gpu() {
         println!("skipped: no wgpu adapter (set QUADBATCH_REQUIRE_GPU=1 to fail instead)");
         return;
     };
-    check(
-        EngineKind::Gpu,
-        Some(&ctx),
-        ModelKind::Q,
-        RecordFormat::Parquet,
-    );
-    check(EngineKind::Gpu, Some(&ctx), ModelKind::A, RecordFormat::Npy);
+    let gpu = Engine::Gpu(ctx);
+    check(&gpu, ModelKind::Q, RecordFormat::Parquet);
+    check(&gpu, ModelKind::A, RecordFormat::Npy);
 }
 
 #[test]
@@ -568,9 +568,17 @@ fn a_shard_file_holds_its_own_drones_draws() {
         let p = Plan::new(&study(ModelKind::Q, format), Some(24), None).expect("plan");
         let read = |range: core::ops::Range<u64>| {
             let dir = TempDir::new("reproduce-shard");
-            let report =
-                mc::run_to_dir(&p, range, EngineKind::Cpu, None, dir.path(), false, &|_| {})
-                    .expect("run");
+            let report = mc::run_to_dir(
+                &p,
+                &Engine::Cpu,
+                dir.path(),
+                &mc::RunOptions {
+                    range,
+                    overwrite: false,
+                    ..mc::RunOptions::new(&p)
+                },
+            )
+            .expect("run");
             let (path, _) = report.dataset.expect("a dataset");
             match format {
                 RecordFormat::Parquet => read_parquet(&path),

@@ -7,26 +7,19 @@
 //! the study's loop computes for the same drone with nothing else in it.
 
 use crate::common::{engines, lock, scenario, stepper};
-use quadbatch::backend::gpu::GpuContext;
-use quadbatch::mc::{self, EngineKind, Plan, Status};
+use quadbatch::engine::Engine;
+use quadbatch::mc::{self, Plan, Status};
 use quadbatch::scenario::Scenario;
 use quadbatch::sim::{ActionKind, Sim, SimOptions};
 use std::path::Path;
-use std::sync::Arc;
 
-fn build(
-    s: &Scenario,
-    drones: u64,
-    acts: ActionKind,
-    engine: EngineKind,
-    ctx: &Option<Arc<GpuContext>>,
-) -> Sim {
+fn build(s: &Scenario, drones: u64, acts: ActionKind, engine: &Engine) -> Sim {
     let opts = SimOptions {
         drones: Some(drones),
         actions: acts,
         ..SimOptions::default()
     };
-    stepper(s, &opts, engine, ctx.as_ref())
+    stepper(s, &opts, engine)
 }
 
 /// A short robustness study (gusts, impulses, motor lag, spreads) with rotor failures, so that
@@ -46,12 +39,12 @@ fn bits(v: &[f64]) -> Vec<u64> {
 #[test]
 fn builtin_stepping_gives_the_study_outcomes_bit_for_bit_on_every_engine() {
     let s = faulty(3.0);
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
         let n = 40;
         let plan = Plan::new(&s, Some(n), None).unwrap();
-        let study = mc::simulate(&plan, 0..n, engine, ctx.as_deref(), &|_| {}, None).unwrap();
-        let mut sim = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let study = mc::simulate(&plan, 0..n, &engine, &|_| {}, None).unwrap();
+        let mut sim = build(&s, n, ActionKind::Builtin, &engine);
         let periods = plan.steps.div_ceil(plan.per);
         for _ in 0..periods {
             sim.step(&[]).unwrap();
@@ -102,11 +95,11 @@ fn a_position_action_at_the_task_setpoint_is_the_builtin_pid() {
     // hover_f450 holds (0, 0, -10) (exact in f32, so the f64 reference sees the same setpoint)
     // at yaw 0, with a spread initial state.
     let s = scenario("hover_f450.toml");
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
         let n = 24;
-        let mut a = build(&s, n, ActionKind::Builtin, engine, &ctx);
-        let mut b = build(&s, n, ActionKind::Position, engine, &ctx);
+        let mut a = build(&s, n, ActionKind::Builtin, &engine);
+        let mut b = build(&s, n, ActionKind::Position, &engine);
         let p_ref = match &b.plan().task {
             Some(t) => [t.points[0][0], t.points[0][1], t.points[0][2], t.yaw].map(|v| v as f32),
             None => unreachable!("hover is a pid task"),
@@ -133,12 +126,12 @@ fn fly(sim: &mut Sim, periods: usize, f: &dyn Fn(&Sim) -> Vec<f32>) {
 #[test]
 fn a_reset_drone_flies_the_same_episode_whenever_it_is_reset() {
     let s = faulty(2.0);
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
         let n = 16;
         let builtin = |_: &Sim| Vec::new();
-        let mut a = build(&s, n, ActionKind::Builtin, engine, &ctx);
-        let mut b = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let mut a = build(&s, n, ActionKind::Builtin, &engine);
+        let mut b = build(&s, n, ActionKind::Builtin, &engine);
         let mask: Vec<bool> = (0..n).map(|i| i % 3 == 1).collect();
         // a resets at period 10, b at period 37; then both fly past the end of every episode.
         let periods = a.episode_steps().div_ceil(a.steps_per_period()) as usize + 50;
@@ -164,7 +157,7 @@ fn a_reset_drone_flies_the_same_episode_whenever_it_is_reset() {
         assert!(moved > 0);
         // The others were not reset: they ended their first episode as a study would.
         let plan = Plan::new(&s, Some(n), None).unwrap();
-        let study = mc::simulate(&plan, 0..n, engine, ctx.as_deref(), &|_| {}, None).unwrap();
+        let study = mc::simulate(&plan, 0..n, &engine, &|_| {}, None).unwrap();
         let oa = a.outcomes().unwrap();
         for i in (0..n as usize).filter(|&i| !mask[i]) {
             assert_eq!(a.episodes()[i], 0);
@@ -215,15 +208,15 @@ fn caller_commands_of_every_kind_fly_the_nominal_vehicle_on_every_engine() {
     s.sim.duration = 2.0;
     s.initial = Default::default();
     s.initial.position = [-0.0, 0.0, -10.0].map(quadbatch::scenario::Dist::fixed);
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
         for kind in [
             ActionKind::Motors,
             ActionKind::ThrustRates,
             ActionKind::Velocity,
             ActionKind::Position,
         ] {
-            let mut sim = build(&s, 8, kind, engine, &ctx);
+            let mut sim = build(&s, 8, kind, &engine);
             let start = sim.state().to_vec();
             let cmd = hover_commands(&sim, kind, &start);
             let periods = (2.0 * sim.periods_per_second()).round() as usize;
@@ -253,7 +246,7 @@ fn caller_commands_of_every_kind_fly_the_nominal_vehicle_on_every_engine() {
 #[test]
 fn bad_input_is_refused_naming_the_field() {
     let s = scenario("hover_f450.toml");
-    let mut sim = build(&s, 4, ActionKind::ThrustRates, EngineKind::Cpu, &None);
+    let mut sim = build(&s, 4, ActionKind::ThrustRates, &Engine::Cpu);
     let e = sim.step(&[0.0; 15]).unwrap_err().to_string();
     assert!(e.contains("actions") && e.contains("expected 16"), "{e}");
     let mut a = vec![15.0f32; 16];
@@ -269,7 +262,7 @@ fn bad_input_is_refused_naming_the_field() {
         "{e}"
     );
     assert_eq!(sim.periods(), 0, "refused calls change nothing");
-    let mut b = build(&s, 4, ActionKind::Builtin, EngineKind::Cpu, &None);
+    let mut b = build(&s, 4, ActionKind::Builtin, &Engine::Cpu);
     assert!(b.step(&[1.0]).is_err());
     // A batch that cannot fit is refused before anything of its size is allocated.
     let opts = SimOptions {
@@ -296,7 +289,7 @@ fn bad_input_is_refused_naming_the_field() {
 fn reruns_are_bit_identical() {
     let s = faulty(1.0);
     let run = || {
-        let mut sim = build(&s, 30, ActionKind::Velocity, EngineKind::Cpu, &None);
+        let mut sim = build(&s, 30, ActionKind::Velocity, &Engine::Cpu);
         let mut log = Vec::new();
         for k in 0..300 {
             let a: Vec<f32> = (0..sim.len())
@@ -321,10 +314,10 @@ fn reruns_are_bit_identical() {
 fn a_reseeded_drone_flies_drone_0_of_its_seed_wherever_it_sits() {
     let s = faulty(0.4);
     let seeds = [7u64, 3, 7, 11, 5, 3, 2, 9, 4, 13];
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
         let n = seeds.len() as u64;
-        let mut batch = build(&s, n, ActionKind::Builtin, engine, &ctx);
+        let mut batch = build(&s, n, ActionKind::Builtin, &engine);
         fly(&mut batch, 3, &|_| Vec::new());
         batch.reseed(&seeds).unwrap();
         assert!(batch.episodes().iter().all(|&e| e == 0));
@@ -340,7 +333,7 @@ fn a_reseeded_drone_flies_drone_0_of_its_seed_wherever_it_sits() {
                 actions: ActionKind::Builtin,
                 ..SimOptions::default()
             };
-            let mut one = stepper(&s, &opts, engine, ctx.as_ref());
+            let mut one = stepper(&s, &opts, &engine);
             fly(&mut one, periods, &|_| Vec::new());
             one.reset(&[true]).unwrap();
             fly(&mut one, 5, &|_| Vec::new());
@@ -382,9 +375,9 @@ fn each_drone_flies_its_own_action_row_wherever_it_sits() {
         ]
     };
     let periods = 12;
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
-        let mut batch = build(&s, n as u64, ActionKind::ThrustRates, engine, &ctx);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
+        let mut batch = build(&s, n as u64, ActionKind::ThrustRates, &engine);
         for k in 0..periods {
             let a: Vec<f32> = (0..n).flat_map(|i| act(i, k)).collect();
             batch.step(&a).unwrap();
@@ -396,7 +389,7 @@ fn each_drone_flies_its_own_action_row_wherever_it_sits() {
                 actions: ActionKind::ThrustRates,
                 ..SimOptions::default()
             };
-            let mut one = stepper(&s, &opts, engine, ctx.as_ref());
+            let mut one = stepper(&s, &opts, &engine);
             for k in 0..periods {
                 one.step(&act(i, k)).unwrap();
             }
@@ -459,20 +452,20 @@ fn the_plain_plan_is_the_studys_loop_with_nothing_in_it() {
     );
     let s = Scenario::from_toml(&text, "plain as a study").unwrap_or_else(|e| panic!("{e}"));
     let cfg = StepConfig::new(quadbatch::Integrator::Rk4, 1e-3);
-    for (engine, ctx) in engines() {
-        let _guard = (engine == EngineKind::Gpu).then(lock);
+    for engine in engines() {
+        let _guard = engine.is_gpu().then(lock);
         let opts = SimOptions {
             drones: Some(1),
             actions: ActionKind::Builtin,
             ..SimOptions::default()
         };
-        let mut study = stepper(&s, &opts, engine, ctx.as_ref());
+        let mut study = stepper(&s, &opts, &engine);
         assert_eq!(study.steps_per_period(), steps);
         study.step(&[]).unwrap();
         assert_eq!(study.status_of(0), Status::Active, "{}", engine.name());
         let e = engine.name();
         let got: Vec<f64> = match engine {
-            EngineKind::Reference => {
+            Engine::Reference => {
                 let mut b =
                     Batch::<f64>::uniform(quadbatch::ModelKind::A, 1, &p.to_array(), &x0, &u)
                         .expect("valid drone");
@@ -485,9 +478,9 @@ fn the_plain_plan_is_the_studys_loop_with_nothing_in_it() {
                 let mut b =
                     Batch::<f32>::uniform(quadbatch::ModelKind::A, 1, &p.to_array(), &x0, &u)
                         .expect("valid drone");
-                match engine {
-                    EngineKind::Cpu => CpuBackend::new().step(&mut b, &cfg, steps),
-                    _ => GpuBackend::with_context(ctx.clone().expect("context"))
+                match &engine {
+                    Engine::Cpu => CpuBackend::new().step(&mut b, &cfg, steps),
+                    _ => GpuBackend::with_context(engine.gpu().expect("context").clone())
                         .step(&mut b, &cfg, steps),
                 }
                 .expect("step");
@@ -503,10 +496,10 @@ fn the_plain_plan_is_the_studys_loop_with_nothing_in_it() {
         for c in 0..12 {
             match engine {
                 // The stepping API's state is f32 on every engine: the reference's f64 rounded.
-                EngineKind::Reference => {
+                Engine::Reference => {
                     assert_eq!(got[c] as f32 as f64, want[c], "{e}: component {c}")
                 }
-                EngineKind::Cpu => assert_eq!(got[c], want[c], "{e}: component {c}"),
+                Engine::Cpu => assert_eq!(got[c], want[c], "{e}: component {c}"),
                 _ => {
                     let rtol = GPU_CPU_RTOL_PER_STEP * steps as f64;
                     let scale = got[c].abs().max(want[c].abs()) + (got[c] - x0[c]).abs() / margin;

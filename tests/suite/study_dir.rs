@@ -5,7 +5,8 @@
 
 use crate::cli::{quadbatch, scenario_path, text};
 use crate::common::TempDir;
-use quadbatch::mc::{self, EngineKind, Plan, output};
+use quadbatch::engine::Engine;
+use quadbatch::mc::{self, Plan, output};
 use quadbatch::scenario::Scenario;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -31,7 +32,17 @@ fn run(
     dir: &Path,
     overwrite: bool,
 ) -> quadbatch::Result<()> {
-    mc::run_to_dir(p, range, EngineKind::Cpu, None, dir, overwrite, &|_| {}).map(|_| ())
+    mc::run_to_dir(
+        p,
+        &Engine::Cpu,
+        dir,
+        &mc::RunOptions {
+            range,
+            overwrite,
+            ..mc::RunOptions::new(p)
+        },
+    )
+    .map(|_| ())
 }
 
 fn read(p: &Path) -> String {
@@ -87,13 +98,17 @@ fn a_failed_overwrite_keeps_the_earlier_results_and_the_users_files() {
     let figures = entries(&plots);
     assert!(figures.len() > 2, "figures drawn: {figures:?}");
 
-    // The GPU engine without a context fails after the folder is taken: nothing may change.
-    let e = mc::run_to_dir(&p, 0..8, EngineKind::Gpu, None, &dir, true, &|_| {})
-        .expect_err("no GPU context");
-    assert!(
-        e.to_string().contains("GPU") || e.to_string().contains("gpu"),
-        "{e}"
-    );
+    // A run stopped before its first drone fails after the folder is taken (an engine's error
+    // comes at the same point): nothing may change.
+    let stopped = std::sync::atomic::AtomicBool::new(true);
+    let opts = mc::RunOptions {
+        range: 0..8,
+        overwrite: true,
+        cancel: Some(&stopped),
+        ..mc::RunOptions::new(&p)
+    };
+    let e = mc::run_to_dir(&p, &Engine::Cpu, &dir, &opts).expect_err("stopped");
+    assert!(matches!(e, quadbatch::Error::Interrupted), "{e}");
     for (f, bytes) in &before {
         assert!(
             &std::fs::read(dir.join(f)).expect("still there") == bytes,
@@ -278,7 +293,7 @@ fn a_plan_too_large_for_memory_is_refused_with_the_figure_before_anything_exists
         println!("skipped: no /proc/meminfo to compare with");
         return;
     };
-    let need = p.drones * mc::host_bytes_per_drone(&p, EngineKind::Cpu);
+    let need = p.drones * mc::host_bytes_per_drone(&p, &Engine::Cpu);
     assert!(
         need > avail,
         "2^32 - 1 drones need {need} B, more than {avail} B"
@@ -323,7 +338,7 @@ fn outcomes_hold_the_steps_of_faults_and_events() {
         .column_by_name("status")
         .expect("status")
         .as_string::<i32>();
-    let outcomes = mc::simulate(&p, 0..16, EngineKind::Cpu, None, &|_| {}, None).expect("sim");
+    let outcomes = mc::simulate(&p, 0..16, &Engine::Cpu, &|_| {}, None).expect("sim");
     let mut faults = 0;
     for (i, o) in outcomes.iter().enumerate() {
         let d = p.setup(i as u64).expect("setup");

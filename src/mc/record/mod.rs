@@ -11,7 +11,8 @@
 //! index). Each file also holds its drones' draws ([`draw_columns`]), so that it alone
 //! describes the dynamics of its rows.
 
-use super::{EngineKind, Plan};
+use super::Plan;
+use crate::engine::Engine;
 use crate::error::Result;
 use crate::model::ModelKind;
 use crate::rng;
@@ -544,8 +545,7 @@ pub fn draw_values(plan: &Plan, d: &super::DroneSetup) -> Vec<Option<f64>> {
 /// What the dataset files carry about the run.
 pub fn metadata(
     plan: &Plan,
-    engine: EngineKind,
-    adapter: Option<String>,
+    engine: &Engine,
     range: &core::ops::Range<u64>,
     drones: usize,
 ) -> serde_json::Value {
@@ -556,8 +556,11 @@ pub fn metadata(
         "scenario_toml": plan.scenario.source,
         "seed": plan.seed,
         "backend": engine.name(),
-        "adapter": adapter,
-        "precision": if engine == EngineKind::Reference { "f64, stored as f32" } else { "f32" },
+        "adapter": engine.gpu().map(|g| g.describe()),
+        "precision": match engine {
+            Engine::Reference => "f64, stored as f32",
+            _ => "f32",
+        },
         "model": plan.model.name(),
         "integrator": plan.integrator.name(),
         "dt_s": plan.dt,
