@@ -14,7 +14,7 @@ pub use shaders::WORKGROUP_SIZE;
 
 use super::Backend;
 use crate::batch::{Batch, INPUT_DIM, StepConfig};
-use crate::engine::gpu::{Chunk, Engine, HeldEntry, REC_NONE};
+use crate::engine::gpu::{Chunk, HeldEntry, Kernels as Engine, REC_NONE};
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
 use std::collections::HashMap;
