@@ -14,7 +14,7 @@ pub use shaders::WORKGROUP_SIZE;
 
 use super::Backend;
 use crate::batch::{Batch, INPUT_DIM, StepConfig};
-use crate::engine::gpu::{Chunk, HeldEntry, Kernels as Engine, REC_NONE};
+use crate::engine::gpu::{Chunk, HeldEntry, Kernels, REC_NONE};
 use crate::error::{Error, Result};
 use crate::model::ModelKind;
 use std::collections::HashMap;
@@ -24,7 +24,7 @@ use std::sync::Arc;
 pub struct GpuBackend {
     ctx: Arc<GpuContext>,
     bgl: wgpu::BindGroupLayout,
-    engines: HashMap<(ModelKind, HeldEntry), Engine<Arc<GpuContext>>>,
+    engines: HashMap<(ModelKind, HeldEntry), Kernels<Arc<GpuContext>>>,
     max_chunk: Option<usize>,
     max_groups_x: Option<u32>,
     readback_bytes: usize,
@@ -141,9 +141,9 @@ impl GpuBackend {
     }
 
     /// The kernel of `entry` for `model`, built on first use.
-    fn engine(&mut self, model: ModelKind, entry: HeldEntry) -> Result<&Engine<Arc<GpuContext>>> {
+    fn engine(&mut self, model: ModelKind, entry: HeldEntry) -> Result<&Kernels<Arc<GpuContext>>> {
         if !self.engines.contains_key(&(model, entry)) {
-            let e = Engine::held(self.ctx.clone(), self.bgl.clone(), model, entry)?;
+            let e = Kernels::held(self.ctx.clone(), self.bgl.clone(), model, entry)?;
             self.engines.insert((model, entry), e);
         }
         Ok(&self.engines[&(model, entry)])
@@ -153,7 +153,7 @@ impl GpuBackend {
     /// the inputs drone-major, as the kernel's `actions`).
     fn load(
         &self,
-        engine: &Engine<Arc<GpuContext>>,
+        engine: &Kernels<Arc<GpuContext>>,
         batch: &Batch<f32>,
         cfg: &StepConfig,
         start: usize,
@@ -188,7 +188,7 @@ impl GpuBackend {
     /// submission.
     fn dispatch(
         &self,
-        engine: &Engine<Arc<GpuContext>>,
+        engine: &Kernels<Arc<GpuContext>>,
         part: &mut Part,
         base: u32,
         steps: u32,
@@ -212,7 +212,7 @@ impl GpuBackend {
     /// state columns (holding the derivatives) go there instead, SoA over the whole batch.
     fn read(
         &self,
-        engine: &Engine<Arc<GpuContext>>,
+        engine: &Kernels<Arc<GpuContext>>,
         part: &Part,
         batch: &mut Batch<f32>,
         xdot: Option<&mut Vec<f32>>,
