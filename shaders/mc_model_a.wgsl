@@ -1,4 +1,4 @@
-// Model A in the Monte Carlo kernel: transcription of the `McTwin` of `ModelA` (src/mc/cpu.rs).
+// Model A in the Monte Carlo kernel: transcription of the `McTwin` of `ModelA` (src/model/a.rs).
 
 fn rotation(x: State) -> mat3x3<f32> {
     return rotation_from_euler(x.b2.x, x.b2.y, x.b2.z);

@@ -1,4 +1,4 @@
-// Model B in the Monte Carlo kernel: transcription of the `McTwin` of `ModelB` (src/mc/cpu.rs). The
+// Model B in the Monte Carlo kernel: transcription of the `McTwin` of `ModelB` (src/model/b.rs). The
 // controller works in model A's frames: Z up / FLU become NED / FRD through S = diag(1, -1, -1),
 // R_NED = S R_B S = Rz(-psi) Ry(-theta) Rx(phi). Blocks: b0 position, b1 (psi, theta, phi),
 // b2.xyz velocity, b3 Euler-angle rates.

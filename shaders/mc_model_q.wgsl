@@ -1,4 +1,4 @@
-// Model Q in the Monte Carlo kernel: transcription of the `McTwin` of `ModelQ` (src/mc/cpu.rs) and
+// Model Q in the Monte Carlo kernel: transcription of the `McTwin` of `ModelQ` (src/model/q.rs) and
 // `control::twin::rotation_from_quaternion`.
 
 fn rotation(x: State) -> mat3x3<f32> {

@@ -1,5 +1,5 @@
 // The controller's view of models A and Q, whose states are already NED / FRD with body rates:
-// transcription of the `view`, `position`, `altitude` and `mix` of the `McTwin` of `ModelA` / `ModelQ` in src/mc/cpu.rs.
+// transcription of the `view`, `position`, `altitude` and `mix` of the `McTwin` of `ModelA` / `ModelQ` (src/model/a.rs, q.rs).
 
 fn ctrl_pos(x: State) -> vec3<f32> {
     return x.b0;

@@ -468,3 +468,82 @@ impl Twin<12> for ModelA {
     }
     const CONFIG: [bool; 12] = CONFIG;
 }
+
+/// Model A as the f64 engine needs it besides its derivative ([`crate::engine::reference`]'s
+/// `McModel`): parameters from a drone's vehicle, the controller's view, altitude, tilt, mixer.
+mod mc_reference {
+    use super::ModelA;
+    use crate::control::ControlVehicle;
+    use crate::control::reference::mix;
+    use crate::engine::reference::{CtrlView, McModel, view_ned};
+    use crate::params::ParamsA;
+    use nalgebra::{SVector, Vector3, Vector4};
+
+    impl McModel<12> for ModelA {
+        fn make(p: &ParamsA) -> Self::Params {
+            *p
+        }
+        fn view(x: &SVector<f64, 12>) -> CtrlView {
+            view_ned(
+                x,
+                *crate::model::a::reference::rotation(x[6], x[7], x[8]).matrix(),
+            )
+        }
+        fn position(x: &SVector<f64, 12>) -> Vector3<f64> {
+            Vector3::new(x[0], x[1], x[2])
+        }
+        fn altitude(x: &SVector<f64, 12>) -> f64 {
+            -x[2]
+        }
+        fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
+            x[6].cos() * x[7].cos()
+        }
+        fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+            mix(thrust, tau, veh)
+        }
+    }
+}
+
+/// Model A as the f32 engines need it besides its derivative ([`crate::engine::cpu::McTwin`]):
+/// twin of [`mc_reference`].
+mod mc_twin {
+    use super::ModelA;
+    use crate::control::twin::{ControlParams, mix};
+    use crate::engine::cpu::{CtrlView, McTwin, rotation_from_euler};
+    use crate::lane::{Lane, sin_cos};
+
+    type V3<R> = [R; 3];
+
+    impl McTwin<12> for ModelA {
+        fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
+            p.to_array().to_vec()
+        }
+        #[inline(always)]
+        fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
+            CtrlView {
+                p: [x[0], x[1], x[2]],
+                v: [x[3], x[4], x[5]],
+                r: rotation_from_euler(x[6], x[7], x[8]),
+                w: [x[9], x[10], x[11]],
+            }
+        }
+        #[inline(always)]
+        fn position<R: Lane>(x: &[R; 12]) -> V3<R> {
+            [x[0], x[1], x[2]]
+        }
+        #[inline(always)]
+        fn altitude<R: Lane>(x: &[R; 12]) -> R {
+            -x[2]
+        }
+        #[inline(always)]
+        fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
+            let (_, cph) = sin_cos(x[6]);
+            let (_, cth) = sin_cos(x[7]);
+            cph * cth
+        }
+        #[inline(always)]
+        fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+            mix(thrust, tau, c)
+        }
+    }
+}

@@ -466,3 +466,97 @@ impl Twin<12> for ModelB {
     }
     const CONFIG: [bool; 12] = CONFIG;
 }
+
+/// Model B as the f64 engine needs it besides its derivative ([`crate::engine::reference`]'s
+/// `McModel`): parameters from a drone's vehicle, the controller's view, altitude, tilt, mixer.
+mod mc_reference {
+    use super::ModelB;
+    use crate::control::ControlVehicle;
+    use crate::control::reference::mix_x;
+    use crate::engine::reference::{CtrlView, McModel};
+    use crate::params::{ParamsA, ParamsB};
+    use nalgebra::{SVector, Vector3, Vector4};
+
+    impl McModel<12> for ModelB {
+        fn make(p: &ParamsA) -> ParamsB {
+            p.to_b()
+        }
+        /// Z up / FLU to NED / FRD: `S = diag(1, -1, -1)` on positions, velocities and rates,
+        /// `R_NED = S R_B S = Rz(-psi) Ry(-theta) Rx(phi)`.
+        fn view(x: &SVector<f64, 12>) -> CtrlView {
+            let w = crate::model::b::reference::euler_rate_matrix(x[4], x[5])
+                * Vector3::new(x[9], x[10], x[11]);
+            CtrlView {
+                p: Self::position(x),
+                v: Vector3::new(x[6], -x[7], -x[8]),
+                r: *crate::model::a::reference::rotation(x[5], -x[4], -x[3]).matrix(),
+                w: Vector3::new(w[0], -w[1], -w[2]),
+            }
+        }
+        fn position(x: &SVector<f64, 12>) -> Vector3<f64> {
+            Vector3::new(x[0], -x[1], -x[2])
+        }
+        fn altitude(x: &SVector<f64, 12>) -> f64 {
+            x[2]
+        }
+        fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
+            x[5].cos() * x[4].cos()
+        }
+        fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+            mix_x(thrust, tau, veh)
+        }
+    }
+}
+
+/// Model B as the f32 engines need it besides its derivative ([`crate::engine::cpu::McTwin`]):
+/// twin of [`mc_reference`].
+mod mc_twin {
+    use super::ModelB;
+    use crate::control::twin::{ControlParams, mix_x};
+    use crate::engine::cpu::{CtrlView, McTwin, rotation_from_euler};
+    use crate::lane::{Lane, sin_cos};
+
+    type V3<R> = [R; 3];
+
+    impl McTwin<12> for ModelB {
+        fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
+            p.to_b().to_array().to_vec()
+        }
+        /// Twin of the reference's view: Z up / FLU to NED / FRD.
+        #[inline(always)]
+        fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
+            let (sth, cth) = sin_cos(x[4]);
+            let (sph, cph) = sin_cos(x[5]);
+            let (psid, thd, phid) = (x[9], x[10], x[11]);
+            let w = [
+                -sth * psid + phid,
+                cth * sph * psid + cph * thd,
+                cth * cph * psid - sph * thd,
+            ];
+            CtrlView {
+                p: [x[0], -x[1], -x[2]],
+                v: [x[6], -x[7], -x[8]],
+                r: rotation_from_euler(x[5], -x[4], -x[3]),
+                w: [w[0], -w[1], -w[2]],
+            }
+        }
+        #[inline(always)]
+        fn position<R: Lane>(x: &[R; 12]) -> V3<R> {
+            [x[0], -x[1], -x[2]]
+        }
+        #[inline(always)]
+        fn altitude<R: Lane>(x: &[R; 12]) -> R {
+            x[2]
+        }
+        #[inline(always)]
+        fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
+            let (_, cth) = sin_cos(x[4]);
+            let (_, cph) = sin_cos(x[5]);
+            cph * cth
+        }
+        #[inline(always)]
+        fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+            mix_x(thrust, tau, c)
+        }
+    }
+}

@@ -7,11 +7,12 @@
 //! the command line and the WGSL assembly read these facts instead of each matching on
 //! [`super::ModelKind`].
 //!
-//! What stays per model elsewhere is what needs a type, not a value: the engines'
-//! `McModel` / `McTwin` implementations (the derivative with its environment, the view,
-//! altitude, tilt and mixer in f64 and over lanes) and the dispatch from a `ModelKind` to
-//! them (`src/mc/{reference,cpu,gpu}.rs`, `src/backend/`). `tests/suite/model_description.rs`
-//! checks the descriptions in themselves and against the typed view and the WGSL files; unit
+//! What needs a type, not a value, stays typed: the engines' `McModel` / `McTwin`
+//! implementations (the derivative with its environment, the view, altitude, tilt and mixer
+//! in f64 and over lanes), in the model's own file too, and the dispatch from a `ModelKind`
+//! to them, the one macro `with_model!` next to the registry (`src/model/mod.rs`) that the
+//! engines' dispatches go through. `tests/suite/model_description.rs` checks the descriptions
+//! in themselves and against the typed view and the WGSL files; unit
 //! tests in `engine::reference` and `engine::cpu` check the engines' models against them.
 
 use crate::error::Result;

@@ -43,6 +43,29 @@ pub enum ModelKind {
     Q,
 }
 
+/// The one `ModelKind -> (state length, type)` dispatch of the crate: `with_model!(model, |N, M|
+/// expr)` evaluates `expr` with the const `N` (the state length) and the type `M` (the model's
+/// type) of the value `model`. The engines' `match`es on a model all go through it, so a new
+/// model joins with one line here (besides [`ModelKind`] and [`ModelKind::description`]).
+macro_rules! with_model {
+    ($model:expr, |$n:ident, $m:ident| $e:expr) => {
+        match $model {
+            // The registry: one line a model, its state length and its type in `crate::model`.
+            $crate::model::ModelKind::A => $crate::model::with_model!(@12, a::ModelA; $n, $m, $e),
+            $crate::model::ModelKind::B => $crate::model::with_model!(@12, b::ModelB; $n, $m, $e),
+            $crate::model::ModelKind::Q => $crate::model::with_model!(@13, q::ModelQ; $n, $m, $e),
+        }
+    };
+    (@ $len:literal, $($path:ident)::+; $n:ident, $m:ident, $e:expr) => {{
+        #[allow(dead_code)]
+        const $n: usize = $len;
+        #[allow(dead_code)]
+        type $m = $crate::model::$($path)::+;
+        $e
+    }};
+}
+pub(crate) use with_model;
+
 impl ModelKind {
     /// Every model, in the order of `--model`'s help and of error messages: the registry.
     pub const ALL: [ModelKind; 3] = [ModelKind::A, ModelKind::B, ModelKind::Q];

@@ -299,3 +299,90 @@ impl Twin<13> for ModelQ {
     }
     const CONFIG: [bool; 13] = CONFIG;
 }
+
+/// Model Q as the f64 engine needs it besides its derivative ([`crate::engine::reference`]'s
+/// `McModel`): parameters from a drone's vehicle, the controller's view, altitude, tilt, mixer.
+mod mc_reference {
+    use super::ModelQ;
+    use crate::control::ControlVehicle;
+    use crate::control::reference::mix;
+    use crate::engine::reference::{CtrlView, McModel, view_ned};
+    use crate::params::ParamsA;
+    use nalgebra::{Matrix3, SVector, Vector3, Vector4};
+
+    impl McModel<13> for ModelQ {
+        fn make(p: &ParamsA) -> Self::Params {
+            *p
+        }
+        fn view(x: &SVector<f64, 13>) -> CtrlView {
+            let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
+            let r = Matrix3::new(
+                1.0 - 2.0 * (qy * qy + qz * qz),
+                2.0 * (qx * qy - qw * qz),
+                2.0 * (qx * qz + qw * qy),
+                2.0 * (qx * qy + qw * qz),
+                1.0 - 2.0 * (qx * qx + qz * qz),
+                2.0 * (qy * qz - qw * qx),
+                2.0 * (qx * qz - qw * qy),
+                2.0 * (qy * qz + qw * qx),
+                1.0 - 2.0 * (qx * qx + qy * qy),
+            );
+            view_ned(x, r)
+        }
+        fn position(x: &SVector<f64, 13>) -> Vector3<f64> {
+            Vector3::new(x[0], x[1], x[2])
+        }
+        fn altitude(x: &SVector<f64, 13>) -> f64 {
+            -x[2]
+        }
+        fn cos_tilt(x: &SVector<f64, 13>) -> f64 {
+            1.0 - 2.0 * (x[6] * x[6] + x[7] * x[7])
+        }
+        fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
+            mix(thrust, tau, veh)
+        }
+    }
+}
+
+/// Model Q as the f32 engines need it besides its derivative ([`crate::engine::cpu::McTwin`]):
+/// twin of [`mc_reference`].
+mod mc_twin {
+    use super::ModelQ;
+    use crate::control::twin::{ControlParams, mix, rotation_from_quaternion};
+    use crate::engine::cpu::{CtrlView, McTwin};
+    use crate::lane::Lane;
+    use crate::model::a::ModelA;
+
+    type V3<R> = [R; 3];
+
+    impl McTwin<13> for ModelQ {
+        fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
+            <ModelA as McTwin<12>>::columns(p)
+        }
+        #[inline(always)]
+        fn view<R: Lane>(x: &[R; 13]) -> CtrlView<R> {
+            CtrlView {
+                p: [x[0], x[1], x[2]],
+                v: [x[3], x[4], x[5]],
+                r: rotation_from_quaternion([x[6], x[7], x[8], x[9]]),
+                w: [x[10], x[11], x[12]],
+            }
+        }
+        #[inline(always)]
+        fn position<R: Lane>(x: &[R; 13]) -> V3<R> {
+            [x[0], x[1], x[2]]
+        }
+        #[inline(always)]
+        fn altitude<R: Lane>(x: &[R; 13]) -> R {
+            -x[2]
+        }
+        #[inline(always)]
+        fn cos_tilt<R: Lane>(x: &[R; 13]) -> R {
+            R::splat(1.0) - R::splat(2.0) * (x[6] * x[6] + x[7] * x[7])
+        }
+        #[inline(always)]
+        fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
+            mix(thrust, tau, c)
+        }
+    }
+}

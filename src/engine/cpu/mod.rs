@@ -3,15 +3,12 @@
 //! over the cores. Same steps, names and order of operations as [`super::reference`];
 //! `shaders/mc.wgsl` transcribes it.
 
-use crate::control::twin::{ControlParams, mix, mix_x, rotation_from_quaternion};
+use crate::control::twin::ControlParams;
 use crate::lane::{Lane, sin_cos};
 use crate::laws::{LawTwin, TwinPlant};
 use crate::mc::Plan;
 use crate::model::Twin;
-use crate::model::a::ModelA;
 use crate::model::a::twin::Env;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
 use crate::rng;
 
 /// Wide lane type of the CPU engine: 16 drones per instruction on AVX-512, 8 elsewhere
@@ -22,27 +19,16 @@ pub(crate) type Wide = wide::f32x16;
 pub(crate) type Wide = wide::f32x8;
 
 /// The one model x integrator dispatch of the CPU engine: `$f::<N, M, S>(args...)` with the
-/// state length `N`, model `M` and scheme `S` of `($model, $integrator)`. Studies, the stepping
-/// API and the plain plan all enter through it.
+/// state length `N`, model `M` and scheme `S` of `($model, $integrator)`, the model through
+/// the registry's [`with_model!`](crate::model::with_model). Studies, the stepping API and the
+/// plain plan all enter through it.
 macro_rules! dispatch {
     ($model:expr, $integrator:expr, $f:ident ( $($arg:expr),* $(,)? )) => {
-        match ($model, $integrator) {
-            (ModelKind::Q, Integrator::Rk4) => $f::<13, ModelQ, Rk4>($($arg),*),
-            (ModelKind::Q, Integrator::Euler) => $f::<13, ModelQ, Euler>($($arg),*),
-            (ModelKind::Q, Integrator::SemiImplicitEuler) => {
-                $f::<13, ModelQ, SemiImplicitEuler>($($arg),*)
-            }
-            (ModelKind::B, Integrator::Rk4) => $f::<12, ModelB, Rk4>($($arg),*),
-            (ModelKind::B, Integrator::Euler) => $f::<12, ModelB, Euler>($($arg),*),
-            (ModelKind::B, Integrator::SemiImplicitEuler) => {
-                $f::<12, ModelB, SemiImplicitEuler>($($arg),*)
-            }
-            (ModelKind::A, Integrator::Rk4) => $f::<12, ModelA, Rk4>($($arg),*),
-            (ModelKind::A, Integrator::Euler) => $f::<12, ModelA, Euler>($($arg),*),
-            (ModelKind::A, Integrator::SemiImplicitEuler) => {
-                $f::<12, ModelA, SemiImplicitEuler>($($arg),*)
-            }
-        }
+        crate::model::with_model!($model, |N, M| match $integrator {
+            Integrator::Rk4 => $f::<N, M, Rk4>($($arg),*),
+            Integrator::Euler => $f::<N, M, Euler>($($arg),*),
+            Integrator::SemiImplicitEuler => $f::<N, M, SemiImplicitEuler>($($arg),*),
+        })
     };
 }
 
@@ -169,112 +155,6 @@ pub fn rotation_from_euler<R: Lane>(phi: R, theta: R, psi: R) -> [V3<R>; 3] {
             cph * cth,
         ],
     ]
-}
-
-impl McTwin<12> for ModelA {
-    fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
-        p.to_array().to_vec()
-    }
-    #[inline(always)]
-    fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
-        CtrlView {
-            p: [x[0], x[1], x[2]],
-            v: [x[3], x[4], x[5]],
-            r: rotation_from_euler(x[6], x[7], x[8]),
-            w: [x[9], x[10], x[11]],
-        }
-    }
-    #[inline(always)]
-    fn position<R: Lane>(x: &[R; 12]) -> V3<R> {
-        [x[0], x[1], x[2]]
-    }
-    #[inline(always)]
-    fn altitude<R: Lane>(x: &[R; 12]) -> R {
-        -x[2]
-    }
-    #[inline(always)]
-    fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
-        let (_, cph) = sin_cos(x[6]);
-        let (_, cth) = sin_cos(x[7]);
-        cph * cth
-    }
-    #[inline(always)]
-    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
-        mix(thrust, tau, c)
-    }
-}
-
-impl McTwin<13> for ModelQ {
-    fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
-        <ModelA as McTwin<12>>::columns(p)
-    }
-    #[inline(always)]
-    fn view<R: Lane>(x: &[R; 13]) -> CtrlView<R> {
-        CtrlView {
-            p: [x[0], x[1], x[2]],
-            v: [x[3], x[4], x[5]],
-            r: rotation_from_quaternion([x[6], x[7], x[8], x[9]]),
-            w: [x[10], x[11], x[12]],
-        }
-    }
-    #[inline(always)]
-    fn position<R: Lane>(x: &[R; 13]) -> V3<R> {
-        [x[0], x[1], x[2]]
-    }
-    #[inline(always)]
-    fn altitude<R: Lane>(x: &[R; 13]) -> R {
-        -x[2]
-    }
-    #[inline(always)]
-    fn cos_tilt<R: Lane>(x: &[R; 13]) -> R {
-        R::splat(1.0) - R::splat(2.0) * (x[6] * x[6] + x[7] * x[7])
-    }
-    #[inline(always)]
-    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
-        mix(thrust, tau, c)
-    }
-}
-
-impl McTwin<12> for ModelB {
-    fn columns(p: &crate::params::ParamsA) -> Vec<f64> {
-        p.to_b().to_array().to_vec()
-    }
-    /// Twin of the reference's view: Z up / FLU to NED / FRD.
-    #[inline(always)]
-    fn view<R: Lane>(x: &[R; 12]) -> CtrlView<R> {
-        let (sth, cth) = sin_cos(x[4]);
-        let (sph, cph) = sin_cos(x[5]);
-        let (psid, thd, phid) = (x[9], x[10], x[11]);
-        let w = [
-            -sth * psid + phid,
-            cth * sph * psid + cph * thd,
-            cth * cph * psid - sph * thd,
-        ];
-        CtrlView {
-            p: [x[0], -x[1], -x[2]],
-            v: [x[6], -x[7], -x[8]],
-            r: rotation_from_euler(x[5], -x[4], -x[3]),
-            w: [w[0], -w[1], -w[2]],
-        }
-    }
-    #[inline(always)]
-    fn position<R: Lane>(x: &[R; 12]) -> V3<R> {
-        [x[0], -x[1], -x[2]]
-    }
-    #[inline(always)]
-    fn altitude<R: Lane>(x: &[R; 12]) -> R {
-        x[2]
-    }
-    #[inline(always)]
-    fn cos_tilt<R: Lane>(x: &[R; 12]) -> R {
-        let (_, cth) = sin_cos(x[4]);
-        let (_, cph) = sin_cos(x[5]);
-        cph * cth
-    }
-    #[inline(always)]
-    fn mix<R: Lane>(thrust: R, tau: V3<R>, c: &ControlParams<R>) -> [R; 4] {
-        mix_x(thrust, tau, c)
-    }
 }
 
 pub(crate) const W: usize = Wide::WIDTH;
@@ -404,6 +284,7 @@ impl<const N: usize, M: McTwin<N>> TwinPlant<Wide> for Plant<'_, N, M> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::twin::{mix, mix_x};
     use crate::model::ModelKind;
 
     #[test]
@@ -473,8 +354,8 @@ mod tests {
 
     #[test]
     fn twin_models_match_their_descriptions() {
-        check_description::<12, ModelA>(ModelKind::A);
-        check_description::<12, ModelB>(ModelKind::B);
-        check_description::<13, ModelQ>(ModelKind::Q);
+        for model in ModelKind::ALL {
+            crate::model::with_model!(model, |N, M| check_description::<N, M>(model));
+        }
     }
 }

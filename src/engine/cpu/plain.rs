@@ -7,12 +7,9 @@ use crate::integrator::twin::Scheme;
 use crate::integrator::twin::{Euler, Rk4, SemiImplicitEuler};
 use crate::lane::Lane;
 use crate::mc::Status;
-use crate::model::ModelKind;
 use crate::model::Still;
 use crate::model::Twin;
-use crate::model::a::ModelA;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
+use crate::model::with_model;
 use rayon::prelude::*;
 
 /// Most parameter columns of any model.
@@ -37,11 +34,7 @@ pub(crate) fn held(batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32, chunk: 
 
 /// `xdot` of every drone of `batch` in still air, SoA (`c * len + i`), widened to f64.
 pub(crate) fn held_derivatives(batch: &Batch<f32>) -> Vec<f64> {
-    match batch.model() {
-        ModelKind::Q => held_derivatives_with::<13, ModelQ>(batch),
-        ModelKind::B => held_derivatives_with::<12, ModelB>(batch),
-        ModelKind::A => held_derivatives_with::<12, ModelA>(batch),
-    }
+    with_model!(batch.model(), |N, M| held_derivatives_with::<N, M>(batch))
 }
 
 fn held_derivatives_with<const N: usize, M: Twin<N>>(batch: &Batch<f32>) -> Vec<f64> {

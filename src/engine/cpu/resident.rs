@@ -7,10 +7,6 @@ use crate::integrator::Integrator;
 use crate::integrator::twin::Scheme;
 use crate::integrator::twin::{Euler, Rk4, SemiImplicitEuler};
 use crate::mc::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, Plan};
-use crate::model::ModelKind;
-use crate::model::a::ModelA;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
 use rayon::prelude::*;
 
 /// The CPU engine held between calls of the stepping API: every lane group resident, advanced

@@ -8,10 +8,7 @@ use crate::integrator::Integrator;
 use crate::integrator::twin::Scheme;
 use crate::integrator::twin::{Euler, Rk4, SemiImplicitEuler};
 use crate::mc::{ActionKind, DroneOutcome, DroneSetup, Plan};
-use crate::model::ModelKind;
-use crate::model::a::ModelA;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
+use crate::model::with_model;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -137,10 +134,6 @@ pub fn run(
 /// Host memory [B] per drone of the lane groups a recording run keeps alive all at once: the
 /// group's lanes (a share of the group) and the drone's draws.
 pub(crate) fn lane_bytes_per_drone(plan: &Plan) -> u64 {
-    let group = match plan.model {
-        ModelKind::Q => std::mem::size_of::<LaneGroup<13, ModelQ>>(),
-        ModelKind::B => std::mem::size_of::<LaneGroup<12, ModelB>>(),
-        ModelKind::A => std::mem::size_of::<LaneGroup<12, ModelA>>(),
-    };
+    let group = with_model!(plan.model, |N, M| std::mem::size_of::<LaneGroup<N, M>>());
     (group as u64).div_ceil(W as u64) + std::mem::size_of::<DroneSetup>() as u64 + 8
 }

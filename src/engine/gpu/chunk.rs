@@ -14,10 +14,7 @@ use super::shaders::WORKGROUP_SIZE;
 use crate::engine::cpu::McTwin;
 use crate::error::{Error, Result};
 use crate::mc::{DroneOutcome, DroneSetup, Plan, Status};
-use crate::model::ModelKind;
-use crate::model::a::ModelA;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
+use crate::model::{ModelKind, with_model};
 
 /// Drones per chunk the device can hold for `model`.
 pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
@@ -32,11 +29,9 @@ pub fn chunk_capacity(ctx: &GpuContext, model: ModelKind) -> usize {
 }
 
 fn initial_cos_tilt(model: ModelKind, x: &[f32]) -> f32 {
-    match model {
-        ModelKind::Q => ModelQ::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
-        ModelKind::B => ModelB::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
-        ModelKind::A => ModelA::cos_tilt::<f32>(&core::array::from_fn(|c| x[c])),
-    }
+    with_model!(model, |N, M| M::cos_tilt::<f32>(&core::array::from_fn(
+        |c| x[c]
+    )))
 }
 
 pub(super) struct Host {

@@ -3,14 +3,10 @@
 //! `shaders/mc.wgsl` are its f32 twins.
 
 use crate::control::ControlVehicle;
-use crate::control::reference::{mix, mix_x};
 use crate::integrator;
-use crate::model::a::ModelA;
 use crate::model::a::reference::Env;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
-use crate::model::{ModelKind, Reference};
-use crate::params::{ParamsA, ParamsB};
+use crate::model::{ModelKind, Reference, with_model};
+use crate::params::ParamsA;
 use nalgebra::{Matrix3, SVector, Vector3, Vector4};
 
 mod plain;
@@ -74,7 +70,7 @@ pub(crate) trait McModel<const N: usize>: Reference<N> {
 }
 
 /// Model A's view of NED states `[p, v, angles or quaternion, rates]`.
-fn view_ned<const N: usize>(x: &SVector<f64, N>, r: Matrix3<f64>) -> CtrlView {
+pub(crate) fn view_ned<const N: usize>(x: &SVector<f64, N>, r: Matrix3<f64>) -> CtrlView {
     CtrlView {
         p: Vector3::new(x[0], x[1], x[2]),
         v: Vector3::new(x[3], x[4], x[5]),
@@ -83,100 +79,11 @@ fn view_ned<const N: usize>(x: &SVector<f64, N>, r: Matrix3<f64>) -> CtrlView {
     }
 }
 
-impl McModel<12> for ModelA {
-    fn make(p: &ParamsA) -> Self::Params {
-        *p
-    }
-    fn view(x: &SVector<f64, 12>) -> CtrlView {
-        view_ned(
-            x,
-            *crate::model::a::reference::rotation(x[6], x[7], x[8]).matrix(),
-        )
-    }
-    fn position(x: &SVector<f64, 12>) -> Vector3<f64> {
-        Vector3::new(x[0], x[1], x[2])
-    }
-    fn altitude(x: &SVector<f64, 12>) -> f64 {
-        -x[2]
-    }
-    fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
-        x[6].cos() * x[7].cos()
-    }
-    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
-        mix(thrust, tau, veh)
-    }
-}
-
-impl McModel<13> for ModelQ {
-    fn make(p: &ParamsA) -> Self::Params {
-        *p
-    }
-    fn view(x: &SVector<f64, 13>) -> CtrlView {
-        let (qx, qy, qz, qw) = (x[6], x[7], x[8], x[9]);
-        let r = Matrix3::new(
-            1.0 - 2.0 * (qy * qy + qz * qz),
-            2.0 * (qx * qy - qw * qz),
-            2.0 * (qx * qz + qw * qy),
-            2.0 * (qx * qy + qw * qz),
-            1.0 - 2.0 * (qx * qx + qz * qz),
-            2.0 * (qy * qz - qw * qx),
-            2.0 * (qx * qz - qw * qy),
-            2.0 * (qy * qz + qw * qx),
-            1.0 - 2.0 * (qx * qx + qy * qy),
-        );
-        view_ned(x, r)
-    }
-    fn position(x: &SVector<f64, 13>) -> Vector3<f64> {
-        Vector3::new(x[0], x[1], x[2])
-    }
-    fn altitude(x: &SVector<f64, 13>) -> f64 {
-        -x[2]
-    }
-    fn cos_tilt(x: &SVector<f64, 13>) -> f64 {
-        1.0 - 2.0 * (x[6] * x[6] + x[7] * x[7])
-    }
-    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
-        mix(thrust, tau, veh)
-    }
-}
-
-impl McModel<12> for ModelB {
-    fn make(p: &ParamsA) -> ParamsB {
-        p.to_b()
-    }
-    /// Z up / FLU to NED / FRD: `S = diag(1, -1, -1)` on positions, velocities and rates,
-    /// `R_NED = S R_B S = Rz(-psi) Ry(-theta) Rx(phi)`.
-    fn view(x: &SVector<f64, 12>) -> CtrlView {
-        let w = crate::model::b::reference::euler_rate_matrix(x[4], x[5])
-            * Vector3::new(x[9], x[10], x[11]);
-        CtrlView {
-            p: Self::position(x),
-            v: Vector3::new(x[6], -x[7], -x[8]),
-            r: *crate::model::a::reference::rotation(x[5], -x[4], -x[3]).matrix(),
-            w: Vector3::new(w[0], -w[1], -w[2]),
-        }
-    }
-    fn position(x: &SVector<f64, 12>) -> Vector3<f64> {
-        Vector3::new(x[0], -x[1], -x[2])
-    }
-    fn altitude(x: &SVector<f64, 12>) -> f64 {
-        x[2]
-    }
-    fn cos_tilt(x: &SVector<f64, 12>) -> f64 {
-        x[5].cos() * x[4].cos()
-    }
-    fn mix(thrust: f64, tau: &Vector3<f64>, veh: &ControlVehicle) -> Vector4<f64> {
-        mix_x(thrust, tau, veh)
-    }
-}
-
 /// The controller's view of state `x` of `model` (NED / FRD for every model).
 pub(crate) fn ned_view(model: ModelKind, x: &[f64]) -> CtrlView {
-    match model {
-        ModelKind::Q => ModelQ::view(&SVector::<f64, 13>::from_column_slice(x)),
-        ModelKind::B => ModelB::view(&SVector::<f64, 12>::from_column_slice(x)),
-        ModelKind::A => ModelA::view(&SVector::<f64, 12>::from_column_slice(x)),
-    }
+    with_model!(model, |N, M| M::view(
+        &SVector::<f64, N>::from_column_slice(x)
+    ))
 }
 
 fn step_as<const N: usize, M: McModel<N>>(
@@ -222,11 +129,7 @@ pub fn step(
         "state of model {}",
         model.name()
     );
-    match model {
-        ModelKind::Q => step_as::<13, ModelQ>(integrator, p, env, x, u, dt),
-        ModelKind::B => step_as::<12, ModelB>(integrator, p, env, x, u, dt),
-        ModelKind::A => step_as::<12, ModelA>(integrator, p, env, x, u, dt),
-    }
+    with_model!(model, |N, M| step_as::<N, M>(integrator, p, env, x, u, dt))
 }
 
 /// The derivative of [`step`]'s dynamics at `x` (units of the state per second).
@@ -251,11 +154,7 @@ pub fn derivative(model: ModelKind, p: &ParamsA, env: &Env, x: &[f64], u: &[f64;
         "state of model {}",
         model.name()
     );
-    match model {
-        ModelKind::Q => of::<13, ModelQ>(p, env, x, u),
-        ModelKind::B => of::<12, ModelB>(p, env, x, u),
-        ModelKind::A => of::<12, ModelA>(p, env, x, u),
-    }
+    with_model!(model, |N, M| of::<N, M>(p, env, x, u))
 }
 
 #[cfg(test)]
@@ -264,6 +163,7 @@ mod description_tests {
     //! copies the record writers take instead of the view, the altitude of the ground check,
     //! and the mixer of the rotor layout.
     use super::*;
+    use crate::control::reference::{mix, mix_x};
     use crate::model::description::{Axis, Mixer, StateParts};
 
     fn check<const N: usize, M: McModel<N>>(model: ModelKind) {
@@ -313,8 +213,8 @@ mod description_tests {
 
     #[test]
     fn engine_models_match_their_descriptions() {
-        check::<12, ModelA>(ModelKind::A);
-        check::<12, ModelB>(ModelKind::B);
-        check::<13, ModelQ>(ModelKind::Q);
+        for model in ModelKind::ALL {
+            with_model!(model, |N, M| check::<N, M>(model));
+        }
     }
 }

@@ -4,11 +4,8 @@
 use super::McModel;
 use crate::integrator;
 use crate::mc::Status;
-use crate::model::a::ModelA;
 use crate::model::a::reference::Env;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
-use crate::model::{ModelKind, Reference};
+use crate::model::{Reference, with_model};
 use nalgebra::{SVector, Vector4};
 use rayon::prelude::*;
 
@@ -23,20 +20,12 @@ pub(crate) fn held(
     cfg: &crate::batch::StepConfig,
     steps: u32,
 ) {
-    match batch.model() {
-        ModelKind::Q => held_as::<13, ModelQ>(batch, cfg, steps),
-        ModelKind::B => held_as::<12, ModelB>(batch, cfg, steps),
-        ModelKind::A => held_as::<12, ModelA>(batch, cfg, steps),
-    }
+    with_model!(batch.model(), |N, M| held_as::<N, M>(batch, cfg, steps))
 }
 
 /// `xdot` of every drone of `batch` in still air, SoA (`c * len + i`).
 pub(crate) fn held_derivatives(batch: &crate::batch::Batch<f64>) -> Vec<f64> {
-    match batch.model() {
-        ModelKind::Q => held_derivatives_as::<13, ModelQ>(batch),
-        ModelKind::B => held_derivatives_as::<12, ModelB>(batch),
-        ModelKind::A => held_derivatives_as::<12, ModelA>(batch),
-    }
+    with_model!(batch.model(), |N, M| held_derivatives_as::<N, M>(batch))
 }
 
 /// Drone `i`'s state, input and parameters from the batch's columns.

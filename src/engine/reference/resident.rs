@@ -5,10 +5,7 @@ use super::McModel;
 use super::step::RefDrone;
 use crate::error::Result;
 use crate::mc::{ACTION_WIDTH, ActionKind, DroneOutcome, DroneSetup, Plan};
-use crate::model::ModelKind;
-use crate::model::a::ModelA;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
+use crate::model::with_model;
 use rayon::prelude::*;
 
 /// The reference engine held between calls of the stepping API: every drone on its own clock,
@@ -90,10 +87,7 @@ fn resident_with<const N: usize, M: McModel<N> + Send + Sync + 'static>(
 
 /// Host memory [B] of one resident drone of the stepping API.
 pub(crate) fn resident_bytes_per_drone(plan: &Plan) -> u64 {
-    match plan.model {
-        ModelKind::Q => std::mem::size_of::<RefDrone<13>>() as u64,
-        _ => std::mem::size_of::<RefDrone<12>>() as u64,
-    }
+    with_model!(plan.model, |N, M| std::mem::size_of::<RefDrone<N>>() as u64)
 }
 
 /// The reference engine for the stepping API: the drones `setups` (in order) held resident,
@@ -104,9 +98,7 @@ pub(crate) fn resident(
     setups: Vec<DroneSetup>,
     out: &mut crate::mc::SimBuffers,
 ) -> Result<Box<dyn crate::mc::SimCore>> {
-    match plan.model {
-        ModelKind::Q => resident_with::<13, ModelQ>(plan, acts, setups, out),
-        ModelKind::B => resident_with::<12, ModelB>(plan, acts, setups, out),
-        ModelKind::A => resident_with::<12, ModelA>(plan, acts, setups, out),
-    }
+    with_model!(plan.model, |N, M| resident_with::<N, M>(
+        plan, acts, setups, out
+    ))
 }

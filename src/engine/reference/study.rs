@@ -5,10 +5,7 @@ use super::step::drone;
 use crate::error::{Error, Result};
 use crate::mc::record::BlockOut;
 use crate::mc::{DroneOutcome, DroneSetup, Plan};
-use crate::model::ModelKind;
-use crate::model::a::ModelA;
-use crate::model::b::ModelB;
-use crate::model::q::ModelQ;
+use crate::model::with_model;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -19,11 +16,7 @@ pub fn simulate_drone(plan: &Plan, d: &DroneSetup) -> DroneOutcome {
 
 /// Simulates one drone, recording it as drone `j` of `block` when given.
 fn simulate_recorded(plan: &Plan, d: &DroneSetup, rec: Option<(&BlockOut, usize)>) -> DroneOutcome {
-    match plan.model {
-        ModelKind::Q => drone::<13, ModelQ>(plan, d, rec),
-        ModelKind::B => drone::<12, ModelB>(plan, d, rec),
-        ModelKind::A => drone::<12, ModelA>(plan, d, rec),
-    }
+    with_model!(plan.model, |N, M| drone::<N, M>(plan, d, rec))
 }
 
 /// Most bytes of raw values the reference engine holds: it simulates each drone to the end, so
