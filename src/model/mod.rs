@@ -82,6 +82,32 @@ impl ModelKind {
         }
     }
 
+    /// The longest state vector of any model ([`ModelKind::ALL`]).
+    pub const MAX_STATE_DIM: usize = {
+        let (mut m, mut i) = (0, 0);
+        while i < Self::ALL.len() {
+            let d = Self::ALL[i].state_dim();
+            if d > m {
+                m = d;
+            }
+            i += 1;
+        }
+        m
+    };
+
+    /// The most per-drone parameters of any model ([`ModelKind::ALL`]).
+    pub const MAX_PARAM_DIM: usize = {
+        let (mut m, mut i) = (0, 0);
+        while i < Self::ALL.len() {
+            let d = Self::ALL[i].param_dim();
+            if d > m {
+                m = d;
+            }
+            i += 1;
+        }
+        m
+    };
+
     /// Length of the state vector.
     pub const fn state_dim(self) -> usize {
         self.description().state_names.len()

@@ -13,7 +13,7 @@ use crate::model::with_model;
 use rayon::prelude::*;
 
 /// Most parameter columns of any model.
-const MAX_PARAMS: usize = 14;
+const MAX_PARAMS: usize = crate::model::ModelKind::MAX_PARAM_DIM;
 
 /// The plain plan on the CPU engine ([`crate::backend::Backend::step`]): every active drone of
 /// `batch` advanced by `steps` steps of `cfg` with its own state, parameters and input held, in

@@ -34,8 +34,9 @@ pub const DYN_IMP_T: usize = DYN_IMP_F + 3;
 /// Engine columns after the model state in the `state` buffer (`DYN_*`).
 pub const DYN_COLUMNS: usize = DYN_IMP_T + 3;
 
-/// Columns of the model parameters at the start of the `params` buffer (model B uses 8).
-pub const MODEL_PARAM_COLUMNS: usize = 14;
+/// Columns of the model parameters at the start of the `params` buffer: the most of any
+/// model (model B uses 8 of them).
+pub const MODEL_PARAM_COLUMNS: usize = crate::model::ModelKind::MAX_PARAM_DIM;
 /// First of the 4 thrust (c_T) factor columns of the `params` buffer.
 pub const PARAM_KT: usize = MODEL_PARAM_COLUMNS;
 /// First of the 4 torque (c_Q) factor columns.

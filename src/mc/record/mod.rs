@@ -387,7 +387,7 @@ fn fill_row(model: ModelKind, fields: &[FieldGroup], raw: &[f32], out: &mut [f32
         )
     });
     let view = derived.then(|| {
-        let mut x = [0f64; 13];
+        let mut x = [0f64; crate::model::ModelKind::MAX_STATE_DIM];
         for (d, &v) in x.iter_mut().zip(&raw[..nd]) {
             *d = v as f64;
         }
