@@ -1,6 +1,6 @@
 // Shared by every quadbatch kernel. Assembled after a prelude generated in src/backend/gpu/shaders.rs
 // (WORKGROUP_SIZE, the sin_cos constants and the STATUS_* codes of `quadbatch::Status` come from Rust, never typed
-// twice; so do the Monte Carlo kernel's constants, src/mc/gpu.rs) and before the
+// twice; so do the Monte Carlo kernel's constants, src/engine/gpu/kernel.rs) and before the
 // kernel's bindings (step.wgsl or mc.wgsl), which declare `u` (with a `stride` field), `state` and
 // `params` as used here and by the model files.
 

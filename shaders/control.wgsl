@@ -2,7 +2,7 @@
 // same order of operations. Constants come from the uniform `ctrl` (binding 6 of mc.wgsl), whose
 // struct `CtrlUniforms` is generated from the field list of `control::twin::ControlParams`.
 
-// Columns [b1, b2, b3] of Rz(psi) Ry(theta) Rx(phi): `mc::cpu::rotation_from_euler`.
+// Columns [b1, b2, b3] of Rz(psi) Ry(theta) Rx(phi): `engine::cpu::rotation_from_euler`.
 fn rotation_from_euler(phi: f32, theta: f32, psi: f32) -> mat3x3<f32> {
     let ph = sin_cos(phi);
     let th = sin_cos(theta);

@@ -1,11 +1,11 @@
 // Bindings and entry point of the Monte Carlo kernel: transcription of the lane-group loop of
-// `mc::cpu` (src/mc/cpu.rs), step for step (see the module documentation of src/mc/mod.rs).
+// `engine::cpu` (src/engine/cpu/step.rs), step for step (see the stage list of src/stage/mod.rs).
 // Assembled after common.wgsl and before the model, mc_env.wgsl, integrate.wgsl, control.wgsl,
 // the plan's law (law_<name>.wgsl, from the registry of src/laws/mod.rs: LawState, law_load,
 // law_store, law_tick) and mc_model_*.wgsl, which provides ctrl_pos, ctrl_vel, ctrl_rates,
 // rotation (the controller's NED / FRD view), altitude, cos_tilt and mixer.
 
-// Must stay in sync with `McUniforms` in src/mc/gpu.rs (checked by a naga reflection test). The
+// Must stay in sync with `McUniforms` in src/engine/gpu/layout.rs (checked by a naga reflection test). The
 // controller's constants are the uniform `ctrl` (binding 6), whose struct `CtrlUniforms` is
 // generated into the prelude from the field list of `control::twin::ControlParams`
 // (`control_params!` in src/control.rs), followed by the law's own block `law` when it has one
@@ -17,7 +17,7 @@ struct McUniforms {
     step_end: u32,
     // Physics steps per control period.
     per: u32,
-    // TASK_* (generated from src/mc/gpu.rs).
+    // TASK_* (generated from src/engine/gpu/layout.rs).
     task: u32,
     n_points: u32,
     switch_step: u32,
@@ -62,7 +62,7 @@ struct McUniforms {
 }
 
 // Fixed per pipeline, so that a CPU adapter, which runs untaken branches under a lane mask,
-// compiles away what the scenario does not use (`mc::gpu::Engine::new` sets them).
+// compiles away what the scenario does not use (`engine::gpu::Kernels::new` sets them).
 override HAS_GUST: bool = false;
 override HAS_IMPULSE: bool = false;
 // The plan has a task (its law's `Law::TASK`): without one the setpoint stays at the initial
@@ -76,7 +76,7 @@ override RECORD_GROUPS: u32 = 7u;
 // Recording writes the environment of the step too (wind plus gust, impulse, rotor factors):
 // only when the dataset has those field groups (`RecordPlan::reads_extras`).
 override RECORD_ENV: bool = false;
-// The recorded rows hold only what the kernel writes (src/mc/gpu.rs `device_row`): values per
+// The recorded rows hold only what the kernel writes (src/engine/gpu/kernel.rs `device_row`): values per
 // row, and where the commands, speeds, setpoint, status and environment start after the state.
 override REC_WIDTH: u32 = 1u;
 override REC_CMD: u32 = 0u;
@@ -90,9 +90,9 @@ override ACTIONS: u32 = 0u;
 // no controller; only the non-finite and pitch checks (`held_steps`).
 override HELD: bool = false;
 
-// Binding numbers: MC_BINDINGS in src/mc/gpu.rs. Column numbers of every buffer (DYN_*,
-// PARAM_*, FLAG_*, FAULT_*, RAW_*) are generated from the Rust constants of src/mc/gpu.rs and
-// src/mc/record.rs.
+// Binding numbers: MC_BINDINGS in src/engine/gpu/layout.rs. Column numbers of every buffer (DYN_*,
+// PARAM_*, FLAG_*, FAULT_*, RAW_*) are generated from the Rust constants of src/engine/gpu/layout.rs and
+// src/mc/record/mod.rs.
 @group(0) @binding(0) var<uniform> u: McUniforms;
 // Columns: the model state (N), then DYN_* offsets from N.
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
@@ -104,7 +104,7 @@ override HELD: bool = false;
 // Columns: failure rotor, failure step, loss rotor, loss step, stuck rotor, stuck step, gust key,
 // impulse key, record index (REC_NONE: not recorded).
 @group(0) @binding(4) var<storage, read> faults: array<u32>;
-// Recorded rows (the raw rows of src/mc/record.rs less what is not written, `device_row`):
+// Recorded rows (the raw rows of src/mc/record/mod.rs less what is not written, `device_row`):
 // value `f` of recorded drone `j` in slot `k` at `(k * REC_WIDTH + f) * rec_count + j`.
 @group(0) @binding(5) var<storage, read_write> rec: array<f32>;
 // The nominal vehicle and the gains of the built-in loops (shaders/control.wgsl):
@@ -313,7 +313,7 @@ fn frozen_rows(i: u32, first: u32, slot0: u32) {
 // The plain plan: drone `i`'s state, parameters and input (`actions`, held) over steps
 // `step_begin..step_end` in still air, no controller, no motor lag. Checks after each step:
 // non-finite (the drone keeps the state before the step) and the pitch guard (it keeps the
-// state at the guard). Twin of `held_group` in src/mc/cpu.rs. Only `state` (the model's
+// state at the guard). Twin of `held_group` in src/engine/cpu/plain.rs. Only `state` (the model's
 // columns), `params` (the model's), the status and event columns of `flags` and `actions` are
 // bound with data.
 fn held_steps(i: u32) {

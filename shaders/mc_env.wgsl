@@ -1,5 +1,5 @@
 // The environment of one step and its hooks in the derivatives: transcription of
-// `mc::cpu::McEnv` (src/mc/cpu.rs), handed to `derivative` and `integrate` as an argument. The
+// `engine::cpu::McEnv` (src/engine/cpu/mod.rs), handed to `derivative` and `integrate` as an argument. The
 // plain plan (held inputs) integrates in `still_env()`.
 
 struct McEnv {

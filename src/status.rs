@@ -129,7 +129,7 @@ mod tests {
 
     #[test]
     fn dataset_codes_are_the_documented_ones() {
-        // The codes datasets store, as `sample_semantics` (src/mc/record.rs) and the plots
+        // The codes datasets store, as `sample_semantics` (src/mc/record/mod.rs) and the plots
         // (src/plot/) read them: they must never change.
         let want = [
             (Status::Active, 0, "active"),
