@@ -2,11 +2,8 @@
 // `model::a::twin` in src/model/a.rs, same names, same order of operations.
 
 // Blocks: b0 position, b1 velocity, b2.xyz (phi, theta, psi), b3 body rates.
-// Semi-implicit Euler: which blocks are configuration (integrated second).
-const CONFIG_0: bool = true;
-const CONFIG_1: bool = false;
-const CONFIG_2: bool = true;
-const CONFIG_3: bool = false;
+// CONFIG_0..3 (which blocks are configuration, integrated second by the semi-implicit Euler
+// step) are generated from the model's `CONFIG` (src/engine/gpu/kernel.rs, `mc_constants`).
 
 // load_state / store_state: state12.wgsl.
 

@@ -2,10 +2,8 @@
 // `model::b::twin` in src/model/b.rs, same names, same order of operations.
 
 // Blocks: b0 position, b1 (psi, theta, phi), b2.xyz velocity, b3 Euler-angle rates.
-const CONFIG_0: bool = true;
-const CONFIG_1: bool = true;
-const CONFIG_2: bool = false;
-const CONFIG_3: bool = false;
+// CONFIG_0..3 (which blocks are configuration, integrated second by the semi-implicit Euler
+// step) are generated from the model's `CONFIG` (src/engine/gpu/kernel.rs, `mc_constants`).
 
 // load_state / store_state: state12.wgsl.
 

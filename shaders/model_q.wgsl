@@ -3,10 +3,8 @@
 // rotor_forces, body_torque, body_rate_dot and linear_accel with model A (params_a.wgsl).
 
 // Blocks: b0 position, b1 velocity, b2 quaternion (qx, qy, qz, qw), b3 body rates.
-const CONFIG_0: bool = true;
-const CONFIG_1: bool = false;
-const CONFIG_2: bool = true;
-const CONFIG_3: bool = false;
+// CONFIG_0..3 (which blocks are configuration, integrated second by the semi-implicit Euler
+// step) are generated from the model's `CONFIG` (src/engine/gpu/kernel.rs, `mc_constants`).
 
 fn load_state(i: u32) -> State {
     let n = u.stride;

@@ -179,6 +179,7 @@ fn constant(module: &naga::Module, name: &str) -> Option<WgslValue> {
     match module.global_expressions[c.init] {
         naga::Expression::Literal(naga::Literal::U32(v)) => Some(WgslValue::U32(v)),
         naga::Expression::Literal(naga::Literal::F32(v)) => Some(WgslValue::F32(v)),
+        naga::Expression::Literal(naga::Literal::Bool(v)) => Some(WgslValue::Bool(v)),
         _ => None,
     }
 }
@@ -191,6 +192,7 @@ fn assert_constants(module: &naga::Module, consts: &[WgslConst], what: &str) {
         let bits = |v: WgslValue| match v {
             WgslValue::U32(v) => (0, v),
             WgslValue::F32(v) => (1, v.to_bits()),
+            WgslValue::Bool(v) => (2, u32::from(v)),
         };
         assert_eq!(bits(got), bits(want), "{what}: value of {name}");
     }

@@ -59,7 +59,7 @@ pub fn ctrl_uniforms_wgsl(law: &LawKernel) -> String {
 pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
     let u = WgslValue::U32;
     let c = wgsl_u32;
-    vec![
+    let mut v = vec![
         ("SQRT_3", WgslValue::F32(crate::rng::SQRT_3 as f32)),
         ("N_STATE", c(model.state_dim())),
         ("TASK_HOVER", u(TASK_HOVER)),
@@ -120,7 +120,32 @@ pub fn mc_constants(model: ModelKind) -> Vec<WgslConst> {
         ("MAX_TABLE", c(MAX_TABLE)),
         ("IMPULSE_TABLE", c(IMPULSE_TABLE)),
         ("IMPULSE_ROWS", c(IMPULSE_ROWS)),
-    ]
+    ];
+    v.extend(
+        config_blocks(model)
+            .iter()
+            .enumerate()
+            .map(|(b, &cfg)| (CONFIG_NAMES[b], WgslValue::Bool(cfg))),
+    );
+    v
+}
+
+/// The WGSL names of the state blocks' configuration flags.
+const CONFIG_NAMES: [&str; 4] = ["CONFIG_0", "CONFIG_1", "CONFIG_2", "CONFIG_3"];
+
+/// Which of the model's four state blocks (`struct State`'s `b0..b3`) are configuration,
+/// integrated second by the semi-implicit Euler step: the twin's `CONFIG` at each block's first
+/// component (the blocks' lengths from the description).
+fn config_blocks(model: ModelKind) -> [bool; 4] {
+    let kinds = model.description().block_kinds;
+    let mut starts = [0usize; 4];
+    for b in 1..4 {
+        starts[b] = starts[b - 1] + kinds[b - 1].components();
+    }
+    crate::model::with_model!(model, |N, M| {
+        let cfg = <M as crate::model::Twin<N>>::CONFIG;
+        starts.map(|k| cfg[k])
+    })
 }
 
 /// Every constant generated into the Monte Carlo kernel of `model`: [`shaders::prelude_constants`]
