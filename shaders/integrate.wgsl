@@ -1,6 +1,7 @@
 // Integrators: transcription of `integrator::twin` (src/integrator.rs), input `w` and environment
-// `e` (mc_env.wgsl) held over the step. Assembled after a model file, which provides CONFIG_0..3,
-// Params, load_params, load_state, store_state, derivative, post_step and pitch_guard.
+// `e` (mc_env.wgsl) held over the step. CONFIG_0..3 are generated (`mc_constants`); assembled
+// after a model file, which provides Params, load_params, load_state, store_state, derivative,
+// post_step and pitch_guard.
 
 // 0 = euler, 1 = semi_implicit_euler, 2 = rk4 (`Integrator::code`), fixed per pipeline.
 override INTEGRATOR: u32 = 2u;
