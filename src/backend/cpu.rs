@@ -71,11 +71,7 @@ impl Backend for CpuBackend {
     type Scalar = f32;
 
     fn describe(&self) -> String {
-        format!(
-            "cpu (f32, {} lanes, {} threads)",
-            Wide::WIDTH,
-            self.threads()
-        )
+        crate::engine::cpu::describe(self.threads())
     }
 
     fn step(&mut self, batch: &mut Batch<f32>, cfg: &StepConfig, steps: u32) -> Result<()> {

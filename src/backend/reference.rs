@@ -18,10 +18,7 @@ impl Backend for ReferenceBackend {
     type Scalar = f64;
 
     fn describe(&self) -> String {
-        format!(
-            "reference (f64 nalgebra, {} threads)",
-            rayon::current_num_threads()
-        )
+        crate::engine::Engine::Reference.describe()
     }
 
     fn step(&mut self, batch: &mut Batch<f64>, cfg: &StepConfig, steps: u32) -> Result<()> {

@@ -135,11 +135,7 @@ impl Engine {
                 "reference (f64 nalgebra, {} threads)",
                 rayon::current_num_threads()
             ),
-            Engine::Cpu => format!(
-                "cpu (f32, {} lanes, {} threads)",
-                cpu::W,
-                rayon::current_num_threads()
-            ),
+            Engine::Cpu => cpu::describe(rayon::current_num_threads()),
             Engine::Gpu(g) => g.describe(),
         }
     }

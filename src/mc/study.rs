@@ -96,70 +96,14 @@ pub fn run_to_dir(
     out: &std::path::Path,
     opts: &RunOptions<'_>,
 ) -> Result<RunReport> {
-    run_to_dir_impl(
-        plan,
-        opts.range.clone(),
-        engine,
-        out,
-        opts.overwrite,
-        opts.progress,
-        &opts.extra,
-        opts.cancel,
-    )
-}
-
-/// Drones of one slice of a cancellable run: enough to keep every engine's workers busy
-/// (the GPU's chunks hold up to about a million drones), and at most 1/32 of the range so that
-/// a stop waits for about 3 % of the run.
-fn cancel_slice(engine: &Engine, n: u64) -> u64 {
-    let floor = match engine {
-        Engine::Reference => 256,
-        Engine::Cpu => 16_384,
-        Engine::Gpu(_) => 1 << 20,
-    };
-    n.div_ceil(32).max(floor)
-}
-
-/// `simulate` over `range`, in slices that check `cancel` between them when there is one.
-fn simulate_cancellable(
-    plan: &Plan,
-    range: core::ops::Range<u64>,
-    engine: &Engine,
-    progress: &(dyn Fn(u64) + Sync),
-    cancel: Option<&std::sync::atomic::AtomicBool>,
-) -> Result<Vec<DroneOutcome>> {
-    let Some(cancel) = cancel else {
-        return engine.run(plan, range, progress, None);
-    };
-    let slice = cancel_slice(engine, range.end - range.start);
-    let mut outcomes = Vec::with_capacity((range.end - range.start) as usize);
-    let mut start = range.start;
-    while start < range.end {
-        if cancel.load(std::sync::atomic::Ordering::Relaxed) {
-            return Err(Error::Interrupted);
-        }
-        let end = (start + slice).min(range.end);
-        let done = start - range.start;
-        outcomes.extend(engine.run(plan, start..end, &|d| progress(done + d), None)?);
-        start = end;
-    }
-    if cancel.load(std::sync::atomic::Ordering::Relaxed) {
-        return Err(Error::Interrupted);
-    }
-    Ok(outcomes)
-}
-
-#[allow(clippy::too_many_arguments, reason = "RunOptions spelled out")]
-fn run_to_dir_impl(
-    plan: &Plan,
-    range: core::ops::Range<u64>,
-    engine: &Engine,
-    out: &std::path::Path,
-    overwrite: bool,
-    progress: &(dyn Fn(u64) + Sync),
-    extra: &serde_json::Value,
-    cancel: Option<&std::sync::atomic::AtomicBool>,
-) -> Result<RunReport> {
+    let RunOptions {
+        range,
+        overwrite,
+        progress,
+        extra,
+        cancel,
+    } = opts;
+    let (range, overwrite, progress, cancel) = (range.clone(), *overwrite, *progress, *cancel);
     // A plan the machine cannot hold fails before any folder is created or taken.
     check_memory(plan, &range, engine)?;
     let target = output::StudyDir::open(out, overwrite, "run")?;
@@ -263,4 +207,45 @@ fn run_to_dir_impl(
         drone_steps,
         dataset: dataset.map(|(p, rows)| (out.join(p.file_name().unwrap_or_default()), rows)),
     })
+}
+
+/// Drones of one slice of a cancellable run: enough to keep every engine's workers busy
+/// (the GPU's chunks hold up to about a million drones), and at most 1/32 of the range so that
+/// a stop waits for about 3 % of the run.
+fn cancel_slice(engine: &Engine, n: u64) -> u64 {
+    let floor = match engine {
+        Engine::Reference => 256,
+        Engine::Cpu => 16_384,
+        Engine::Gpu(_) => 1 << 20,
+    };
+    n.div_ceil(32).max(floor)
+}
+
+/// `simulate` over `range`, in slices that check `cancel` between them when there is one.
+fn simulate_cancellable(
+    plan: &Plan,
+    range: core::ops::Range<u64>,
+    engine: &Engine,
+    progress: &(dyn Fn(u64) + Sync),
+    cancel: Option<&std::sync::atomic::AtomicBool>,
+) -> Result<Vec<DroneOutcome>> {
+    let Some(cancel) = cancel else {
+        return engine.run(plan, range, progress, None);
+    };
+    let slice = cancel_slice(engine, range.end - range.start);
+    let mut outcomes = Vec::with_capacity((range.end - range.start) as usize);
+    let mut start = range.start;
+    while start < range.end {
+        if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(Error::Interrupted);
+        }
+        let end = (start + slice).min(range.end);
+        let done = start - range.start;
+        outcomes.extend(engine.run(plan, start..end, &|d| progress(done + d), None)?);
+        start = end;
+    }
+    if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(Error::Interrupted);
+    }
+    Ok(outcomes)
 }

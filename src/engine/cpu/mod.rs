@@ -38,6 +38,11 @@ mod step;
 mod study;
 
 pub(crate) use plain::{held, held_derivatives};
+
+/// What runs the numbers on `threads` worker threads, e.g. `cpu (f32, 8 lanes, 2 threads)`.
+pub(crate) fn describe(threads: usize) -> String {
+    format!("cpu (f32, {W} lanes, {threads} threads)")
+}
 pub(crate) use resident::resident;
 pub(crate) use study::lane_bytes_per_drone;
 pub use study::run;
